@@ -1,0 +1,798 @@
+//! Airframes and simulation parameters (SPEC §2–§5). SI units throughout; every field says its
+//! unit. `Config` is the whole user-facing configuration: scenarios fill in defaults, the user
+//! overrides any field by name (see `python/`), and `Config::validate` rejects what cannot run.
+
+use nalgebra::{Matrix4, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Standard gravity, m/s². World gravity is (0, 0, −G) (SPEC §1).
+pub const G: f64 = 9.81;
+
+/// A named quadrotor parameter set (SPEC §2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Airframe {
+    /// Mass, kg.
+    pub mass: f64,
+    /// Principal moments of inertia (Jxx, Jyy, Jzz), kg·m².
+    pub inertia: [f64; 3],
+    /// Distance from the centre to each rotor, m (X configuration: rotors at ±45°).
+    pub arm: f64,
+    /// Rotor thrust coefficient (thrust = kf·speed²), in the airframe's speed unit.
+    pub kf: f64,
+    /// Rotor torque coefficient (drag torque = km·speed²); km/kf is the yaw torque per newton, m.
+    pub km: f64,
+    /// Total maximum thrust over weight (T_max = ratio·m·g), dimensionless.
+    pub thrust_to_weight: f64,
+    /// Tilt limit of the controller's desired attitude, degrees.
+    pub tilt_limit_deg: f64,
+    /// Radius used for collisions (a pair closer than twice this has collided), m.
+    pub body_radius: f64,
+    /// Linear air drag per axis (world frame), N·s/m, acting on the air-relative velocity.
+    pub drag: [f64; 3],
+}
+
+impl Airframe {
+    /// Parrot AR.Drone 2 (the paper's airframe; published system-identification values).
+    pub fn ardrone2() -> Self {
+        Self {
+            mass: 0.429,
+            inertia: [2.237568e-3, 2.985236e-3, 4.80374e-3],
+            arm: 0.1785,
+            kf: 8.048e-6,
+            km: 2.423e-7,
+            thrust_to_weight: 2.0,
+            tilt_limit_deg: 20.0,
+            body_radius: 0.2,
+            drag: [0.05, 0.05, 0.05],
+        }
+    }
+
+    /// Bitcraze Crazyflie 2.x (the airframe of gym-pybullet-drones' `cf2x`).
+    pub fn cf2x() -> Self {
+        Self {
+            mass: 0.027,
+            inertia: [1.4e-5, 1.4e-5, 2.17e-5],
+            arm: 0.0397,
+            kf: 3.16e-10,
+            km: 7.94e-12,
+            thrust_to_weight: 2.25,
+            tilt_limit_deg: 20.0,
+            body_radius: 0.06,
+            drag: [0.009, 0.009, 0.009],
+        }
+    }
+
+    pub const NAMES: [&'static str; 2] = ["ardrone2", "cf2x"];
+
+    pub fn by_name(name: &str) -> Result<Self> {
+        match name {
+            "ardrone2" => Ok(Self::ardrone2()),
+            "cf2x" => Ok(Self::cf2x()),
+            _ => Err(Error::config(format!(
+                "unknown airframe {name:?}; valid airframes are: {}",
+                Self::NAMES.join(", ")
+            ))),
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        positive("airframe.mass", self.mass)?;
+        for (k, j) in self.inertia.iter().enumerate() {
+            positive(&format!("airframe.inertia[{k}]"), *j)?;
+        }
+        positive("airframe.arm", self.arm)?;
+        positive("airframe.kf", self.kf)?;
+        non_negative("airframe.km", self.km)?;
+        if !(self.thrust_to_weight > 1.0 && self.thrust_to_weight.is_finite()) {
+            return Err(Error::config(format!(
+                "airframe.thrust_to_weight = {} must be > 1 (the drone must be able to hover)",
+                self.thrust_to_weight
+            )));
+        }
+        in_range("airframe.tilt_limit_deg", self.tilt_limit_deg, 1.0, 80.0)?;
+        positive("airframe.body_radius", self.body_radius)?;
+        for (k, d) in self.drag.iter().enumerate() {
+            non_negative(&format!("airframe.drag[{k}]"), *d)?;
+        }
+        Ok(())
+    }
+}
+
+/// One drone's physical parameters with the derived quantities the hot path needs. Per drone,
+/// so that domain randomisation of mass, inertia and thrust costs nothing extra.
+#[derive(Debug, Clone)]
+pub struct DroneParams {
+    pub mass: f64,
+    pub inertia: Vector3<f64>,
+    pub inv_inertia: Vector3<f64>,
+    /// Per-motor thrust limit T_max/4, N.
+    pub motor_max: f64,
+    /// Total thrust limit T_max, N.
+    pub thrust_max: f64,
+    /// tan of the tilt limit.
+    pub tan_tilt: f64,
+    pub drag: Vector3<f64>,
+    pub body_radius: f64,
+    /// Motor first-order lag time constant, s (0 = instantaneous).
+    pub motor_tau: f64,
+    /// Mixer: motor thrusts → (F_th, τx, τy, τz).
+    pub mix: Matrix4<f64>,
+    /// Its inverse: desired wrench → motor thrusts.
+    pub unmix: Matrix4<f64>,
+    /// Attitude-loop gains K_q = J ω_a², K_ω = 2ζ J ω_a (SPEC §3), per body axis.
+    pub k_att: Vector3<f64>,
+    pub k_rate: Vector3<f64>,
+}
+
+impl DroneParams {
+    /// Derive from an airframe, scaling mass, inertia and thrust for domain randomisation.
+    pub fn new(
+        af: &Airframe,
+        gains: &Gains,
+        motor_tau: f64,
+        mass_scale: f64,
+        inertia_scale: f64,
+        thrust_scale: f64,
+    ) -> Self {
+        let mass = af.mass * mass_scale;
+        let inertia = Vector3::from(af.inertia) * inertia_scale;
+        // Thrust capacity is the nominal airframe's: a heavier drone has less margin.
+        let thrust_max = af.thrust_to_weight * af.mass * G * thrust_scale;
+        // X configuration. Motor k sits at (sx, sy)·arm/√2 and its drag torque about body z
+        // has sign s: 0 front-right, 1 rear-left (s = +1), 2 front-left, 3 rear-right (s = −1).
+        let l = af.arm / std::f64::consts::SQRT_2;
+        let yaw = af.km / af.kf;
+        let pos = [(1.0, -1.0, 1.0), (-1.0, 1.0, 1.0), (1.0, 1.0, -1.0), (-1.0, -1.0, -1.0)];
+        let mut mix = Matrix4::zeros();
+        for (k, (sx, sy, s)) in pos.iter().enumerate() {
+            mix[(0, k)] = 1.0;
+            mix[(1, k)] = sy * l; // τx = Σ y_k f_k
+            mix[(2, k)] = -sx * l; // τy = −Σ x_k f_k
+            mix[(3, k)] = s * yaw;
+        }
+        let unmix = mix.try_inverse().expect("X mixer is invertible for arm > 0, km > 0");
+        let w = Vector3::new(gains.att_bandwidth[0], gains.att_bandwidth[1], gains.att_bandwidth[2]);
+        let k_att = inertia.component_mul(&w.component_mul(&w));
+        let k_rate = inertia.component_mul(&w) * (2.0 * gains.zeta);
+        Self {
+            mass,
+            inertia,
+            inv_inertia: inertia.map(|j| 1.0 / j),
+            motor_max: thrust_max / 4.0,
+            thrust_max,
+            tan_tilt: af.tilt_limit_deg.to_radians().tan(),
+            drag: Vector3::from(af.drag),
+            body_radius: af.body_radius,
+            motor_tau,
+            mix,
+            unmix,
+            k_att,
+            k_rate,
+        }
+    }
+
+    /// Thrust that balances gravity, N.
+    pub fn hover_thrust(&self) -> f64 {
+        self.mass * G
+    }
+}
+
+/// Controller gains as bandwidths (SPEC §3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gains {
+    /// Position-loop natural frequency ω_p, rad/s: K_p = ω_p², K_v = 2ζω_p.
+    pub pos_bandwidth: f64,
+    /// Attitude-loop natural frequencies (roll, pitch, yaw), rad/s.
+    pub att_bandwidth: [f64; 3],
+    /// Damping ratio ζ of both loops.
+    pub zeta: f64,
+    /// Body-rate gain multiplier for the `thrust_rates` action mode (K = J·this), 1/s.
+    pub rate_bandwidth: f64,
+}
+
+impl Default for Gains {
+    fn default() -> Self {
+        Self {
+            pos_bandwidth: 2.0,
+            att_bandwidth: [20.0, 20.0, 10.0],
+            zeta: 0.8,
+            rate_bandwidth: 20.0,
+        }
+    }
+}
+
+impl Gains {
+    pub fn kp(&self) -> f64 {
+        self.pos_bandwidth * self.pos_bandwidth
+    }
+    pub fn kv(&self) -> f64 {
+        2.0 * self.zeta * self.pos_bandwidth
+    }
+}
+
+/// How actions are interpreted (issue: action modes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionMode {
+    /// The planner's displacement h, normalised to [−1, 1] per axis and scaled by `h_box`;
+    /// the reference Y = x + h is held for one planning period τ (eq. 6).
+    Displacement,
+    /// Collective thrust in [−1, 1] → [0, T_max] and body rates in [−1, 1] → ±`max_rate`.
+    ThrustRates,
+}
+
+/// Penalty φ of the cost (SPEC §4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phi {
+    Square,
+    Abs,
+}
+
+impl Phi {
+    #[inline]
+    pub fn eval(self, e: f64) -> f64 {
+        match self {
+            Self::Square => e * e,
+            Self::Abs => e.abs(),
+        }
+    }
+}
+
+/// The local cost of eqs. 7, 8, 13 and the displacement bounds of eq. 11.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CostParams {
+    /// Weight ρ of the target term (paper: 5).
+    pub rho: f64,
+    /// Gain σ of the repulsion weight a_ij, m (paper: 0.4).
+    pub sigma: f64,
+    /// Safety distance c of a_ij, m (paper: 0.5).
+    pub c: f64,
+    /// Neighbourhood radius l of eq. 1, m.
+    pub neighbour_range: f64,
+    /// Dead-band Λ_min (paper: 0.1).
+    pub lambda_min: f64,
+    pub phi: Phi,
+    /// Keep failed members in the sum as repulsion-only obstacles instead of dropping them.
+    pub failed_as_obstacle: bool,
+    /// Per-axis displacement bound, m (paper: 0.4).
+    pub h_box: f64,
+    /// Displacement norm bounds, m (paper: 0.2 and 0.7).
+    pub h_min: f64,
+    pub h_max: f64,
+}
+
+impl Default for CostParams {
+    fn default() -> Self {
+        Self {
+            rho: 5.0,
+            sigma: 0.4,
+            c: 0.5,
+            neighbour_range: 5.0,
+            lambda_min: 0.1,
+            phi: Phi::Square,
+            failed_as_obstacle: false,
+            h_box: 0.4,
+            h_min: 0.2,
+            h_max: 0.7,
+        }
+    }
+}
+
+/// Target motion (SPEC §6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TargetMotion {
+    /// A static target at `position` (x, y), m.
+    Fixed { position: [f64; 2] },
+    /// The target jumps between `waypoints` every `interval` seconds.
+    Switching {
+        waypoints: Vec<[f64; 2]>,
+        interval: f64,
+    },
+    /// Uniform circular motion: centre and radius in m, angular speed in rad/s.
+    Circle {
+        center: [f64; 2],
+        radius: f64,
+        angular_speed: f64,
+    },
+    /// Back and forth between `start` and `end` at `speed` m/s.
+    Line {
+        start: [f64; 2],
+        end: [f64; 2],
+        speed: f64,
+    },
+    /// A smooth random "joystick" walk: the velocity is an Ornstein–Uhlenbeck process with
+    /// time constant `tau` s and stationary speed std `speed` m/s, kept within `radius` m of the
+    /// origin.
+    RandomWalk { speed: f64, tau: f64, radius: f64 },
+}
+
+/// External disturbances (SPEC §6, scenario `disturbance`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Disturbance {
+    /// Steady wind velocity, m/s (acts through the linear drag).
+    pub wind: [f64; 3],
+    /// Per-episode random wind: each axis of the fleet's wind gets N(0, wind_std²), m/s.
+    pub wind_std: f64,
+    /// Impulses per second per drone (Poisson); each a velocity kick with N(0, σ²) per
+    /// horizontal axis, σ = `impulse_std` m/s.
+    pub impulse_rate: f64,
+    pub impulse_std: f64,
+    /// Gusts per second per drone (Poisson); each a constant horizontal force of random
+    /// direction and magnitude `gust_force` N·(m/m_nominal) held for `gust_duration` s.
+    pub gust_rate: f64,
+    pub gust_force: f64,
+    pub gust_duration: f64,
+}
+
+impl Default for Disturbance {
+    fn default() -> Self {
+        Self {
+            wind: [0.0; 3],
+            wind_std: 0.0,
+            impulse_rate: 0.0,
+            impulse_std: 0.0,
+            gust_rate: 0.0,
+            gust_force: 0.0,
+            gust_duration: 0.0,
+        }
+    }
+}
+
+impl Disturbance {
+    pub fn is_active(&self) -> bool {
+        self.wind != [0.0; 3]
+            || self.wind_std > 0.0
+            || self.impulse_rate > 0.0
+            || self.gust_rate > 0.0
+    }
+}
+
+/// One scheduled member failure (SPEC §6, `member_failure`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Failure {
+    /// Index of the failing agent.
+    pub agent: usize,
+    /// Time of failure, s.
+    pub time: f64,
+}
+
+/// Per-episode domain randomisation: each drone's value is nominal·U[1 − s, 1 + s].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Randomize {
+    pub mass: f64,
+    pub inertia: f64,
+    pub thrust: f64,
+}
+
+/// The full configuration of one fleet (all fleets of a batch share it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Number of drones per fleet, ≥ 1.
+    pub n_agents: usize,
+    /// Airframe name ("ardrone2" or "cf2x").
+    pub airframe: String,
+    /// Physics integration step, s (RK4).
+    pub sim_dt: f64,
+    /// Controller period, s; a whole multiple of sim_dt.
+    pub ctrl_dt: f64,
+    /// Planning period τ, s (one env step); a whole multiple of ctrl_dt.
+    pub plan_dt: f64,
+    /// Episode length, s (truncation).
+    pub episode_time: f64,
+    /// Flight altitude, m: start altitude and the held altitude in 2-D planning.
+    pub altitude: f64,
+    /// 3-D planning (h_z free) instead of the paper's 2-D planning.
+    pub planning_3d: bool,
+    pub action_mode: ActionMode,
+    /// Body-rate scale of the `thrust_rates` mode, rad/s.
+    pub max_rate: f64,
+    /// Motor lag time constant, s (0 = off).
+    pub motor_tau: f64,
+    pub gains: Gains,
+    pub cost: CostParams,
+    /// Desired distance to the target d_p, m.
+    pub target_distance: f64,
+    /// Desired pairwise distances d_ij as a flat n×n row-major matrix, m; empty = the regular
+    /// n-gon chords of radius d_p (SPEC §4 geometry).
+    pub pair_distances: Vec<f64>,
+    /// Neighbour slots in the observation (nearest first); `None` = n − 1.
+    pub neighbour_slots: Option<usize>,
+    /// Start positions are uniform in [−start_half_width, start_half_width]², m...
+    pub start_half_width: f64,
+    /// ... with at least this distance between drones, m.
+    pub start_min_separation: f64,
+    /// Random initial yaw in [−π, π) instead of 0.
+    pub random_yaw: bool,
+    pub target: TargetMotion,
+    pub disturbance: Disturbance,
+    pub failures: Vec<Failure>,
+    pub randomize: Randomize,
+    /// Reward = −reward_scale·Λ_i − penalties.
+    pub reward_scale: f64,
+    pub collision_penalty: f64,
+    pub crash_penalty: f64,
+    /// Tilt beyond which a drone has crashed, degrees.
+    pub crash_tilt_deg: f64,
+    /// Half width of the square arena, m; leaving it (or rising above `ceiling`) is a crash.
+    pub arena_half_width: f64,
+    pub ceiling: f64,
+    /// A drone touching the floor slower than this has landed; faster, it crashed, m/s.
+    pub landing_speed: f64,
+    /// Descent speed of a failed member while it lands, m/s.
+    pub failure_descent_speed: f64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            n_agents: 3,
+            airframe: "ardrone2".into(),
+            sim_dt: 0.005,
+            ctrl_dt: 0.005,
+            plan_dt: 0.1,
+            episode_time: 30.0,
+            altitude: 1.0,
+            planning_3d: false,
+            action_mode: ActionMode::Displacement,
+            max_rate: 3.0,
+            motor_tau: 0.0,
+            gains: Gains::default(),
+            cost: CostParams::default(),
+            target_distance: 1.9,
+            pair_distances: Vec::new(),
+            neighbour_slots: None,
+            start_half_width: 5.0,
+            start_min_separation: 1.0,
+            random_yaw: false,
+            target: TargetMotion::Fixed {
+                position: [0.0, 0.0],
+            },
+            disturbance: Disturbance::default(),
+            failures: Vec::new(),
+            randomize: Randomize::default(),
+            reward_scale: 0.1,
+            collision_penalty: 10.0,
+            crash_penalty: 10.0,
+            crash_tilt_deg: 75.0,
+            arena_half_width: 20.0,
+            ceiling: 10.0,
+            landing_speed: 1.0,
+            failure_descent_speed: 0.4,
+        }
+    }
+}
+
+fn positive(name: &str, v: f64) -> Result<()> {
+    if v > 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(Error::config(format!("{name} = {v} must be a finite number > 0")))
+    }
+}
+
+fn non_negative(name: &str, v: f64) -> Result<()> {
+    if v >= 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(Error::config(format!("{name} = {v} must be a finite number >= 0")))
+    }
+}
+
+fn in_range(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    if v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(Error::config(format!("{name} = {v} must be in [{lo}, {hi}]")))
+    }
+}
+
+/// `total / step` as a whole number, or an error naming both.
+fn whole_ratio(total_name: &str, total: f64, step_name: &str, step: f64) -> Result<usize> {
+    let r = total / step;
+    let k = r.round();
+    if k < 1.0 || (r - k).abs() > 1e-6 * k {
+        return Err(Error::config(format!(
+            "{total_name} = {total} must be a whole multiple (>= 1) of {step_name} = {step}"
+        )));
+    }
+    Ok(k as usize)
+}
+
+/// Derived, validated timing.
+#[derive(Debug, Clone, Copy)]
+pub struct Timing {
+    /// Physics substeps per env step.
+    pub substeps: usize,
+    /// Physics substeps per controller update.
+    pub ctrl_every: usize,
+    /// Env steps per episode.
+    pub max_steps: usize,
+}
+
+impl Config {
+    /// Check every value; the error names the field, its value and what is allowed.
+    pub fn validate(&self) -> Result<()> {
+        if self.n_agents == 0 {
+            return Err(Error::config("n_agents = 0 must be >= 1"));
+        }
+        if self.n_agents > 1024 {
+            return Err(Error::config(format!(
+                "n_agents = {} must be <= 1024",
+                self.n_agents
+            )));
+        }
+        Airframe::by_name(&self.airframe)?.validate()?;
+        positive("sim_dt", self.sim_dt)?;
+        positive("ctrl_dt", self.ctrl_dt)?;
+        positive("plan_dt", self.plan_dt)?;
+        positive("episode_time", self.episode_time)?;
+        if self.sim_dt > 0.02 {
+            return Err(Error::config(format!(
+                "sim_dt = {} must be <= 0.02 s for a stable attitude loop",
+                self.sim_dt
+            )));
+        }
+        self.timing()?;
+        positive("altitude", self.altitude)?;
+        positive("max_rate", self.max_rate)?;
+        non_negative("motor_tau", self.motor_tau)?;
+        let g = &self.gains;
+        positive("gains.pos_bandwidth", g.pos_bandwidth)?;
+        for (k, w) in g.att_bandwidth.iter().enumerate() {
+            positive(&format!("gains.att_bandwidth[{k}]"), *w)?;
+        }
+        positive("gains.zeta", g.zeta)?;
+        positive("gains.rate_bandwidth", g.rate_bandwidth)?;
+        let c = &self.cost;
+        positive("cost.rho", c.rho)?;
+        positive("cost.sigma", c.sigma)?;
+        non_negative("cost.c", c.c)?;
+        positive("cost.neighbour_range", c.neighbour_range)?;
+        non_negative("cost.lambda_min", c.lambda_min)?;
+        positive("cost.h_box", c.h_box)?;
+        non_negative("cost.h_min", c.h_min)?;
+        positive("cost.h_max", c.h_max)?;
+        if c.h_min > c.h_max {
+            return Err(Error::config(format!(
+                "cost.h_min = {} must be <= cost.h_max = {}",
+                c.h_min, c.h_max
+            )));
+        }
+        if c.h_min > c.h_box * std::f64::consts::SQRT_2 && !self.planning_3d {
+            return Err(Error::config(format!(
+                "cost.h_min = {} is unreachable inside the ±{} m box",
+                c.h_min, c.h_box
+            )));
+        }
+        positive("target_distance", self.target_distance)?;
+        let n = self.n_agents;
+        if !self.pair_distances.is_empty() {
+            if self.pair_distances.len() != n * n {
+                return Err(Error::config(format!(
+                    "pair_distances has {} entries, expected n_agents² = {} (row-major n×n)",
+                    self.pair_distances.len(),
+                    n * n
+                )));
+            }
+            for i in 0..n {
+                for j in 0..n {
+                    let d = self.pair_distances[i * n + j];
+                    if i != j && !(d > 0.0 && d.is_finite()) {
+                        return Err(Error::config(format!(
+                            "pair_distances[{i}][{j}] = {d} must be a finite number > 0"
+                        )));
+                    }
+                    if (d - self.pair_distances[j * n + i]).abs() > 1e-9 {
+                        return Err(Error::config(format!(
+                            "pair_distances must be symmetric: [{i}][{j}] = {d} but [{j}][{i}] = {}",
+                            self.pair_distances[j * n + i]
+                        )));
+                    }
+                }
+            }
+        }
+        if let Some(k) = self.neighbour_slots {
+            if k > 64 {
+                return Err(Error::config(format!("neighbour_slots = {k} must be <= 64")));
+            }
+        }
+        positive("start_half_width", self.start_half_width)?;
+        non_negative("start_min_separation", self.start_min_separation)?;
+        // Rejection sampling needs room: n discs of radius sep/2 in the square, generously.
+        let side = 2.0 * self.start_half_width + self.start_min_separation;
+        let needed = n as f64 * self.start_min_separation.powi(2);
+        if needed > 0.5 * side * side {
+            return Err(Error::config(format!(
+                "{n} drones {} m apart do not fit in the start square of half width {} m",
+                self.start_min_separation, self.start_half_width
+            )));
+        }
+        match &self.target {
+            TargetMotion::Fixed { position } => finite2("target.position", position)?,
+            TargetMotion::Switching {
+                waypoints,
+                interval,
+            } => {
+                if waypoints.is_empty() {
+                    return Err(Error::config("target.waypoints must not be empty"));
+                }
+                for w in waypoints {
+                    finite2("target.waypoints[..]", w)?;
+                }
+                positive("target.interval", *interval)?;
+            }
+            TargetMotion::Circle {
+                center,
+                radius,
+                angular_speed,
+            } => {
+                finite2("target.center", center)?;
+                non_negative("target.radius", *radius)?;
+                if !angular_speed.is_finite() {
+                    return Err(Error::config("target.angular_speed must be finite"));
+                }
+            }
+            TargetMotion::Line { start, end, speed } => {
+                finite2("target.start", start)?;
+                finite2("target.end", end)?;
+                non_negative("target.speed", *speed)?;
+            }
+            TargetMotion::RandomWalk { speed, tau, radius } => {
+                non_negative("target.speed", *speed)?;
+                positive("target.tau", *tau)?;
+                positive("target.radius", *radius)?;
+            }
+        }
+        let d = &self.disturbance;
+        for (k, w) in d.wind.iter().enumerate() {
+            if !w.is_finite() {
+                return Err(Error::config(format!("disturbance.wind[{k}] must be finite")));
+            }
+        }
+        non_negative("disturbance.wind_std", d.wind_std)?;
+        non_negative("disturbance.impulse_rate", d.impulse_rate)?;
+        non_negative("disturbance.impulse_std", d.impulse_std)?;
+        non_negative("disturbance.gust_rate", d.gust_rate)?;
+        non_negative("disturbance.gust_force", d.gust_force)?;
+        non_negative("disturbance.gust_duration", d.gust_duration)?;
+        for f in &self.failures {
+            if f.agent >= n {
+                return Err(Error::config(format!(
+                    "failures: agent {} does not exist (n_agents = {n})",
+                    f.agent
+                )));
+            }
+            non_negative("failures[..].time", f.time)?;
+        }
+        let r = &self.randomize;
+        in_range("randomize.mass", r.mass, 0.0, 0.5)?;
+        in_range("randomize.inertia", r.inertia, 0.0, 0.5)?;
+        in_range("randomize.thrust", r.thrust, 0.0, 0.4)?;
+        non_negative("reward_scale", self.reward_scale)?;
+        non_negative("collision_penalty", self.collision_penalty)?;
+        non_negative("crash_penalty", self.crash_penalty)?;
+        in_range("crash_tilt_deg", self.crash_tilt_deg, 10.0, 180.0)?;
+        positive("arena_half_width", self.arena_half_width)?;
+        positive("ceiling", self.ceiling)?;
+        if self.ceiling <= self.altitude {
+            return Err(Error::config(format!(
+                "ceiling = {} must be above altitude = {}",
+                self.ceiling, self.altitude
+            )));
+        }
+        positive("landing_speed", self.landing_speed)?;
+        positive("failure_descent_speed", self.failure_descent_speed)?;
+        Ok(())
+    }
+
+    pub fn timing(&self) -> Result<Timing> {
+        let ctrl_every = whole_ratio("ctrl_dt", self.ctrl_dt, "sim_dt", self.sim_dt)?;
+        let plan = whole_ratio("plan_dt", self.plan_dt, "ctrl_dt", self.ctrl_dt)?;
+        let max_steps = (self.episode_time / self.plan_dt).round().max(1.0) as usize;
+        Ok(Timing {
+            substeps: ctrl_every * plan,
+            ctrl_every,
+            max_steps,
+        })
+    }
+
+    pub fn slots(&self) -> usize {
+        self.neighbour_slots
+            .unwrap_or(self.n_agents.saturating_sub(1))
+    }
+
+    /// Action dimension of the configured mode.
+    pub fn action_dim(&self) -> usize {
+        match self.action_mode {
+            ActionMode::Displacement if self.planning_3d => 3,
+            ActionMode::Displacement => 2,
+            ActionMode::ThrustRates => 4,
+        }
+    }
+
+    /// The desired distance matrix d_ij, flat n×n (SPEC §4 geometry): the user's, or the chords
+    /// 2·d_p·sin(π·k/n) of the regular n-gon of radius d_p between agents k places apart.
+    pub fn desired_pairs(&self) -> Vec<f64> {
+        let n = self.n_agents;
+        if !self.pair_distances.is_empty() {
+            return self.pair_distances.clone();
+        }
+        let mut d = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                if i != j {
+                    let k = i.abs_diff(j).min(n - i.abs_diff(j)) as f64;
+                    d[i * n + j] =
+                        2.0 * self.target_distance * (std::f64::consts::PI * k / n as f64).sin();
+                }
+            }
+        }
+        d
+    }
+
+    /// Warnings for requests that run but cannot be satisfied (SPEC §4: "warn when the
+    /// requested distances are geometrically inconsistent").
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        let n = self.n_agents;
+        let d = self.desired_pairs();
+        let dp = self.target_distance;
+        for i in 0..n {
+            for j in (i + 1)..n {
+                let dij = d[i * n + j];
+                // Two points on a circle of radius d_p are at most 2·d_p apart.
+                if dij > 2.0 * dp + 1e-9 {
+                    w.push(format!(
+                        "d_{i}{j} = {dij} exceeds the ring's diameter 2·d_p = {}: unreachable",
+                        2.0 * dp
+                    ));
+                }
+                if dij >= self.cost.neighbour_range {
+                    w.push(format!(
+                        "d_{i}{j} = {dij} >= neighbour_range = {}: the pair term never acts at \
+                         the desired distance",
+                        self.cost.neighbour_range
+                    ));
+                }
+            }
+        }
+        if n == 3 && !self.pair_distances.is_empty() {
+            // The triangle inequality on the ring: the three chords must close around the
+            // target; the paper's printed 1.732 / 2.464 pair settles on an arc instead.
+            let a = d[1];
+            let b = d[2];
+            let c = d[n + 2];
+            let s = (a + b + c) / 2.0;
+            let area2 = s * (s - a) * (s - b) * (s - c);
+            if area2 > 0.0 {
+                let circum = a * b * c / (4.0 * area2.sqrt());
+                if (circum - dp).abs() > 0.05 * dp {
+                    w.push(format!(
+                        "the pair distances form a triangle with circumradius {circum:.3} m, not \
+                         d_p = {dp}: the fleet cannot satisfy both"
+                    ));
+                }
+            }
+        }
+        w
+    }
+}
+
+fn finite2(name: &str, v: &[f64; 2]) -> Result<()> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(Error::config(format!("{name} = {v:?} must be finite")))
+    }
+}
