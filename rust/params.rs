@@ -145,7 +145,12 @@ impl DroneParams {
         // has sign s: 0 front-right, 1 rear-left (s = +1), 2 front-left, 3 rear-right (s = −1).
         let l = af.arm / std::f64::consts::SQRT_2;
         let yaw = af.km / af.kf;
-        let pos = [(1.0, -1.0, 1.0), (-1.0, 1.0, 1.0), (1.0, 1.0, -1.0), (-1.0, -1.0, -1.0)];
+        let pos = [
+            (1.0, -1.0, 1.0),
+            (-1.0, 1.0, 1.0),
+            (1.0, 1.0, -1.0),
+            (-1.0, -1.0, -1.0),
+        ];
         let mut mix = Matrix4::zeros();
         for (k, (sx, sy, s)) in pos.iter().enumerate() {
             mix[(0, k)] = 1.0;
@@ -153,8 +158,14 @@ impl DroneParams {
             mix[(2, k)] = -sx * l; // τy = −Σ x_k f_k
             mix[(3, k)] = s * yaw;
         }
-        let unmix = mix.try_inverse().expect("X mixer is invertible for arm > 0, km > 0");
-        let w = Vector3::new(gains.att_bandwidth[0], gains.att_bandwidth[1], gains.att_bandwidth[2]);
+        let unmix = mix
+            .try_inverse()
+            .expect("X mixer is invertible for arm > 0, km > 0");
+        let w = Vector3::new(
+            gains.att_bandwidth[0],
+            gains.att_bandwidth[1],
+            gains.att_bandwidth[2],
+        );
         let k_att = inertia.component_mul(&w.component_mul(&w));
         let k_rate = inertia.component_mul(&w) * (2.0 * gains.zeta);
         Self {
@@ -326,9 +337,10 @@ pub struct Disturbance {
     pub impulse_rate: f64,
     pub impulse_std: f64,
     /// Gusts per second per drone (Poisson); each a constant horizontal force of random
-    /// direction and magnitude `gust_force` N·(m/m_nominal) held for `gust_duration` s.
+    /// direction and magnitude m·`gust_accel` (N) held for `gust_duration` s.
     pub gust_rate: f64,
-    pub gust_force: f64,
+    /// Gust acceleration, m/s² (the force scales with each drone's mass).
+    pub gust_accel: f64,
     pub gust_duration: f64,
 }
 
@@ -340,7 +352,7 @@ impl Default for Disturbance {
             impulse_rate: 0.0,
             impulse_std: 0.0,
             gust_rate: 0.0,
-            gust_force: 0.0,
+            gust_accel: 0.0,
             gust_duration: 0.0,
         }
     }
@@ -477,7 +489,9 @@ fn positive(name: &str, v: f64) -> Result<()> {
     if v > 0.0 && v.is_finite() {
         Ok(())
     } else {
-        Err(Error::config(format!("{name} = {v} must be a finite number > 0")))
+        Err(Error::config(format!(
+            "{name} = {v} must be a finite number > 0"
+        )))
     }
 }
 
@@ -485,7 +499,9 @@ fn non_negative(name: &str, v: f64) -> Result<()> {
     if v >= 0.0 && v.is_finite() {
         Ok(())
     } else {
-        Err(Error::config(format!("{name} = {v} must be a finite number >= 0")))
+        Err(Error::config(format!(
+            "{name} = {v} must be a finite number >= 0"
+        )))
     }
 }
 
@@ -493,7 +509,9 @@ fn in_range(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
     if v >= lo && v <= hi {
         Ok(())
     } else {
-        Err(Error::config(format!("{name} = {v} must be in [{lo}, {hi}]")))
+        Err(Error::config(format!(
+            "{name} = {v} must be in [{lo}, {hi}]"
+        )))
     }
 }
 
@@ -604,7 +622,9 @@ impl Config {
         }
         if let Some(k) = self.neighbour_slots {
             if k > 64 {
-                return Err(Error::config(format!("neighbour_slots = {k} must be <= 64")));
+                return Err(Error::config(format!(
+                    "neighbour_slots = {k} must be <= 64"
+                )));
             }
         }
         positive("start_half_width", self.start_half_width)?;
@@ -657,14 +677,16 @@ impl Config {
         let d = &self.disturbance;
         for (k, w) in d.wind.iter().enumerate() {
             if !w.is_finite() {
-                return Err(Error::config(format!("disturbance.wind[{k}] must be finite")));
+                return Err(Error::config(format!(
+                    "disturbance.wind[{k}] must be finite"
+                )));
             }
         }
         non_negative("disturbance.wind_std", d.wind_std)?;
         non_negative("disturbance.impulse_rate", d.impulse_rate)?;
         non_negative("disturbance.impulse_std", d.impulse_std)?;
         non_negative("disturbance.gust_rate", d.gust_rate)?;
-        non_negative("disturbance.gust_force", d.gust_force)?;
+        non_negative("disturbance.gust_accel", d.gust_accel)?;
         non_negative("disturbance.gust_duration", d.gust_duration)?;
         for f in &self.failures {
             if f.agent >= n {

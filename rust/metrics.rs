@@ -1,0 +1,181 @@
+//! Formation metrics (SPEC §7), per fleet per step: D_T, D_I, d_min and collisions over the
+//! live agents. Distances are horizontal in 2-D planning.
+
+use nalgebra::Vector3;
+
+/// One step's metrics of one fleet. Undefined values (no live agent, or fewer than two) are NaN.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Metrics {
+    /// Mean distance of live agents to the target, m.
+    pub d_t: f64,
+    /// Mean pairwise distance of live agents, m.
+    pub d_i: f64,
+    /// Minimum pairwise distance of live agents, m.
+    pub d_min: f64,
+    /// Pairs of live agents closer than the sum of their body radii.
+    pub collisions: u32,
+}
+
+#[inline]
+pub fn dist(v: &Vector3<f64>, planar: bool) -> f64 {
+    if planar {
+        v.x.hypot(v.y)
+    } else {
+        v.norm()
+    }
+}
+
+/// Compute the metrics and mark each agent that is part of a colliding pair.
+pub fn compute(
+    pos: &[Vector3<f64>],
+    alive: &[bool],
+    radius: &[f64],
+    target: &Vector3<f64>,
+    planar: bool,
+    collided: &mut [bool],
+) -> Metrics {
+    let n = pos.len();
+    let (mut sum_t, mut live) = (0.0, 0usize);
+    let (mut sum_i, mut pairs) = (0.0, 0usize);
+    let mut d_min = f64::INFINITY;
+    let mut collisions = 0;
+    collided.iter_mut().for_each(|c| *c = false);
+    for i in 0..n {
+        if !alive[i] {
+            continue;
+        }
+        live += 1;
+        sum_t += dist(&(pos[i] - target), planar);
+        for j in (i + 1)..n {
+            if !alive[j] {
+                continue;
+            }
+            // Collisions are physical contact: always the 3-D distance.
+            let d3 = (pos[i] - pos[j]).norm();
+            let d = dist(&(pos[i] - pos[j]), planar);
+            sum_i += d;
+            pairs += 1;
+            d_min = d_min.min(d);
+            if d3 < radius[i] + radius[j] {
+                collisions += 1;
+                collided[i] = true;
+                collided[j] = true;
+            }
+        }
+    }
+    Metrics {
+        d_t: if live > 0 {
+            sum_t / live as f64
+        } else {
+            f64::NAN
+        },
+        d_i: if pairs > 0 {
+            sum_i / pairs as f64
+        } else {
+            f64::NAN
+        },
+        d_min: if pairs > 0 { d_min } else { f64::NAN },
+        collisions,
+    }
+}
+
+/// Convergence time t_c (SPEC §7): the first sample time after which |D_T − d_p| ≤ tol and
+/// |D_I − d_ij| ≤ tol hold until the end; `None` if the last sample violates them. `d_i` may be
+/// NaN throughout (one agent), in which case only D_T counts.
+pub fn convergence_time(
+    times: &[f64],
+    d_t: &[f64],
+    d_i: &[f64],
+    d_p: f64,
+    d_ij: f64,
+    tol: f64,
+) -> Option<f64> {
+    let ok =
+        |k: usize| (d_t[k] - d_p).abs() <= tol && (d_i[k].is_nan() || (d_i[k] - d_ij).abs() <= tol);
+    let mut first = None;
+    for k in (0..times.len()).rev() {
+        if ok(k) {
+            first = Some(times[k]);
+        } else {
+            break;
+        }
+    }
+    first
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn triangle_metrics() {
+        let r = 1.9;
+        let pos: Vec<_> = (0..3)
+            .map(|k| {
+                let a = k as f64 * std::f64::consts::TAU / 3.0;
+                Vector3::new(r * a.cos(), r * a.sin(), 1.0)
+            })
+            .collect();
+        let mut col = [false; 3];
+        let m = compute(
+            &pos,
+            &[true; 3],
+            &[0.2; 3],
+            &Vector3::new(0.0, 0.0, 1.0),
+            true,
+            &mut col,
+        );
+        assert!((m.d_t - 1.9).abs() < 1e-12);
+        assert!((m.d_i - 1.9 * 3f64.sqrt()).abs() < 1e-12);
+        assert!((m.d_min - m.d_i).abs() < 1e-12);
+        assert_eq!(m.collisions, 0);
+        // A dead agent leaves the means.
+        let m2 = compute(
+            &pos,
+            &[true, true, false],
+            &[0.2; 3],
+            &Vector3::new(0.0, 0.0, 1.0),
+            true,
+            &mut col,
+        );
+        assert!((m2.d_i - 1.9 * 3f64.sqrt()).abs() < 1e-12);
+        let one = compute(
+            &pos,
+            &[true, false, false],
+            &[0.2; 3],
+            &Vector3::zeros(),
+            true,
+            &mut col,
+        );
+        assert!(one.d_i.is_nan() && one.d_min.is_nan());
+    }
+
+    #[test]
+    fn collisions_are_counted_and_marked() {
+        let pos = vec![
+            Vector3::zeros(),
+            Vector3::new(0.3, 0.0, 0.0),
+            Vector3::new(5.0, 0.0, 0.0),
+        ];
+        let mut col = [false; 3];
+        let m = compute(
+            &pos,
+            &[true; 3],
+            &[0.2; 3],
+            &Vector3::zeros(),
+            true,
+            &mut col,
+        );
+        assert_eq!(m.collisions, 1);
+        assert_eq!(col, [true, true, false]);
+    }
+
+    #[test]
+    fn convergence_time_is_last_entry_into_band() {
+        let t = [0.0, 1.0, 2.0, 3.0, 4.0];
+        let dt = [5.0, 1.95, 2.5, 1.95, 1.9];
+        let di = [1.0, 3.3, 3.3, 3.3, 3.29];
+        assert_eq!(convergence_time(&t, &dt, &di, 1.9, 3.29, 0.1), Some(3.0));
+        assert_eq!(convergence_time(&t, &[5.0; 5], &di, 1.9, 3.29, 0.1), None);
+    }
+}

@@ -1,0 +1,489 @@
+//! The only pyo3 code: the private `uav_env._core` module. One crossing per batch step: actions
+//! in, results written into preallocated C-contiguous numpy buffers with the GIL released.
+
+use numpy::{
+    PyArray1, PyArray2, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyRuntimeError;
+use pyo3::prelude::*;
+use pyo3::types::PyType;
+use serde_json::Value;
+
+use crate::batch::{AutoReset, Batch, Outputs, N_METRICS};
+use crate::error::Error;
+use crate::params::Config;
+use crate::planner::{PlannerConfig, PlannerKind};
+use crate::scenario;
+
+/// The one conversion from the core's error to Python: each variant raises the matching class
+/// of the `uav_env.errors` tree (which also subclass ValueError / RuntimeError).
+impl From<Error> for PyErr {
+    fn from(e: Error) -> Self {
+        let class = match &e {
+            Error::Config(_) => "ConfigError",
+            Error::UnknownScenario { .. } => "UnknownScenarioError",
+            Error::Shape { .. } => "ShapeError",
+            Error::NonFinite { .. } => "NonFiniteError",
+            Error::State(_) => "StateError",
+        };
+        let msg = e.to_string();
+        Python::attach(|py| {
+            match py
+                .import("uav_env.errors")
+                .and_then(|m| m.getattr(class))
+                .and_then(|c| c.cast_into::<PyType>().map_err(PyErr::from))
+            {
+                Ok(t) => PyErr::from_type(t, msg),
+                Err(_) => PyRuntimeError::new_err(msg),
+            }
+        })
+    }
+}
+
+/// Overlay the user's JSON object on the scenario's defaults. Plain sub-objects (gains, cost,
+/// disturbance, ...) merge field by field; a tagged one (with "kind", i.e. `target`) or any
+/// non-object value replaces the default whole.
+fn overlay(base: &mut Value, user: Value) {
+    match (base, user) {
+        (Value::Object(b), Value::Object(u)) => {
+            for (k, v) in u {
+                match b.get_mut(&k) {
+                    Some(slot @ Value::Object(_)) if v.is_object() && v.get("kind").is_none() => {
+                        overlay(slot, v);
+                    }
+                    _ => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (b, u) => *b = u,
+    }
+}
+
+/// Resolve a scenario name and the user's overrides (a JSON object) into a validated config.
+pub fn resolve_config(
+    scenario_name: &str,
+    n_agents: usize,
+    overrides: &str,
+) -> crate::Result<Config> {
+    let base = scenario::config(scenario_name, n_agents)?;
+    let user: Value = if overrides.trim().is_empty() {
+        Value::Object(Default::default())
+    } else {
+        serde_json::from_str(overrides)
+            .map_err(|e| Error::config(format!("config is not valid JSON: {e}")))?
+    };
+    if !user.is_object() {
+        return Err(Error::config(
+            "config overrides must be a mapping of field names to values",
+        ));
+    }
+    let mut v = serde_json::to_value(&base).map_err(|e| Error::config(e.to_string()))?;
+    overlay(&mut v, user);
+    let cfg: Config = serde_json::from_value(v).map_err(|e| Error::config(e.to_string()))?;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Preallocated output arrays, reused every step.
+struct Buffers {
+    obs: Py<PyArray3<f32>>,
+    reward: Py<PyArray2<f32>>,
+    terminated: Py<PyArray2<bool>>,
+    truncated: Py<PyArray2<bool>>,
+    position: Py<PyArray3<f64>>,
+    velocity: Py<PyArray3<f64>>,
+    target: Py<PyArray2<f64>>,
+    cost: Py<PyArray2<f64>>,
+    alive: Py<PyArray2<bool>>,
+    status: Py<PyArray2<u8>>,
+    metrics: Py<PyArray2<f64>>,
+    time: Py<PyArray1<f64>>,
+    done: Py<PyArray1<bool>>,
+    final_obs: Py<PyArray3<f32>>,
+}
+
+impl Buffers {
+    fn new(py: Python<'_>, e: usize, n: usize, o: usize) -> Self {
+        Self {
+            obs: PyArray3::zeros(py, [e, n, o], false).unbind(),
+            reward: PyArray2::zeros(py, [e, n], false).unbind(),
+            terminated: PyArray2::zeros(py, [e, n], false).unbind(),
+            truncated: PyArray2::zeros(py, [e, n], false).unbind(),
+            position: PyArray3::zeros(py, [e, n, 3], false).unbind(),
+            velocity: PyArray3::zeros(py, [e, n, 3], false).unbind(),
+            target: PyArray2::zeros(py, [e, 3], false).unbind(),
+            cost: PyArray2::zeros(py, [e, n], false).unbind(),
+            alive: PyArray2::zeros(py, [e, n], false).unbind(),
+            status: PyArray2::zeros(py, [e, n], false).unbind(),
+            metrics: PyArray2::zeros(py, [e, N_METRICS], false).unbind(),
+            time: PyArray1::zeros(py, [e], false).unbind(),
+            done: PyArray1::zeros(py, [e], false).unbind(),
+            final_obs: PyArray3::zeros(py, [e, n, o], false).unbind(),
+        }
+    }
+
+    /// Borrow every buffer mutably and run `f` on the flat slices with the GIL released.
+    fn with<R: Send>(
+        &self,
+        py: Python<'_>,
+        f: impl FnOnce(&mut Outputs<'_>) -> R + Send,
+    ) -> PyResult<R> {
+        let mut obs = self.obs.bind(py).try_readwrite()?;
+        let mut reward = self.reward.bind(py).try_readwrite()?;
+        let mut terminated = self.terminated.bind(py).try_readwrite()?;
+        let mut truncated = self.truncated.bind(py).try_readwrite()?;
+        let mut position = self.position.bind(py).try_readwrite()?;
+        let mut velocity = self.velocity.bind(py).try_readwrite()?;
+        let mut target = self.target.bind(py).try_readwrite()?;
+        let mut cost = self.cost.bind(py).try_readwrite()?;
+        let mut alive = self.alive.bind(py).try_readwrite()?;
+        let mut status = self.status.bind(py).try_readwrite()?;
+        let mut metrics = self.metrics.bind(py).try_readwrite()?;
+        let mut time = self.time.bind(py).try_readwrite()?;
+        let mut done = self.done.bind(py).try_readwrite()?;
+        let mut final_obs = self.final_obs.bind(py).try_readwrite()?;
+        let err = |e: numpy::AsSliceError| PyRuntimeError::new_err(e.to_string());
+        let mut out = Outputs {
+            obs: obs.as_slice_mut().map_err(err)?,
+            reward: reward.as_slice_mut().map_err(err)?,
+            terminated: terminated.as_slice_mut().map_err(err)?,
+            truncated: truncated.as_slice_mut().map_err(err)?,
+            position: position.as_slice_mut().map_err(err)?,
+            velocity: velocity.as_slice_mut().map_err(err)?,
+            target: target.as_slice_mut().map_err(err)?,
+            cost: cost.as_slice_mut().map_err(err)?,
+            alive: alive.as_slice_mut().map_err(err)?,
+            status: status.as_slice_mut().map_err(err)?,
+            metrics: metrics.as_slice_mut().map_err(err)?,
+            time: time.as_slice_mut().map_err(err)?,
+            done: done.as_slice_mut().map_err(err)?,
+            final_obs: final_obs.as_slice_mut().map_err(err)?,
+        };
+        Ok(py.detach(move || f(&mut out)))
+    }
+}
+
+/// E fleets × n drones, stepped in Rust. Use the `uav_env.FleetBatch` facade rather than this
+/// class directly: it converts inputs and documents the API.
+#[pyclass(module = "uav_env._core", name = "FleetBatch")]
+pub struct PyFleetBatch {
+    batch: Batch,
+    bufs: Buffers,
+    scenario: String,
+    overrides: String,
+}
+
+#[pymethods]
+impl PyFleetBatch {
+    #[new]
+    // The constructor mirrors the Python signature, one argument per documented option.
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (num_fleets, scenario, n_agents, seed, num_threads=None, autoreset="next_step", config="{}"))]
+    fn new(
+        py: Python<'_>,
+        num_fleets: usize,
+        scenario: &str,
+        n_agents: usize,
+        seed: u64,
+        num_threads: Option<usize>,
+        autoreset: &str,
+        config: &str,
+    ) -> PyResult<Self> {
+        let cfg = resolve_config(scenario, n_agents, config)?;
+        let mode = AutoReset::by_name(autoreset)?;
+        let batch = py.detach(|| Batch::new(cfg, num_fleets, seed, num_threads, mode))?;
+        let bufs = Buffers::new(py, num_fleets, batch.shared.n(), batch.shared.obs_dim());
+        let mut s = Self {
+            batch,
+            bufs,
+            scenario: scenario.to_string(),
+            overrides: config.to_string(),
+        };
+        s.reset(py, Some(seed))?;
+        Ok(s)
+    }
+
+    /// Reseed (when `seed` is given) and reset every fleet; returns the observation buffer.
+    #[pyo3(signature = (seed=None))]
+    fn reset(&mut self, py: Python<'_>, seed: Option<u64>) -> PyResult<Py<PyArray3<f32>>> {
+        let b = &mut self.batch;
+        match seed {
+            Some(s) => self.bufs.with(py, |out| b.reset(s, out))??,
+            None => {
+                let mask = vec![true; b.num_fleets()];
+                self.bufs.with(py, |out| b.reset_mask(&mask, out))??;
+            }
+        }
+        Ok(self.bufs.obs.clone_ref(py))
+    }
+
+    /// Reset the fleets where `mask` is true, continuing their streams.
+    fn reset_fleets(
+        &mut self,
+        py: Python<'_>,
+        mask: PyReadonlyArrayDyn<'_, bool>,
+    ) -> PyResult<Py<PyArray3<f32>>> {
+        let m = mask
+            .as_slice()
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?
+            .to_vec();
+        let b = &mut self.batch;
+        self.bufs.with(py, |out| b.reset_mask(&m, out))??;
+        Ok(self.bufs.obs.clone_ref(py))
+    }
+
+    /// One step of every fleet. `actions` is float32, C-contiguous, shape (E, n, A).
+    #[allow(clippy::type_complexity)]
+    fn step(
+        &mut self,
+        py: Python<'_>,
+        actions: PyReadonlyArrayDyn<'_, f32>,
+    ) -> PyResult<(
+        Py<PyArray3<f32>>,
+        Py<PyArray2<f32>>,
+        Py<PyArray2<bool>>,
+        Py<PyArray2<bool>>,
+    )> {
+        let (e, n, a) = (
+            self.batch.num_fleets(),
+            self.batch.shared.n(),
+            self.batch.shared.act_dim,
+        );
+        let shape = actions.shape();
+        if shape != [e, n, a] {
+            return Err(Error::Shape {
+                what: "actions".into(),
+                expected: format!("({e}, {n}, {a})"),
+                got: format!("{shape:?}").replace('[', "(").replace(']', ")"),
+            }
+            .into());
+        }
+        let acts = actions
+            .as_slice()
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        let b = &mut self.batch;
+        self.bufs.with(py, |out| b.step(acts, out))??;
+        Ok((
+            self.bufs.obs.clone_ref(py),
+            self.bufs.reward.clone_ref(py),
+            self.bufs.terminated.clone_ref(py),
+            self.bufs.truncated.clone_ref(py),
+        ))
+    }
+
+    /// The named expert's actions (E, n, A) for the current observations.
+    fn expert_actions<'py>(
+        &mut self,
+        py: Python<'py>,
+        name: &str,
+    ) -> PyResult<Bound<'py, PyArray3<f32>>> {
+        let kind = PlannerKind::by_name(name)?;
+        let (e, n, a) = (
+            self.batch.num_fleets(),
+            self.batch.shared.n(),
+            self.batch.shared.act_dim,
+        );
+        let arr = PyArray3::<f32>::zeros(py, [e, n, a], false);
+        {
+            let mut w = arr.try_readwrite()?;
+            let s = w
+                .as_slice_mut()
+                .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+            let b = &mut self.batch;
+            py.detach(|| b.expert_actions(kind, s))?;
+        }
+        Ok(arr)
+    }
+
+    /// Replace the planner parameters (JSON object with any of `pso`, `apf`, `mpc`, `cost`).
+    fn set_planner_config(&mut self, config: &str) -> PyResult<()> {
+        let mut v = serde_json::to_value(&self.batch.shared.planner)
+            .map_err(|e| Error::config(e.to_string()))?;
+        let user: Value = serde_json::from_str(config)
+            .map_err(|e| Error::config(format!("planner config is not valid JSON: {e}")))?;
+        overlay(&mut v, user);
+        let cfg: PlannerConfig =
+            serde_json::from_value(v).map_err(|e| Error::config(format!("planner config: {e}")))?;
+        // Build each once so a bad value fails here, not on first use.
+        for k in [PlannerKind::Pso, PlannerKind::Apf, PlannerKind::Mpc] {
+            crate::planner::build(k, &cfg)?;
+        }
+        self.batch.set_planner_config(cfg);
+        Ok(())
+    }
+
+    /// Centralised state (E, n·14 + 6).
+    fn global_state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let arr =
+            PyArray2::<f32>::zeros(py, [self.batch.num_fleets(), self.batch.state_dim()], false);
+        {
+            let mut w = arr.try_readwrite()?;
+            let s = w
+                .as_slice_mut()
+                .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+            self.batch.global_state(s)?;
+        }
+        Ok(arr)
+    }
+
+    #[getter]
+    fn num_fleets(&self) -> usize {
+        self.batch.num_fleets()
+    }
+    #[getter]
+    fn n_agents(&self) -> usize {
+        self.batch.shared.n()
+    }
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.batch.shared.obs_dim()
+    }
+    #[getter]
+    fn action_dim(&self) -> usize {
+        self.batch.shared.act_dim
+    }
+    #[getter]
+    fn state_dim(&self) -> usize {
+        self.batch.state_dim()
+    }
+    #[getter]
+    fn num_threads(&self) -> usize {
+        self.batch.num_threads()
+    }
+    #[getter]
+    fn max_steps(&self) -> usize {
+        self.batch.shared.timing.max_steps
+    }
+    #[getter]
+    fn substeps(&self) -> usize {
+        self.batch.shared.timing.substeps
+    }
+    #[getter]
+    fn seed(&self) -> u64 {
+        self.batch.seed
+    }
+    #[getter]
+    fn scenario(&self) -> &str {
+        &self.scenario
+    }
+    #[getter]
+    fn overrides(&self) -> &str {
+        &self.overrides
+    }
+    #[getter]
+    fn autoreset(&self) -> &'static str {
+        match self.batch.autoreset {
+            AutoReset::NextStep => "next_step",
+            AutoReset::SameStep => "same_step",
+            AutoReset::Disabled => "disabled",
+        }
+    }
+    /// The resolved configuration as JSON.
+    #[getter]
+    fn config_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.batch.shared.cfg)
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+    /// The planner configuration as JSON.
+    #[getter]
+    fn planner_config_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.batch.shared.planner)
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+    /// Desired pairwise distances d_ij (n, n).
+    #[getter]
+    fn pair_distances<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+        let n = self.batch.shared.n();
+        PyArray1::from_vec(py, self.batch.shared.desired.clone()).reshape(vec![n, n])
+    }
+    /// Warnings about the configuration (e.g. inconsistent geometry).
+    #[getter]
+    fn warnings(&self) -> Vec<String> {
+        self.batch.shared.cfg.warnings()
+    }
+    /// Named slices (name, start, stop) of one observation row.
+    #[getter]
+    fn obs_fields(&self) -> Vec<(String, usize, usize)> {
+        self.batch.shared.layout.fields()
+    }
+    #[getter]
+    fn obs(&self, py: Python<'_>) -> Py<PyArray3<f32>> {
+        self.bufs.obs.clone_ref(py)
+    }
+    #[getter]
+    fn reward(&self, py: Python<'_>) -> Py<PyArray2<f32>> {
+        self.bufs.reward.clone_ref(py)
+    }
+    #[getter]
+    fn terminated(&self, py: Python<'_>) -> Py<PyArray2<bool>> {
+        self.bufs.terminated.clone_ref(py)
+    }
+    #[getter]
+    fn truncated(&self, py: Python<'_>) -> Py<PyArray2<bool>> {
+        self.bufs.truncated.clone_ref(py)
+    }
+    #[getter]
+    fn position(&self, py: Python<'_>) -> Py<PyArray3<f64>> {
+        self.bufs.position.clone_ref(py)
+    }
+    #[getter]
+    fn velocity(&self, py: Python<'_>) -> Py<PyArray3<f64>> {
+        self.bufs.velocity.clone_ref(py)
+    }
+    #[getter]
+    fn target_position(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
+        self.bufs.target.clone_ref(py)
+    }
+    #[getter]
+    fn cost(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
+        self.bufs.cost.clone_ref(py)
+    }
+    #[getter]
+    fn alive(&self, py: Python<'_>) -> Py<PyArray2<bool>> {
+        self.bufs.alive.clone_ref(py)
+    }
+    #[getter]
+    fn status(&self, py: Python<'_>) -> Py<PyArray2<u8>> {
+        self.bufs.status.clone_ref(py)
+    }
+    /// (E, 4): D_T, D_I, d_min, collisions.
+    #[getter]
+    fn metrics(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
+        self.bufs.metrics.clone_ref(py)
+    }
+    #[getter]
+    fn time(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
+        self.bufs.time.clone_ref(py)
+    }
+    #[getter]
+    fn done(&self, py: Python<'_>) -> Py<PyArray1<bool>> {
+        self.bufs.done.clone_ref(py)
+    }
+    #[getter]
+    fn final_obs(&self, py: Python<'_>) -> Py<PyArray3<f32>> {
+        self.bufs.final_obs.clone_ref(py)
+    }
+}
+
+/// Resolve a scenario's configuration (JSON) without building a batch.
+#[pyfunction]
+#[pyo3(signature = (scenario, n_agents, config="{}"))]
+fn resolved_config(scenario: &str, n_agents: usize, config: &str) -> PyResult<String> {
+    let cfg = resolve_config(scenario, n_agents, config)?;
+    serde_json::to_string(&cfg).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyFleetBatch>()?;
+    m.add_function(wrap_pyfunction!(resolved_config, m)?)?;
+    m.add("SCENARIOS", scenario::NAMES.to_vec())?;
+    m.add("EXPERTS", PlannerKind::NAMES.to_vec())?;
+    m.add("AIRFRAMES", crate::params::Airframe::NAMES.to_vec())?;
+    m.add("N_METRICS", N_METRICS)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -1,0 +1,316 @@
+"""`FleetBatch`: E fleets × n quadrotors stepped in Rust, one call per batch step."""
+
+from __future__ import annotations
+
+import json
+import secrets
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from uav_env import _core
+from uav_env.errors import ConfigError, InputTypeError, ShapeError
+
+__all__ = ["EXPERTS", "SCENARIOS", "STATUS", "FleetBatch", "resolved_config"]
+
+SCENARIOS: tuple[str, ...] = tuple(_core.SCENARIOS)
+EXPERTS: tuple[str, ...] = tuple(_core.EXPERTS)
+#: Meaning of the codes in :attr:`FleetBatch.status`.
+STATUS: dict[int, str] = {0: "active", 1: "failing", 2: "landed", 3: "crashed"}
+_METRICS = ("d_t", "d_i", "d_min", "collisions")
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise InputTypeError(f"config value {o!r} of type {type(o).__name__} is not JSON-like")
+
+
+def _config_json(config: Mapping[str, Any]) -> str:
+    return json.dumps(dict(config), default=_json_default)
+
+
+def _new_seed() -> int:
+    return secrets.randbits(63)
+
+
+def as_float32(x: ArrayLike, what: str) -> NDArray[np.float32]:
+    """`x` as a C-contiguous float32 array, or a clear InputTypeError."""
+    a = np.asarray(x)
+    if a.dtype.kind not in "fiub":
+        raise InputTypeError(f"{what} must be numeric, got dtype {a.dtype}")
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def check_seed(seed: Any) -> int | None:
+    """Validate a seed: None or an int in [0, 2**64)."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise InputTypeError(f"seed must be an int or None, got {type(seed).__name__}")
+    seed = int(seed)
+    if not 0 <= seed < 2**64:
+        raise ConfigError(f"seed = {seed} must be in [0, 2**64)")
+    return seed
+
+
+def resolved_config(scenario: str = "fixed_target", n_agents: int = 3, **config: Any) -> dict:
+    """The full configuration a scenario resolves to with these overrides (a dict)."""
+    return json.loads(_core.resolved_config(scenario, int(n_agents), _config_json(config)))
+
+
+class FleetBatch:
+    """E independent fleets of n quadrotors, simulated in Rust in parallel.
+
+    Args:
+        num_fleets: number of fleets E.
+        scenario: one of :data:`SCENARIOS`.
+        n_agents: drones per fleet n.
+        seed: seed of every random stream (None: a fresh random seed).
+        num_threads: worker threads (None: one per core; 1: no pool).
+        autoreset: ``"next_step"`` (Gymnasium), ``"same_step"`` (SB3) or ``"disabled"``.
+        **config: overrides of the scenario's configuration, by field name (see
+            :func:`resolved_config` for the full list), e.g. ``sim_dt=0.01``,
+            ``disturbance={"impulse_rate": 0.2}``, ``airframe="cf2x"``.
+
+    Arrays returned by :meth:`reset` and :meth:`step`, and the info properties, are the
+    batch's own preallocated buffers, overwritten by the next call: copy what you keep.
+    """
+
+    def __init__(
+        self,
+        num_fleets: int = 1,
+        scenario: str = "fixed_target",
+        n_agents: int = 3,
+        seed: int | None = None,
+        num_threads: int | None = None,
+        autoreset: str = "next_step",
+        **config: Any,
+    ) -> None:
+        seed = check_seed(seed)
+        if seed is None:
+            seed = _new_seed()
+        for name, v in (("num_fleets", num_fleets), ("n_agents", n_agents)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise InputTypeError(f"{name} must be an int, got {type(v).__name__}")
+            if v < 1:
+                raise ConfigError(f"{name} = {v} must be >= 1")
+        if num_threads is not None and (
+            isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer))
+        ):
+            raise InputTypeError(f"num_threads must be an int or None, got {num_threads!r}")
+        if num_threads is not None and num_threads < 1:
+            raise ConfigError(f"num_threads = {num_threads} must be >= 1 (or None)")
+        self._config = dict(config)
+        self._core = _core.FleetBatch(
+            int(num_fleets),
+            str(scenario),
+            int(n_agents),
+            seed,
+            None if num_threads is None else int(num_threads),
+            autoreset,
+            _config_json(config),
+        )
+
+    # --- stepping -------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> NDArray[np.float32]:
+        """Start new episodes in every fleet; with `seed`, restart every stream from it.
+
+        Returns the observations (E, n, O).
+        """
+        return self._core.reset(check_seed(seed))
+
+    def reset_fleets(self, mask: ArrayLike) -> NDArray[np.float32]:
+        """Start new episodes in the fleets where `mask` (E,) is true; streams continue."""
+        m = np.asarray(mask)
+        if m.dtype != np.bool_:
+            raise InputTypeError(f"reset mask must be booleans, got dtype {m.dtype}")
+        if m.shape != (self.num_fleets,):
+            raise ShapeError(f"reset mask has shape {m.shape}, expected ({self.num_fleets},)")
+        return self._core.reset_fleets(np.ascontiguousarray(m))
+
+    def step(
+        self, actions: ArrayLike
+    ) -> tuple[
+        NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]
+    ]:
+        """Advance every fleet by one planning period τ.
+
+        Args:
+            actions: (E, n, A) in [-1, 1] (values outside are clipped; NaN/inf rejected).
+
+        Returns:
+            obs (E, n, O), rewards (E, n), terminated (E, n), truncated (E, n).
+        """
+        a = as_float32(actions, "actions")
+        return self._core.step(a)
+
+    def expert_actions(self, name: str = "pso") -> NDArray[np.float32]:
+        """Actions (E, n, A) of the named expert (``"pso"``, ``"apf"``, ``"mpc"``) for the
+        current observations, computed in Rust from each agent's own observation."""
+        return self._core.expert_actions(name)
+
+    def set_planner_config(self, **config: Any) -> None:
+        """Override planner parameters, e.g. ``pso={"particles": 40}``, ``apf={"k_a": 2}``."""
+        self._core.set_planner_config(_config_json(config))
+
+    def global_state(self) -> NDArray[np.float32]:
+        """Centralised state (E, n·14 + 6): per drone p, v, q, ω, alive; target p, v."""
+        return self._core.global_state()
+
+    def infos(self) -> dict[str, np.ndarray]:
+        """Per-step information as arrays (copies)."""
+        m = self._core.metrics
+        out = {
+            "position": self._core.position.copy(),
+            "velocity": self._core.velocity.copy(),
+            "target_position": self._core.target_position.copy(),
+            "cost": self._core.cost.copy(),
+            "alive": self._core.alive.copy(),
+            "status": self._core.status.copy(),
+            "time": self._core.time.copy(),
+        }
+        for k, name in enumerate(_METRICS):
+            out[name] = m[:, k].copy()
+        return out
+
+    # --- introspection --------------------------------------------------------------------
+
+    @property
+    def num_fleets(self) -> int:
+        return self._core.num_fleets
+
+    @property
+    def n_agents(self) -> int:
+        return self._core.n_agents
+
+    @property
+    def obs_dim(self) -> int:
+        return self._core.obs_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self._core.action_dim
+
+    @property
+    def state_dim(self) -> int:
+        return self._core.state_dim
+
+    @property
+    def num_threads(self) -> int:
+        return self._core.num_threads
+
+    @property
+    def max_steps(self) -> int:
+        """Steps per episode before truncation."""
+        return self._core.max_steps
+
+    @property
+    def substeps(self) -> int:
+        """Physics substeps per env step."""
+        return self._core.substeps
+
+    @property
+    def scenario(self) -> str:
+        return self._core.scenario
+
+    @property
+    def seed(self) -> int:
+        return self._core.seed
+
+    @property
+    def autoreset(self) -> str:
+        return self._core.autoreset
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The resolved configuration (scenario defaults with the overrides applied)."""
+        return json.loads(self._core.config_json)
+
+    @property
+    def overrides(self) -> dict[str, Any]:
+        """The overrides this batch was built with."""
+        return dict(self._config)
+
+    @property
+    def planner_config(self) -> dict[str, Any]:
+        return json.loads(self._core.planner_config_json)
+
+    @property
+    def pair_distances(self) -> NDArray[np.float64]:
+        """Desired pairwise distances d_ij (n, n), m."""
+        return self._core.pair_distances
+
+    @property
+    def warnings(self) -> list[str]:
+        """Warnings about the configuration (geometry that cannot be satisfied, ...)."""
+        return list(self._core.warnings)
+
+    @property
+    def obs_fields(self) -> dict[str, slice]:
+        """Named slices of one observation row, e.g. ``obs[..., f["velocity"]]``."""
+        return {name: slice(a, b) for name, a, b in self._core.obs_fields}
+
+    # Info buffers (views, overwritten by the next step).
+    @property
+    def obs(self) -> NDArray[np.float32]:
+        return self._core.obs
+
+    @property
+    def position(self) -> NDArray[np.float64]:
+        """Drone positions (E, n, 3), world frame, m."""
+        return self._core.position
+
+    @property
+    def velocity(self) -> NDArray[np.float64]:
+        return self._core.velocity
+
+    @property
+    def target_position(self) -> NDArray[np.float64]:
+        """Target positions (E, 3), m."""
+        return self._core.target_position
+
+    @property
+    def cost(self) -> NDArray[np.float64]:
+        """Local cost Λ_i(0) of each live agent (E, n)."""
+        return self._core.cost
+
+    @property
+    def alive(self) -> NDArray[np.bool_]:
+        return self._core.alive
+
+    @property
+    def status(self) -> NDArray[np.uint8]:
+        """Agent status codes (E, n); see :data:`STATUS`."""
+        return self._core.status
+
+    @property
+    def metrics(self) -> NDArray[np.float64]:
+        """(E, 4): D_T, D_I, d_min, collisions of the live agents (NaN where undefined)."""
+        return self._core.metrics
+
+    @property
+    def time(self) -> NDArray[np.float64]:
+        return self._core.time
+
+    @property
+    def done(self) -> NDArray[np.bool_]:
+        """(E,): the fleet's episode ended on the last step."""
+        return self._core.done
+
+    @property
+    def final_obs(self) -> NDArray[np.float32]:
+        """Last observations of episodes that ended on this step (same-step autoreset)."""
+        return self._core.final_obs
+
+    def __repr__(self) -> str:
+        return (
+            f"FleetBatch(num_fleets={self.num_fleets}, scenario={self.scenario!r}, "
+            f"n_agents={self.n_agents}, num_threads={self.num_threads})"
+        )
+

@@ -1,0 +1,50 @@
+"""The exception tree of uav_env.
+
+Every error the library raises on bad input derives from :class:`UavEnvError` and also from
+the matching builtin, so ``except ValueError`` keeps working in user code.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "ConfigError",
+    "InputTypeError",
+    "NonFiniteError",
+    "ShapeError",
+    "StateError",
+    "UavEnvError",
+    "UnknownAgentError",
+    "UnknownScenarioError",
+]
+
+
+class UavEnvError(Exception):
+    """Root of every error raised by uav_env for bad input or misuse."""
+
+
+class ConfigError(UavEnvError, ValueError):
+    """A configuration value is unknown, out of range or inconsistent."""
+
+
+class UnknownScenarioError(ConfigError):
+    """A scenario name (or Gymnasium id) that is not registered; the message lists the valid ones."""
+
+
+class ShapeError(UavEnvError, ValueError):
+    """An input array has the wrong shape; the message names the expected one."""
+
+
+class NonFiniteError(UavEnvError, ValueError):
+    """An input holds NaN or infinity."""
+
+
+class InputTypeError(UavEnvError, TypeError):
+    """An input has the wrong type or dtype (e.g. strings where numbers are expected)."""
+
+
+class UnknownAgentError(UavEnvError, ValueError):
+    """An action dict names agents that are not in the env, or misses live ones."""
+
+
+class StateError(UavEnvError, RuntimeError):
+    """A call that is not valid now, e.g. stepping before reset or after every agent is done."""
