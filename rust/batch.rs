@@ -383,13 +383,19 @@ impl Fleet {
             let mut s = self.states[i];
             let mut motors = self.motors[i];
             let mut cmd = motors;
+            let mut u = control::applied_wrench(&motors, dp);
             let mut landed = None;
-            for k in 0..t.substeps {
-                if k % t.ctrl_every == 0 {
-                    cmd = if rates {
+            let mut ctrl_in = 0;
+            for _ in 0..t.substeps {
+                // A countdown rather than `k % ctrl_every`: no integer division per substep.
+                if ctrl_in == 0 {
+                    ctrl_in = t.ctrl_every;
+                    let desired = if rates {
                         let (thrust, w_d) = self.rate_cmd[i];
-                        let tau = control::rate_torque(&s.w, &w_d, cfg.gains.rate_bandwidth, dp);
-                        control::motor_commands(thrust, &tau, dp)
+                        Wrench {
+                            thrust,
+                            torque: control::rate_torque(&s.w, &w_d, cfg.gains.rate_bandwidth, dp),
+                        }
                     } else {
                         control::position_control(
                             &s,
@@ -400,9 +406,17 @@ impl Fleet {
                             dp,
                         )
                     };
+                    if dp.motor_tau > 0.0 {
+                        cmd = control::motor_commands(desired.thrust, &desired.torque, dp);
+                    } else {
+                        (motors, u) = control::mix_wrench(desired.thrust, &desired.torque, dp);
+                    }
                 }
-                motors = control::motor_lag(&motors, &cmd, dp.motor_tau, dt);
-                let u: Wrench = control::applied_wrench(&motors, dp);
+                ctrl_in -= 1;
+                if dp.motor_tau > 0.0 {
+                    motors = control::motor_lag(&motors, &cmd, dp.motor_tau, dt);
+                    u = control::applied_wrench(&motors, dp);
+                }
                 s = dynamics::rk4_step(&s, &u, &f_ext, &self.wind, dp, dt);
                 if s.p.z <= 0.0 {
                     // Floor contact: a soft touch is a landing, anything else a crash (SPEC §2).

@@ -45,12 +45,17 @@ pub fn desired_force(
 /// with the desired yaw ψ about the body z axis: q_d = q_tilt ⊗ q_z(ψ).
 #[inline]
 pub fn desired_attitude(f: &Vector3<f64>, yaw: f64) -> Quaternion<f64> {
-    let n = f.norm();
-    let (fx, fy, fz) = (f.x / n, f.y / n, f.z / n);
-    // q' = (1 + b·f̂, b × f̂) normalised; b × f̂ = (−f̂_y, f̂_x, 0). f_z > 0 by construction.
-    let w = 1.0 + fz;
-    let qn = (w * w + fx * fx + fy * fy).sqrt();
-    let qt = Quaternion::new(w / qn, -fy / qn, fx / qn, 0.0);
+    desired_attitude_with_norm(f, f.norm(), yaw)
+}
+
+/// [`desired_attitude`] given ‖F‖ = `n`. q' = (1 + b·f̂, b × f̂) with b × f̂ = (−f̂_y, f̂_x, 0) is,
+/// up to the factor 1/n that normalisation removes, (n + F_z, −F_y, F_x, 0), whose norm is
+/// √(2n(n + F_z)); F_z > 0 by construction, so this never divides by zero.
+#[inline]
+pub fn desired_attitude_with_norm(f: &Vector3<f64>, n: f64, yaw: f64) -> Quaternion<f64> {
+    let w = n + f.z;
+    let k = 1.0 / (2.0 * n * w).sqrt();
+    let qt = Quaternion::new(w * k, -f.y * k, f.x * k, 0.0);
     if yaw == 0.0 {
         return qt;
     }
@@ -100,6 +105,25 @@ pub fn applied_wrench(motors: &Vector4<f64>, dp: &DroneParams) -> Wrench {
     }
 }
 
+/// Mixer round trip in one go: the wrench that the motors produce for a desired wrench, and
+/// the motor thrusts. When no motor saturates the desired wrench is produced exactly and the
+/// second matrix product is skipped (the common case in flight).
+#[inline]
+pub fn mix_wrench(thrust: f64, torque: &Vector3<f64>, dp: &DroneParams) -> (Vector4<f64>, Wrench) {
+    let f = dp.unmix * Vector4::new(thrust, torque.x, torque.y, torque.z);
+    if f.iter().all(|&fi| (0.0..=dp.motor_max).contains(&fi)) {
+        return (
+            f,
+            Wrench {
+                thrust,
+                torque: *torque,
+            },
+        );
+    }
+    let m = f.map(|fi| fi.clamp(0.0, dp.motor_max));
+    (m, applied_wrench(&m, dp))
+}
+
 /// First-order motor lag over `dt` (exact for a held command): f ← f + (f_cmd − f)(1 − e^{−dt/τ}).
 #[inline]
 pub fn motor_lag(actual: &Vector4<f64>, cmd: &Vector4<f64>, tau: f64, dt: f64) -> Vector4<f64> {
@@ -110,7 +134,8 @@ pub fn motor_lag(actual: &Vector4<f64>, cmd: &Vector4<f64>, tau: f64, dt: f64) -
     actual + (cmd - actual) * k
 }
 
-/// Full position controller: reference position (and velocity) to motor commands.
+/// Full position controller (eqs. 20–22): reference position (and velocity) to the desired
+/// wrench, before the mixer.
 #[inline]
 pub fn position_control(
     s: &RigidState,
@@ -119,13 +144,15 @@ pub fn position_control(
     yaw_d: f64,
     gains: &Gains,
     dp: &DroneParams,
-) -> Vector4<f64> {
+) -> Wrench {
     let f = desired_force(s, p_d, v_d, gains.kp(), gains.kv(), dp);
-    let q_d = desired_attitude(&f, yaw_d);
     // F_th = ‖F‖ (eq. 21), already within T_max.
     let thrust = f.norm();
-    let tau = attitude_torque(&s.q, &s.w, &q_d, dp);
-    motor_commands(thrust, &tau, dp)
+    let q_d = desired_attitude_with_norm(&f, thrust, yaw_d);
+    Wrench {
+        thrust,
+        torque: attitude_torque(&s.q, &s.w, &q_d, dp),
+    }
 }
 
 #[cfg(test)]
@@ -146,8 +173,8 @@ mod tests {
         let mut settle = 0.0;
         let mut peak: f64 = 0.0;
         for k in 0..2000 {
-            let m = position_control(&s, &target, &zero, 0.0, &gains, &dp);
-            let u = applied_wrench(&m, &dp);
+            let w = position_control(&s, &target, &zero, 0.0, &gains, &dp);
+            let (_, u) = mix_wrench(w.thrust, &w.torque, &dp);
             s = rk4_step(&s, &u, &zero, &zero, &dp, dt);
             let x = s.p[axis] - (target[axis] - 1.0);
             peak = peak.max(x);
@@ -200,6 +227,13 @@ mod tests {
         let w = applied_wrench(&m, &dp);
         assert!((w.thrust - dp.hover_thrust()).abs() < 1e-12);
         assert!((w.torque - tau).norm() < 1e-12);
+        let (m2, w2) = mix_wrench(dp.hover_thrust(), &tau, &dp);
+        assert_eq!(m2, m);
+        assert!((w2.torque - tau).norm() < 1e-12);
+        // Saturated: the produced wrench is the clipped motors', not the desired one.
+        let (m3, w3) = mix_wrench(10.0 * dp.thrust_max, &Vector3::zeros(), &dp);
+        assert!(m3.iter().all(|&f| (f - dp.motor_max).abs() < 1e-12));
+        assert!((w3.thrust - dp.thrust_max).abs() < 1e-9);
         let big = motor_commands(10.0 * dp.thrust_max, &Vector3::zeros(), &dp);
         assert!(big.iter().all(|&f| (f - dp.motor_max).abs() < 1e-12));
         let neg = motor_commands(-1.0, &Vector3::zeros(), &dp);
@@ -215,8 +249,9 @@ mod tests {
         let zero = Vector3::zeros();
         let hold = s.p;
         for _ in 0..400 {
-            let m = position_control(&s, &hold, &zero, 0.0, &gains, &dp);
-            s = rk4_step(&s, &applied_wrench(&m, &dp), &zero, &zero, &dp, 0.005);
+            let w = position_control(&s, &hold, &zero, 0.0, &gains, &dp);
+            let (_, u) = mix_wrench(w.thrust, &w.torque, &dp);
+            s = rk4_step(&s, &u, &zero, &zero, &dp, 0.005);
         }
         assert!(crate::dynamics::cos_tilt(&s.q) > (1.0f64).to_radians().cos());
     }

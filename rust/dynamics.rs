@@ -38,15 +38,6 @@ impl RigidState {
     }
 }
 
-/// Time derivative of a [`RigidState`].
-#[derive(Debug, Clone, Copy)]
-struct Deriv {
-    dp: Vector3<f64>,
-    dv: Vector3<f64>,
-    dq: Quaternion<f64>,
-    dw: Vector3<f64>,
-}
-
 /// Inputs held constant over one integration step.
 #[derive(Debug, Clone, Copy)]
 pub struct Wrench {
@@ -68,43 +59,103 @@ pub fn body_z(q: &Quaternion<f64>) -> Vector3<f64> {
     )
 }
 
+/// q̇ = ½ q ⊗ (0, ω), written out: the pure-vector factor saves a quarter of the products.
 #[inline]
-fn derivative(
-    s: &RigidState,
-    u: &Wrench,
-    f_ext: &Vector3<f64>,
-    wind: &Vector3<f64>,
-    dp: &DroneParams,
-) -> Deriv {
-    let inv_m = 1.0 / dp.mass;
-    // Linear drag on the air-relative velocity (SPEC §2, f_ext).
-    let drag = -dp.drag.component_mul(&(s.v - wind));
-    let mut dv = body_z(&s.q) * (u.thrust * inv_m) + (f_ext + drag) * inv_m;
-    dv.z -= G;
-    // q̇ = ½ q ⊗ (0, ω)
-    let dq = s.q * Quaternion::from_imag(s.w) * 0.5;
-    let jw = dp.inertia.component_mul(&s.w);
-    let dw = (u.torque - s.w.cross(&jw)).component_mul(&dp.inv_inertia);
-    Deriv {
-        dp: s.v,
-        dv,
-        dq,
-        dw,
+fn half_q_omega(q: &Quaternion<f64>, w: &Vector3<f64>) -> Quaternion<f64> {
+    let (qw, qx, qy, qz) = (q.w, q.i, q.j, q.k);
+    Quaternion::new(
+        -0.5 * (qx * w.x + qy * w.y + qz * w.z),
+        0.5 * (qw * w.x + qy * w.z - qz * w.y),
+        0.5 * (qw * w.y + qz * w.x - qx * w.z),
+        0.5 * (qw * w.z + qx * w.y - qy * w.x),
+    )
+}
+
+/// The state as one flat array (p, v, q, ω), so that RK4's stage sums are plain loops the
+/// compiler vectorises.
+type Flat = [f64; 13];
+
+#[inline]
+fn flatten(s: &RigidState) -> Flat {
+    [
+        s.p.x, s.p.y, s.p.z, s.v.x, s.v.y, s.v.z, s.q.w, s.q.i, s.q.j, s.q.k, s.w.x, s.w.y, s.w.z,
+    ]
+}
+
+/// Everything in eq. 19 that is constant over one step, folded once per step.
+struct StepConsts {
+    /// F_th / m, m/s².
+    thrust_accel: f64,
+    /// Drag coefficient / m per axis, 1/s.
+    drag_rate: [f64; 3],
+    /// g + (f_ext + c_d ⊙ wind)/m: the velocity-independent acceleration, m/s².
+    accel: [f64; 3],
+    /// τ ⊘ J, rad/s².
+    torque_accel: [f64; 3],
+    /// Euler's coefficients for diagonal J: ω̇_x = τ_x/J_x + ω_y ω_z (J_y − J_z)/J_x, etc.
+    euler: [f64; 3],
+}
+
+impl StepConsts {
+    #[inline]
+    fn new(u: &Wrench, f_ext: &Vector3<f64>, wind: &Vector3<f64>, dp: &DroneParams) -> Self {
+        let im = dp.inv_mass;
+        let j = &dp.inertia;
+        let a = |k: usize| (f_ext[k] + dp.drag[k] * wind[k]) * im;
+        Self {
+            thrust_accel: u.thrust * im,
+            drag_rate: [dp.drag.x * im, dp.drag.y * im, dp.drag.z * im],
+            accel: [a(0), a(1), a(2) - G],
+            torque_accel: [
+                u.torque.x * dp.inv_inertia.x,
+                u.torque.y * dp.inv_inertia.y,
+                u.torque.z * dp.inv_inertia.z,
+            ],
+            euler: [
+                (j.y - j.z) * dp.inv_inertia.x,
+                (j.z - j.x) * dp.inv_inertia.y,
+                (j.x - j.y) * dp.inv_inertia.z,
+            ],
+        }
     }
 }
 
+/// Eq. 19 on the flat state, with linear drag on the air-relative velocity (SPEC §2, f_ext).
 #[inline]
-fn advance(s: &RigidState, d: &Deriv, h: f64) -> RigidState {
-    RigidState {
-        p: s.p + d.dp * h,
-        v: s.v + d.dv * h,
-        q: s.q + d.dq * h,
-        w: s.w + d.dw * h,
+fn derivative(x: &Flat, c: &StepConsts) -> Flat {
+    let q = Quaternion::new(x[6], x[7], x[8], x[9]);
+    let w = Vector3::new(x[10], x[11], x[12]);
+    let bz = body_z(&q);
+    let dq = half_q_omega(&q, &w);
+    [
+        x[3],
+        x[4],
+        x[5],
+        bz.x * c.thrust_accel - c.drag_rate[0] * x[3] + c.accel[0],
+        bz.y * c.thrust_accel - c.drag_rate[1] * x[4] + c.accel[1],
+        bz.z * c.thrust_accel - c.drag_rate[2] * x[5] + c.accel[2],
+        dq.w,
+        dq.i,
+        dq.j,
+        dq.k,
+        c.torque_accel[0] + c.euler[0] * w.y * w.z,
+        c.torque_accel[1] + c.euler[1] * w.z * w.x,
+        c.torque_accel[2] + c.euler[2] * w.x * w.y,
+    ]
+}
+
+#[inline]
+fn axpy(x: &Flat, k: &Flat, h: f64) -> Flat {
+    let mut y = *x;
+    for i in 0..13 {
+        y[i] += h * k[i];
     }
+    y
 }
 
 /// One classical RK4 step of eq. 19 with the wrench and external force held constant, then
-/// the quaternion renormalised (SPEC §2).
+/// the quaternion renormalised (SPEC §2). J is diagonal (principal axes), so ω × Jω is
+/// written as Euler's equations.
 #[inline]
 pub fn rk4_step(
     s: &RigidState,
@@ -114,19 +165,23 @@ pub fn rk4_step(
     dp: &DroneParams,
     dt: f64,
 ) -> RigidState {
-    let k1 = derivative(s, u, f_ext, wind, dp);
-    let k2 = derivative(&advance(s, &k1, 0.5 * dt), u, f_ext, wind, dp);
-    let k3 = derivative(&advance(s, &k2, 0.5 * dt), u, f_ext, wind, dp);
-    let k4 = derivative(&advance(s, &k3, dt), u, f_ext, wind, dp);
-    let c = dt / 6.0;
-    let mut q = s.q + (k1.dq + (k2.dq + k3.dq) * 2.0 + k4.dq) * c;
-    let norm = q.norm();
-    q /= norm;
+    let c = StepConsts::new(u, f_ext, wind, dp);
+    let x = flatten(s);
+    let k1 = derivative(&x, &c);
+    let k2 = derivative(&axpy(&x, &k1, 0.5 * dt), &c);
+    let k3 = derivative(&axpy(&x, &k2, 0.5 * dt), &c);
+    let k4 = derivative(&axpy(&x, &k3, dt), &c);
+    let h6 = dt / 6.0;
+    let mut y = x;
+    for i in 0..13 {
+        y[i] += h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]);
+    }
+    let q = Quaternion::new(y[6], y[7], y[8], y[9]);
     RigidState {
-        p: s.p + (k1.dp + (k2.dp + k3.dp) * 2.0 + k4.dp) * c,
-        v: s.v + (k1.dv + (k2.dv + k3.dv) * 2.0 + k4.dv) * c,
-        q,
-        w: s.w + (k1.dw + (k2.dw + k3.dw) * 2.0 + k4.dw) * c,
+        p: Vector3::new(y[0], y[1], y[2]),
+        v: Vector3::new(y[3], y[4], y[5]),
+        q: q / q.norm(),
+        w: Vector3::new(y[10], y[11], y[12]),
     }
 }
 
@@ -243,6 +298,14 @@ mod tests {
         );
         // The spin really did move: ω changed direction.
         assert!((s.w - Vector3::new(2.0, 1.0, -3.0)).norm() > 0.1);
+    }
+
+    #[test]
+    fn quaternion_rate_matches_product() {
+        let q = *nalgebra::UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1).quaternion();
+        let w = Vector3::new(0.7, -1.3, 2.1);
+        let full = q * Quaternion::from_imag(w) * 0.5;
+        assert!((half_q_omega(&q, &w) - full).norm() < 1e-15);
     }
 
     #[test]

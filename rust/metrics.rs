@@ -19,7 +19,8 @@ pub struct Metrics {
 #[inline]
 pub fn dist(v: &Vector3<f64>, planar: bool) -> f64 {
     if planar {
-        v.x.hypot(v.y)
+        // Plain sqrt: libm's hypot guards against overflow we cannot reach, at 10× the cost.
+        (v.x * v.x + v.y * v.y).sqrt()
     } else {
         v.norm()
     }

@@ -106,6 +106,8 @@ impl Airframe {
 #[derive(Debug, Clone)]
 pub struct DroneParams {
     pub mass: f64,
+    /// 1/mass, 1/kg (the hot path multiplies instead of dividing).
+    pub inv_mass: f64,
     pub inertia: Vector3<f64>,
     pub inv_inertia: Vector3<f64>,
     /// Per-motor thrust limit T_max/4, N.
@@ -170,6 +172,7 @@ impl DroneParams {
         let k_rate = inertia.component_mul(&w) * (2.0 * gains.zeta);
         Self {
             mass,
+            inv_mass: 1.0 / mass,
             inertia,
             inv_inertia: inertia.map(|j| 1.0 / j),
             motor_max: thrust_max / 4.0,

@@ -1,0 +1,41 @@
+//! Pure-Rust throughput of `Batch::step` (no Python): agent-steps/s and drone-substeps/s.
+//! `cargo bench --bench core_step -- [fleets] [threads] [steps]`. The Python benchmark
+//! `benches/bench_core.py` measures the user-facing path; this one isolates the core.
+
+use std::time::Instant;
+
+use _core::{AutoReset, Batch, Config, OwnedOutputs};
+use rand::{RngExt, SeedableRng};
+
+fn main() {
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
+    let fleets = args.first().copied().unwrap_or(1024);
+    let threads = args.get(1).copied().unwrap_or(1);
+    let steps = args.get(2).copied().unwrap_or(100);
+    let cfg = Config::default();
+    let mut b = Batch::new(cfg, fleets, 1, Some(threads), AutoReset::NextStep).unwrap();
+    let mut out = OwnedOutputs::new(&b);
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0);
+    let n = fleets * b.shared.n() * b.shared.act_dim;
+    let actions: Vec<f32> = (0..n).map(|_| rng.random::<f32>() * 2.0 - 1.0).collect();
+    for _ in 0..5 {
+        b.step(&actions, &mut out.view()).unwrap();
+    }
+    let mut rates = Vec::new();
+    for _ in 0..5 {
+        let t = Instant::now();
+        for _ in 0..steps {
+            b.step(&actions, &mut out.view()).unwrap();
+        }
+        rates.push((fleets * b.shared.n() * steps) as f64 / t.elapsed().as_secs_f64());
+    }
+    rates.sort_by(f64::total_cmp);
+    let med = rates[rates.len() / 2];
+    println!(
+        "fleets={fleets} threads={threads} agent-steps/s={med:.0} drone-substeps/s={:.0}",
+        med * b.shared.timing.substeps as f64
+    );
+}
