@@ -1,0 +1,328 @@
+"""PettingZoo API: one fleet as a ``ParallelEnv`` (and its AEC version).
+
+Agents are ``uav_0 … uav_{n-1}``. Each sees its own local observation (the layout of
+``rust/observe.rs``: own block then the nearest neighbours, every value in SI units, world
+frame) and acts with a float32 vector in [-1, 1] (values outside are clipped):
+
+* 2 values (default): planar displacement h = a·h_box of the position reference (eq. 6);
+* 3 values with ``planning_3d=True``: the same in 3-D;
+* 4 values with ``action_mode="thrust_rates"``: collective thrust and body rates.
+
+A drone that fails (``member_failure``), crashes or lands is *terminated* on that step and
+leaves :attr:`UavParallelEnv.agents`; the others fly on (the paper's §4.5). When the episode's
+time runs out every live agent is *truncated*.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import logger, spaces
+from numpy.typing import NDArray
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from uav_env.batch import STATUS, FleetBatch, check_seed
+from uav_env.errors import InputTypeError, NonFiniteError, ShapeError, StateError, UnknownAgentError
+from uav_env.render import RENDER_MODES, FleetRenderer, HumanWindow, check_render_mode
+
+__all__ = ["UavParallelEnv", "env", "parallel_env"]
+
+AgentID = str
+ObsType = NDArray[np.float32]
+ActionType = NDArray[np.float32]
+
+
+def check_agent_action(value: Any, agent: str, action_dim: int) -> NDArray[np.float32]:
+    """One agent's action as a float32 (A,) array, or the uav_env error saying what is wrong."""
+    try:
+        a = np.asarray(value)
+    except Exception as e:  # ragged sequences and the like
+        raise InputTypeError(
+            f"action for {agent!r} must be a numeric array of shape ({action_dim},): {e}"
+        ) from e
+    if a.dtype.kind not in "fiub":
+        raise InputTypeError(
+            f"action for {agent!r} must be numeric (float32 in [-1, 1]), got dtype {a.dtype}"
+        )
+    if a.shape != (action_dim,):
+        raise ShapeError(f"action for {agent!r} has shape {a.shape}, expected ({action_dim},)")
+    a = a.astype(np.float32)
+    if not np.isfinite(a).all():
+        raise NonFiniteError(f"action for {agent!r} holds NaN or inf: {a}; expected finite values")
+    return a
+
+
+def fleet_spaces(batch: FleetBatch) -> tuple[spaces.Box, spaces.Box]:
+    """Per-agent observation and action spaces of a batch."""
+    obs = spaces.Box(-np.inf, np.inf, (batch.obs_dim,), np.float32)
+    act = spaces.Box(-1.0, 1.0, (batch.action_dim,), np.float32)
+    return obs, act
+
+
+class UavParallelEnv(ParallelEnv[AgentID, ObsType, ActionType]):
+    """One fleet of n quadrotors as a PettingZoo ``ParallelEnv``.
+
+    Args:
+        scenario: one of :data:`uav_env.SCENARIOS`.
+        n_agents: number of drones n.
+        seed: seed of every random stream (None: a fresh random seed). ``reset(seed=s)``
+            restarts the streams from `s`; ``reset()`` continues them.
+        render_mode: None, ``"rgb_array"`` (``render()`` returns an (480, 480, 3) uint8 frame)
+            or ``"human"`` (a matplotlib window).
+        **config: scenario overrides, see :func:`uav_env.resolved_config`.
+
+    ``step(actions)`` needs one action for every agent in :attr:`agents`. A name that is not
+    one of :attr:`possible_agents` or a missing live agent raises
+    :class:`~uav_env.UnknownAgentError`; actions given for agents that are already done are
+    ignored. Stepping with no agents left (or before ``reset``) raises
+    :class:`~uav_env.StateError`. A rejected call leaves the env unchanged.
+
+    Infos per agent: ``position`` (3,) and ``velocity`` (3,) world frame m, m/s;
+    ``target_position`` (3,) m; ``cost`` Λ_i(0) (0 once not active); ``alive`` (bool);
+    ``status`` (a name of :data:`uav_env.STATUS`); ``time`` s.
+
+    The env pickles (and deep-copies) by being rebuilt from its constructor arguments, with
+    the seed resolved: a copy starts fresh and needs ``reset()``.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "name": "uav_env_v0",
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 10,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        scenario: str = "fixed_target",
+        n_agents: int = 3,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        **config: Any,
+    ) -> None:
+        self.render_mode = check_render_mode(render_mode)
+        self._batch = FleetBatch(
+            1, scenario, n_agents, seed=seed, num_threads=1, autoreset="disabled", **config
+        )
+        b = self._batch
+        self._init_kwargs: dict[str, Any] = {
+            "scenario": scenario,
+            "n_agents": n_agents,
+            "seed": b.seed,
+            "render_mode": render_mode,
+            **config,
+        }
+        n = b.n_agents
+        self.possible_agents: list[AgentID] = [f"uav_{i}" for i in range(n)]
+        self.agent_name_mapping: dict[AgentID, int] = {
+            a: i for i, a in enumerate(self.possible_agents)
+        }
+        self.agents: list[AgentID] = []
+        self.observation_spaces: dict[AgentID, spaces.Box] = {}
+        self.action_spaces: dict[AgentID, spaces.Box] = {}
+        for a in self.possible_agents:
+            self.observation_spaces[a], self.action_spaces[a] = fleet_spaces(b)
+        self.state_space = spaces.Box(-np.inf, np.inf, (b.state_dim,), np.float32)
+        cfg = b.config
+        self._plan_dt = float(cfg["plan_dt"])
+        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self._plan_dt)}
+        self._target_distance = float(cfg["target_distance"])
+        self._start_half_width = float(cfg["start_half_width"])
+        self._renderer: FleetRenderer | None = None
+        self._window: HumanWindow | None = None
+
+    # --- pickling: rebuild from the constructor arguments --------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self._init_kwargs)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)  # type: ignore[misc]
+
+    # --- spaces ---------------------------------------------------------------------------
+
+    def _index(self, agent: AgentID) -> int:
+        try:
+            return self.agent_name_mapping[agent]
+        except (KeyError, TypeError):
+            raise UnknownAgentError(
+                f"unknown agent {agent!r}; expected one of {self.possible_agents}"
+            ) from None
+
+    def observation_space(self, agent: AgentID) -> spaces.Box:
+        """Box(-inf, inf, (O,), float32) of local observations, SI units (cached per agent)."""
+        self._index(agent)
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: AgentID) -> spaces.Box:
+        """Box(-1, 1, (A,), float32) (cached per agent)."""
+        self._index(agent)
+        return self.action_spaces[agent]
+
+    # --- episode --------------------------------------------------------------------------
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[AgentID, ObsType], dict[AgentID, dict[str, Any]]]:
+        """Start an episode. `seed` restarts every stream; `options` is accepted and ignored."""
+        seed = check_seed(seed)
+        if options is not None and not isinstance(options, Mapping):
+            raise InputTypeError(f"options must be a dict or None, got {type(options).__name__}")
+        obs = self._batch.reset(seed)[0].copy()
+        if seed is not None:
+            for i, a in enumerate(self.possible_agents):
+                self.action_spaces[a].seed(seed + i)
+        self.agents = self.possible_agents[:]
+        return {a: obs[i] for i, a in enumerate(self.agents)}, self._infos(self.agents)
+
+    def step(
+        self, actions: Mapping[AgentID, ActionType]
+    ) -> tuple[
+        dict[AgentID, ObsType],
+        dict[AgentID, float],
+        dict[AgentID, bool],
+        dict[AgentID, bool],
+        dict[AgentID, dict[str, Any]],
+    ]:
+        """Advance the fleet by one planning period with one action per live agent."""
+        if not self.agents:
+            raise StateError(
+                "no live agents: the episode is over or reset() was not called; call reset()"
+            )
+        if not isinstance(actions, Mapping):
+            raise InputTypeError(
+                f"actions must be a dict {{agent: action}} for the agents {self.agents}, "
+                f"got {type(actions).__name__}"
+            )
+        unknown = [k for k in actions if k not in self.agent_name_mapping]
+        if unknown:
+            raise UnknownAgentError(
+                f"actions name unknown agent(s) {unknown}; the live agents are {self.agents}"
+            )
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise UnknownAgentError(
+                f"no action for live agent(s) {missing}; expected one for each of {self.agents}"
+            )
+        b = self._batch
+        act = np.zeros((1, b.n_agents, b.action_dim), np.float32)
+        for a in self.agents:
+            act[0, self.agent_name_mapping[a]] = check_agent_action(actions[a], a, b.action_dim)
+        obs_b, rew_b, term_b, trunc_b = b.step(act)
+        obs = obs_b[0].copy()
+        rew = rew_b[0].tolist()
+        term = term_b[0].tolist()
+        trunc = trunc_b[0].tolist()
+        live = self.agents
+        pairs = [(a, self.agent_name_mapping[a]) for a in live]
+        observations = {a: obs[i] for a, i in pairs}
+        rewards = {a: rew[i] for a, i in pairs}
+        terminations = {a: term[i] for a, i in pairs}
+        truncations = {a: trunc[i] for a, i in pairs}
+        infos = self._infos(live)
+        if bool(b.done[0]):
+            self.agents = []
+        else:
+            self.agents = [a for a, i in pairs if not (term[i] or trunc[i])]
+        return observations, rewards, terminations, truncations, infos
+
+    def _infos(self, agents: list[AgentID]) -> dict[AgentID, dict[str, Any]]:
+        b = self._batch
+        pos = b.position[0].copy()
+        vel = b.velocity[0].copy()
+        tgt = b.target_position[0]
+        cost = b.cost[0].tolist()
+        alive = b.alive[0].tolist()
+        status = b.status[0].tolist()
+        t = float(b.time[0])
+        out = {}
+        for a in agents:
+            i = self.agent_name_mapping[a]
+            out[a] = {
+                "position": pos[i],
+                "velocity": vel[i],
+                "target_position": tgt.copy(),
+                "cost": cost[i],
+                "alive": alive[i],
+                "status": STATUS[status[i]],
+                "time": t,
+            }
+        return out
+
+    def state(self) -> NDArray[np.float32]:
+        """Centralised state (n·14 + 6,): per drone p, v, q (w, x, y, z), ω, alive; target p, v."""
+        return self._batch.global_state()[0]
+
+    def fleet_metrics(self) -> dict[str, float]:
+        """The fleet's current D_T, D_I, d_min (m; NaN where undefined) and collision count."""
+        m = self._batch.metrics[0]
+        return {
+            "d_t": float(m[0]),
+            "d_i": float(m[1]),
+            "d_min": float(m[2]),
+            "collisions": float(m[3]),
+        }
+
+    def expert_actions(self, name: str = "pso") -> dict[AgentID, ActionType]:
+        """Actions of the named expert (``"pso"``, ``"apf"``, ``"mpc"``) for the live agents."""
+        a = self._batch.expert_actions(name)[0].copy()
+        return {ag: a[self.agent_name_mapping[ag]] for ag in self.agents}
+
+    @property
+    def batch(self) -> FleetBatch:
+        """The underlying one-fleet :class:`~uav_env.FleetBatch` (its buffers are views)."""
+        return self._batch
+
+    # --- rendering ------------------------------------------------------------------------
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """A top-down frame (``"rgb_array"``), or draw it in a window (``"human"``)."""
+        if self.render_mode is None:
+            logger.warn("render() called without a render_mode; pass render_mode= to the env")
+            return None
+        if self._renderer is None:
+            self._renderer = FleetRenderer(
+                target_distance=self._target_distance,
+                min_half_width=self._start_half_width + 1.0,
+            )
+        frame = self._renderer.draw_batch(self._batch, 0)
+        if self.render_mode == "human":
+            if self._window is None:
+                self._window = HumanWindow(fps=self.metadata["render_fps"])
+            self._window.show(frame)
+            return None
+        return frame
+
+    def close(self) -> None:
+        """Close the render window, if any (safe to call twice)."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
+
+    def __repr__(self) -> str:
+        return f"UavParallelEnv(scenario={self._batch.scenario!r}, n_agents={self._batch.n_agents})"
+
+
+def parallel_env(
+    scenario: str = "fixed_target",
+    n_agents: int = 3,
+    seed: int | None = None,
+    render_mode: str | None = None,
+    **config: Any,
+) -> UavParallelEnv:
+    """A PettingZoo ``ParallelEnv`` over one fleet; see :class:`UavParallelEnv`."""
+    return UavParallelEnv(scenario, n_agents, seed, render_mode, **config)
+
+
+def env(
+    scenario: str = "fixed_target",
+    n_agents: int = 3,
+    seed: int | None = None,
+    render_mode: str | None = None,
+    **config: Any,
+) -> AECEnv:
+    """The AEC version of :func:`parallel_env` (PettingZoo's ``parallel_to_aec``)."""
+    return parallel_to_aec(UavParallelEnv(scenario, n_agents, seed, render_mode, **config))

@@ -1,0 +1,348 @@
+"""Top-down rendering of one fleet, a matplotlib window, and GIF/MP4 episode recording.
+
+:class:`FleetRenderer` draws a frame with Pillow's ImageDraw (≈1 ms at 480×480): the target,
+the desired ring of radius d_p around it, each drone as a coloured disc with a heading tick
+(yaw from its attitude quaternion) and a short trail, and failed drones marked with a cross
+(orange while failing, grey once landed, red when crashed). The view is centred on the target
+and grows (never shrinks within an episode) so that every drone stays in the frame.
+
+:func:`record_episode` runs one episode of a PettingZoo or Gymnasium env built with
+``render_mode="rgb_array"`` and writes it to a GIF (Pillow) or an MP4 (``ffmpeg`` on PATH).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import warnings
+from collections import deque
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image, ImageDraw
+
+from uav_env.errors import ConfigError, StateError
+
+__all__ = ["FleetRenderer", "HumanWindow", "record_episode", "write_video"]
+
+#: Render modes every uav_env env supports.
+RENDER_MODES: tuple[str, ...] = ("human", "rgb_array")
+
+# Tableau-10: distinct and readable on a light background.
+_PALETTE: tuple[tuple[int, int, int], ...] = (
+    (31, 119, 180),
+    (44, 160, 44),
+    (148, 103, 189),
+    (23, 190, 207),
+    (188, 189, 34),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (255, 127, 14),
+    (214, 39, 40),
+)
+_BACKGROUND = (250, 250, 247)
+_GRID = (228, 228, 222)
+_TARGET = (214, 39, 40)
+_RING = (240, 150, 150)
+_MARK = {1: (255, 127, 14), 2: (150, 150, 150), 3: (214, 39, 40)}  # failing, landed, crashed
+# Per-drone row of FleetBatch.global_state(): p(3) v(3) q(4: w x y z) ω(3) alive(1).
+_ROW = 14
+
+
+def check_render_mode(render_mode: str | None) -> str | None:
+    """Validate a ``render_mode`` argument (None, ``"human"`` or ``"rgb_array"``)."""
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ConfigError(
+            f"render_mode = {render_mode!r} is not supported; expected None or one of "
+            f"{', '.join(map(repr, RENDER_MODES))}"
+        )
+    return render_mode
+
+
+class FleetRenderer:
+    """Draws top-down RGB frames (H, W, 3) uint8 of one fleet.
+
+    Args:
+        width, height: frame size in pixels.
+        min_half_width: smallest half-width of the view, m (the view grows to fit the drones).
+        trail_length: number of past positions drawn behind each drone.
+        target_distance: radius of the desired ring around the target, d_p, m.
+        body_radius: drawn drone radius, m (at least 5 px).
+    """
+
+    def __init__(
+        self,
+        width: int = 480,
+        height: int = 480,
+        min_half_width: float = 6.0,
+        trail_length: int = 15,
+        target_distance: float = 1.9,
+        body_radius: float = 0.25,
+    ) -> None:
+        if width < 16 or height < 16:
+            raise ConfigError(f"frame size {width}×{height} too small; expected >= 16×16 px")
+        self.width = int(width)
+        self.height = int(height)
+        self.min_half_width = float(min_half_width)
+        self.trail_length = int(trail_length)
+        self.target_distance = float(target_distance)
+        self.body_radius = float(body_radius)
+        self._trails: list[deque[tuple[float, float]]] = []
+        self._last_time = -math.inf
+        self._half_width = self.min_half_width
+
+    def reset(self) -> None:
+        """Forget trails and zoom (called automatically when the episode time goes back)."""
+        self._trails = []
+        self._last_time = -math.inf
+        self._half_width = self.min_half_width
+
+    def draw(
+        self,
+        state: NDArray[np.floating],
+        status: NDArray[np.integer],
+        time: float | None = None,
+    ) -> NDArray[np.uint8]:
+        """One frame from a fleet's global state row and status codes.
+
+        Args:
+            state: one row (n·14 + 6,) of :meth:`FleetBatch.global_state`.
+            status: (n,) codes of :data:`uav_env.STATUS`.
+            time: episode time, s (drawn in the corner; also drives trails and zoom reset).
+        """
+        n = len(status)
+        st = np.asarray(state, dtype=np.float64)
+        drones = st[: n * _ROW].reshape(n, _ROW)
+        pos = drones[:, 0:2]
+        q = drones[:, 6:10]
+        target = st[n * _ROW : n * _ROW + 2]
+        t = math.nan if time is None else float(time)
+        if (time is not None and t < self._last_time) or len(self._trails) != n:
+            self.reset()
+            self._trails = [deque(maxlen=self.trail_length) for _ in range(n)]
+        new_time = time is None or t != self._last_time
+        if new_time:
+            for i in range(n):
+                self._trails[i].append((pos[i, 0], pos[i, 1]))
+            self._last_time = t
+        # Grow the view so every drone (and the ring) fits with a margin.
+        need = max(
+            float(np.max(np.abs(pos - target))) if n else 0.0,
+            self.target_distance,
+        )
+        self._half_width = max(self._half_width, 1.15 * need + 1.0)
+        hw = self._half_width
+        cx, cy = float(target[0]), float(target[1])
+        sx = self.width / (2.0 * hw)
+        sy = self.height / (2.0 * hw)
+        w2, h2 = self.width / 2.0, self.height / 2.0
+
+        def px(x: float, y: float) -> tuple[float, float]:
+            return (w2 + (x - cx) * sx, h2 - (y - cy) * sy)
+
+        img = Image.new("RGB", (self.width, self.height), _BACKGROUND)
+        d = ImageDraw.Draw(img)
+        # Grid every 1 m (5 m when zoomed out), aligned to world coordinates.
+        step = 1.0 if hw <= 12 else 5.0
+        gx = math.floor((cx - hw) / step) * step
+        while gx <= cx + hw:
+            x = px(gx, 0.0)[0]
+            d.line([(x, 0), (x, self.height)], fill=_GRID)
+            gx += step
+        gy = math.floor((cy - hw) / step) * step
+        while gy <= cy + hw:
+            y = px(0.0, gy)[1]
+            d.line([(0, y), (self.width, y)], fill=_GRID)
+            gy += step
+        # Target and the desired ring.
+        tx, ty = px(cx, cy)
+        r = self.target_distance * sx
+        d.ellipse([tx - r, ty - r, tx + r, ty + r], outline=_RING, width=2)
+        d.line([(tx - 7, ty), (tx + 7, ty)], fill=_TARGET, width=2)
+        d.line([(tx, ty - 7), (tx, ty + 7)], fill=_TARGET, width=2)
+        # Drones: trail, body, heading, failure mark.
+        br = max(5.0, self.body_radius * sx)
+        for i in range(n):
+            colour = _PALETTE[i % len(_PALETTE)]
+            trail = [px(x, y) for x, y in self._trails[i]]
+            if len(trail) > 1:
+                d.line(trail, fill=tuple(int(0.45 * c + 0.55 * 255) for c in colour), width=2)
+            x, y = px(pos[i, 0], pos[i, 1])
+            code = int(status[i])
+            fill = colour if code == 0 else (205, 205, 205)
+            d.ellipse([x - br, y - br, x + br, y + br], fill=fill, outline=(40, 40, 40))
+            w, qx, qy, qz = q[i]
+            yaw = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+            hx, hy = x + 1.8 * br * math.cos(yaw), y - 1.8 * br * math.sin(yaw)
+            d.line([(x, y), (hx, hy)], fill=(40, 40, 40), width=2)
+            if code != 0:
+                m = _MARK.get(code, _TARGET)
+                k = 1.3 * br
+                d.line([(x - k, y - k), (x + k, y + k)], fill=m, width=3)
+                d.line([(x - k, y + k), (x + k, y - k)], fill=m, width=3)
+        if time is not None:
+            d.text((6, 4), f"t = {t:5.1f} s", fill=(60, 60, 60))
+        return np.asarray(img)
+
+    def draw_batch(self, batch: Any, fleet: int = 0) -> NDArray[np.uint8]:
+        """One frame of fleet `fleet` of a :class:`uav_env.FleetBatch`."""
+        return self.draw(batch.global_state()[fleet], batch.status[fleet], float(batch.time[fleet]))
+
+
+_NON_INTERACTIVE = ("agg", "pdf", "ps", "svg", "cairo", "template", "pgf")
+
+
+class HumanWindow:
+    """A non-blocking matplotlib window that shows frames (``render_mode="human"``).
+
+    On a non-interactive backend (headless machines) it warns once and shows nothing.
+    """
+
+    def __init__(self, title: str = "uav_env", fps: float = 10.0) -> None:
+        self.title = title
+        self.fps = float(fps)
+        self._fig: Any = None
+        self._im: Any = None
+        self._warned = False
+
+    def show(self, frame: NDArray[np.uint8]) -> None:
+        """Display `frame`, creating the window on first use."""
+        import matplotlib
+        import matplotlib.pyplot as plt
+
+        if matplotlib.get_backend().lower() in _NON_INTERACTIVE:
+            if not self._warned:
+                warnings.warn(
+                    "render_mode='human' needs an interactive matplotlib backend; "
+                    f"the current one ({matplotlib.get_backend()}) cannot open a window",
+                    stacklevel=3,
+                )
+                self._warned = True
+            return
+        if self._fig is None or not plt.fignum_exists(self._fig.number):
+            plt.ion()
+            self._fig, ax = plt.subplots(num=self.title)
+            ax.set_axis_off()
+            self._im = ax.imshow(frame)
+            self._fig.tight_layout()
+        else:
+            self._im.set_data(frame)
+        self._fig.canvas.draw_idle()
+        plt.pause(1.0 / max(self.fps, 1.0))
+
+    def close(self) -> None:
+        """Close the window (safe to call twice)."""
+        if self._fig is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._fig)
+            self._fig = None
+            self._im = None
+
+
+def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: float = 10.0) -> Path:
+    """Write RGB frames (H, W, 3) uint8 to ``.gif`` (Pillow) or ``.mp4`` (ffmpeg on PATH)."""
+    path = Path(path)
+    if not frames:
+        raise StateError("no frames to write; expected at least one (H, W, 3) uint8 frame")
+    if fps <= 0:
+        raise ConfigError(f"fps = {fps} must be > 0")
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+        images[0].save(
+            path,
+            save_all=True,
+            append_images=images[1:],
+            duration=max(1, round(1000.0 / fps)),
+            loop=0,
+        )
+        return path
+    if suffix == ".mp4":
+        ffmpeg = shutil.which("ffmpeg")
+        if ffmpeg is None:
+            raise StateError("writing .mp4 needs ffmpeg on PATH; install it or write a .gif")
+        h, w = np.asarray(frames[0]).shape[:2]
+        cmd = [
+            ffmpeg,
+            "-y",
+            "-loglevel",
+            "error",
+            "-f",
+            "rawvideo",
+            "-pix_fmt",
+            "rgb24",
+            "-s",
+            f"{w}x{h}",
+            "-r",
+            f"{fps}",
+            "-i",
+            "-",
+            "-pix_fmt",
+            "yuv420p",
+            "-vf",
+            "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+            str(path),
+        ]
+        data = b"".join(np.ascontiguousarray(f, dtype=np.uint8).tobytes() for f in frames)
+        subprocess.run(cmd, input=data, check=True)
+        return path
+    raise ConfigError(f"cannot write {path.name!r}: expected a .gif or .mp4 path")
+
+
+def record_episode(
+    env: Any,
+    path: str | Path,
+    policy: Callable[[Any], Any] | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    fps: float | None = None,
+) -> Path:
+    """Run one episode and write its frames to `path` (``.gif``, or ``.mp4`` with ffmpeg).
+
+    Args:
+        env: a uav_env PettingZoo ``ParallelEnv`` or Gymnasium env with
+            ``render_mode="rgb_array"``.
+        policy: observation → action (a dict of per-agent actions for PettingZoo); None
+            samples random actions.
+        steps: stop after this many steps (None: at the end of the episode).
+        seed: passed to ``reset``.
+        fps: frame rate of the file (default: the env's ``metadata["render_fps"]``).
+
+    Returns:
+        The path written.
+    """
+    if getattr(env, "render_mode", None) != "rgb_array":
+        raise StateError(
+            "record_episode needs an env built with render_mode='rgb_array', got "
+            f"render_mode={getattr(env, 'render_mode', None)!r}"
+        )
+    if steps is not None and steps < 0:
+        raise ConfigError(f"steps = {steps} must be >= 0 (or None)")
+    fps = float(fps if fps is not None else env.metadata.get("render_fps", 10))
+    parallel = hasattr(env, "possible_agents")
+    obs, _ = env.reset(seed=seed)
+    frames = [env.render()]
+    k = 0
+    while steps is None or k < steps:
+        if parallel:
+            if not env.agents:
+                break
+            if policy is None:
+                action = {a: env.action_space(a).sample() for a in env.agents}
+            else:
+                action = policy(obs)
+            obs, _, _, _, _ = env.step(action)
+        else:
+            action = env.action_space.sample() if policy is None else policy(obs)
+            obs, _, terminated, truncated, _ = env.step(action)
+        frames.append(env.render())
+        k += 1
+        if not parallel and (terminated or truncated):
+            break
+    return write_video(frames, path, fps)
