@@ -27,10 +27,11 @@ pub fn desired_force(
         f.z = fz_min;
     }
     // Tilt saturation: |F_xy| ≤ F_z·tan(tilt_max), the vertical component has priority.
-    let fxy = (f.x * f.x + f.y * f.y).sqrt();
+    // Compared squared so the common, unsaturated case needs no square root.
+    let fxy2 = f.x * f.x + f.y * f.y;
     let fxy_max = f.z * dp.tan_tilt;
-    if fxy > fxy_max {
-        let k = fxy_max / fxy;
+    if fxy2 > fxy_max * fxy_max {
+        let k = fxy_max / fxy2.sqrt();
         f.x *= k;
         f.y *= k;
     }
@@ -110,7 +111,17 @@ pub fn applied_wrench(motors: &Vector4<f64>, dp: &DroneParams) -> Wrench {
 /// second matrix product is skipped (the common case in flight).
 #[inline]
 pub fn mix_wrench(thrust: f64, torque: &Vector3<f64>, dp: &DroneParams) -> (Vector4<f64>, Wrench) {
-    let f = dp.unmix * Vector4::new(thrust, torque.x, torque.y, torque.z);
+    // The unmix matrix written out (motor order and signs as in `DroneParams::new`).
+    let t0 = 0.25 * thrust;
+    let tx = torque.x * dp.unmix_arm;
+    let ty = torque.y * dp.unmix_arm;
+    let tz = torque.z * dp.unmix_yaw;
+    let f = Vector4::new(
+        t0 - tx - ty + tz,
+        t0 + tx + ty + tz,
+        t0 + tx - ty - tz,
+        t0 - tx + ty - tz,
+    );
     if f.iter().all(|&fi| (0.0..=dp.motor_max).contains(&fi)) {
         return (
             f,
@@ -228,7 +239,10 @@ mod tests {
         assert!((w.thrust - dp.hover_thrust()).abs() < 1e-12);
         assert!((w.torque - tau).norm() < 1e-12);
         let (m2, w2) = mix_wrench(dp.hover_thrust(), &tau, &dp);
-        assert_eq!(m2, m);
+        assert!(
+            (m2 - m).norm() < 1e-12,
+            "closed form differs from the matrix inverse"
+        );
         assert!((w2.torque - tau).norm() < 1e-12);
         // Saturated: the produced wrench is the clipped motors', not the desired one.
         let (m3, w3) = mix_wrench(10.0 * dp.thrust_max, &Vector3::zeros(), &dp);

@@ -71,8 +71,7 @@ fn half_q_omega(q: &Quaternion<f64>, w: &Vector3<f64>) -> Quaternion<f64> {
     )
 }
 
-/// The state as one flat array (p, v, q, ω), so that RK4's stage sums are plain loops the
-/// compiler vectorises.
+/// The state as one flat array (p, v, q, ω), so that RK4's stage sums are plain loops.
 type Flat = [f64; 13];
 
 #[inline]
@@ -180,7 +179,8 @@ pub fn rk4_step(
     RigidState {
         p: Vector3::new(y[0], y[1], y[2]),
         v: Vector3::new(y[3], y[4], y[5]),
-        q: q / q.norm(),
+        // One division, four products: cheaper than dividing each component.
+        q: q * (1.0 / q.norm()),
         w: Vector3::new(y[10], y[11], y[12]),
     }
 }

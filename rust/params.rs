@@ -124,6 +124,10 @@ pub struct DroneParams {
     pub mix: Matrix4<f64>,
     /// Its inverse: desired wrench → motor thrusts.
     pub unmix: Matrix4<f64>,
+    /// The inverse in closed form (the X mixer's rows are orthogonal): 1/(4·arm/√2) and
+    /// 1/(4·km/kf).
+    pub unmix_arm: f64,
+    pub unmix_yaw: f64,
     /// Attitude-loop gains K_q = J ω_a², K_ω = 2ζ J ω_a (SPEC §3), per body axis.
     pub k_att: Vector3<f64>,
     pub k_rate: Vector3<f64>,
@@ -183,6 +187,8 @@ impl DroneParams {
             motor_tau,
             mix,
             unmix,
+            unmix_arm: 0.25 / l,
+            unmix_yaw: 0.25 / yaw,
             k_att,
             k_rate,
         }

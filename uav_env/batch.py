@@ -136,9 +136,7 @@ class FleetBatch:
 
     def step(
         self, actions: ArrayLike
-    ) -> tuple[
-        NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]
-    ]:
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]]:
         """Advance every fleet by one planning period τ.
 
         Args:
@@ -313,4 +311,3 @@ class FleetBatch:
             f"FleetBatch(num_fleets={self.num_fleets}, scenario={self.scenario!r}, "
             f"n_agents={self.n_agents}, num_threads={self.num_threads})"
         )
-

@@ -27,7 +27,7 @@ class ConfigError(UavEnvError, ValueError):
 
 
 class UnknownScenarioError(ConfigError):
-    """A scenario name (or Gymnasium id) that is not registered; the message lists the valid ones."""
+    """A scenario name or Gymnasium id that is not registered; the message lists the valid ones."""
 
 
 class ShapeError(UavEnvError, ValueError):

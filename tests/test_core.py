@@ -1,0 +1,333 @@
+"""FleetBatch: determinism, bad input, robustness and scenario behaviour of the Rust core."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+
+import uav_env
+from uav_env import FleetBatch
+
+
+def random_actions(b: FleetBatch, rng: np.random.Generator) -> np.ndarray:
+    return rng.uniform(-1, 1, (b.num_fleets, b.n_agents, b.action_dim)).astype(np.float32)
+
+
+def run_digest(num_threads: int, steps: int = 1000) -> tuple[str, int]:
+    """Hash of every observation over `steps` steps with autoresets, and the episode count."""
+    b = FleetBatch(
+        8,
+        scenario="disturbance",
+        n_agents=3,
+        seed=2024,
+        num_threads=num_threads,
+        episode_time=5.0,  # 50 steps: 20 episodes per fleet in 1000 steps
+    )
+    rng = np.random.default_rng(7)
+    h = hashlib.sha256(b.reset(seed=2024).tobytes())
+    episodes = 0
+    for _ in range(steps):
+        obs, rew, term, trunc = b.step(random_actions(b, rng))
+        h.update(obs.tobytes())
+        h.update(rew.tobytes())
+        episodes += int(b.done.sum())
+    return h.hexdigest(), episodes
+
+
+def test_bit_identical_for_any_thread_count() -> None:
+    digests = {t: run_digest(t) for t in (1, 2, 8)}
+    (d1, e1), (d2, _), (d8, _) = digests[1], digests[2], digests[8]
+    assert e1 >= 8 * 19, f"expected autoresets, saw {e1} episode ends"
+    assert d1 == d2 == d8
+
+
+def test_seed_controls_everything(rng: np.random.Generator) -> None:
+    a = FleetBatch(4, scenario="disturbance", seed=1, num_threads=1)
+    b = FleetBatch(4, scenario="disturbance", seed=1, num_threads=2)
+    c = FleetBatch(4, scenario="disturbance", seed=2, num_threads=1)
+    assert np.array_equal(a.obs, b.obs)
+    assert not np.array_equal(a.obs, c.obs)
+    acts = random_actions(a, rng)
+    for _ in range(20):
+        oa = a.step(acts)[0].copy()
+        ob = b.step(acts)[0].copy()
+        assert np.array_equal(oa, ob)
+    # Reseeding restarts the streams: the first observation repeats.
+    first = FleetBatch(4, scenario="disturbance", seed=1).obs.copy()
+    assert np.array_equal(a.reset(seed=1), first)
+
+
+def test_fleets_are_independent_of_batch_size() -> None:
+    small = FleetBatch(2, scenario="disturbance", seed=5, num_threads=1)
+    big = FleetBatch(16, scenario="disturbance", seed=5, num_threads=2)
+    acts = np.zeros((16, 3, 2), np.float32)
+    for _ in range(30):
+        small.step(acts[:2])
+        big.step(acts)
+    assert np.array_equal(small.obs, big.obs[:2])
+
+
+def test_float64_and_non_contiguous_actions_are_converted(rng: np.random.Generator) -> None:
+    a = FleetBatch(3, seed=3, num_threads=1)
+    b = FleetBatch(3, seed=3, num_threads=1)
+    acts = random_actions(a, rng)
+    wide = np.zeros((3, 3, 4), np.float64)
+    wide[..., ::2] = acts  # a strided float64 view holding the same values
+    strided = wide[..., ::2]
+    assert not strided.flags.c_contiguous
+    for _ in range(5):
+        oa = a.step(acts)[0].copy()
+        ob = b.step(strided)[0].copy()
+        assert np.array_equal(oa, ob)
+
+
+class TestBadInput:
+    """Each rejected call raises from the UavEnvError tree and leaves the state untouched."""
+
+    def twin(self) -> tuple[FleetBatch, FleetBatch]:
+        return FleetBatch(2, seed=11, num_threads=1), FleetBatch(2, seed=11, num_threads=1)
+
+    def assert_unchanged(self, bad: FleetBatch, good: FleetBatch) -> None:
+        acts = np.full((2, 3, 2), 0.3, np.float32)
+        ob, rb, _, _ = (x.copy() for x in bad.step(acts))
+        og, rg, _, _ = (x.copy() for x in good.step(acts))
+        assert np.array_equal(ob, og) and np.array_equal(rb, rg)
+
+    @pytest.mark.parametrize(
+        ("actions", "exc", "message"),
+        [
+            (np.zeros((2, 3)), uav_env.ShapeError, "expected (2, 3, 2)"),
+            (np.zeros((3, 3, 2)), uav_env.ShapeError, "has shape (3, 3, 2), expected (2, 3, 2)"),
+            (np.zeros((2, 3, 3)), uav_env.ShapeError, "expected (2, 3, 2)"),
+            (np.full((2, 3, 2), np.nan), uav_env.NonFiniteError, "NaN or inf"),
+            (np.full((2, 3, 2), np.inf), uav_env.NonFiniteError, "expected finite"),
+            (np.full((2, 3, 2), "a"), uav_env.InputTypeError, "must be numeric"),
+        ],
+    )
+    def test_bad_actions(self, actions: np.ndarray, exc: type, message: str) -> None:
+        bad, good = self.twin()
+        bad.step(np.zeros((2, 3, 2), np.float32))
+        good.step(np.zeros((2, 3, 2), np.float32))
+        with pytest.raises(exc) as info:
+            bad.step(actions)
+        assert message in str(info.value)
+        assert isinstance(info.value, uav_env.UavEnvError)
+        self.assert_unchanged(bad, good)
+
+    def test_nan_in_one_element_is_located(self) -> None:
+        bad, good = self.twin()
+        a = np.zeros((2, 3, 2), np.float32)
+        a[1, 2, 0] = np.nan
+        with pytest.raises(ValueError, match="flat index 10"):
+            bad.step(a)
+        self.assert_unchanged(bad, good)
+
+    def test_unknown_scenario_lists_valid_names(self) -> None:
+        with pytest.raises(uav_env.UnknownScenarioError) as info:
+            FleetBatch(1, scenario="fixed")
+        msg = str(info.value)
+        assert isinstance(info.value, ValueError)
+        for name in uav_env.SCENARIOS:
+            assert name in msg
+
+    @pytest.mark.parametrize(
+        ("config", "message"),
+        [
+            ({"sim_dtt": 0.01}, "unknown field `sim_dtt`"),
+            ({"sim_dt": -1.0}, "sim_dt = -1 must be a finite number > 0"),
+            ({"plan_dt": 0.1234}, "plan_dt = 0.1234 must be a whole multiple"),
+            ({"airframe": "dji"}, "valid airframes are: ardrone2, cf2x"),
+            ({"cost": {"rho": "big"}}, "invalid type"),
+            ({"cost": {"h_min": 0.9}}, "cost.h_min = 0.9 must be <= cost.h_max"),
+            ({"failures": [{"agent": 5, "time": 1.0}]}, "agent 5 does not exist"),
+            ({"target": {"kind": "spiral"}}, "unknown variant `spiral`"),
+            ({"start_min_separation": 9.0}, "do not fit in the start square"),
+            ({"action_mode": "rpm"}, "unknown variant `rpm`"),
+        ],
+    )
+    def test_bad_config(self, config: dict, message: str) -> None:
+        with pytest.raises(uav_env.ConfigError) as info:
+            FleetBatch(1, **config)
+        assert message in str(info.value)
+        assert isinstance(info.value, ValueError)
+
+    @pytest.mark.parametrize(
+        ("kwargs", "exc", "message"),
+        [
+            ({"num_fleets": 0}, uav_env.ConfigError, "num_fleets = 0 must be >= 1"),
+            ({"num_fleets": 2.5}, uav_env.InputTypeError, "num_fleets must be an int"),
+            ({"n_agents": 0}, uav_env.ConfigError, "n_agents = 0 must be >= 1"),
+            ({"num_threads": 0}, uav_env.ConfigError, "num_threads = 0"),
+            ({"seed": -1}, uav_env.ConfigError, "seed = -1 must be in [0, 2**64)"),
+            ({"seed": "x"}, uav_env.InputTypeError, "seed must be an int"),
+            ({"autoreset": "sometimes"}, uav_env.ConfigError, "valid modes are"),
+        ],
+    )
+    def test_bad_constructor_arguments(self, kwargs: dict, exc: type, message: str) -> None:
+        with pytest.raises(exc) as info:
+            FleetBatch(**kwargs)
+        assert message in str(info.value)
+
+    def test_bad_reset_mask(self) -> None:
+        bad, good = self.twin()
+        with pytest.raises(uav_env.ShapeError, match=r"expected \(2,\)"):
+            bad.reset_fleets(np.ones(3, bool))
+        with pytest.raises(uav_env.InputTypeError, match="booleans"):
+            bad.reset_fleets(np.ones(2))
+        self.assert_unchanged(bad, good)
+
+    def test_bad_expert_name(self) -> None:
+        bad, good = self.twin()
+        with pytest.raises(uav_env.ConfigError, match="valid experts are: pso, apf, mpc"):
+            bad.expert_actions("rl")
+        self.assert_unchanged(bad, good)
+
+
+def test_million_agent_steps_of_disturbance_stay_finite(rng: np.random.Generator) -> None:
+    b = FleetBatch(1024, scenario="disturbance", seed=9, num_threads=2)
+    steps = -(-1_000_000 // (1024 * 3))
+    for _ in range(steps):
+        obs, rew, term, trunc = b.step(random_actions(b, rng))
+        assert np.isfinite(obs).all() and np.isfinite(rew).all()
+    assert np.isfinite(b.position).all()
+    assert steps * 1024 * 3 >= 1_000_000
+
+
+def test_zero_actions_hover_in_place() -> None:
+    b = FleetBatch(2, seed=4, num_threads=1)
+    p0 = b.position.copy()
+    for _ in range(100):
+        b.step(np.zeros((2, 3, 2), np.float32))
+    assert np.abs(b.position - p0).max() < 1e-3
+    assert b.alive.all()
+
+
+def test_constant_displacement_cruises_at_the_paper_speed() -> None:
+    """Holding h = 0.4 m ahead every τ: steady speed K_p·h / (K_v + K_p·τ/2) (SPEC §9)."""
+    b = FleetBatch(1, n_agents=1, seed=4, num_threads=1, airframe="ardrone2")
+    a = np.array([[[1.0, 0.0]]], np.float32)
+    for _ in range(60):
+        b.step(a)
+    kp, kv, tau, h = 4.0, 3.2, 0.1, 0.4
+    expected = kp * h / (kv + kp * tau / 2)
+    vx = b.velocity[0, 0, 0]
+    # Drag (0.05 N·s/m) slows it slightly; the formula ignores it.
+    assert 0.9 * expected < vx <= expected * 1.01, (vx, expected)
+
+
+def test_member_failure_lands_and_leaves_the_fleet() -> None:
+    b = FleetBatch(1, scenario="member_failure", seed=3, num_threads=1, autoreset="disabled")
+    a = np.zeros((1, 3, 2), np.float32)
+    seen_failing = False
+    for _k in range(300):
+        _, rew, term, trunc = b.step(a)
+        t = b.time[0]
+        if t < 3.0 - 1e-9:
+            assert not term.any()
+        else:
+            assert term[0, 0] and not term[0, 1:].any()
+            assert rew[0, 0] == 0.0
+            seen_failing |= b.status[0, 0] == 1
+    assert seen_failing
+    assert b.status[0, 0] == 2, "the failed member should have landed softly"
+    assert b.position[0, 0, 2] == 0.0
+    assert b.alive[0].tolist() == [False, True, True]
+    assert trunc[0, 1:].all() and not trunc[0, 0]
+    assert b.done[0]
+
+
+def test_switching_target_moves_every_interval() -> None:
+    b = FleetBatch(1, scenario="switching_target", seed=3, num_threads=1, autoreset="disabled")
+    a = np.zeros((1, 3, 2), np.float32)
+    seen = [tuple(b.target_position[0, :2])]
+    switch_times = []
+    for _ in range(b.max_steps):
+        b.step(a)
+        p = tuple(b.target_position[0, :2])
+        if seen[-1] != p:
+            seen.append(p)
+            switch_times.append(round(float(b.time[0]), 6))
+    assert seen[:4] == [(1.5, 1.5), (-1.5, 1.5), (-1.5, -1.5), (1.5, -1.5)]
+    assert switch_times[:3] == [20.0, 40.0, 60.0]
+
+
+def test_crash_on_leaving_the_arena_is_terminal_and_penalised() -> None:
+    b = FleetBatch(1, n_agents=1, seed=1, num_threads=1, arena_half_width=6.0, autoreset="disabled")
+    a = np.array([[[1.0, 0.0]]], np.float32)
+    crashed_reward = None
+    for _ in range(300):
+        _, rew, term, _ = b.step(a)
+        if term[0, 0]:
+            crashed_reward = rew[0, 0]
+            break
+    assert b.status[0, 0] == 3
+    assert crashed_reward is not None and crashed_reward <= -10.0
+    assert b.done[0]
+
+
+def test_next_step_autoreset_returns_a_fresh_episode() -> None:
+    b = FleetBatch(2, seed=8, num_threads=1, episode_time=1.0)
+    a = np.zeros((2, 3, 2), np.float32)
+    for _ in range(10):
+        _, _, _, trunc = b.step(a)
+    assert trunc.all() and b.done.all()
+    obs, rew, term, trunc = b.step(a)
+    assert not b.done.any() and not trunc.any() and not term.any()
+    assert (rew == 0).all() and (b.time == 0).all()
+
+
+def test_same_step_autoreset_keeps_the_final_observation() -> None:
+    b = FleetBatch(1, seed=8, num_threads=1, episode_time=1.0, autoreset="same_step")
+    a = np.full((1, 3, 2), 0.5, np.float32)
+    for _ in range(9):
+        last = b.step(a)[0].copy()
+    obs, rew, term, trunc = b.step(a)
+    assert b.done[0] and trunc.all()
+    assert b.time[0] == 0.0
+    assert not np.array_equal(b.final_obs, obs)
+    # The final observation continues the trajectory: it is close to the previous one.
+    f = b.obs_fields["target_offset"]
+    assert np.abs(b.final_obs[0, :, f] - last[0, :, f]).max() < 0.2
+
+
+def test_obs_layout_is_introspectable() -> None:
+    b = FleetBatch(1, n_agents=4, seed=0, start_half_width=1.5)
+    f = b.obs_fields
+    assert b.obs_dim == 20 + 9 * 3
+    assert f["attitude"] == slice(6, 10)
+    q = b.obs[0, :, f["attitude"]]
+    assert np.allclose(np.linalg.norm(q, axis=-1), 1.0)
+    assert np.allclose(b.obs[0, :, f["target_distance"]], 1.9)
+    # Nearest first, all valid, relative positions consistent with absolute ones.
+    rel0 = b.obs[0, 0, f["neighbour_0.rel_pos"]]
+    d = np.linalg.norm(b.position[0, 1:, :2] - b.position[0, 0, :2], axis=1)
+    assert np.isclose(np.linalg.norm(rel0[:2]), d.min(), atol=1e-5)
+    dists = [np.linalg.norm(b.obs[0, 0, f[f"neighbour_{k}.rel_pos"]]) for k in range(3)]
+    valid = [b.obs[0, 0, f[f"neighbour_{k}.valid"]][0] for k in range(3)]
+    # Slots beyond the 5 m range are empty; the filled ones are sorted.
+    filled = [dd for dd, v in zip(dists, valid, strict=True) if v == 1.0]
+    assert filled == sorted(filled)
+
+
+def test_regular_polygon_geometry_and_warnings() -> None:
+    b = FleetBatch(1, n_agents=3, seed=0)
+    d = b.pair_distances
+    assert np.isclose(d[0, 1], 1.9 * np.sqrt(3))
+    assert b.warnings == []
+    paper = FleetBatch(
+        1, n_agents=3, seed=0, pair_distances=[0, 1.732, 2.464, 1.732, 0, 1.732, 2.464, 1.732, 0]
+    )
+    assert any("circumradius" in w for w in paper.warnings)
+
+
+def test_infos_have_documented_shapes() -> None:
+    b = FleetBatch(3, n_agents=4, seed=0)
+    i = b.infos()
+    assert i["position"].shape == (3, 4, 3)
+    assert i["target_position"].shape == (3, 3)
+    assert i["cost"].shape == (3, 4) and (i["cost"] >= 0).all()
+    assert i["alive"].dtype == np.bool_ and i["alive"].all()
+    assert i["d_t"].shape == (3,)
+    assert b.global_state().shape == (3, 4 * 14 + 6)
