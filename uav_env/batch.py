@@ -196,6 +196,11 @@ class FleetBatch:
         return self._core.action_dim
 
     @property
+    def neighbour_slots(self) -> int:
+        """Neighbour slots K in each observation row."""
+        return self._core.neighbour_slots
+
+    @property
     def state_dim(self) -> int:
         return self._core.state_dim
 

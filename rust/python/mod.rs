@@ -350,6 +350,10 @@ impl PyFleetBatch {
         self.batch.state_dim()
     }
     #[getter]
+    fn neighbour_slots(&self) -> usize {
+        self.batch.shared.layout.slots
+    }
+    #[getter]
     fn num_threads(&self) -> usize {
         self.batch.num_threads()
     }
@@ -468,6 +472,168 @@ impl PyFleetBatch {
     }
 }
 
+/// A planner acting from observation rows, batched over rayon. Row b draws from the planner
+/// stream of (fleet b / n_agents, agent b % n_agents) under `seed`, so on the same seed it
+/// reproduces `FleetBatch.expert_actions` exactly.
+#[pyclass(module = "uav_env._core", name = "Expert")]
+pub struct PyExpert {
+    kind: PlannerKind,
+    planner: Box<dyn crate::planner::Planner>,
+    config: PlannerConfig,
+    layout: crate::observe::ObsLayout,
+    act_dim: usize,
+    n_agents: usize,
+    seed: u64,
+    rngs: Vec<crate::rng::Rng>,
+    pool: Option<rayon::ThreadPool>,
+}
+
+impl PyExpert {
+    fn grow(&mut self, rows: usize) {
+        while self.rngs.len() < rows {
+            let b = self.rngs.len();
+            self.rngs.push(crate::rng::stream(
+                self.seed,
+                (b / self.n_agents) as u64,
+                (b % self.n_agents) as u64,
+                crate::rng::Stream::Planner,
+            ));
+        }
+    }
+}
+
+#[pymethods]
+impl PyExpert {
+    #[new]
+    #[pyo3(signature = (name, planner_config, slots, act_dim, n_agents, seed, num_threads=None))]
+    fn new(
+        name: &str,
+        planner_config: &str,
+        slots: usize,
+        act_dim: usize,
+        n_agents: usize,
+        seed: u64,
+        num_threads: Option<usize>,
+    ) -> PyResult<Self> {
+        let kind = PlannerKind::by_name(name)?;
+        let config: PlannerConfig = serde_json::from_str(planner_config)
+            .map_err(|e| Error::config(format!("planner config: {e}")))?;
+        let planner = crate::planner::build(kind, &config)?;
+        if !(2..=3).contains(&act_dim) {
+            return Err(Error::config(format!(
+                "experts output displacement actions of dimension 2 or 3, not {act_dim}"
+            ))
+            .into());
+        }
+        let threads = num_threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let pool = if threads > 1 {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .ok()
+        } else {
+            None
+        };
+        Ok(Self {
+            kind,
+            planner,
+            config,
+            layout: crate::observe::ObsLayout { slots },
+            act_dim,
+            n_agents: n_agents.max(1),
+            seed,
+            rngs: Vec::new(),
+            pool,
+        })
+    }
+
+    /// Restart the streams from `seed`.
+    fn reset(&mut self, seed: u64) {
+        self.seed = seed;
+        self.rngs.clear();
+    }
+
+    /// Actions (B, A) for observation rows (B, O), float32 C-contiguous.
+    fn act<'py>(
+        &mut self,
+        py: Python<'py>,
+        obs: PyReadonlyArrayDyn<'_, f32>,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let o = self.layout.dim();
+        let shape = obs.shape().to_vec();
+        if shape.len() != 2 || shape[1] != o {
+            return Err(Error::Shape {
+                what: "observations".into(),
+                expected: format!("(B, {o})"),
+                got: format!("{shape:?}").replace('[', "(").replace(']', ")"),
+            }
+            .into());
+        }
+        let rows = shape[0];
+        let x = obs
+            .as_slice()
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        if let Some(index) = x.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                what: "observations".into(),
+                index,
+            }
+            .into());
+        }
+        self.grow(rows);
+        let a = self.act_dim;
+        let out = PyArray2::<f32>::zeros(py, [rows, a], false);
+        {
+            let mut w = out.try_readwrite()?;
+            let dst = w
+                .as_slice_mut()
+                .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+            let (planner, layout, h_box) = (&*self.planner, &self.layout, self.config.cost.h_box);
+            let rngs = &mut self.rngs[..rows];
+            let run = move |((row, act), rng): ((&[f32], &mut [f32]), &mut crate::rng::Rng)| {
+                let view = crate::planner::LocalView::from_obs(row, layout);
+                let h = planner.plan(&view, rng);
+                crate::planner::action_of(&h, h_box, act);
+            };
+            py.detach(|| {
+                use rayon::prelude::*;
+                match &self.pool {
+                    Some(pool) if rows >= 8 => pool.install(|| {
+                        x.par_chunks(o)
+                            .zip(dst.par_chunks_mut(a))
+                            .zip(rngs.par_iter_mut())
+                            .for_each(run);
+                    }),
+                    _ => x
+                        .chunks(o)
+                        .zip(dst.chunks_mut(a))
+                        .zip(rngs.iter_mut())
+                        .for_each(run),
+                }
+            });
+        }
+        Ok(out)
+    }
+
+    #[getter]
+    fn name(&self) -> &'static str {
+        PlannerKind::NAMES[self.kind as usize]
+    }
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.layout.dim()
+    }
+    #[getter]
+    fn action_dim(&self) -> usize {
+        self.act_dim
+    }
+    #[getter]
+    fn config_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.config).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+}
+
 /// Resolve a scenario's configuration (JSON) without building a batch.
 #[pyfunction]
 #[pyo3(signature = (scenario, n_agents, config="{}"))]
@@ -479,6 +645,7 @@ fn resolved_config(scenario: &str, n_agents: usize, config: &str) -> PyResult<St
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyFleetBatch>()?;
+    m.add_class::<PyExpert>()?;
     m.add_function(wrap_pyfunction!(resolved_config, m)?)?;
     m.add("SCENARIOS", scenario::NAMES.to_vec())?;
     m.add("EXPERTS", PlannerKind::NAMES.to_vec())?;

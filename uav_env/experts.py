@@ -1,0 +1,212 @@
+"""Expert policies that act from each agent's own observation: the paper's distributed PSO
+planner and its APF and MPC baselines (SPEC §4, §5, §8).
+
+Every expert is computed in Rust, batched over threads, and returns the same normalised
+displacement action a learned policy emits, so experts are interchangeable with each other and
+with SB3 models::
+
+    env = uav_env.parallel_env()
+    obs, _ = env.reset(seed=0)
+    pso = uav_env.experts.PSOExpert(env)
+    obs, rew, term, trunc, info = env.step(pso.act(obs))
+
+``predict`` follows SB3's policy signature, so ``evaluate_policy(pso, vec_env)`` works.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from uav_env import _core
+from uav_env.batch import FleetBatch, as_float32, check_seed
+from uav_env.errors import ConfigError, InputTypeError, ShapeError
+
+__all__ = ["APFExpert", "Expert", "MPCExpert", "PSOExpert", "make_expert"]
+
+
+def _find_batch(env: Any) -> FleetBatch | None:
+    """The FleetBatch behind a uav_env env, wrapper or vector env, if there is one."""
+    for _ in range(16):
+        if isinstance(env, FleetBatch):
+            return env
+        b = getattr(env, "batch", None)
+        if isinstance(b, FleetBatch):
+            return b
+        nxt = getattr(env, "env", None) or getattr(env, "venv", None)
+        if nxt is None:
+            u = getattr(env, "unwrapped", None)
+            nxt = u if u is not env else None
+        if nxt is None:
+            return None
+        env = nxt
+    return None
+
+
+class Expert:
+    """A planner acting from local observations.
+
+    Args:
+        env: a uav_env env (PettingZoo, Gymnasium, vector env, SB3 VecEnv) or a FleetBatch, whose
+            configuration (cost, planning dimension, observation layout) the expert adopts; or
+            ``None`` to build from `scenario`, `n_agents` and `config`.
+        seed: seed of the planner streams (PSO's particles); row b of a batch draws from the
+            stream of (fleet b // n_agents, agent b % n_agents), as the env's own
+            ``expert_actions`` does.
+        num_threads: threads for batched planning (None: one per core).
+        planner: overrides of the planner parameters, e.g. ``{"pso": {"particles": 40}}``.
+        scenario, n_agents, config: used when `env` is None.
+    """
+
+    name: str = ""
+
+    def __init__(
+        self,
+        env: Any = None,
+        *,
+        seed: int = 0,
+        num_threads: int | None = None,
+        planner: Mapping[str, Any] | None = None,
+        scenario: str = "fixed_target",
+        n_agents: int = 3,
+        **config: Any,
+    ) -> None:
+        batch = _find_batch(env) if env is not None else None
+        if env is not None and batch is None:
+            raise InputTypeError(
+                f"cannot find a uav_env FleetBatch behind {type(env).__name__}; pass a uav_env "
+                "env, vector env or FleetBatch, or None with scenario/n_agents/config"
+            )
+        if batch is None:
+            batch = FleetBatch(
+                1, scenario=scenario, n_agents=n_agents, seed=0, num_threads=1, **config
+            )
+        if batch.action_dim not in (2, 3):
+            raise ConfigError(
+                "experts output displacement actions; this env uses action_mode='thrust_rates'"
+            )
+        pc = batch.planner_config
+        if planner:
+            # Validate and merge through the core so unknown fields are reported by name.
+            probe = FleetBatch(
+                1,
+                scenario=batch.scenario,
+                n_agents=batch.n_agents,
+                seed=0,
+                num_threads=1,
+                **batch.overrides,
+            )
+            probe.set_planner_config(**planner)
+            pc = probe.planner_config
+        self.n_agents = batch.n_agents
+        self._seed = check_seed(seed) or 0
+        self._core = _core.Expert(
+            self.name,
+            json.dumps(pc),
+            batch.neighbour_slots,
+            batch.action_dim,
+            batch.n_agents,
+            self._seed,
+            num_threads,
+        )
+        self.observation_dim = batch.obs_dim
+        self.action_dim = batch.action_dim
+
+    @property
+    def planner_config(self) -> dict[str, Any]:
+        """The planner parameters in use."""
+        return json.loads(self._core.config_json)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Restart the planner streams (from `seed`, or the construction seed)."""
+        s = check_seed(seed)
+        self._core.reset(self._seed if s is None else s)
+
+    def act(self, obs: Mapping[str, ArrayLike] | ArrayLike) -> Any:
+        """Actions for observations.
+
+        Args:
+            obs: a PettingZoo observation dict ``{agent: (O,)}`` (→ action dict), an array
+                (B, O) (→ (B, A)), (E, n, O) (→ (E, n, A)) or (O,) (→ (A,)).
+        """
+        if isinstance(obs, Mapping):
+            agents = list(obs)
+            if not agents:
+                return {}
+            rows = np.stack([as_float32(obs[a], f"observation of {a!r}") for a in agents])
+            acts = self._act_rows(rows)
+            return {a: acts[k] for k, a in enumerate(agents)}
+        x = as_float32(obs, "observations")
+        if x.ndim == 1:
+            return self._act_rows(x[None])[0]
+        if x.ndim == 2:
+            return self._act_rows(x)
+        if x.ndim == 3:
+            e, n, o = x.shape
+            return self._act_rows(x.reshape(e * n, o)).reshape(e, n, self.action_dim)
+        raise ShapeError(
+            f"observations have shape {x.shape}, expected (O,), (B, O) or (E, n, O) with "
+            f"O = {self.observation_dim}"
+        )
+
+    def _act_rows(self, rows: NDArray[np.float32]) -> NDArray[np.float32]:
+        if rows.ndim != 2 or rows.shape[1] != self.observation_dim:
+            raise ShapeError(
+                f"observations have shape {rows.shape}, expected (B, {self.observation_dim})"
+            )
+        return self._core.act(np.ascontiguousarray(rows))
+
+    def predict(
+        self,
+        observation: ArrayLike | Mapping[str, ArrayLike],
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, None]:
+        """SB3's policy interface: ``(actions, None)``. The state is unused (experts are
+        memoryless: the warm start comes from the observation's ``last_h``)."""
+        return self.act(observation), None
+
+    def __call__(self, obs: Any) -> Any:
+        return self.act(obs)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(n_agents={self.n_agents}, action_dim={self.action_dim})"
+
+
+class PSOExpert(Expert):
+    """The paper's distributed PSO planner (eqs. 1–18): 80 particles × 30 iterations by default,
+    dead-band Λ_i < Λ_min ⇒ stay."""
+
+    name = "pso"
+
+
+class APFExpert(Expert):
+    """Artificial potential fields baseline (SPEC §8)."""
+
+    name = "apf"
+
+
+class MPCExpert(Expert):
+    """Distributed MPC baseline (SPEC §8): a double-integrator horizon solved by sequential
+    convex programming with the Clarabel QP solver."""
+
+    name = "mpc"
+
+
+_EXPERTS: dict[str, type[Expert]] = {"pso": PSOExpert, "apf": APFExpert, "mpc": MPCExpert}
+
+
+def make_expert(name: str, env: Any = None, **kwargs: Any) -> Expert:
+    """Build the expert called `name` (``"pso"``, ``"apf"`` or ``"mpc"``)."""
+    try:
+        cls = _EXPERTS[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown expert {name!r}; valid experts are: {', '.join(_EXPERTS)}"
+        ) from None
+    return cls(env, **kwargs)
