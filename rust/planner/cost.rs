@@ -1,1 +1,722 @@
-//! Placeholder.
+//! The local cost Λ_i of eqs. 7, 8 and 13, the displacement bounds of eq. 11 and the dead-band
+//! of the paper's algorithm box (SPEC §4).
+//!
+//! With y = x_i + h the candidate position,
+//!
+//! ```text
+//! Λ_i(h) = ρ·φ(‖P_d − y‖ − d_p) + Σ_{j ∈ E_i} δ_j · a_ij(h) · φ(‖x_j − y‖ − d_ij)      (eq. 13)
+//! a_ij(h) = 1 + exp((c − ‖x_j − y‖) / σ)                                               (eq. 8)
+//! ```
+//!
+//! The observation is relative to x_i, so ‖P_d − y‖ = ‖to_target − h‖ and
+//! ‖x_j − y‖ = ‖rel_pos_j − h‖. a_ij is evaluated at the candidate [SPEC §4 choice], so the
+//! repulsion acts on the decision rather than on the current spacing. In planar mode every
+//! distance is horizontal (z components ignored), so a target on the floor and drones at the
+//! flight altitude still have a consistent ring geometry.
+//!
+//! Failed members (δ_j = 0) are dropped (eq. 13). With `failed_as_obstacle` they stay in the sum
+//! as repulsion-only obstacles: `a_ij(h) · φ(min(0, ‖x_j − y‖ − 2c))`. The term is the paper's
+//! own ingredients (a_ij, φ), is zero beyond 2c so a landed wreck far from the ring cannot keep a
+//! healthy agent out of the dead-band, and grows steeply inside c where a_ij > 2.
+//!
+//! The PSO evaluates Λ_i thousands of times per plan, so [`CostModel`] extracts the terms once
+//! (planar projection, range and δ filtering) into a fixed-size stack buffer; evaluating it does
+//! not allocate.
+
+use nalgebra::Vector3;
+
+use super::LocalView;
+use crate::error::{Error, Result};
+use crate::params::{CostParams, Phi};
+
+/// Neighbour terms a [`CostModel`] holds: the observation has at most 64 slots
+/// (`neighbour_slots` ≤ 64). A hand-built view with more valid neighbours in range keeps the
+/// nearest 64 (views list neighbours nearest first).
+pub const MAX_TERMS: usize = 64;
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Term {
+    /// x_j − x_i, planar-projected.
+    rel: Vector3<f64>,
+    /// φ's zero: d_ij for a member, 2c for a failed member kept as an obstacle.
+    desired: f64,
+    /// Repulsion-only (hinge) term of a failed member.
+    obstacle: bool,
+}
+
+/// Λ_i for one agent's view, ready to evaluate at many candidates h.
+#[derive(Debug, Clone)]
+pub struct CostModel {
+    to_target: Vector3<f64>,
+    target_distance: f64,
+    rho: f64,
+    phi: Phi,
+    /// c/σ and 1/σ so that a_ij = 1 + exp(c/σ − ‖x_j − y‖/σ) costs one multiply.
+    c_over_sigma: f64,
+    inv_sigma: f64,
+    planar: bool,
+    len: usize,
+    terms: [Term; MAX_TERMS],
+}
+
+/// 2^(j/32), j = 0..32, for [`exp`].
+const EXP2_TABLE: [f64; 32] = [
+    1.0,
+    1.0218971486541166,
+    1.0442737824274138,
+    1.0671404006768237,
+    1.0905077326652577,
+    1.1143867425958924,
+    1.1387886347566916,
+    1.1637248587775775,
+    1.189207115002721,
+    1.215247359980469,
+    1.241857812073484,
+    1.2690509571917332,
+    1.2968395546510096,
+    1.3252366431597413,
+    1.3542555469368927,
+    1.383909881963832,
+    std::f64::consts::SQRT_2,
+    1.4451808069770467,
+    1.4768261459394993,
+    1.5091644275934228,
+    1.5422108254079407,
+    1.5759808451078865,
+    1.6104903319492543,
+    1.645755478153965,
+    1.681792830507429,
+    1.718619298122478,
+    1.7562521603732995,
+    1.7947090750031072,
+    1.8340080864093424,
+    1.8741676341103,
+    1.9152065613971474,
+    1.9571441241754002,
+];
+
+/// e^x to ~1e-15 relative. The repulsion weight of eq. 8 needs one exponential per neighbour
+/// per candidate, and the libm call was a large share of a PSO plan; this form (a 32-entry
+/// table and a short polynomial) inlines and saves about 10 % of a plan. Arguments are clamped
+/// to ±700 (a weight of e^700 is already decisive, and the result stays finite).
+#[inline]
+pub(crate) fn exp(x: f64) -> f64 {
+    // x = (32m + j)·ln2/32 + r with |r| ≤ ln2/64; e^x = 2^m · 2^(j/32) · e^r.
+    // INV_L = 32/ln2; L_HI = ln2/32 cut to a 32-bit mantissa, so k·L_HI is exact; L_LO the rest.
+    const INV_L: f64 = 46.16624130844683;
+    const L_HI: f64 = 0.02166084938653512;
+    const L_LO: f64 = 5.9631716539705866e-12;
+    // Adding and subtracting 1.5·2⁵² rounds to the nearest integer without a libm call
+    // (`round` is one on baseline x86-64); the low mantissa bits then hold k.
+    const SHIFT: f64 = 6_755_399_441_055_744.0;
+    let x = x.clamp(-700.0, 700.0);
+    let shifted = x * INV_L + SHIFT;
+    let k = shifted - SHIFT;
+    let r = (x - k * L_HI) - k * L_LO;
+    // Taylor to r⁵ (the remainder r⁶/720 < 2.2e-15 for |r| ≤ ln2/64), in Estrin's form:
+    // three short chains instead of one of depth ten.
+    let r2 = r * r;
+    let p = (1.0 + r) + r2 * ((0.5 + r * (1.0 / 6.0)) + r2 * (1.0 / 24.0 + r * (1.0 / 120.0)));
+    // The low 32 bits of the shifted mantissa are k in two's complement (|k| < 2³¹).
+    let k = i64::from(shifted.to_bits() as u32 as i32);
+    let m = k >> 5; // floor(k/32); |m| ≤ 1010, so 2^m is a normal number
+    let scale = f64::from_bits(((m + 1023) as u64) << 52);
+    EXP2_TABLE[(k & 31) as usize] * scale * p
+}
+
+/// Drop z in planar mode: distances are horizontal there (SPEC §4).
+#[inline]
+pub(crate) fn project(v: &Vector3<f64>, planar: bool) -> Vector3<f64> {
+    if planar {
+        Vector3::new(v.x, v.y, 0.0)
+    } else {
+        *v
+    }
+}
+
+impl CostModel {
+    pub fn new(view: &LocalView, cost: &CostParams, planar: bool) -> Self {
+        let mut terms = [Term::default(); MAX_TERMS];
+        let mut len = 0;
+        let range2 = cost.neighbour_range * cost.neighbour_range;
+        for n in &view.neighbours {
+            if len == MAX_TERMS {
+                break;
+            }
+            let rel = project(&n.rel_pos, planar);
+            // Eq. 1: E_i holds only neighbours within l. The observation builder already
+            // filters, but a hand-built view may not. NaN positions are dropped too.
+            let r2 = rel.norm_squared();
+            if r2.is_nan() || r2 > range2 {
+                continue;
+            }
+            let term = if n.alive {
+                Term {
+                    rel,
+                    desired: n.desired,
+                    obstacle: false,
+                }
+            } else if cost.failed_as_obstacle {
+                Term {
+                    rel,
+                    desired: 2.0 * cost.c,
+                    obstacle: true,
+                }
+            } else {
+                // Eq. 13: δ_j = 0 removes the failed member.
+                continue;
+            };
+            terms[len] = term;
+            len += 1;
+        }
+        Self {
+            to_target: project(&view.to_target, planar),
+            target_distance: view.target_distance,
+            rho: cost.rho,
+            phi: cost.phi,
+            c_over_sigma: cost.c / cost.sigma,
+            inv_sigma: 1.0 / cost.sigma,
+            planar,
+            len,
+            terms,
+        }
+    }
+
+    /// Number of neighbour terms in the sum (alive members plus kept obstacles).
+    pub fn terms(&self) -> usize {
+        self.len
+    }
+
+    /// Λ_i(h) (eq. 13).
+    #[inline]
+    pub fn eval(&self, h: &Vector3<f64>) -> f64 {
+        let h = project(h, self.planar);
+        let mut total = self.rho
+            * self
+                .phi
+                .eval((self.to_target - h).norm() - self.target_distance);
+        for t in &self.terms[..self.len] {
+            let d = (t.rel - h).norm();
+            // Eq. 8 at the candidate position.
+            let a = 1.0 + exp(self.c_over_sigma - d * self.inv_sigma);
+            let e = d - t.desired;
+            total += if t.obstacle {
+                a * self.phi.eval(e.min(0.0))
+            } else {
+                a * self.phi.eval(e)
+            };
+        }
+        total
+    }
+}
+
+/// Λ_i(h) of eq. 13 for one candidate h. Build a [`CostModel`] to evaluate many candidates.
+pub fn local_cost(view: &LocalView, h: &Vector3<f64>, cost: &CostParams, planar: bool) -> f64 {
+    CostModel::new(view, cost, planar).eval(h)
+}
+
+/// The dead-band of the paper's algorithm box: Λ_i(0) < Λ_min ⇒ h* = 0. Without it the forced
+/// minimum step ‖h‖ ≥ h_min would keep a converged fleet circling the ring (SPEC §9).
+pub fn in_dead_band(view: &LocalView, cost: &CostParams, planar: bool) -> bool {
+    local_cost(view, &Vector3::zeros(), cost, planar) < cost.lambda_min
+}
+
+/// Per-axis box ±h_box (eq. 11); z = 0 in planar mode; NaN components become 0 so a bad
+/// candidate can never leave the planner.
+#[inline]
+fn clip_box(h: &Vector3<f64>, h_box: f64, planar: bool) -> Vector3<f64> {
+    let c = |x: f64| {
+        if x.is_nan() {
+            0.0
+        } else {
+            x.clamp(-h_box, h_box)
+        }
+    };
+    Vector3::new(c(h.x), c(h.y), if planar { 0.0 } else { c(h.z) })
+}
+
+/// The displacement bounds of eq. 11 [handling: SPEC §4 choice]. First the per-axis box
+/// |h_k| ≤ h_box on every planned axis (z too in 3-D, so every bounded h is representable as an
+/// action, see `action_of`); then the norm into [h_min, h_max]: a nonzero h shorter than h_min is
+/// scaled up to h_min, one longer than h_max down to h_max, and exactly 0 stays 0 (the dead-band's
+/// answer). Scaling down never leaves the box; scaling up can only when h_min > h_box, and then
+/// the box is re-applied and wins, because the box is the action space.
+pub fn clamp_displacement(h: &Vector3<f64>, cost: &CostParams, planar: bool) -> Vector3<f64> {
+    let v = clip_box(h, cost.h_box, planar);
+    let n = v.norm();
+    if n == 0.0 {
+        v
+    } else if n < cost.h_min {
+        clip_box(&(v * (cost.h_min / n)), cost.h_box, planar)
+    } else if n > cost.h_max {
+        v * (cost.h_max / n)
+    } else {
+        v
+    }
+}
+
+/// Eq. 11 without the h_min floor: the box and the h_max cap. For the baselines (APF, MPC),
+/// whose displacement shrinks smoothly as they converge; a forced minimum step would make them
+/// overshoot and circle instead of settling.
+pub fn cap_displacement(h: &Vector3<f64>, cost: &CostParams, planar: bool) -> Vector3<f64> {
+    let v = clip_box(h, cost.h_box, planar);
+    let n = v.norm();
+    if n > cost.h_max {
+        v * (cost.h_max / n)
+    } else {
+        v
+    }
+}
+
+/// Reject cost parameters a planner cannot run with (they would divide by zero or make the
+/// bounds empty). `Config::validate` checks the full set with the same rules; this guards
+/// planners built directly from a `PlannerConfig`.
+pub fn check_params(cost: &CostParams) -> Result<()> {
+    let positive = [
+        ("cost.rho", cost.rho),
+        ("cost.sigma", cost.sigma),
+        ("cost.neighbour_range", cost.neighbour_range),
+        ("cost.h_box", cost.h_box),
+        ("cost.h_max", cost.h_max),
+    ];
+    for (name, v) in positive {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(Error::config(format!(
+                "{name} = {v} must be a finite number > 0"
+            )));
+        }
+    }
+    let non_negative = [
+        ("cost.c", cost.c),
+        ("cost.lambda_min", cost.lambda_min),
+        ("cost.h_min", cost.h_min),
+    ];
+    for (name, v) in non_negative {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(Error::config(format!(
+                "{name} = {v} must be a finite number >= 0"
+            )));
+        }
+    }
+    if cost.h_min > cost.h_max {
+        return Err(Error::config(format!(
+            "cost.h_min = {} must be <= cost.h_max = {}",
+            cost.h_min, cost.h_max
+        )));
+    }
+    Ok(())
+}
+
+/// Shared fixtures for the planner tests: hand-built views and a small closed-loop fleet
+/// simulation (point masses, synchronous snapshots as in eq. 6).
+#[cfg(test)]
+pub(crate) mod testkit {
+    use nalgebra::Vector3;
+    use rand::RngExt;
+
+    use crate::params::CostParams;
+    use crate::planner::{apf, mpc, pso, LocalView, Neighbour, Planner, PlannerConfig};
+    use crate::rng::Rng;
+    use rand::SeedableRng;
+
+    pub const D_P: f64 = 1.9;
+
+    /// d_ij of three agents on the ring: the chord 2·d_p·sin(π/3) ≈ 3.291 m (SPEC §4).
+    pub fn d_ij3() -> f64 {
+        2.0 * D_P * (std::f64::consts::PI / 3.0).sin()
+    }
+
+    pub fn config() -> PlannerConfig {
+        PlannerConfig {
+            cost: CostParams::default(),
+            planar: true,
+            plan_dt: 0.1,
+            pso: pso::PsoParams::default(),
+            apf: apf::ApfParams::default(),
+            mpc: mpc::MpcParams::default(),
+        }
+    }
+
+    pub fn v(x: f64, y: f64) -> Vector3<f64> {
+        Vector3::new(x, y, 0.0)
+    }
+
+    pub fn neighbour(rel_pos: Vector3<f64>, desired: f64, alive: bool) -> Neighbour {
+        Neighbour {
+            rel_pos,
+            rel_vel: Vector3::zeros(),
+            desired,
+            alive,
+        }
+    }
+
+    /// An agent at rest with the given target offset and neighbours.
+    pub fn view(to_target: Vector3<f64>, neighbours: Vec<Neighbour>) -> LocalView {
+        LocalView {
+            to_target,
+            velocity: Vector3::zeros(),
+            target_velocity: Vector3::zeros(),
+            target_distance: D_P,
+            last_h: Vector3::zeros(),
+            neighbours,
+        }
+    }
+
+    pub fn rng(seed: u64) -> Rng {
+        Rng::seed_from_u64(seed)
+    }
+
+    /// How a drone follows its reference Y = x + h over one planning period τ.
+    #[derive(Debug, Clone, Copy)]
+    pub enum Tracking {
+        /// x ← x + h, v = h/τ.
+        Perfect,
+        /// The position loop of eq. 20 on a point mass, p̈ = K_p (Y − p) − K_v ṗ, |p̈| ≤ a_max,
+        /// integrated at 5 ms with Y held for τ (SPEC §3 gains: K_p = 4, K_v = 3.2).
+        Pd { kp: f64, kv: f64, a_max: f64 },
+    }
+
+    pub const PD: Tracking = Tracking::Pd {
+        kp: 4.0,
+        kv: 3.2,
+        a_max: 3.5,
+    };
+
+    /// What a closed-loop run ended with.
+    #[derive(Debug, Clone)]
+    pub struct Outcome {
+        pub pos: Vec<Vector3<f64>>,
+        /// Minimum pairwise distance over the whole run, m.
+        pub min_pair: f64,
+        pub in_dead_band: Vec<bool>,
+    }
+
+    impl Outcome {
+        pub fn target_errors(&self) -> Vec<f64> {
+            self.pos.iter().map(|p| (p.norm() - D_P).abs()).collect()
+        }
+        pub fn pair_distances(&self) -> Vec<f64> {
+            let mut d = Vec::new();
+            for i in 0..self.pos.len() {
+                for j in (i + 1)..self.pos.len() {
+                    d.push((self.pos[i] - self.pos[j]).norm());
+                }
+            }
+            d
+        }
+    }
+
+    /// Uniform starts in [−5, 5]² with at least 1 m between drones (SPEC §6).
+    pub fn starts(n: usize, seed: u64) -> Vec<Vector3<f64>> {
+        let mut r = rng(seed ^ 0x5EED);
+        let mut out: Vec<Vector3<f64>> = Vec::new();
+        while out.len() < n {
+            let p = v(
+                10.0 * r.random::<f64>() - 5.0,
+                10.0 * r.random::<f64>() - 5.0,
+            );
+            if out.iter().all(|q| (p - q).norm() >= 1.0) {
+                out.push(p);
+            }
+        }
+        out
+    }
+
+    fn view_of(
+        i: usize,
+        pos: &[Vector3<f64>],
+        vel: &[Vector3<f64>],
+        last_h: &[Vector3<f64>],
+        cfg: &PlannerConfig,
+    ) -> LocalView {
+        let mut neighbours: Vec<Neighbour> = (0..pos.len())
+            .filter(|&j| j != i && (pos[j] - pos[i]).norm() <= cfg.cost.neighbour_range)
+            .map(|j| Neighbour {
+                rel_pos: pos[j] - pos[i],
+                rel_vel: vel[j] - vel[i],
+                desired: d_ij3(),
+                alive: true,
+            })
+            .collect();
+        neighbours.sort_by(|a, b| a.rel_pos.norm().total_cmp(&b.rel_pos.norm()));
+        LocalView {
+            to_target: -pos[i],
+            velocity: vel[i],
+            target_velocity: Vector3::zeros(),
+            target_distance: D_P,
+            last_h: last_h[i],
+            neighbours,
+        }
+    }
+
+    /// Three agents around a fixed target at the origin, `plans` synchronous plans.
+    pub fn run(
+        planner: &dyn Planner,
+        cfg: &PlannerConfig,
+        start: &[Vector3<f64>],
+        plans: usize,
+        tracking: Tracking,
+        seed: u64,
+    ) -> Outcome {
+        let n = start.len();
+        let mut pos = start.to_vec();
+        let mut vel = vec![Vector3::zeros(); n];
+        let mut last_h = vec![Vector3::zeros(); n];
+        let mut rngs: Vec<Rng> = (0..n as u64).map(|i| rng(seed * 1000 + i)).collect();
+        let min_pair = |p: &[Vector3<f64>]| {
+            let mut m = f64::INFINITY;
+            for i in 0..n {
+                for j in (i + 1)..n {
+                    m = m.min((p[i] - p[j]).norm());
+                }
+            }
+            m
+        };
+        let mut overall = min_pair(&pos);
+        let dt = cfg.plan_dt;
+        for _ in 0..plans {
+            // One synchronous snapshot for every agent (eq. 6).
+            let h: Vec<Vector3<f64>> = (0..n)
+                .map(|i| planner.plan(&view_of(i, &pos, &vel, &last_h, cfg), &mut rngs[i]))
+                .collect();
+            for i in 0..n {
+                match tracking {
+                    Tracking::Perfect => {
+                        pos[i] += h[i];
+                        vel[i] = h[i] / dt;
+                    }
+                    Tracking::Pd { kp, kv, a_max } => {
+                        let y = pos[i] + h[i];
+                        let sub = 20;
+                        let ds = dt / f64::from(sub);
+                        for _ in 0..sub {
+                            let mut a = kp * (y - pos[i]) - kv * vel[i];
+                            if a.norm() > a_max {
+                                a *= a_max / a.norm();
+                            }
+                            vel[i] += a * ds;
+                            pos[i] += vel[i] * ds;
+                        }
+                    }
+                }
+                last_h[i] = h[i];
+            }
+            overall = overall.min(min_pair(&pos));
+        }
+        let in_dead_band = (0..n)
+            .map(|i| {
+                super::in_dead_band(&view_of(i, &pos, &vel, &last_h, cfg), &cfg.cost, cfg.planar)
+            })
+            .collect();
+        Outcome {
+            pos,
+            min_pair: overall,
+            in_dead_band,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::testkit::{neighbour, rng, v, view};
+    use super::*;
+    use rand::RngExt;
+
+    fn params() -> CostParams {
+        CostParams::default()
+    }
+
+    #[test]
+    fn fast_exp_matches_std() {
+        let mut worst: f64 = 0.0;
+        for i in -699_000..=699_000 {
+            let x = f64::from(i) * 1e-3 + 1e-4;
+            worst = worst.max((exp(x) / x.exp() - 1.0).abs());
+        }
+        assert!(worst < 1e-14, "worst relative error {worst}");
+        assert_eq!(exp(0.0), 1.0);
+        assert!(exp(-1e6) > 0.0 && exp(1e6).is_finite());
+    }
+
+    #[test]
+    fn cost_matches_hand_computation() {
+        // ρ = 5, σ = 0.4, c = 0.5, φ = e², d_p = 1.9.
+        // Target term: to_target − h = (3, 4) − (0.3, 0.4) = (2.7, 3.6), norm 4.5,
+        //   e = 4.5 − 1.9 = 2.6, ρ·e² = 5 · 6.76 = 33.8.
+        // Pair term: rel − h = (0.3, 2.4) − (0.3, 0.4) = (0, 2), norm 2, d_ij = 1.5,
+        //   e = 0.5, φ = 0.25, a = 1 + exp((0.5 − 2)/0.4) = 1 + exp(−3.75) = 1.0235177459,
+        //   a·φ = 0.2558794365.
+        let w = view(v(3.0, 4.0), vec![neighbour(v(0.3, 2.4), 1.5, true)]);
+        let h = v(0.3, 0.4);
+        let expected = 33.8 + 0.25 * (1.0 + (-3.75f64).exp());
+        assert!((local_cost(&w, &h, &params(), true) - expected).abs() < 1e-12);
+        assert!((expected - 34.0558794365).abs() < 1e-9);
+    }
+
+    #[test]
+    fn abs_phi_matches_hand_computation() {
+        // Same geometry with φ = |e|: 5 · 2.6 + 1.0235177459 · 0.5.
+        let mut p = params();
+        p.phi = Phi::Abs;
+        let w = view(v(3.0, 4.0), vec![neighbour(v(0.3, 2.4), 1.5, true)]);
+        let expected = 13.0 + 0.5 * (1.0 + (-3.75f64).exp());
+        assert!((local_cost(&w, &v(0.3, 0.4), &p, true) - expected).abs() < 1e-12);
+    }
+
+    #[test]
+    fn repulsion_weight_is_evaluated_at_the_candidate() {
+        // With a_ij at the current spacing ‖(0.3, 2.4)‖ = 2.4187 instead of the candidate's 2,
+        // the pair term would be 0.25 · (1 + exp((0.5 − 2.4187)/0.4)) — a different number.
+        let w = view(v(3.0, 4.0), vec![neighbour(v(0.3, 2.4), 1.5, true)]);
+        let pair = local_cost(&w, &v(0.3, 0.4), &params(), true) - 33.8;
+        let at_candidate = 0.25 * (1.0 + (-3.75f64).exp());
+        let current = v(0.3, 2.4).norm();
+        let at_current = 0.25 * (1.0 + ((0.5 - current) / 0.4).exp());
+        assert!((pair - at_candidate).abs() < 1e-12);
+        assert!((pair - at_current).abs() > 1e-3);
+    }
+
+    #[test]
+    fn failed_member_is_dropped_unless_kept_as_obstacle() {
+        let alive = neighbour(v(0.3, 2.4), 1.5, true);
+        let failed = neighbour(v(0.5, 0.0), 1.5, false);
+        let h = v(0.3, 0.4);
+        let base = local_cost(&view(v(3.0, 4.0), vec![alive]), &h, &params(), true);
+        let with_failed = view(v(3.0, 4.0), vec![failed, alive]);
+        assert_eq!(local_cost(&with_failed, &h, &params(), true), base);
+
+        // As an obstacle: ‖(0.5, 0) − (0.3, 0.4)‖ = √0.2 = 0.4472 < 2c = 1:
+        //   a = 1 + exp((0.5 − 0.4472)/0.4), φ(0.4472 − 1) = 0.3056.
+        let mut p = params();
+        p.failed_as_obstacle = true;
+        let d = 0.2f64.sqrt();
+        let extra = (1.0 + ((0.5 - d) / 0.4).exp()) * (d - 1.0).powi(2);
+        let got = local_cost(&with_failed, &h, &p, true);
+        assert!((got - base - extra).abs() < 1e-12);
+        // Beyond 2c a kept obstacle costs nothing.
+        let far = view(
+            v(3.0, 4.0),
+            vec![neighbour(v(-1.0, 0.0), 1.5, false), alive],
+        );
+        assert_eq!(local_cost(&far, &h, &p, true), base);
+    }
+
+    #[test]
+    fn neighbours_beyond_range_are_ignored() {
+        let near = neighbour(v(0.3, 2.4), 1.5, true);
+        let far = neighbour(v(6.0, 0.0), 1.5, true);
+        let h = v(0.3, 0.4);
+        let a = local_cost(&view(v(3.0, 4.0), vec![near]), &h, &params(), true);
+        let b = local_cost(&view(v(3.0, 4.0), vec![near, far]), &h, &params(), true);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn planar_ignores_z() {
+        let flat = view(v(3.0, 4.0), vec![neighbour(v(0.3, 2.4), 1.5, true)]);
+        let mut tall = flat.clone();
+        tall.to_target.z = -1.0;
+        tall.neighbours[0].rel_pos.z = 0.7;
+        let h = Vector3::new(0.3, 0.4, 0.25);
+        let expected = local_cost(&flat, &v(0.3, 0.4), &params(), true);
+        assert_eq!(local_cost(&tall, &h, &params(), true), expected);
+        // In 3-D the z offsets count.
+        assert!((local_cost(&tall, &h, &params(), false) - expected).abs() > 1e-3);
+    }
+
+    #[test]
+    fn cost_is_non_negative() {
+        let mut r = rng(1);
+        let mut u = |s: f64| s * (2.0 * r.random::<f64>() - 1.0);
+        for phi in [Phi::Square, Phi::Abs] {
+            let mut p = params();
+            p.phi = phi;
+            p.failed_as_obstacle = true;
+            for k in 0..2000 {
+                let ns = (0..3)
+                    .map(|j| {
+                        neighbour(
+                            Vector3::new(u(4.0), u(4.0), u(1.0)),
+                            1.0 + u(1.0).abs(),
+                            j != k % 3,
+                        )
+                    })
+                    .collect();
+                let w = view(Vector3::new(u(6.0), u(6.0), u(1.0)), ns);
+                let h = Vector3::new(u(0.5), u(0.5), u(0.5));
+                let c = local_cost(&w, &h, &p, k % 2 == 0);
+                assert!(c >= 0.0 && c.is_finite(), "Λ = {c}");
+            }
+        }
+    }
+
+    #[test]
+    fn bounds_box_and_norm() {
+        let p = params();
+        // Box: each axis to ±0.4, then the norm 0.566 is within [0.2, 0.7].
+        let h = clamp_displacement(&v(1.0, -2.0), &p, true);
+        assert_eq!(h, v(0.4, -0.4));
+        // Scaled up to h_min = 0.2 along its direction.
+        let h = clamp_displacement(&v(0.03, 0.04), &p, true);
+        assert!((h - v(0.12, 0.16)).norm() < 1e-12);
+        // Exactly zero stays zero (the dead-band's answer).
+        assert_eq!(
+            clamp_displacement(&Vector3::zeros(), &p, true),
+            Vector3::zeros()
+        );
+        // Inside the bounds: unchanged.
+        assert_eq!(clamp_displacement(&v(0.3, 0.1), &p, true), v(0.3, 0.1));
+        // 3-D: the box (0.4, 0.4, 0.4) has norm 0.693 < 0.7, so h_max only binds with a
+        // smaller cap: h_max = 0.5 scales (0.4, 0.4, 0.4) down to norm 0.5.
+        let mut q = params();
+        q.h_max = 0.5;
+        let h = clamp_displacement(&Vector3::new(3.0, 3.0, 3.0), &q, false);
+        assert!((h.norm() - 0.5).abs() < 1e-12);
+        assert!((h.x - h.z).abs() < 1e-12);
+        // Planar drops z.
+        assert_eq!(
+            clamp_displacement(&Vector3::new(0.3, 0.1, 0.2), &p, true),
+            v(0.3, 0.1)
+        );
+        // h_min beyond the box: the box wins.
+        let mut big = params();
+        big.h_min = 0.5;
+        assert_eq!(clamp_displacement(&v(0.1, 0.0), &big, true), v(0.4, 0.0));
+        // NaN never leaves.
+        assert_eq!(
+            clamp_displacement(&v(f64::NAN, 0.0), &p, true),
+            Vector3::zeros()
+        );
+    }
+
+    #[test]
+    fn cap_has_no_floor() {
+        let p = params();
+        assert_eq!(cap_displacement(&v(0.03, 0.04), &p, true), v(0.03, 0.04));
+        assert_eq!(cap_displacement(&v(1.0, -2.0), &p, true), v(0.4, -0.4));
+    }
+
+    #[test]
+    fn dead_band() {
+        // On the ring with the neighbour at its desired distance: Λ(0) = 0 < Λ_min.
+        let on = view(v(1.9, 0.0), vec![neighbour(v(0.0, 3.0), 3.0, true)]);
+        assert!(in_dead_band(&on, &params(), true));
+        // 0.2 m off the ring: ρ·0.04 = 0.2 ≥ 0.1.
+        let off = view(v(2.1, 0.0), vec![neighbour(v(0.0, 3.0), 3.0, true)]);
+        assert!(!in_dead_band(&off, &params(), true));
+    }
+
+    #[test]
+    fn check_params_rejects_bad_values() {
+        assert!(check_params(&params()).is_ok());
+        let mut p = params();
+        p.sigma = 0.0;
+        assert!(check_params(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("cost.sigma"));
+        let mut p = params();
+        p.h_min = 0.8;
+        assert!(check_params(&p).unwrap_err().to_string().contains("h_min"));
+    }
+}

@@ -1,24 +1,577 @@
-//! Placeholder: replaced by the planner implementation.
+//! The paper's planner: particle swarm optimisation of the local cost Λ_i over the bounded
+//! displacement h (eqs. 14–18, SPEC §5).
+//!
+//! Per plan: if Λ_i(0) < Λ_min the answer is h* = 0 (the dead-band of the algorithm box).
+//! Otherwise a swarm of `particles` candidates h is evaluated, then moved `iterations` times by
+//!
+//! ```text
+//! V ← a·V + b1·r1·(P1 − x) + b2·r2·(P2 − x);   x ← x + V                         (eq. 14)
+//! ```
+//!
+//! with r1, r2 ~ U[0, 1) drawn per component, P1 the particle's own best and P2 the swarm best.
+//! P2 is updated once per round (synchronous PSO): a round's moves are then independent of each
+//! other's evaluations, which lets the evaluations overlap and makes a plan ~20 % faster. The deterministic variant (eqs. 15–16) fixes
+//! r1 = r2 = ½, which is V ← a·V + b·(P − x) with P = (b1·P1 + b2·P2)/(b1 + b2) and
+//! b = (b1 + b2)/2 written out without the division.
+//!
+//! Bounds: after every move the position is put back into the eq. 11 region
+//! ([`clamp_displacement`]) and the velocity is set to the move actually made, so a particle
+//! pressed against the box does not keep an outward velocity it can never use.
+//!
+//! Seeding [SPEC §5 choice]: particles start uniformly in the box (then bounded) with zero
+//! velocity; particle 0 starts at the previous h* (when it was nonzero) and particle 1 at the
+//! step towards the nearest point of the target ring, so a plan is never worse than repeating
+//! the last step or heading straight for the ring. All randomness comes from the agent's own
+//! planner stream, so a plan is reproducible from the seed.
+//!
+//! The swarm lives in a thread-local scratch buffer: after the first plan on a thread, planning
+//! does not allocate.
+
+use std::cell::RefCell;
+
 use nalgebra::Vector3;
+use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
+use super::cost::{check_params, clamp_displacement, project, CostModel};
 use super::{LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
+use crate::params::CostParams;
 use crate::rng::Rng;
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct PsoParams {}
+/// PSO settings (SPEC §5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PsoParams {
+    /// Swarm size (paper: 80).
+    pub particles: usize,
+    /// Update rounds after the initial evaluation [choice: 30].
+    pub iterations: usize,
+    /// Inertia a of eq. 14 (Trelea's set: 0.729).
+    pub inertia: f64,
+    /// Attraction b1 to the particle's own best (1.494).
+    pub b1: f64,
+    /// Attraction b2 to the swarm best (1.494).
+    pub b2: f64,
+    /// The deterministic update of eqs. 15–16 (r1 = r2 = ½) instead of eq. 14.
+    pub deterministic: bool,
+    /// Accept (a, b) outside the convergence region of eq. 18.
+    pub allow_divergent: bool,
+}
 
-pub struct Pso;
+impl Default for PsoParams {
+    fn default() -> Self {
+        Self {
+            particles: 80,
+            iterations: 30,
+            inertia: 0.729,
+            b1: 1.494,
+            b2: 1.494,
+            deterministic: false,
+            allow_divergent: false,
+        }
+    }
+}
+
+/// The eigenvalues of A_PSO (eq. 17) for a = `inertia`, b = (b1 + b2)/2.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Convergence {
+    /// |λ1|, |λ2|, the moduli of the roots of λ² − (a − b + 1)λ + a = 0 (eq. 18).
+    pub moduli: [f64; 2],
+    /// Both moduli below 1: a particle's deterministic dynamics settle at P.
+    pub converges: bool,
+}
+
+/// Eigenvalue moduli of eq. 18 for inertia a and mean attraction b.
+pub fn convergence(a: f64, b: f64) -> Convergence {
+    let s = a - b + 1.0;
+    let disc = s * s - 4.0 * a;
+    let moduli = if disc >= 0.0 {
+        let r = disc.sqrt();
+        [((s + r) / 2.0).abs(), ((s - r) / 2.0).abs()]
+    } else {
+        // Complex pair: both have modulus √(product of roots) = √a.
+        [a.sqrt(); 2]
+    };
+    Convergence {
+        moduli,
+        converges: moduli[0] < 1.0 && moduli[1] < 1.0,
+    }
+}
+
+/// The closed form of eq. 18's convergence region: |a| < 1 and 0 < b < 2(a + 1).
+pub fn in_convergence_region(a: f64, b: f64) -> bool {
+    a.abs() < 1.0 && b > 0.0 && b < 2.0 * (a + 1.0)
+}
+
+impl PsoParams {
+    /// Reject a swarm that cannot run, or (unless `allow_divergent`) one whose particles do not
+    /// converge (eq. 18).
+    pub fn validate(&self) -> Result<()> {
+        if self.particles == 0 {
+            return Err(Error::config("pso.particles = 0 must be >= 1"));
+        }
+        for (name, v) in [
+            ("pso.inertia", self.inertia),
+            ("pso.b1", self.b1),
+            ("pso.b2", self.b2),
+        ] {
+            if !v.is_finite() {
+                return Err(Error::config(format!("{name} = {v} must be finite")));
+            }
+        }
+        let a = self.inertia;
+        let b = 0.5 * (self.b1 + self.b2);
+        if !self.allow_divergent && !in_convergence_region(a, b) {
+            let m = convergence(a, b).moduli;
+            return Err(Error::config(format!(
+                "PSO parameters a = pso.inertia = {a}, b = (pso.b1 + pso.b2)/2 = {b} are outside \
+                 the convergence region of eq. 18 (|a| < 1 and 0 < b < 2(a + 1) = {}): the \
+                 eigenvalue moduli are {:.3} and {:.3}; set pso.allow_divergent = true to run \
+                 anyway",
+                2.0 * (a + 1.0),
+                m[0],
+                m[1]
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The paper's PSO planner.
+#[derive(Debug, Clone)]
+pub struct Pso {
+    cost: CostParams,
+    planar: bool,
+    params: PsoParams,
+}
+
+#[derive(Debug, Default)]
+struct Swarm {
+    x: Vec<Vector3<f64>>,
+    v: Vec<Vector3<f64>>,
+    best: Vec<Vector3<f64>>,
+    best_cost: Vec<f64>,
+    cost: Vec<f64>,
+}
+
+thread_local! {
+    static SWARM: RefCell<Swarm> = RefCell::new(Swarm::default());
+}
+
+/// The displacement to the nearest point of the target ring (sphere in 3-D),
+/// to_target·(1 − d_p/r): towards the target from outside, away from it from inside. At the
+/// target itself every ring point is nearest; +x is taken.
+pub fn ring_step(view: &LocalView, planar: bool) -> Vector3<f64> {
+    let t = project(&view.to_target, planar);
+    let r = t.norm();
+    if r > 1e-9 {
+        t * (1.0 - view.target_distance / r)
+    } else {
+        Vector3::new(-view.target_distance, 0.0, 0.0)
+    }
+}
+
+/// Two U[0, 1) draws from one 64-bit output (32 bits each): r1, r2 only scale the attraction
+/// terms, so 2⁻³² resolution is ample, and it halves the generator's share of a plan.
+#[inline]
+fn uniform_pair(rng: &mut Rng) -> (f64, f64) {
+    const SCALE: f64 = 1.0 / 4_294_967_296.0;
+    let u = rng.random::<u64>();
+    (
+        f64::from((u >> 32) as u32) * SCALE,
+        f64::from(u as u32) * SCALE,
+    )
+}
 
 impl Pso {
-    pub fn new(_cfg: &PlannerConfig) -> Result<Self> {
-        Err(Error::config("pso planner not implemented yet"))
+    pub fn new(cfg: &PlannerConfig) -> Result<Self> {
+        check_params(&cfg.cost)?;
+        cfg.pso.validate()?;
+        Ok(Self {
+            cost: cfg.cost.clone(),
+            planar: cfg.planar,
+            params: cfg.pso.clone(),
+        })
+    }
+
+    fn random_particle(&self, rng: &mut Rng) -> Vector3<f64> {
+        let hb = self.cost.h_box;
+        let mut u = || hb * (2.0 * rng.random::<f64>() - 1.0);
+        let h = Vector3::new(u(), u(), if self.planar { 0.0 } else { u() });
+        clamp_displacement(&h, &self.cost, self.planar)
+    }
+
+    fn search(
+        &self,
+        model: &CostModel,
+        view: &LocalView,
+        rng: &mut Rng,
+        s: &mut Swarm,
+    ) -> Vector3<f64> {
+        let n = self.params.particles;
+        let dim = if self.planar { 2 } else { 3 };
+        let (a, b1, b2) = (self.params.inertia, self.params.b1, self.params.b2);
+        s.x.resize(n, Vector3::zeros());
+        s.v.resize(n, Vector3::zeros());
+        s.best.resize(n, Vector3::zeros());
+        s.best_cost.resize(n, 0.0);
+        s.cost.resize(n, 0.0);
+
+        let mut g = Vector3::zeros();
+        let mut g_cost = f64::INFINITY;
+        let seeds = [
+            clamp_displacement(&view.last_h, &self.cost, self.planar),
+            clamp_displacement(&ring_step(view, self.planar), &self.cost, self.planar),
+        ];
+        for k in 0..n {
+            // h = 0 is the dead-band's answer only: a zero seed would let the swarm stop an
+            // agent outside the dead-band, so it is replaced by a random particle.
+            let x = match seeds.get(k) {
+                Some(h) if *h != Vector3::zeros() => *h,
+                _ => self.random_particle(rng),
+            };
+            let c = model.eval(&x);
+            s.x[k] = x;
+            s.v[k] = Vector3::zeros();
+            s.best[k] = x;
+            s.best_cost[k] = c;
+            if c < g_cost || k == 0 {
+                g = x;
+                g_cost = c;
+            }
+        }
+
+        for _ in 0..self.params.iterations {
+            // One round: move every particle against this round's P2, evaluate all, then
+            // update the bests.
+            for k in 0..n {
+                let x = s.x[k];
+                let p1 = s.best[k];
+                let mut vel = s.v[k];
+                for d in 0..dim {
+                    let (r1, r2) = if self.params.deterministic {
+                        (0.5, 0.5)
+                    } else {
+                        uniform_pair(rng)
+                    };
+                    // Eq. 14 (eqs. 15–16 with r = ½).
+                    vel[d] = a * vel[d] + b1 * r1 * (p1[d] - x[d]) + b2 * r2 * (g[d] - x[d]);
+                }
+                // Back into the eq. 11 region; the velocity becomes the move actually made.
+                let moved = clamp_displacement(&(x + vel), &self.cost, self.planar);
+                s.v[k] = moved - x;
+                s.x[k] = moved;
+            }
+            for k in 0..n {
+                s.cost[k] = model.eval(&s.x[k]);
+            }
+            for k in 0..n {
+                let c = s.cost[k];
+                if c < s.best_cost[k] {
+                    s.best_cost[k] = c;
+                    s.best[k] = s.x[k];
+                    if c < g_cost {
+                        g_cost = c;
+                        g = s.x[k];
+                    }
+                }
+            }
+        }
+        g
     }
 }
 
 impl Planner for Pso {
-    fn plan(&self, _view: &LocalView, _rng: &mut Rng) -> Vector3<f64> {
-        Vector3::zeros()
+    fn plan(&self, view: &LocalView, rng: &mut Rng) -> Vector3<f64> {
+        let model = CostModel::new(view, &self.cost, self.planar);
+        let here = model.eval(&Vector3::zeros());
+        // Dead-band (algorithm box); a non-finite view carries no usable information, so the
+        // agent holds its position rather than acting on it.
+        if !here.is_finite() || here < self.cost.lambda_min {
+            return Vector3::zeros();
+        }
+        SWARM.with_borrow_mut(|s| self.search(&model, view, rng, s))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::cost::local_cost;
+    use super::super::cost::testkit::{
+        config, d_ij3, neighbour, rng, run, starts, v, view, Tracking, D_P, PD,
+    };
+    use super::*;
+
+    fn pso(cfg: &PlannerConfig) -> Pso {
+        Pso::new(cfg).unwrap()
+    }
+
+    #[test]
+    fn default_parameters_converge() {
+        // a = 0.729, b = 1.494: a − b + 1 = 0.235, discriminant 0.235² − 4·0.729 < 0, so the
+        // roots are complex with modulus √0.729 = 0.8538 < 1.
+        let c = convergence(0.729, 1.494);
+        assert!(c.converges);
+        assert!((c.moduli[0] - 0.729f64.sqrt()).abs() < 1e-12);
+        assert!(in_convergence_region(0.729, 1.494));
+        assert!(PsoParams::default().validate().is_ok());
+    }
+
+    #[test]
+    fn eigenvalues_agree_with_the_closed_form_region() {
+        for i in 0..=40 {
+            for j in 0..=50 {
+                let a = -1.5 + 3.0 * f64::from(i) / 40.0 + 1e-3;
+                let b = -1.0 + 6.0 * f64::from(j) / 50.0 + 1e-3;
+                assert_eq!(
+                    convergence(a, b).converges,
+                    in_convergence_region(a, b),
+                    "a = {a}, b = {b}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn divergent_parameters_are_rejected_unless_allowed() {
+        let mut cfg = config();
+        cfg.pso.inertia = 1.1;
+        let msg = Pso::new(&cfg).unwrap_err().to_string();
+        assert!(msg.contains("a = pso.inertia = 1.1"), "{msg}");
+        assert!(msg.contains("|a| < 1 and 0 < b < 2(a + 1)"), "{msg}");
+        assert!(msg.contains("allow_divergent"), "{msg}");
+        assert!(!convergence(1.1, 1.494).converges);
+
+        let mut cfg = config();
+        cfg.pso.b1 = 5.0;
+        cfg.pso.b2 = 5.0;
+        let msg = Pso::new(&cfg).unwrap_err().to_string();
+        assert!(msg.contains("b = (pso.b1 + pso.b2)/2 = 5"), "{msg}");
+        assert!(!convergence(0.729, 5.0).converges);
+
+        cfg.pso.allow_divergent = true;
+        assert!(Pso::new(&cfg).is_ok());
+
+        let mut cfg = config();
+        cfg.pso.particles = 0;
+        assert!(Pso::new(&cfg).is_err());
+    }
+
+    #[test]
+    fn params_round_trip_through_serde() {
+        let p = PsoParams::default();
+        let s = serde_json::to_string(&p).unwrap();
+        assert_eq!(serde_json::from_str::<PsoParams>(&s).unwrap(), p);
+        let bad = s.replace("\"b1\"", "\"b3\"");
+        assert!(serde_json::from_str::<PsoParams>(&bad).is_err());
+    }
+
+    #[test]
+    fn dead_band_returns_zero() {
+        let cfg = config();
+        let w = view(v(1.95, 0.0), vec![neighbour(v(0.0, 3.0), 3.0, true)]);
+        assert_eq!(pso(&cfg).plan(&w, &mut rng(1)), Vector3::zeros());
+    }
+
+    #[test]
+    fn single_agent_goes_to_the_box_edge_towards_the_target() {
+        // Target 3 m along x, d_p = 1.9: Λ = 5(‖(3, 0) − h‖ − 1.9)² is smallest where h is
+        // closest to (3, 0) inside the box: h* = (0.4, 0), Λ = 5·0.7² = 2.45.
+        for deterministic in [false, true] {
+            let mut cfg = config();
+            cfg.pso.deterministic = deterministic;
+            let h = pso(&cfg).plan(&view(v(3.0, 0.0), vec![]), &mut rng(3));
+            assert!((h - v(0.4, 0.0)).norm() < 1e-6, "{h}");
+        }
+        // Diagonal target (3, 1): the nearest box point is the corner (0.4, 0.4).
+        let h = pso(&config()).plan(&view(v(3.0, 1.0), vec![]), &mut rng(4));
+        assert!((h - v(0.4, 0.4)).norm() < 1e-4, "{h}");
+    }
+
+    /// Two neighbours pull the agent off the straight line to the ring, so neither seed is
+    /// optimal and the minimum is interior to the bounded region.
+    fn pulled_view() -> LocalView {
+        view(
+            v(2.2, 0.5),
+            vec![
+                neighbour(v(0.3, 3.6), d_ij3(), true),
+                neighbour(v(2.9, -1.5), d_ij3(), true),
+            ],
+        )
+    }
+
+    #[test]
+    fn matches_a_brute_force_minimum() {
+        let cfg = config();
+        let w = pulled_view();
+        // Every point of a 1 mm grid over the box that satisfies eq. 11's norm bounds.
+        let mut grid_min = f64::INFINITY;
+        let mut grid_h = Vector3::zeros();
+        for i in -400..=400 {
+            for j in -400..=400 {
+                let h = v(f64::from(i) * 1e-3, f64::from(j) * 1e-3);
+                if (0.2..=0.7).contains(&h.norm()) {
+                    let c = local_cost(&w, &h, &cfg.cost, true);
+                    if c < grid_min {
+                        grid_min = c;
+                        grid_h = h;
+                    }
+                }
+            }
+        }
+        assert!(grid_h.x.abs() < 0.399 && grid_h.y.abs() < 0.399, "{grid_h}");
+        for seed in 0..5 {
+            let h = pso(&cfg).plan(&w, &mut rng(seed));
+            let c = local_cost(&w, &h, &cfg.cost, true);
+            assert!(
+                c <= grid_min + 1e-6,
+                "PSO {c} at {h}, grid {grid_min} at {grid_h}"
+            );
+            assert!((h - grid_h).norm() < 2e-3, "{h} vs {grid_h}");
+        }
+    }
+
+    #[test]
+    fn reproducible_per_seed() {
+        let w = pulled_view();
+        let p = pso(&config());
+        let a = p.plan(&w, &mut rng(11));
+        assert_eq!(a, p.plan(&w, &mut rng(11)));
+        assert_ne!(a, p.plan(&w, &mut rng(12)));
+        let mut cfg = config();
+        cfg.pso.deterministic = true;
+        let d = pso(&cfg);
+        assert_eq!(d.plan(&w, &mut rng(11)), d.plan(&w, &mut rng(11)));
+    }
+
+    #[test]
+    fn output_is_always_bounded() {
+        let cfg = config();
+        let p = pso(&cfg);
+        for k in 0..50 {
+            let w = view(
+                v(f64::from(k) * 0.3 - 7.0, 2.0),
+                vec![neighbour(v(0.3, 0.1), 1.0, true)],
+            );
+            let h = p.plan(&w, &mut rng(k as u64));
+            assert!(h.x.abs() <= 0.4 && h.y.abs() <= 0.4 && h.z == 0.0);
+            assert!(h == Vector3::zeros() || (0.2 - 1e-12..=0.7).contains(&h.norm()));
+        }
+    }
+
+    #[test]
+    fn non_finite_view_holds_position() {
+        let w = view(v(f64::NAN, 0.0), vec![]);
+        assert_eq!(pso(&config()).plan(&w, &mut rng(1)), Vector3::zeros());
+    }
+
+    /// Ten seeded random starts, 300 plans (30 s). The fleet-level criterion is SPEC §7's
+    /// convergence test (|D_T − d_p| ≤ 0.1, |D_I − d_ij| ≤ 0.1; observed here within 0.03 and
+    /// 0.07). Per agent, the dead-band is what stops the fleet, and it admits any state with
+    /// Λ_i(0) < Λ_min: a target error up to √(Λ_min/ρ) = 0.141 m and a pair error up to
+    /// √Λ_min = 0.316 m. Over 20 seeds the worst agent ended 0.118 m off the ring and the worst
+    /// pair 0.219 m off d_ij (perfect tracking), so per agent the asserted bounds are the
+    /// dead-band's 0.141 m and 0.25 m rather than 0.1 and 0.2.
+    fn assert_converged(tracking: Tracking) {
+        let cfg = config();
+        let p = pso(&cfg);
+        let dead_band_e = (cfg.cost.lambda_min / cfg.cost.rho).sqrt();
+        for seed in 0..10 {
+            let out = run(&p, &cfg, &starts(3, seed), 300, tracking, seed);
+            let e = out.target_errors();
+            let d = out.pair_distances();
+            let d_t = out.pos.iter().map(|p| p.norm()).sum::<f64>() / 3.0;
+            let d_i = d.iter().sum::<f64>() / 3.0;
+            let ctx = format!("seed {seed}: {:?}", out.pos);
+            assert!((d_t - D_P).abs() <= 0.05, "D_T = {d_t}, {ctx}");
+            assert!((d_i - d_ij3()).abs() <= 0.1, "D_I = {d_i}, {ctx}");
+            assert!(e.iter().all(|&e| e < dead_band_e), "{e:?}, {ctx}");
+            assert!(
+                d.iter().all(|&d| (d - d_ij3()).abs() < 0.25),
+                "{d:?}, {ctx}"
+            );
+            assert!(out.min_pair > 0.5, "min distance {}, {ctx}", out.min_pair);
+            assert!(out.in_dead_band.iter().all(|&b| b), "{ctx}");
+        }
+    }
+
+    #[test]
+    fn closed_loop_three_agents_perfect_tracking() {
+        assert_converged(Tracking::Perfect);
+    }
+
+    #[test]
+    fn closed_loop_three_agents_position_loop() {
+        // The eq. 20 position loop on a point mass: the fleet stops on entering the dead-band
+        // (SPEC §9: D_T = 1.895 ± 0.007 m, D_I = 3.268 ± 0.015 m at 30 s).
+        assert_converged(PD);
+    }
+
+    #[test]
+    #[ignore = "timing, run with --ignored --nocapture in release"]
+    fn timing() {
+        let cfg = config();
+        let p = pso(&cfg);
+        let far = view(
+            v(4.0, 3.0),
+            vec![
+                neighbour(v(1.0, 0.8), d_ij3(), true),
+                neighbour(v(-2.0, 1.5), d_ij3(), true),
+            ],
+        );
+        for (name, w) in [
+            ("far (box corner)", far),
+            ("near (interior)", pulled_view()),
+        ] {
+            let mut r = rng(1);
+            // Best of 20 batches: the machine is shared, the minimum is the planner's own cost.
+            let mut best = f64::INFINITY;
+            let mut acc = 0.0;
+            for _ in 0..20 {
+                let t = std::time::Instant::now();
+                for _ in 0..1000 {
+                    acc += p.plan(&w, &mut r).x;
+                }
+                best = best.min(t.elapsed().as_secs_f64() * 1e3);
+            }
+            println!("PSO {name}: {best:.1} µs/plan (80 × 30, 2 neighbours) [{acc:.1}]");
+        }
+    }
+
+    #[test]
+    #[ignore = "statistics over 20 seeds, run with --ignored --nocapture"]
+    fn closed_loop_statistics() {
+        let cfg = config();
+        let p = pso(&cfg);
+        for tracking in [Tracking::Perfect, PD] {
+            let mut worst_e: f64 = 0.0;
+            let mut worst_pair: f64 = 0.0;
+            let mut min_pair = f64::INFINITY;
+            let (mut d_t, mut d_i) = (Vec::new(), Vec::new());
+            for seed in 0..20 {
+                let out = run(&p, &cfg, &starts(3, seed), 300, tracking, seed);
+                let d = out.pair_distances();
+                worst_e = out.target_errors().into_iter().fold(worst_e, f64::max);
+                worst_pair = d
+                    .iter()
+                    .map(|x| (x - d_ij3()).abs())
+                    .fold(worst_pair, f64::max);
+                min_pair = min_pair.min(out.min_pair);
+                d_t.push(out.pos.iter().map(|p| p.norm()).sum::<f64>() / 3.0);
+                d_i.push(d.iter().sum::<f64>() / 3.0);
+            }
+            let stat = |x: &[f64]| {
+                let m = x.iter().sum::<f64>() / x.len() as f64;
+                let sd = (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / x.len() as f64).sqrt();
+                format!("{m:.3} ± {sd:.3}")
+            };
+            println!(
+                "{tracking:?}: D_T {} D_I {} worst |r − d_p| {worst_e:.3} worst |d − d_ij| \
+                 {worst_pair:.3} min distance {min_pair:.2}",
+                stat(&d_t),
+                stat(&d_i)
+            );
+        }
     }
 }
