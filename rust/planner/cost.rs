@@ -389,6 +389,8 @@ pub(crate) mod testkit {
         /// Minimum pairwise distance over the whole run, m.
         pub min_pair: f64,
         pub in_dead_band: Vec<bool>,
+        /// The last plan's displacements, m.
+        pub last_h: Vec<Vector3<f64>>,
     }
 
     impl Outcome {
@@ -403,6 +405,53 @@ pub(crate) mod testkit {
                 }
             }
             d
+        }
+    }
+
+    /// A closed-loop run's fleet metrics (SPEC §7) and worst per-agent errors.
+    #[derive(Debug, Clone)]
+    pub struct Summary {
+        /// D_T − d_p and D_I − d_ij.
+        pub d_t_err: f64,
+        pub d_i_err: f64,
+        pub worst_target: f64,
+        pub worst_pair: f64,
+        pub min_pair: f64,
+        pub all_in_dead_band: bool,
+        /// Largest ‖h‖ of the last plan, m (0 when the fleet is at rest).
+        pub last_step: f64,
+    }
+
+    impl Outcome {
+        pub fn summary(&self) -> Summary {
+            let d = self.pair_distances();
+            let n = self.pos.len() as f64;
+            Summary {
+                d_t_err: self.pos.iter().map(|p| p.norm()).sum::<f64>() / n - D_P,
+                d_i_err: d.iter().sum::<f64>() / d.len() as f64 - d_ij3(),
+                worst_target: self.target_errors().into_iter().fold(0.0, f64::max),
+                worst_pair: d.iter().map(|x| (x - d_ij3()).abs()).fold(0.0, f64::max),
+                min_pair: self.min_pair,
+                all_in_dead_band: self.in_dead_band.iter().all(|&b| b),
+                last_step: self.last_h.iter().map(|h| h.norm()).fold(0.0, f64::max),
+            }
+        }
+    }
+
+    impl std::fmt::Display for Summary {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(
+                f,
+                "D_T−d_p {:+.3} D_I−d_ij {:+.3} worst |r−d_p| {:.3} worst |d−d_ij| {:.3} \
+                 min pair {:.2} dead-band {} last step {:.1e}",
+                self.d_t_err,
+                self.d_i_err,
+                self.worst_target,
+                self.worst_pair,
+                self.min_pair,
+                self.all_in_dead_band,
+                self.last_step
+            )
         }
     }
 
@@ -512,6 +561,7 @@ pub(crate) mod testkit {
             pos,
             min_pair: overall,
             in_dead_band,
+            last_h,
         }
     }
 }

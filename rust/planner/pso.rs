@@ -10,9 +10,9 @@
 //!
 //! with r1, r2 ~ U[0, 1) drawn per component, P1 the particle's own best and P2 the swarm best.
 //! P2 is updated once per round (synchronous PSO): a round's moves are then independent of each
-//! other's evaluations, which lets the evaluations overlap and makes a plan ~20 % faster. The deterministic variant (eqs. 15–16) fixes
-//! r1 = r2 = ½, which is V ← a·V + b·(P − x) with P = (b1·P1 + b2·P2)/(b1 + b2) and
-//! b = (b1 + b2)/2 written out without the division.
+//! other's evaluations, which lets the evaluations overlap and makes a plan ~20 % faster.
+//! The deterministic variant (eqs. 15–16) fixes r1 = r2 = ½, which is V ← a·V + b·(P − x) with
+//! P = (b1·P1 + b2·P2)/(b1 + b2) and b = (b1 + b2)/2 written out without the division.
 //!
 //! Bounds: after every move the position is put back into the eq. 11 region
 //! ([`clamp_displacement`]) and the velocity is set to the move actually made, so a particle
