@@ -1,0 +1,449 @@
+"""Gymnasium API: a centralised single-agent view of one fleet, and a native VectorEnv.
+
+Both see a fleet as one agent: the observation is the n agents' local observations
+concatenated, (n·O,) float32 in SI units (layout of ``rust/observe.rs`` per agent), and the
+action is the n agents' actions concatenated, (n·A,) float32 in [-1, 1].
+
+Reward aggregation: the reward is the **sum** of the n agents' rewards (the team return of the
+PettingZoo env). Agents that are no longer active contribute 0, except for the one-off crash
+penalty on the step an agent crashes. ``terminated`` is true once every agent is terminated
+(failed, crashed or landed); ``truncated`` when the episode's time runs out first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import logger, spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from numpy.typing import ArrayLike, NDArray
+
+from uav_env.batch import FleetBatch, as_float32, check_seed
+from uav_env.errors import ConfigError, InputTypeError, NonFiniteError, ShapeError, StateError
+from uav_env.render import RENDER_MODES, FleetRenderer, HumanWindow, check_render_mode
+
+__all__ = ["UavGymEnv", "UavVectorEnv"]
+
+_METRICS = ("d_t", "d_i", "d_min", "collisions")
+
+
+def _flat_actions(actions: ArrayLike, lead: tuple[int, ...], n: int, a: int) -> NDArray[np.float32]:
+    """Actions shaped lead + (n·A,) or lead + (n, A) as float32 lead + (n, A); checked."""
+    x = as_float32(actions, "actions")
+    if x.shape == (*lead, n * a):
+        return x.reshape(*lead, n, a)
+    if x.shape == (*lead, n, a):
+        return x
+    raise ShapeError(
+        f"actions have shape {x.shape}, expected {(*lead, n * a)} (n_agents={n} × "
+        f"action_dim={a}) or {(*lead, n, a)}"
+    )
+
+
+def _check_finite(x: NDArray[np.float32]) -> None:
+    if not np.isfinite(x).all():
+        bad = int(np.flatnonzero(~np.isfinite(x.ravel()))[0])
+        raise NonFiniteError(
+            f"actions hold NaN or inf (first at flat index {bad}); expected finite values"
+        )
+
+
+def _infos(b: FleetBatch, rewards: NDArray[np.float32], terminated: NDArray[np.bool_]) -> dict:
+    """Per-fleet info arrays (copies), leading axis E."""
+    m = b.metrics
+    out: dict[str, Any] = {
+        "position": b.position.copy(),
+        "velocity": b.velocity.copy(),
+        "target_position": b.target_position.copy(),
+        "cost": b.cost.copy(),
+        "alive": b.alive.copy(),
+        "status": b.status.copy(),
+        "time": b.time.copy(),
+        "agent_reward": rewards.copy(),
+        "agent_terminated": terminated.copy(),
+    }
+    for k, name in enumerate(_METRICS):
+        out[name] = m[:, k].copy()
+    return out
+
+
+def _renderer_for(b: FleetBatch) -> FleetRenderer:
+    cfg = b.config
+    return FleetRenderer(
+        target_distance=float(cfg["target_distance"]),
+        min_half_width=float(cfg["start_half_width"]) + 1.0,
+    )
+
+
+class UavGymEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+    """One fleet as a centralised Gymnasium env (see the module docstring for the view).
+
+    Args:
+        scenario: one of :data:`uav_env.SCENARIOS`.
+        n_agents: number of drones n.
+        seed: seed of every random stream (None: fresh). ``reset(seed=s)`` restarts the
+            streams from `s`; ``reset()`` continues them.
+        render_mode: None, ``"rgb_array"`` or ``"human"``.
+        **config: scenario overrides, see :func:`uav_env.resolved_config`.
+
+    Info (arrays over agents): ``position`` (n, 3), ``velocity`` (n, 3), ``target_position``
+    (3,), ``cost`` (n,), ``alive`` (n,), ``status`` (n,) codes of :data:`uav_env.STATUS`,
+    ``agent_reward`` (n,), ``agent_terminated`` (n,); scalars ``time``, ``d_t``, ``d_i``,
+    ``d_min``, ``collisions``.
+
+    Stepping before ``reset()`` or after the episode ended raises
+    :class:`~uav_env.StateError`; a bad action raises the matching error of the exception
+    tree and leaves the env unchanged.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": list(RENDER_MODES), "render_fps": 10}
+
+    def __init__(
+        self,
+        scenario: str = "fixed_target",
+        n_agents: int = 3,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        **config: Any,
+    ) -> None:
+        self.render_mode = check_render_mode(render_mode)
+        self._batch = FleetBatch(
+            1, scenario, n_agents, seed=seed, num_threads=1, autoreset="disabled", **config
+        )
+        b = self._batch
+        self._init_kwargs: dict[str, Any] = {
+            "scenario": scenario,
+            "n_agents": n_agents,
+            "seed": b.seed,
+            "render_mode": render_mode,
+            **config,
+        }
+        self.n_agents = b.n_agents
+        self.observation_space = spaces.Box(-np.inf, np.inf, (b.n_agents * b.obs_dim,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (b.n_agents * b.action_dim,), np.float32)
+        self.metadata = {
+            **type(self).metadata,
+            "render_fps": round(1.0 / float(b.config["plan_dt"])),
+        }
+        self._needs_reset = True
+        self._renderer: FleetRenderer | None = None
+        self._window: HumanWindow | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self._init_kwargs)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)  # type: ignore[misc]
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Start an episode. `seed` restarts every stream; `options` is accepted and ignored."""
+        seed = check_seed(seed)
+        if options is not None and not isinstance(options, Mapping):
+            raise InputTypeError(f"options must be a dict or None, got {type(options).__name__}")
+        super().reset(seed=seed)
+        obs = self._batch.reset(seed).reshape(-1).copy()
+        self._needs_reset = False
+        b = self._batch
+        info = self._info(np.zeros(b.n_agents, np.float32), np.zeros(b.n_agents, np.bool_))
+        return obs, info
+
+    def step(
+        self, action: ArrayLike
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """Advance the fleet by one planning period with all agents' actions (n·A,)."""
+        if self._needs_reset:
+            raise StateError("the episode is over or reset() was not called; call reset()")
+        b = self._batch
+        a = _flat_actions(action, (), b.n_agents, b.action_dim)
+        _check_finite(a)
+        obs, rew, term, trunc = b.step(a[None])
+        terminated = bool(term[0].all())
+        truncated = bool(b.done[0]) and not terminated
+        if terminated or truncated:
+            self._needs_reset = True
+        reward = float(rew[0].sum(dtype=np.float64))
+        return obs.reshape(-1).copy(), reward, terminated, truncated, self._info(rew[0], term[0])
+
+    def _info(self, rew: NDArray[np.float32], term: NDArray[np.bool_]) -> dict[str, Any]:
+        d = _infos(self._batch, rew[None], term[None])
+        return {k: (v[0].item() if v.ndim == 1 else v[0]) for k, v in d.items()}
+
+    def state(self) -> NDArray[np.float32]:
+        """Centralised state (n·14 + 6,): per drone p, v, q, ω, alive; target p, v."""
+        return self._batch.global_state()[0]
+
+    def expert_actions(self, name: str = "pso") -> NDArray[np.float32]:
+        """Actions (n·A,) of the named expert (``"pso"``, ``"apf"``, ``"mpc"``) for now."""
+        return self._batch.expert_actions(name).reshape(-1).copy()
+
+    @property
+    def batch(self) -> FleetBatch:
+        """The underlying one-fleet :class:`~uav_env.FleetBatch`."""
+        return self._batch
+
+    def render(self) -> NDArray[np.uint8] | None:  # type: ignore[override]
+        """A top-down frame (``"rgb_array"``), or draw it in a window (``"human"``)."""
+        if self.render_mode is None:
+            logger.warn("render() called without a render_mode; pass render_mode= to make()")
+            return None
+        if self._renderer is None:
+            self._renderer = _renderer_for(self._batch)
+        frame = self._renderer.draw_batch(self._batch, 0)
+        if self.render_mode == "human":
+            if self._window is None:
+                self._window = HumanWindow(fps=self.metadata["render_fps"])
+            self._window.show(frame)
+            return None
+        return frame
+
+    def close(self) -> None:
+        """Close the render window, if any (safe to call twice)."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
+
+
+def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
+    if isinstance(mode, AutoresetMode):
+        return mode
+    if isinstance(mode, str):
+        key = mode.replace("-", "_").lower()
+        for m in AutoresetMode:
+            if key in (m.name.lower(), m.value.lower()):
+                return m
+    names = ", ".join(f"AutoresetMode.{m.name}" for m in AutoresetMode)
+    raise ConfigError(f"autoreset_mode = {mode!r} is not one of {names} (or their names)")
+
+
+_CORE_MODE = {
+    AutoresetMode.NEXT_STEP: "next_step",
+    AutoresetMode.SAME_STEP: "same_step",
+    AutoresetMode.DISABLED: "disabled",
+}
+
+
+class UavVectorEnv(VectorEnv):
+    """E fleets as a native Gymnasium ``VectorEnv`` backed by one :class:`~uav_env.FleetBatch`.
+
+    Each sub-env is the centralised view of :class:`UavGymEnv`; one batch step is one Rust
+    call. Built by ``gymnasium.make_vec(id, num_envs=E, vectorization_mode=
+    "vector_entry_point")``.
+
+    Args:
+        num_envs: number of fleets E.
+        scenario, n_agents, seed, render_mode, **config: as for :class:`UavGymEnv`.
+        num_threads: worker threads of the batch (None: one per core).
+        autoreset_mode: ``AutoresetMode.NEXT_STEP`` (default; the step after an episode ends
+            returns the reset observation with reward 0 and both flags false),
+            ``SAME_STEP`` (the ending step returns the reset observation; the last one is in
+            ``info["final_obs"]``, an object array, masked by ``info["_final_obs"]``) or
+            ``DISABLED`` (reset done envs with ``options={"reset_mask": mask}``).
+
+    Infos are a dict of arrays with leading axis E, each key ``k`` with its mask ``_k``
+    (keys as in :class:`UavGymEnv`). In SAME_STEP mode the info arrays of an env that just
+    reset describe its new episode (the ending step's per-agent ``agent_reward`` and
+    ``agent_terminated`` excepted).
+
+    ``reset(seed=s)`` reseeds every fleet (fleet k's streams derive from (s, k)); a list of
+    per-env seeds is not supported. ``reset(options={"reset_mask": mask})`` resets only the
+    envs where the bool (E,) `mask` is true; their random streams continue.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 10,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        scenario: str = "fixed_target",
+        n_agents: int = 3,
+        seed: int | None = None,
+        num_threads: int | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
+        **config: Any,
+    ) -> None:
+        self.render_mode = check_render_mode(render_mode)
+        mode = _autoreset_mode(autoreset_mode)
+        self._batch = FleetBatch(
+            num_envs,
+            scenario,
+            n_agents,
+            seed=seed,
+            num_threads=num_threads,
+            autoreset=_CORE_MODE[mode],
+            **config,
+        )
+        b = self._batch
+        self._init_kwargs: dict[str, Any] = {
+            "num_envs": num_envs,
+            "scenario": scenario,
+            "n_agents": n_agents,
+            "seed": b.seed,
+            "num_threads": num_threads,
+            "autoreset_mode": mode,
+            "render_mode": render_mode,
+            **config,
+        }
+        self.num_envs = b.num_fleets
+        self.n_agents = b.n_agents
+        self.autoreset_mode = mode
+        self.single_observation_space = spaces.Box(
+            -np.inf, np.inf, (b.n_agents * b.obs_dim,), np.float32
+        )
+        self.single_action_space = spaces.Box(-1.0, 1.0, (b.n_agents * b.action_dim,), np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.metadata = {
+            **type(self).metadata,
+            "autoreset_mode": mode,
+            "render_fps": round(1.0 / float(b.config["plan_dt"])),
+        }
+        self._needs_reset = True
+        # DISABLED mode: envs whose episode ended and that were not reset yet.
+        self._ended = np.zeros(self.num_envs, np.bool_)
+        self._renderers: list[FleetRenderer] = []
+        self._window: HumanWindow | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self._init_kwargs)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)  # type: ignore[misc]
+
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset every env (or those in ``options["reset_mask"]``); see the class docstring."""
+        if isinstance(seed, (list, tuple)):
+            raise ConfigError(
+                "per-env seed lists are not supported; pass one int seed (fleet k's streams "
+                "derive from (seed, k)) or None"
+            )
+        seed = check_seed(seed)
+        if options is not None and not isinstance(options, Mapping):
+            raise InputTypeError(f"options must be a dict or None, got {type(options).__name__}")
+        opts = dict(options or {})
+        mask = opts.pop("reset_mask", None)
+        if opts:
+            raise ConfigError(f"unknown reset option(s) {sorted(opts)}; expected 'reset_mask'")
+        b = self._batch
+        if mask is not None:
+            if seed is not None:
+                raise ConfigError(
+                    "reset(seed=..., options={'reset_mask': ...}) is ambiguous: a seed "
+                    "restarts every fleet's streams; reset the masked envs without a seed"
+                )
+            if self._needs_reset:
+                raise StateError("call reset() on every env before a partial reset")
+            if not isinstance(mask, np.ndarray):
+                raise InputTypeError(
+                    f"options['reset_mask'] must be a numpy bool array of shape "
+                    f"({self.num_envs},), got {type(mask).__name__}"
+                )
+            obs = b.reset_fleets(mask)
+            reset = mask.copy()
+        else:
+            super().reset(seed=seed)
+            obs = b.reset(seed)
+            reset = np.ones(self.num_envs, np.bool_)
+            self._needs_reset = False
+        self._ended &= ~reset
+        n = b.n_agents
+        infos = _infos(
+            b, np.zeros((self.num_envs, n), np.float32), np.zeros((self.num_envs, n), bool)
+        )
+        for k in list(infos):
+            infos[f"_{k}"] = reset.copy()
+        return obs.reshape(self.num_envs, -1).copy(), infos
+
+    def step(
+        self, actions: ArrayLike
+    ) -> tuple[
+        NDArray[np.float32],
+        NDArray[np.float64],
+        NDArray[np.bool_],
+        NDArray[np.bool_],
+        dict[str, Any],
+    ]:
+        """Step every env with actions (E, n·A) (or (E, n, A)) in [-1, 1]."""
+        if self._needs_reset:
+            raise StateError("reset() was not called; call reset() before step()")
+        b = self._batch
+        a = _flat_actions(actions, (self.num_envs,), b.n_agents, b.action_dim)
+        _check_finite(a)
+        if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
+            raise StateError(
+                f"envs {np.flatnonzero(self._ended).tolist()} ended and autoreset is disabled; "
+                "reset them with reset(options={'reset_mask': mask}) before stepping"
+            )
+        obs, rew, term, _ = b.step(a)
+        done = b.done
+        terminated = term.all(axis=1)
+        truncated = done & ~terminated
+        reward = rew.sum(axis=1, dtype=np.float64)
+        infos = _infos(b, rew, term)
+        ones = np.ones(self.num_envs, np.bool_)
+        for k in list(infos):
+            infos[f"_{k}"] = ones.copy()
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+            idx = np.flatnonzero(done)
+            final = np.full(self.num_envs, None, dtype=object)
+            fo = b.final_obs.reshape(self.num_envs, -1)
+            for e in idx:
+                final[e] = fo[e].copy()
+            infos["final_obs"] = final
+            infos["_final_obs"] = done.copy()
+        elif self.autoreset_mode == AutoresetMode.DISABLED:
+            self._ended |= done
+        return (
+            obs.reshape(self.num_envs, -1).copy(),
+            reward,
+            terminated,
+            truncated,
+            infos,
+        )
+
+    def expert_actions(self, name: str = "pso") -> NDArray[np.float32]:
+        """Actions (E, n·A) of the named expert for the current observations."""
+        return self._batch.expert_actions(name).reshape(self.num_envs, -1).copy()
+
+    @property
+    def batch(self) -> FleetBatch:
+        """The underlying :class:`~uav_env.FleetBatch`."""
+        return self._batch
+
+    def render(self) -> tuple[NDArray[np.uint8], ...] | None:
+        """One frame per env (``"rgb_array"``), or env 0 in a window (``"human"``)."""
+        if self.render_mode is None:
+            logger.warn("render() called without a render_mode; pass render_mode= to make_vec()")
+            return None
+        if not self._renderers:
+            self._renderers = [_renderer_for(self._batch) for _ in range(self.num_envs)]
+        if self.render_mode == "human":
+            frame = self._renderers[0].draw_batch(self._batch, 0)
+            if self._window is None:
+                self._window = HumanWindow(fps=self.metadata["render_fps"])
+            self._window.show(frame)
+            return None
+        state = self._batch.global_state()
+        status = self._batch.status
+        time = self._batch.time
+        return tuple(
+            r.draw(state[e], status[e], float(time[e])) for e, r in enumerate(self._renderers)
+        )
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Close the render window, if any."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None

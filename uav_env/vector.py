@@ -1,0 +1,341 @@
+"""Stable-Baselines3 API: E fleets × n agents as one ``VecEnv`` with a slot per agent.
+
+Parameter sharing without SuperSuit: slot k is agent ``k % n`` of fleet ``k // n``; every
+slot sees its agent's local observation (O,) float32 (SI units) and acts with (A,) float32
+in [-1, 1]. Importing this module imports stable-baselines3 (and torch).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import ArrayLike, NDArray
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, tile_images
+
+from uav_env.batch import FleetBatch, as_float32, check_seed
+from uav_env.errors import NonFiniteError, ShapeError, StateError
+from uav_env.render import FleetRenderer, HumanWindow, check_render_mode
+
+__all__ = ["ExpertPredictor", "UavVecEnv", "vec_env"]
+
+
+class UavVecEnv(VecEnv):
+    """E fleets of n drones as an SB3 ``VecEnv`` of E·n slots (one per agent).
+
+    Args:
+        num_fleets: number of fleets E.
+        scenario: one of :data:`uav_env.SCENARIOS`.
+        n_agents: drones per fleet n.
+        seed: seed of every random stream (None: fresh); ``seed(s)`` takes effect at the
+            next ``reset()``, which restarts the streams of fleet e from (s, e).
+        num_threads: worker threads of the batch (None: one per core).
+        render_mode: None, ``"rgb_array"`` or ``"human"``.
+        **config: scenario overrides, see :func:`uav_env.resolved_config`.
+
+    Episodes follow SB3's contract: the step that ends a slot's episode returns ``done=True``,
+    the next episode's first observation, and ``info["terminal_observation"]`` with
+    ``info["TimeLimit.truncated"]`` (true only when the time limit cut the episode short).
+
+    **Slots whose agent is done mid-episode.** When agent i of fleet e fails, crashes or lands
+    while the rest of its fleet flies on, its slot reports ``done=True`` once (with its
+    ``terminal_observation`` and ``TimeLimit.truncated=False``). From then until the fleet's
+    episode ends the slot is *inactive*: it sees its terminal observation frozen, gets
+    reward 0 and ``done=False``, its actions are ignored, and its info is
+    ``{"active": False}``. When the fleet's episode ends (time limit, or every agent done) the
+    fleet resets at once (same-step autoreset): every slot still active gets ``done=True``
+    with its terminal observation, and inactive slots simply start the new episode (no second
+    ``done``). So an inactive stretch adds zero-reward steps to the next episode's length as
+    counted by ``VecMonitor`` (returns are exact); drop transitions with
+    ``info["active"] == False`` when you need exact per-agent episodes.
+
+    Every info has ``"active"`` (whether the agent acted in this transition). Infos at a
+    fleet reset describe the new episode. ``get_attr``, ``set_attr`` and ``env_method``
+    act on this object, which every slot shares: they return one (identical) entry per
+    requested index, and ``env_method`` calls the method once. ``set_options`` is accepted and
+    ignored. ``get_images`` draws each fleet once and gives each slot its fleet's frame.
+    """
+
+    def __init__(
+        self,
+        num_fleets: int = 1,
+        scenario: str = "fixed_target",
+        n_agents: int = 3,
+        seed: int | None = None,
+        num_threads: int | None = None,
+        render_mode: str | None = None,
+        **config: Any,
+    ) -> None:
+        self.render_mode = check_render_mode(render_mode)
+        self._batch = FleetBatch(
+            num_fleets,
+            scenario,
+            n_agents,
+            seed=seed,
+            num_threads=num_threads,
+            autoreset="same_step",
+            **config,
+        )
+        b = self._batch
+        self._init_kwargs: dict[str, Any] = {
+            "num_fleets": num_fleets,
+            "scenario": scenario,
+            "n_agents": n_agents,
+            "seed": b.seed,
+            "num_threads": num_threads,
+            "render_mode": render_mode,
+            **config,
+        }
+        self.num_fleets = b.num_fleets
+        self.n_agents = b.n_agents
+        obs_space = spaces.Box(-np.inf, np.inf, (b.obs_dim,), np.float32)
+        act_space = spaces.Box(-1.0, 1.0, (b.action_dim,), np.float32)
+        super().__init__(b.num_fleets * b.n_agents, obs_space, act_space)
+        self.metadata = {
+            **self.metadata,
+            "render_fps": round(1.0 / float(b.config["plan_dt"])),
+        }
+        self._seeds[0] = b.seed
+        n_slots = self.num_envs
+        self._active = np.ones(n_slots, np.bool_)
+        self._frozen = np.zeros((n_slots, b.obs_dim), np.float32)
+        self._actions: NDArray[np.float32] | None = None
+        self._needs_reset = True
+        self._renderers: list[FleetRenderer] = []
+        self._window: HumanWindow | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self._init_kwargs)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)  # type: ignore[misc]
+
+    # --- stepping -------------------------------------------------------------------------
+
+    def reset(self) -> NDArray[np.float32]:
+        """Reset every fleet (reseeding them if :meth:`seed` was called); obs (E·n, O)."""
+        seed = check_seed(self._seeds[0])
+        obs = self._batch.reset(seed)
+        self._reset_seeds()
+        self._reset_options()
+        self._active[:] = True
+        self._needs_reset = False
+        self._actions = None
+        self.reset_infos = [{"active": True} for _ in range(self.num_envs)]
+        return obs.reshape(self.num_envs, -1).copy()
+
+    def step_async(self, actions: ArrayLike) -> None:
+        """Check and store actions (E·n, A) for :meth:`step_wait`."""
+        if self._needs_reset:
+            raise StateError("reset() was not called; call reset() before step()")
+        b = self._batch
+        a = as_float32(actions, "actions")
+        if a.shape != (self.num_envs, b.action_dim):
+            raise ShapeError(
+                f"actions have shape {a.shape}, expected ({self.num_envs}, {b.action_dim}) "
+                f"(num_fleets={self.num_fleets} × n_agents={self.n_agents} slots)"
+            )
+        if not np.isfinite(a).all():
+            bad = int(np.flatnonzero(~np.isfinite(a.ravel()))[0])
+            raise NonFiniteError(
+                f"actions hold NaN or inf (first at flat index {bad}); expected finite values"
+            )
+        self._actions = a.reshape(self.num_fleets, self.n_agents, b.action_dim)
+
+    def step_wait(
+        self,
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], list[dict[str, Any]]]:
+        """Step every fleet once; returns obs (E·n, O), rewards, dones, infos (E·n,)."""
+        if self._actions is None:
+            raise StateError("step_wait() without step_async(actions); call step(actions)")
+        b = self._batch
+        obs_b, rew_b, term_b, trunc_b = b.step(self._actions)
+        self._actions = None
+        n_slots = self.num_envs
+        obs_now = obs_b.reshape(n_slots, -1)
+        term = term_b.reshape(n_slots)
+        trunc = trunc_b.reshape(n_slots)
+        fleet_done = np.repeat(b.done, self.n_agents)
+        before = self._active
+        died = before & term & ~fleet_done
+        ended = before & fleet_done
+        dones = died | ended
+        phantom = ~before & ~fleet_done
+
+        obs = obs_now.copy()
+        self._frozen[died] = obs_now[died]
+        obs[phantom] = self._frozen[phantom]
+        rewards = rew_b.reshape(n_slots).copy()
+        rewards[~before] = 0.0
+
+        infos: list[dict[str, Any]] = [{"active": x} for x in before.tolist()]
+        idx = np.flatnonzero(dones)
+        if idx.size:
+            final = b.final_obs.reshape(n_slots, -1)
+            for k, is_end, tl in zip(
+                idx.tolist(), fleet_done[idx].tolist(), trunc[idx].tolist(), strict=True
+            ):
+                src = final if is_end else obs_now
+                infos[k]["terminal_observation"] = src[k].copy()
+                infos[k]["TimeLimit.truncated"] = bool(tl and is_end)
+        self._active = fleet_done | (before & ~died)
+        return obs, rewards, dones, infos
+
+    def close(self) -> None:
+        """Close the render window, if any (safe to call twice)."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
+
+    # --- slot views -----------------------------------------------------------------------
+
+    def _indices(self, indices: VecEnvIndices) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, (int, np.integer)):
+            return [int(indices)]
+        if isinstance(indices, Iterable):
+            return [int(i) for i in indices]
+        raise ShapeError(f"indices must be None, an int or ints, got {type(indices).__name__}")
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """``getattr(self, attr_name)`` once per requested slot (slots share this object)."""
+        value = getattr(self, attr_name)
+        return [value] * len(self._indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set an attribute shared by every slot."""
+        self._indices(indices)
+        setattr(self, attr_name, value)
+
+    def env_method(
+        self,
+        method_name: str,
+        *method_args: Any,
+        indices: VecEnvIndices = None,
+        **method_kwargs: Any,
+    ) -> list[Any]:
+        """Call a method of this object once; its result is repeated per requested slot."""
+        idx = self._indices(indices)
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result] * len(idx)
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        """No slot is a wrapped gymnasium env: False for each requested slot."""
+        return [False] * len(self._indices(indices))
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed used at the next ``reset()`` (fleet e's streams derive from (seed, e))."""
+        if seed is not None:
+            check_seed(seed)
+        return super().seed(seed)
+
+    # --- experts and rendering ------------------------------------------------------------
+
+    def expert_actions(self, name: str = "pso") -> NDArray[np.float32]:
+        """Actions (E·n, A) of the named expert (``"pso"``, ``"apf"``, ``"mpc"``) for now."""
+        return self._batch.expert_actions(name).reshape(self.num_envs, -1).copy()
+
+    @property
+    def batch(self) -> FleetBatch:
+        """The underlying :class:`~uav_env.FleetBatch` (same-step autoreset)."""
+        return self._batch
+
+    @property
+    def active(self) -> NDArray[np.bool_]:
+        """(E·n,): slots whose agent is flying in the current episode (a copy)."""
+        return self._active.copy()
+
+    def _fleet_frames(self) -> list[NDArray[np.uint8]]:
+        b = self._batch
+        if not self._renderers:
+            cfg = b.config
+            self._renderers = [
+                FleetRenderer(
+                    target_distance=float(cfg["target_distance"]),
+                    min_half_width=float(cfg["start_half_width"]) + 1.0,
+                )
+                for _ in range(self.num_fleets)
+            ]
+        state, status, time = b.global_state(), b.status, b.time
+        return [r.draw(state[e], status[e], float(time[e])) for e, r in enumerate(self._renderers)]
+
+    def get_images(self) -> Sequence[NDArray[np.uint8] | None]:
+        """One frame per slot (its fleet's; drawn once per fleet) in ``"rgb_array"`` mode."""
+        if self.render_mode != "rgb_array":
+            warnings.warn(
+                f"get_images() needs render_mode='rgb_array', got {self.render_mode!r}",
+                stacklevel=2,
+            )
+            return [None] * self.num_envs
+        frames = self._fleet_frames()
+        return [frames[k // self.n_agents] for k in range(self.num_envs)]
+
+    def render(self, mode: str | None = None) -> NDArray[np.uint8] | None:
+        """Tile of the fleets' frames (``"rgb_array"``) or fleet 0 in a window (``"human"``)."""
+        mode = mode or self.render_mode
+        if self.render_mode is None or mode not in ("human", "rgb_array"):
+            warnings.warn(
+                f"render(mode={mode!r}) needs the env built with render_mode='rgb_array' or "
+                f"'human', got {self.render_mode!r}",
+                stacklevel=2,
+            )
+            return None
+        if self.render_mode == "human":
+            frame = self._fleet_frames()[0]
+            if self._window is None:
+                self._window = HumanWindow(fps=self.metadata["render_fps"])
+            self._window.show(frame)
+            return None
+        big = tile_images(self._fleet_frames())
+        if mode == "human":
+            if self._window is None:
+                self._window = HumanWindow(fps=self.metadata["render_fps"])
+            self._window.show(big)
+            return None
+        return big
+
+
+class ExpertPredictor:
+    """An SB3-style policy (``predict``) that plays a uav_env expert in a :class:`UavVecEnv`.
+
+    The expert reads the simulator (not the possibly normalised observations it is given),
+    so it works under ``VecNormalize`` / ``VecMonitor``; e.g.
+    ``evaluate_policy(ExpertPredictor(venv, "pso"), venv)``.
+    """
+
+    def __init__(self, env: Any, name: str = "pso") -> None:
+        base = env.unwrapped if hasattr(env, "unwrapped") else env
+        if not isinstance(base, UavVecEnv):
+            raise StateError(
+                f"ExpertPredictor needs a uav_env.vec_env(...) (possibly wrapped), got "
+                f"{type(base).__name__}"
+            )
+        self.env = base
+        self.name = name
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[NDArray[np.float32], None]:
+        """The expert's actions (E·n, A) for the env's current state; `observation` unused."""
+        return self.env.expert_actions(self.name), None
+
+
+def vec_env(
+    num_fleets: int = 1,
+    scenario: str = "fixed_target",
+    n_agents: int = 3,
+    seed: int | None = None,
+    num_threads: int | None = None,
+    render_mode: str | None = None,
+    **config: Any,
+) -> UavVecEnv:
+    """An SB3 ``VecEnv`` with one slot per (fleet, agent); see :class:`UavVecEnv`."""
+    return UavVecEnv(num_fleets, scenario, n_agents, seed, num_threads, render_mode, **config)
