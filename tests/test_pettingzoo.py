@@ -58,9 +58,7 @@ def _rollout(e: UavParallelEnv, seed: int, steps: int) -> list[tuple]:
         if not e.agents:
             out.append(e.reset())
             continue
-        acts = {
-            a: rng.uniform(-1, 1, e.action_space(a).shape).astype(np.float32) for a in e.agents
-        }
+        acts = {a: rng.uniform(-1, 1, e.action_space(a).shape).astype(np.float32) for a in e.agents}
         out.append(e.step(acts))
     return out
 

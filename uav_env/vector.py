@@ -20,7 +20,7 @@ from uav_env.batch import FleetBatch, as_float32, check_seed
 from uav_env.errors import NonFiniteError, ShapeError, StateError
 from uav_env.render import FleetRenderer, HumanWindow, check_render_mode
 
-__all__ = ["ExpertPredictor", "UavVecEnv", "vec_env"]
+__all__ = ["UavVecEnv", "vec_env"]
 
 
 class UavVecEnv(VecEnv):
@@ -297,35 +297,6 @@ class UavVecEnv(VecEnv):
             self._window.show(big)
             return None
         return big
-
-
-class ExpertPredictor:
-    """An SB3-style policy (``predict``) that plays a uav_env expert in a :class:`UavVecEnv`.
-
-    The expert reads the simulator (not the possibly normalised observations it is given),
-    so it works under ``VecNormalize`` / ``VecMonitor``; e.g.
-    ``evaluate_policy(ExpertPredictor(venv, "pso"), venv)``.
-    """
-
-    def __init__(self, env: Any, name: str = "pso") -> None:
-        base = env.unwrapped if hasattr(env, "unwrapped") else env
-        if not isinstance(base, UavVecEnv):
-            raise StateError(
-                f"ExpertPredictor needs a uav_env.vec_env(...) (possibly wrapped), got "
-                f"{type(base).__name__}"
-            )
-        self.env = base
-        self.name = name
-
-    def predict(
-        self,
-        observation: Any,
-        state: Any = None,
-        episode_start: Any = None,
-        deterministic: bool = True,
-    ) -> tuple[NDArray[np.float32], None]:
-        """The expert's actions (E·n, A) for the env's current state; `observation` unused."""
-        return self.env.expert_actions(self.name), None
 
 
 def vec_env(

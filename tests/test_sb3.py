@@ -1,0 +1,141 @@
+"""Stable-Baselines3: env_checker on the gym ids, the per-agent VecEnv contract, PPO, experts."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import cloudpickle
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_checker import check_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
+
+import uav_env
+from uav_env.experts import make_expert
+from uav_env.registration import GYM_IDS, register_envs
+from uav_env.vector import UavVecEnv, vec_env
+
+register_envs()
+
+
+@pytest.fixture(autouse=True)
+def _quiet() -> None:
+    warnings.filterwarnings("ignore", message=".*infinity.*")
+
+
+@pytest.mark.parametrize("env_id", list(GYM_IDS))
+def test_sb3_check_env(env_id: str) -> None:
+    check_env(gym.make(env_id, n_agents=3, seed=0))
+
+
+def test_shapes_and_reset() -> None:
+    v = vec_env(4, "fixed_target", n_agents=3, seed=0)
+    assert isinstance(v, VecEnv) and v.num_envs == 12
+    assert v.observation_space.shape == (38,) and v.action_space.shape == (2,)
+    obs = v.reset()
+    assert obs.shape == (12, 38) and obs.dtype == np.float32
+    assert v.reset_infos == [{"active": True}] * 12
+    obs, rew, done, infos = v.step(np.zeros((12, 2), np.float32))
+    assert rew.shape == (12,) and rew.dtype == np.float32 and done.dtype == np.bool_
+    assert len(infos) == 12 and all(i == {"active": True} for i in infos)
+    # Slot k is agent k % n of fleet k // n.
+    np.testing.assert_array_equal(obs.reshape(4, 3, 38), v.batch.obs)
+
+
+def test_seed_reproduces() -> None:
+    v = vec_env(2, "disturbance", n_agents=2)
+    v.seed(5)
+    a = v.reset()
+    b = v.reset()
+    v.seed(5)
+    c = v.reset()
+    np.testing.assert_array_equal(a, c)
+    assert not np.array_equal(a, b)
+
+
+def test_dead_slot_semantics() -> None:
+    # uav_0 fails at t = 3 s (step 30); the episode ends at t = 5 s (step 50).
+    v = vec_env(2, "member_failure", n_agents=3, seed=0, episode_time=5.0)
+    v.reset()
+    zero = np.zeros((6, 2), np.float32)
+    dead = [0, 3]
+    for _ in range(29):
+        _, _, done, infos = v.step(zero)
+        assert not done.any()
+    obs, rew, done, infos = v.step(zero)  # step 30: the failure
+    assert done.tolist() == [True, False, False, True, False, False]
+    for k in dead:
+        assert infos[k]["active"] is True and infos[k]["TimeLimit.truncated"] is False
+        np.testing.assert_array_equal(infos[k]["terminal_observation"], obs[k])
+    frozen = obs[dead].copy()
+    assert v.active.tolist() == [False, True, True, False, True, True]
+    for _ in range(19):  # steps 31..49: dead slots frozen, reward 0, not done
+        obs, rew, done, infos = v.step(np.ones((6, 2), np.float32))
+        np.testing.assert_array_equal(obs[dead], frozen)
+        assert (rew[dead] == 0).all() and not done.any()
+        assert [infos[k] for k in dead] == [{"active": False}] * 2
+        assert (rew[[1, 2, 4, 5]] != 0).all()
+    obs, rew, done, infos = v.step(zero)  # step 50: time limit, same-step reset
+    assert done.tolist() == [False, True, True, False, True, True]
+    final = v.batch.final_obs.reshape(6, -1)
+    for k in (1, 2, 4, 5):
+        assert infos[k]["TimeLimit.truncated"] is True
+        np.testing.assert_array_equal(infos[k]["terminal_observation"], final[k])
+    assert [infos[k] for k in dead] == [{"active": False}] * 2
+    np.testing.assert_array_equal(obs, v.batch.obs.reshape(6, -1))  # new episode everywhere
+    assert v.active.all()
+
+
+def test_attr_methods_and_images() -> None:
+    v = vec_env(2, n_agents=2, seed=0, render_mode="rgb_array")
+    v.reset()
+    assert v.get_attr("n_agents") == [2] * 4 and v.get_attr("render_mode", [1]) == ["rgb_array"]
+    assert v.has_attr("num_fleets") and not v.has_attr("no_such_attr")
+    assert v.env_method("get_images", indices=[0, 1])[0][0].shape == (480, 480, 3)
+    assert v.env_is_wrapped(gym.Wrapper) == [False] * 4
+    v.set_attr("custom", 3)
+    assert v.get_attr("custom", 2) == [3]
+    images = v.get_images()
+    assert len(images) == 4 and images[0] is images[1] and images[0].shape == (480, 480, 3)
+    assert v.render().shape[2] == 3
+    clone = cloudpickle.loads(cloudpickle.dumps(v))
+    assert isinstance(clone, UavVecEnv) and clone.num_envs == 4
+
+
+def test_vecnormalize_vecmonitor_ppo() -> None:
+    venv = VecNormalize(VecMonitor(vec_env(4, "member_failure", n_agents=3, seed=0)))
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=64,
+        batch_size=256,
+        n_epochs=2,
+        policy_kwargs={"net_arch": [32, 32]},
+        seed=0,
+        device="cpu",
+    )
+    model.learn(5_000)
+    assert model.num_timesteps >= 5_000
+    mean, _ = evaluate_policy(model, venv, n_eval_episodes=4, warn=False)
+    assert np.isfinite(mean)
+
+
+@pytest.mark.parametrize("name", uav_env.EXPERTS)
+def test_evaluate_policy_with_experts(name: str) -> None:
+    venv = VecMonitor(vec_env(2, "fixed_target", n_agents=3, seed=0, episode_time=5.0))
+    obs = venv.reset()
+    try:
+        expert = make_expert(name, venv)
+        expert.act(obs)
+    except uav_env.ConfigError as err:
+        if "not implemented" in str(err):
+            pytest.skip(f"expert {name!r} not implemented yet")
+        raise
+    mean, _ = evaluate_policy(expert, venv, n_eval_episodes=6)
+    assert np.isfinite(mean)
