@@ -1,0 +1,278 @@
+"""Bad input through every facade raises the exception tree's errors, says what was expected,
+and leaves the env as it was: a following valid step equals that of a twin env that never saw
+the bad call."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import uav_env
+from uav_env import (
+    ConfigError,
+    InputTypeError,
+    NonFiniteError,
+    ShapeError,
+    StateError,
+    UavEnvError,
+    UnknownAgentError,
+    UnknownScenarioError,
+)
+from uav_env.env import env as aec_env
+from uav_env.env import parallel_env
+from uav_env.gym_env import UavGymEnv, UavVectorEnv
+from uav_env.registration import register_envs
+
+register_envs()
+
+NAN = float("nan")
+
+
+@pytest.fixture(autouse=True)
+def _quiet() -> None:
+    warnings.filterwarnings("ignore", message=".*infinity.*")
+    warnings.filterwarnings("ignore", message=".*not in the possible render_modes.*")
+
+
+def _same(a: Any, b: Any) -> None:
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            _same(a[k], b[k])
+    elif isinstance(a, (tuple, list)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            _same(x, y)
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b)
+    else:
+        assert a == b or (a != a and b != b)
+
+
+# --- PettingZoo -----------------------------------------------------------------------------
+
+ZERO2 = np.zeros(2, np.float32)
+OK = {"uav_0": ZERO2, "uav_1": ZERO2, "uav_2": ZERO2}
+PZ_BAD: list[tuple[str, Any, type[Exception], str]] = [
+    ("unknown agent", {**OK, "uav_9": ZERO2}, UnknownAgentError, r"'uav_9'.*live agents are"),
+    ("typo", {"uav0": ZERO2, "uav_1": ZERO2, "uav_2": ZERO2}, UnknownAgentError, "uav0"),
+    ("missing", {"uav_0": ZERO2, "uav_1": ZERO2}, UnknownAgentError, r"'uav_2'.*expected one"),
+    ("shape", {**OK, "uav_1": np.zeros(3)}, ShapeError, r"'uav_1'.*\(3,\), expected \(2,\)"),
+    ("scalar", {**OK, "uav_1": 0.5}, ShapeError, r"expected \(2,\)"),
+    ("dtype", {**OK, "uav_2": np.array(["a", "b"])}, InputTypeError, "must be numeric"),
+    ("ragged", {**OK, "uav_2": [[0.0], [1.0, 2.0]]}, InputTypeError, "numeric array"),
+    ("nan", {**OK, "uav_0": np.array([NAN, 0.0])}, NonFiniteError, "expected finite"),
+    ("inf", {**OK, "uav_0": np.array([np.inf, 0.0])}, NonFiniteError, "expected finite"),
+    ("not a dict", [ZERO2] * 3, InputTypeError, r"dict \{agent: action\}"),
+]
+
+
+@pytest.mark.parametrize(("case", "actions", "err", "match"), PZ_BAD, ids=[c[0] for c in PZ_BAD])
+def test_pettingzoo_bad_actions(case: str, actions: Any, err: type, match: str) -> None:
+    e, twin = parallel_env("disturbance", 3, seed=1), parallel_env("disturbance", 3, seed=1)
+    e.reset(seed=2)
+    twin.reset(seed=2)
+    e.step(OK)
+    twin.step(OK)
+    with pytest.raises(err, match=match) as info:
+        e.step(actions)
+    assert isinstance(info.value, UavEnvError)
+    good = {a: np.full(2, 0.4, np.float32) for a in OK}
+    _same(e.step(good), twin.step(good))
+    assert e.agents == twin.agents
+
+
+def test_pettingzoo_step_when_done_or_before_reset() -> None:
+    e = parallel_env("fixed_target", 2, seed=0, episode_time=0.2)
+    with pytest.raises(StateError, match="call reset"):
+        e.step({"uav_0": ZERO2, "uav_1": ZERO2})
+    e.reset()
+    e.step({"uav_0": ZERO2, "uav_1": ZERO2})
+    e.step({"uav_0": ZERO2, "uav_1": ZERO2})
+    assert e.agents == []
+    with pytest.raises(StateError, match="no live agents"):
+        e.step({})
+    with pytest.raises(UnknownAgentError, match="expected one of"):
+        e.observation_space("uav_7")
+    with pytest.raises(ConfigError, match=r"seed .* must be in"):
+        e.reset(seed=-1)
+    with pytest.raises(InputTypeError, match="seed must be an int"):
+        e.reset(seed="1")  # type: ignore[arg-type]
+    with pytest.raises(InputTypeError, match="options must be a dict"):
+        e.reset(options=3)  # type: ignore[arg-type]
+
+
+def test_aec_bad_action() -> None:
+    e = aec_env("fixed_target", 2, seed=0)
+    e.reset(seed=0)
+    e.step(ZERO2)
+    with pytest.raises(ShapeError, match="expected"):
+        e.step(np.zeros(5))  # the last agent's turn steps the parallel env
+
+
+BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
+    ({"scenario": "nope"}, UnknownScenarioError, "valid scenarios are"),
+    ({"n_agents": 0}, ConfigError, "must be >= 1"),
+    ({"n_agents": 2.5}, InputTypeError, "must be an int"),
+    ({"seed": -3}, ConfigError, "must be in"),
+    ({"render_mode": "ascii"}, ConfigError, "expected None or one of"),
+    ({"sim_dt": -1.0}, ConfigError, "must be a finite number > 0"),
+    ({"no_such_field": 1}, ConfigError, "expected one of"),
+    ({"gains": {"zeta": "x"}}, ConfigError, "expected f64"),
+    ({"gains": {"zetta": 1.0}}, ConfigError, "expected one of"),
+]
+
+
+@pytest.mark.parametrize(("kwargs", "err", "match"), BAD_CONFIGS)
+@pytest.mark.parametrize(
+    "factory",
+    [
+        parallel_env,
+        UavGymEnv,
+        lambda **k: UavVectorEnv(num_envs=2, **k),
+        lambda **k: gym.make("uav_env/FixedTarget-v0", **k),
+    ],
+    ids=["parallel_env", "gym", "vector", "gym.make"],
+)
+def test_bad_config(factory: Callable[..., Any], kwargs: dict, err: type, match: str) -> None:
+    with pytest.raises(err, match=match):
+        factory(**kwargs)
+
+
+# --- Gymnasium single env -------------------------------------------------------------------
+
+GYM_BAD: list[tuple[str, Any, type[Exception], str]] = [
+    ("shape", np.zeros(5), ShapeError, r"expected \(6,\) .* or \(3, 2\)"),
+    ("batched", np.zeros((1, 6)), ShapeError, r"expected \(6,\)"),
+    ("dtype", np.array(["a"] * 6), InputTypeError, "must be numeric"),
+    ("nan", np.array([0, 0, NAN, 0, 0, 0]), NonFiniteError, r"flat index 2\); expected finite"),
+]
+
+
+@pytest.mark.parametrize(("case", "action", "err", "match"), GYM_BAD, ids=[c[0] for c in GYM_BAD])
+def test_gym_bad_actions(case: str, action: Any, err: type, match: str) -> None:
+    e, twin = UavGymEnv("moving_target", 3, seed=0), UavGymEnv("moving_target", 3, seed=0)
+    e.reset(seed=4)
+    twin.reset(seed=4)
+    with pytest.raises(err, match=match):
+        e.step(action)
+    good = np.full(6, -0.2, np.float32)
+    _same(e.step(good), twin.step(good))
+
+
+def test_gym_step_order() -> None:
+    e = UavGymEnv("fixed_target", 1, seed=0, episode_time=0.1)
+    with pytest.raises(StateError, match="call reset"):
+        e.step(np.zeros(2))
+    e.reset()
+    assert e.step(np.zeros(2))[3]
+    with pytest.raises(StateError, match="episode is over"):
+        e.step(np.zeros(2))
+
+
+# --- Gymnasium VectorEnv --------------------------------------------------------------------
+
+VEC_BAD_STEP: list[tuple[str, Any, type[Exception], str]] = [
+    ("shape", np.zeros((3, 6)), ShapeError, r"expected \(2, 6\)"),
+    ("flat", np.zeros(12), ShapeError, r"expected \(2, 6\)"),
+    ("dtype", np.full((2, 6), "x"), InputTypeError, "must be numeric"),
+    ("nan", np.full((2, 6), NAN), NonFiniteError, "expected finite"),
+]
+
+
+@pytest.mark.parametrize(
+    ("case", "action", "err", "match"), VEC_BAD_STEP, ids=[c[0] for c in VEC_BAD_STEP]
+)
+def test_vector_bad_actions(case: str, action: Any, err: type, match: str) -> None:
+    e, twin = UavVectorEnv(2, seed=0, num_threads=1), UavVectorEnv(2, seed=0, num_threads=1)
+    e.reset(seed=1)
+    twin.reset(seed=1)
+    with pytest.raises(err, match=match):
+        e.step(action)
+    good = np.full((2, 6), 0.1, np.float32)
+    _same(e.step(good), twin.step(good))
+
+
+VEC_BAD_RESET: list[tuple[str, dict, type[Exception], str]] = [
+    ("mask list", {"options": {"reset_mask": [True, False]}}, InputTypeError, "numpy bool"),
+    ("mask dtype", {"options": {"reset_mask": np.array([1, 0])}}, InputTypeError, "booleans"),
+    ("mask shape", {"options": {"reset_mask": np.ones(3, bool)}}, ShapeError, r"expected \(2,\)"),
+    (
+        "seed+mask",
+        {"seed": 1, "options": {"reset_mask": np.ones(2, bool)}},
+        ConfigError,
+        "ambiguous",
+    ),
+    ("seed list", {"seed": [1, 2]}, ConfigError, "one int seed"),
+    ("option", {"options": {"reset_msk": 1}}, ConfigError, "expected 'reset_mask'"),
+]
+
+
+@pytest.mark.parametrize(
+    ("case", "kwargs", "err", "match"), VEC_BAD_RESET, ids=[c[0] for c in VEC_BAD_RESET]
+)
+def test_vector_bad_reset(case: str, kwargs: dict, err: type, match: str) -> None:
+    e, twin = UavVectorEnv(2, seed=0, num_threads=1), UavVectorEnv(2, seed=0, num_threads=1)
+    for x in (e, twin):
+        x.reset(seed=1)
+        x.step(np.zeros((2, 6), np.float32))
+    with pytest.raises(err, match=match):
+        e.reset(**kwargs)
+    good = np.full((2, 6), 0.1, np.float32)
+    _same(e.step(good), twin.step(good))
+
+
+def test_vector_bad_mode_and_order() -> None:
+    with pytest.raises(ConfigError, match=r"AutoresetMode\.NEXT_STEP"):
+        UavVectorEnv(2, autoreset_mode="sometimes")
+    e = UavVectorEnv(2, seed=0)
+    with pytest.raises(StateError, match="call reset"):
+        e.step(np.zeros((2, 6)))
+    with pytest.raises(StateError, match="partial reset"):
+        e.reset(options={"reset_mask": np.ones(2, bool)})
+    with pytest.raises(ConfigError, match="num_threads"):
+        UavVectorEnv(2, num_threads=0)
+
+
+# --- SB3 VecEnv -----------------------------------------------------------------------------
+
+
+def test_sb3_bad_input() -> None:
+    pytest.importorskip("stable_baselines3")
+    from uav_env.vector import vec_env
+
+    e, twin = vec_env(2, n_agents=2, seed=0), vec_env(2, n_agents=2, seed=0)
+    with pytest.raises(StateError, match="call reset"):
+        e.step(np.zeros((4, 2)))
+    e.reset()
+    twin.reset()
+    for bad, err, match in [
+        (np.zeros((2, 2)), ShapeError, r"expected \(4, 2\)"),
+        (np.zeros((4, 2, 1)), ShapeError, r"expected \(4, 2\)"),
+        (np.full((4, 2), "a"), InputTypeError, "must be numeric"),
+        (np.full((4, 2), NAN), NonFiniteError, "expected finite"),
+    ]:
+        with pytest.raises(err, match=match):
+            e.step(bad)
+    with pytest.raises(StateError, match="step_async"):
+        e.step_wait()
+    good = np.full((4, 2), 0.3, np.float32)
+    _same(e.step(good), twin.step(good))
+    with pytest.raises(ConfigError, match="must be in"):
+        e.seed(-5)
+    with pytest.raises(UnknownScenarioError, match="valid scenarios"):
+        vec_env(2, scenario="fixed")
+    with pytest.raises(ConfigError, match="expected None or one of"):
+        vec_env(2, render_mode="video")
+
+
+def test_errors_are_builtin_subclasses() -> None:
+    assert issubclass(uav_env.ShapeError, ValueError)
+    assert issubclass(uav_env.InputTypeError, TypeError)
+    with pytest.raises(ValueError):
+        parallel_env("fixed_target", 3, seed=0).reset(seed=2**64)

@@ -1,0 +1,105 @@
+"""Rendering: rgb_array frames, speed, failure marks, GIF/MP4 recording, human mode headless."""
+
+from __future__ import annotations
+
+import shutil
+import time
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from PIL import Image
+
+import uav_env
+from uav_env.env import parallel_env
+from uav_env.registration import register_envs
+from uav_env.render import FleetRenderer, record_episode, write_video
+
+register_envs()
+
+
+def _zero(e):
+    return {a: np.zeros(2, np.float32) for a in e.agents}
+
+
+def test_rgb_array_frame() -> None:
+    e = parallel_env("fixed_target", 3, seed=0, render_mode="rgb_array")
+    e.reset()
+    f = e.render()
+    assert f.shape == (480, 480, 3) and f.dtype == np.uint8
+    assert len(np.unique(f.reshape(-1, 3), axis=0)) > 5  # not blank
+    e.step(_zero(e))
+    assert not np.array_equal(e.render(), f)  # the clock, trails move
+
+
+def test_render_speed_at_least_30_fps() -> None:
+    e = parallel_env("moving_target", 3, seed=0, render_mode="rgb_array")
+    e.reset()
+    e.render()
+    t0 = time.perf_counter()
+    for _ in range(30):
+        e.step(_zero(e))
+        e.render()
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_failed_drone_is_marked() -> None:
+    e = parallel_env("member_failure", 3, seed=0, render_mode="rgb_array")
+    e.reset()
+    orange = np.array([255, 127, 14])
+    before = (e.render() == orange).all(axis=2).sum()
+    for _ in range(31):  # uav_0 fails at step 30
+        e.step(_zero(e))
+    after = (e.render() == orange).all(axis=2).sum()
+    assert before == 0 and after > 10
+
+
+def test_renderer_draw_directly() -> None:
+    b = uav_env.FleetBatch(2, "fixed_target", 4, seed=0)
+    r = FleetRenderer(width=200, height=160)
+    assert r.draw_batch(b, 1).shape == (160, 200, 3)
+
+
+def test_record_gif(tmp_path: Path) -> None:
+    e = parallel_env("switching_target", 3, seed=0, render_mode="rgb_array")
+    out = record_episode(e, tmp_path / "ep.gif", steps=20, seed=1)
+    with Image.open(out) as im:
+        assert im.n_frames == 21 and im.size == (480, 480)
+    g = gym.make("uav_env/FixedTarget-v0", render_mode="rgb_array", episode_time=0.5)
+    with Image.open(record_episode(g, tmp_path / "g.gif", policy=lambda o: np.zeros(6))) as im:
+        assert im.n_frames == 6  # reset + 5 steps until truncation
+
+
+def test_record_mp4(tmp_path: Path) -> None:
+    frames = [np.zeros((48, 64, 3), np.uint8)] * 3
+    if shutil.which("ffmpeg") is None:
+        with pytest.raises(uav_env.StateError, match="ffmpeg"):
+            write_video(frames, tmp_path / "x.mp4")
+        pytest.skip("ffmpeg not on PATH")
+    assert write_video(frames, tmp_path / "x.mp4").stat().st_size > 0
+
+
+def test_record_needs_rgb_array(tmp_path: Path) -> None:
+    with pytest.raises(uav_env.StateError, match="rgb_array"):
+        record_episode(parallel_env(), tmp_path / "x.gif")
+    with pytest.raises(uav_env.ConfigError, match=r"\.gif or \.mp4"):
+        write_video([np.zeros((8, 8, 3), np.uint8)], tmp_path / "x.avi")
+
+
+def test_human_mode_headless_and_no_mode() -> None:
+    e = parallel_env(render_mode="human")
+    e.reset()
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        assert e.render() is None
+    if not any("interactive" in str(x.message) for x in w):
+        pytest.skip("an interactive matplotlib backend is available")
+    e.close()
+    e.close()
+    plain = parallel_env()
+    plain.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert plain.render() is None
