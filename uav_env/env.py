@@ -116,6 +116,7 @@ class UavParallelEnv(ParallelEnv[AgentID, ObsType, ActionType]):
             **config,
         }
         n = b.n_agents
+        self._n, self._a_dim = n, b.action_dim
         self.possible_agents: list[AgentID] = [f"uav_{i}" for i in range(n)]
         self.agent_name_mapping: dict[AgentID, int] = {
             a: i for i, a in enumerate(self.possible_agents)
@@ -208,16 +209,16 @@ class UavParallelEnv(ParallelEnv[AgentID, ObsType, ActionType]):
                 f"no action for live agent(s) {missing}; expected one for each of {self.agents}"
             )
         b = self._batch
-        act = np.zeros((1, b.n_agents, b.action_dim), np.float32)
-        for a in self.agents:
-            act[0, self.agent_name_mapping[a]] = check_agent_action(actions[a], a, b.action_dim)
+        live = self.agents
+        idx = [self.agent_name_mapping[a] for a in live]
+        act = np.zeros((1, self._n, self._a_dim), np.float32)
+        act[0, idx] = self._check_actions(actions, live)
         obs_b, rew_b, term_b, trunc_b = b.step(act)
         obs = obs_b[0].copy()
         rew = rew_b[0].tolist()
         term = term_b[0].tolist()
         trunc = trunc_b[0].tolist()
-        live = self.agents
-        pairs = [(a, self.agent_name_mapping[a]) for a in live]
+        pairs = list(zip(live, idx, strict=True))
         observations = {a: obs[i] for a, i in pairs}
         rewards = {a: rew[i] for a, i in pairs}
         terminations = {a: term[i] for a, i in pairs}
@@ -228,6 +229,25 @@ class UavParallelEnv(ParallelEnv[AgentID, ObsType, ActionType]):
         else:
             self.agents = [a for a, i in pairs if not (term[i] or trunc[i])]
         return observations, rewards, terminations, truncations, infos
+
+    def _check_actions(self, actions: Mapping[AgentID, Any], live: list[AgentID]) -> NDArray:
+        """The live agents' actions as one (k, A) array; exact per-agent errors otherwise."""
+        rows = [actions[a] for a in live]
+        try:
+            arr = np.asarray(rows)
+        except (ValueError, TypeError):
+            arr = None
+        if (
+            arr is None
+            or arr.dtype.kind not in "fiub"
+            or arr.shape != (len(live), self._a_dim)
+            or not np.isfinite(arr).all()
+        ):
+            # Slow path: find the first bad action and say what is wrong with it.
+            arr = np.stack(
+                [check_agent_action(r, a, self._a_dim) for a, r in zip(live, rows, strict=True)]
+            )
+        return arr
 
     def _infos(self, agents: list[AgentID]) -> dict[AgentID, dict[str, Any]]:
         b = self._batch
