@@ -178,3 +178,15 @@ def test_vector_render() -> None:
     v.reset()
     frames = v.render()
     assert len(frames) == 2 and frames[0].shape == (480, 480, 3) and frames[0].dtype == np.uint8
+
+
+def test_public_exports_and_registration_on_import() -> None:
+    import subprocess
+    import sys
+
+    import uav_env
+
+    assert uav_env.parallel_env is not None and uav_env.UavVectorEnv is UavVectorEnv
+    code = "import uav_env, gymnasium as g; print(sorted(i for i in g.registry if 'uav_env' in i))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == str(sorted(GYM_IDS))
