@@ -208,6 +208,33 @@ impl CostModel {
         }
         total
     }
+
+    /// Λ_i(h) (eq. 13) for h given on the planned axes only (D = 2 in planar planning, 3
+    /// otherwise): the same sum as [`CostModel::eval`] without building or projecting vectors,
+    /// for the PSO's inner loop.
+    #[inline]
+    pub fn eval_axes<const D: usize>(&self, h: &[f64; D]) -> f64 {
+        let dist = |v: &Vector3<f64>| {
+            let mut s2 = 0.0;
+            for k in 0..D {
+                let e = v[k] - h[k];
+                s2 += e * e;
+            }
+            s2.sqrt()
+        };
+        let mut total = self.rho * self.phi.eval(dist(&self.to_target) - self.target_distance);
+        for t in &self.terms[..self.len] {
+            let d = dist(&t.rel);
+            let a = 1.0 + exp(self.c_over_sigma - d * self.inv_sigma);
+            let e = d - t.desired;
+            total += if t.obstacle {
+                a * self.phi.eval(e.min(0.0))
+            } else {
+                a * self.phi.eval(e)
+            };
+        }
+        total
+    }
 }
 
 /// Λ_i(h) of eq. 13 for one candidate h. Build a [`CostModel`] to evaluate many candidates.
@@ -242,14 +269,29 @@ fn clip_box(h: &Vector3<f64>, h_box: f64, planar: bool) -> Vector3<f64> {
 /// answer). Scaling down never leaves the box; scaling up can only when h_min > h_box, and then
 /// the box is re-applied and wins, because the box is the action space.
 pub fn clamp_displacement(h: &Vector3<f64>, cost: &CostParams, planar: bool) -> Vector3<f64> {
-    let v = clip_box(h, cost.h_box, planar);
-    let n = v.norm();
+    if planar {
+        let [x, y] = clamp_axes(&[h.x, h.y], cost);
+        Vector3::new(x, y, 0.0)
+    } else {
+        Vector3::from(clamp_axes(&[h.x, h.y, h.z], cost))
+    }
+}
+
+/// [`clamp_displacement`] on the planned axes only (D = 2 planar, 3 otherwise).
+#[inline]
+pub fn clamp_axes<const D: usize>(h: &[f64; D], cost: &CostParams) -> [f64; D] {
+    let hb = cost.h_box;
+    let clip = |v: &[f64; D]| v.map(|x| if x.is_nan() { 0.0 } else { x.clamp(-hb, hb) });
+    let v = clip(h);
+    let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
     if n == 0.0 {
         v
     } else if n < cost.h_min {
-        clip_box(&(v * (cost.h_min / n)), cost.h_box, planar)
+        let k = cost.h_min / n;
+        clip(&v.map(|x| x * k))
     } else if n > cost.h_max {
-        v * (cost.h_max / n)
+        let k = cost.h_max / n;
+        v.map(|x| x * k)
     } else {
         v
     }

@@ -33,7 +33,7 @@ use nalgebra::Vector3;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
-use super::cost::{check_params, clamp_displacement, project, CostModel};
+use super::cost::{check_params, clamp_axes, project, CostModel};
 use super::{LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
 use crate::params::CostParams;
@@ -146,17 +146,18 @@ pub struct Pso {
     params: PsoParams,
 }
 
+/// Particle storage, reused across plans (thread-local). Positions on the planned axes only.
 #[derive(Debug, Default)]
-struct Swarm {
-    x: Vec<Vector3<f64>>,
-    v: Vec<Vector3<f64>>,
-    best: Vec<Vector3<f64>>,
+struct Swarm<const D: usize> {
+    x: Vec<[f64; D]>,
+    v: Vec<[f64; D]>,
+    best: Vec<[f64; D]>,
     best_cost: Vec<f64>,
-    cost: Vec<f64>,
 }
 
 thread_local! {
-    static SWARM: RefCell<Swarm> = RefCell::new(Swarm::default());
+    static SWARM2: RefCell<Swarm<2>> = RefCell::new(Swarm::default());
+    static SWARM3: RefCell<Swarm<3>> = RefCell::new(Swarm::default());
 }
 
 /// The displacement to the nearest point of the target ring (sphere in 3-D),
@@ -195,45 +196,44 @@ impl Pso {
         })
     }
 
-    fn random_particle(&self, rng: &mut Rng) -> Vector3<f64> {
+    fn random_particle<const D: usize>(&self, rng: &mut Rng) -> [f64; D] {
         let hb = self.cost.h_box;
-        let mut u = || hb * (2.0 * rng.random::<f64>() - 1.0);
-        let h = Vector3::new(u(), u(), if self.planar { 0.0 } else { u() });
-        clamp_displacement(&h, &self.cost, self.planar)
+        let h: [f64; D] = std::array::from_fn(|_| hb * (2.0 * rng.random::<f64>() - 1.0));
+        clamp_axes(&h, &self.cost)
     }
 
-    fn search(
+    /// The swarm search on the planned axes (D = 2 planar, 3 otherwise).
+    fn search<const D: usize>(
         &self,
         model: &CostModel,
         view: &LocalView,
         rng: &mut Rng,
-        s: &mut Swarm,
+        s: &mut Swarm<D>,
     ) -> Vector3<f64> {
         let n = self.params.particles;
-        let dim = if self.planar { 2 } else { 3 };
         let (a, b1, b2) = (self.params.inertia, self.params.b1, self.params.b2);
-        s.x.resize(n, Vector3::zeros());
-        s.v.resize(n, Vector3::zeros());
-        s.best.resize(n, Vector3::zeros());
+        s.x.resize(n, [0.0; D]);
+        s.v.resize(n, [0.0; D]);
+        s.best.resize(n, [0.0; D]);
         s.best_cost.resize(n, 0.0);
-        s.cost.resize(n, 0.0);
 
-        let mut g = Vector3::zeros();
+        let axes = |h: &Vector3<f64>| -> [f64; D] { std::array::from_fn(|k| h[k]) };
+        let mut g = [0.0; D];
         let mut g_cost = f64::INFINITY;
         let seeds = [
-            clamp_displacement(&view.last_h, &self.cost, self.planar),
-            clamp_displacement(&ring_step(view, self.planar), &self.cost, self.planar),
+            clamp_axes(&axes(&view.last_h), &self.cost),
+            clamp_axes(&axes(&ring_step(view, self.planar)), &self.cost),
         ];
         for k in 0..n {
             // h = 0 is the dead-band's answer only: a zero seed would let the swarm stop an
             // agent outside the dead-band, so it is replaced by a random particle.
             let x = match seeds.get(k) {
-                Some(h) if *h != Vector3::zeros() => *h,
+                Some(h) if *h != [0.0; D] => *h,
                 _ => self.random_particle(rng),
             };
-            let c = model.eval(&x);
+            let c = model.eval_axes(&x);
             s.x[k] = x;
-            s.v[k] = Vector3::zeros();
+            s.v[k] = [0.0; D];
             s.best[k] = x;
             s.best_cost[k] = c;
             if c < g_cost || k == 0 {
@@ -243,13 +243,11 @@ impl Pso {
         }
 
         for _ in 0..self.params.iterations {
-            // One round: move every particle against this round's P2, evaluate all, then
-            // update the bests.
-            for k in 0..n {
-                let x = s.x[k];
-                let p1 = s.best[k];
-                let mut vel = s.v[k];
-                for d in 0..dim {
+            // One synchronous round: every particle moves against this round's P2, then all are
+            // evaluated and the bests updated (so P2 changes between rounds, not within one).
+            for ((x, vel), p1) in s.x.iter_mut().zip(s.v.iter_mut()).zip(s.best.iter()) {
+                let mut moved = *x;
+                for d in 0..D {
                     let (r1, r2) = if self.params.deterministic {
                         (0.5, 0.5)
                     } else {
@@ -257,28 +255,37 @@ impl Pso {
                     };
                     // Eq. 14 (eqs. 15–16 with r = ½).
                     vel[d] = a * vel[d] + b1 * r1 * (p1[d] - x[d]) + b2 * r2 * (g[d] - x[d]);
+                    moved[d] += vel[d];
                 }
                 // Back into the eq. 11 region; the velocity becomes the move actually made.
-                let moved = clamp_displacement(&(x + vel), &self.cost, self.planar);
-                s.v[k] = moved - x;
-                s.x[k] = moved;
+                let moved = clamp_axes(&moved, &self.cost);
+                for d in 0..D {
+                    vel[d] = moved[d] - x[d];
+                }
+                *x = moved;
             }
-            for k in 0..n {
-                s.cost[k] = model.eval(&s.x[k]);
-            }
-            for k in 0..n {
-                let c = s.cost[k];
-                if c < s.best_cost[k] {
-                    s.best_cost[k] = c;
-                    s.best[k] = s.x[k];
-                    if c < g_cost {
-                        g_cost = c;
-                        g = s.x[k];
+            let mut round_best = (g_cost, g);
+            for ((x, p1), p1_cost) in
+                s.x.iter()
+                    .zip(s.best.iter_mut())
+                    .zip(s.best_cost.iter_mut())
+            {
+                let c = model.eval_axes(x);
+                if c < *p1_cost {
+                    *p1_cost = c;
+                    *p1 = *x;
+                    if c < round_best.0 {
+                        round_best = (c, *x);
                     }
                 }
             }
+            (g_cost, g) = round_best;
         }
-        g
+        let mut h = Vector3::zeros();
+        for d in 0..D {
+            h[d] = g[d];
+        }
+        h
     }
 }
 
@@ -291,7 +298,11 @@ impl Planner for Pso {
         if !here.is_finite() || here < self.cost.lambda_min {
             return Vector3::zeros();
         }
-        SWARM.with_borrow_mut(|s| self.search(&model, view, rng, s))
+        if self.planar {
+            SWARM2.with_borrow_mut(|s| self.search::<2>(&model, view, rng, s))
+        } else {
+            SWARM3.with_borrow_mut(|s| self.search::<3>(&model, view, rng, s))
+        }
     }
 }
 

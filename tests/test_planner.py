@@ -1,0 +1,153 @@
+"""The paper's planner and baselines in closed loop: the reproduction acceptance of SPEC §9."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import uav_env
+from uav_env.experiments import run_metrics, simulate
+from uav_env.experts import APFExpert, MPCExpert, PSOExpert, make_expert
+
+D_P = 1.9
+D_IJ = 2 * 1.9 * np.cos(np.pi / 6)
+
+
+@pytest.fixture(scope="module")
+def pso_fixed() -> uav_env.experiments.Trace:
+    return simulate("pso", "fixed_target", runs=20, seed=0)
+
+
+def test_pso_reproduces_the_paper_formation(pso_fixed) -> None:
+    tr = pso_fixed
+    m = run_metrics(tr)
+    # Every agent of every run ends inside the dead-band (Λ_i < Λ_min).
+    assert (tr.cost[-1] < tr.lambda_min).all()
+    assert (np.abs(tr.d_t[-1] - D_P) <= 0.1).all(), tr.d_t[-1]
+    assert (np.abs(tr.d_i[-1] - D_IJ) <= 0.2).all(), tr.d_i[-1]
+    assert (tr.d_min > 0.5).all(), "some pair came closer than c = 0.5 m"
+    assert m.collisions.sum() == 0
+    # SPEC §9's independent prototype: t_c = 6.3 ± 1.0 s (worst 7.9), D_T = 1.895 ± 0.007,
+    # D_I = 3.268 ± 0.015. Ours must be in the same place.
+    assert m.converged.all()
+    assert 4.5 < m.t_c.mean() < 8.0 and m.t_c.max() < 10.0, m.t_c
+    assert abs(m.final_d_t.mean() - 1.895) < 0.02
+    assert abs(m.final_d_i.mean() - 3.268) < 0.04
+
+
+def test_pso_agents_stop_at_the_ring(pso_fixed) -> None:
+    tr = pso_fixed
+    # After convergence nobody moves: the last 5 s of positions are still.
+    late = tr.position[-50:]
+    assert np.abs(late - late[-1]).max() < 0.01
+
+
+def test_member_failure_survivors_reach_the_ring() -> None:
+    tr = simulate("pso", "member_failure", runs=20, seed=0)
+    n_end = tr.alive[-1].sum(-1)
+    assert (n_end == 2).all()
+    dist = np.linalg.norm(tr.position[-1, :, :, :2] - tr.target[-1, :, None, :2], axis=-1)
+    survivors = dist[tr.alive[-1]]
+    assert (np.abs(survivors - D_P) <= 0.15).all(), survivors
+    assert run_metrics(tr).collisions.sum() == 0
+    # The failed member landed (on the floor, status landed).
+    assert (tr.position[-1, :, 0, 2] == 0.0).all()
+
+
+def test_switching_target_reforms_after_every_switch() -> None:
+    tr = simulate("pso", "switching_target", runs=8, seed=1)
+    for leg in np.unique(tr.legs):
+        end = np.flatnonzero(tr.legs == leg)[-1]
+        assert (np.abs(tr.d_t[end] - D_P) <= 0.1).all(), (leg, tr.d_t[end])
+        assert (np.abs(tr.d_i[end] - D_IJ) <= 0.2).all(), (leg, tr.d_i[end])
+    assert len(np.unique(tr.legs)) == 4
+    assert (tr.d_min > 0.5).all()
+
+
+@pytest.mark.parametrize("scenario", ["disturbance", "moving_target"])
+def test_tracking_error_is_bounded_under_disturbances(scenario: str) -> None:
+    tr = simulate("pso", scenario, runs=10, seed=2)
+    m = run_metrics(tr)
+    half = len(tr.time) // 2
+    # Documented in the README: mean |D_T − d_p| over the second half ≈ 0.03 m, worst sample
+    # a few tenths after a kick.
+    assert m.tracking.mean() < 0.06, m.tracking
+    assert np.abs(tr.d_t[half:] - D_P).max() < 0.5
+    assert (tr.d_min > 0.5).all()
+
+
+@pytest.mark.parametrize("planner", ["apf", "mpc"])
+def test_baselines_reach_the_ring(planner: str) -> None:
+    tr = simulate(planner, "fixed_target", runs=6, seed=0)
+    assert (np.abs(tr.d_t[-1] - D_P) <= 0.1).all(), tr.d_t[-1]
+    assert (np.abs(tr.d_i[-1] - D_IJ) <= 0.2).all(), tr.d_i[-1]
+    assert (tr.d_min > 0.5).all()
+
+
+def test_expert_from_observations_matches_the_batch() -> None:
+    b = uav_env.FleetBatch(4, seed=3, num_threads=1)
+    e = PSOExpert(b, seed=3)
+    for _ in range(5):
+        assert np.array_equal(e.act(b.obs), b.expert_actions("pso"))
+        b.step(b.expert_actions("apf"))
+
+
+def test_expert_act_accepts_dicts_rows_and_single_observations() -> None:
+    env = uav_env.FleetBatch(1, seed=0)
+    e = APFExpert(env)
+    obs = env.obs[0]
+    rows = e.act(obs)
+    assert rows.shape == (3, 2) and rows.dtype == np.float32
+    d = e.act({f"uav_{i}": obs[i] for i in range(3)})
+    assert set(d) == {"uav_0", "uav_1", "uav_2"}
+    assert np.array_equal(np.stack(list(d.values())), rows)
+    assert np.array_equal(e.act(obs[1]), rows[1])
+    act, state = e.predict(obs)
+    assert state is None and np.array_equal(act, rows)
+    assert (np.abs(rows) <= 1).all()
+
+
+def test_expert_bad_input() -> None:
+    e = MPCExpert(scenario="fixed_target", n_agents=3)
+    with pytest.raises(uav_env.ShapeError, match=r"expected \(B, 38\)"):
+        e.act(np.zeros((2, 5), np.float32))
+    with pytest.raises(uav_env.NonFiniteError):
+        e.act(np.full((1, 38), np.nan, np.float32))
+    with pytest.raises(uav_env.ConfigError, match="valid experts are"):
+        make_expert("lqr")
+    with pytest.raises(uav_env.InputTypeError, match="cannot find a uav_env FleetBatch"):
+        PSOExpert(object())
+    with pytest.raises(uav_env.ConfigError, match="thrust_rates"):
+        PSOExpert(scenario="fixed_target", action_mode="thrust_rates")
+
+
+@pytest.mark.parametrize(
+    ("planner", "message"),
+    [
+        ({"pso": {"inertia": 1.2}}, "convergence region"),
+        ({"pso": {"b1": 4.0, "b2": 4.0}}, "convergence region"),
+        ({"pso": {"particles": 0}}, "particles"),
+        ({"pso": {"swarm": 3}}, "unknown field `swarm`"),
+    ],
+)
+def test_planner_parameters_are_validated(planner: dict, message: str) -> None:
+    with pytest.raises(uav_env.ConfigError, match=message):
+        PSOExpert(scenario="fixed_target", planner=planner)
+    b = uav_env.FleetBatch(1, seed=0)
+    with pytest.raises(uav_env.ConfigError, match=message):
+        b.set_planner_config(**planner)
+
+
+def test_divergent_pso_needs_an_explicit_override() -> None:
+    e = PSOExpert(
+        scenario="fixed_target", planner={"pso": {"inertia": 1.2, "allow_divergent": True}}
+    )
+    assert e.planner_config["pso"]["inertia"] == 1.2
+
+
+def test_deterministic_pso_variant_runs_and_converges() -> None:
+    b = uav_env.FleetBatch(4, seed=5, num_threads=1, autoreset="disabled")
+    b.set_planner_config(pso={"deterministic": True})
+    for _ in range(b.max_steps):
+        b.step(b.expert_actions("pso"))
+    assert (np.abs(b.metrics[:, 0] - D_P) <= 0.15).all()

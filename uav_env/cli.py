@@ -1,0 +1,154 @@
+"""The ``uav-env`` command line.
+
+uav-env paper [--runs 20] [--out DIR]    the paper's experiments: tables and figures
+uav-env demo  [--scenario S] [--expert pso] [--gif FILE]   fly one fleet, print metrics
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+import uav_env
+from uav_env.batch import EXPERTS, SCENARIOS, FleetBatch
+
+
+def _demo(args: argparse.Namespace) -> int:
+    b = FleetBatch(1, args.scenario, args.n_agents, args.seed, num_threads=1, autoreset="disabled")
+    print(
+        f"uav_env {uav_env.__version__}: {args.n_agents} drones, scenario {args.scenario!r}, "
+        f"expert {args.expert!r}, {b.max_steps} steps of {b.config['plan_dt']} s "
+        f"({b.substeps} RK4 substeps each)"
+    )
+    d_ij = b.pair_distances
+    desired = d_ij[np.triu_indices(args.n_agents, 1)].mean() if args.n_agents > 1 else np.nan
+    print(f"desired: D_T = {b.config['target_distance']:.3f} m, D_I = {desired:.3f} m")
+    print("   t (s) |  D_T (m) |  D_I (m) | d_min (m) | live | Λ_i < Λ_min")
+    frames = []
+    if args.gif:
+        from uav_env.render import FleetRenderer
+
+        renderer = FleetRenderer()
+        frames.append(renderer.draw_batch(b, 0))
+    t0 = time.perf_counter()
+    every = max(1, round(2.0 / b.config["plan_dt"]))
+    for k in range(b.max_steps):
+        b.step(b.expert_actions(args.expert))
+        if args.gif:
+            frames.append(renderer.draw_batch(b, 0))
+        if (k + 1) % every == 0 or k + 1 == b.max_steps:
+            m = b.metrics[0]
+            live = b.alive[0]
+            band = int(((b.cost[0] < b.config["cost"]["lambda_min"]) & live).sum())
+            print(
+                f"{b.time[0]:8.1f} | {m[0]:8.3f} | {m[1]:8.3f} | {m[2]:9.3f} | "
+                f"{int(live.sum()):4d} | {band}/{int(live.sum())}"
+            )
+        if b.done[0]:
+            break
+    wall = time.perf_counter() - t0
+    print(f"simulated {b.time[0]:.1f} s in {wall:.2f} s wall ({b.time[0] / wall:.0f}× real time)")
+    if args.gif:
+        from uav_env.render import write_video
+
+        write_video(frames, args.gif, fps=round(1 / b.config["plan_dt"]))
+        print(f"wrote {args.gif}")
+    return 0
+
+
+def _paper(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from uav_env.experiments import (
+        PAPER_FIGURES,
+        markdown_table,
+        plot_scenario,
+        simulate,
+        summarise,
+    )
+
+    out = Path(args.out)
+    planners = list(args.planners)
+    jobs = [(s, p) for s in args.scenarios for p in planners]
+    probe = {s: FleetBatch(1, s, args.n_agents, 0, num_threads=1).max_steps for s in args.scenarios}
+    total = sum(probe[s] for s, _ in jobs)
+    report = [
+        f"# uav_env {uav_env.__version__}: the paper's experiments",
+        "",
+        f"{args.runs} seeded runs per scenario (the same initial conditions for every planner), "
+        f"{args.n_agents} agents, seed {args.seed}. Mean ± std over runs; t_c is the time after "
+        "which |D_T − d_p| ≤ 0.1 m and |D_I − d_ij| ≤ 0.1 m hold to the end (per leg for the "
+        "switching target); min d_min over all runs; collisions in colliding pair-steps; "
+        "tracking = mean |D_T − d_p| over the second half.",
+    ]
+    t0 = time.perf_counter()
+    traces: dict[str, list] = {s: [] for s in args.scenarios}
+    with tqdm(total=total, unit="step", desc="paper", disable=args.quiet) as bar:
+        for s, p in jobs:
+            bar.set_postfix_str(f"{s}/{p}")
+            traces[s].append(
+                simulate(
+                    p,
+                    s,
+                    runs=args.runs,
+                    seed=args.seed,
+                    n_agents=args.n_agents,
+                    progress=bar.update,
+                )
+            )
+    for s in args.scenarios:
+        table = markdown_table([summarise(tr) for tr in traces[s]])
+        report += ["", f"## {s} ({PAPER_FIGURES[s]})", "", table]
+        if not args.no_figures:
+            files = plot_scenario(traces[s], out)
+            report += ["", " ".join(f"![{f.stem}]({f.name})" for f in files)]
+    report += ["", f"Wall time: {time.perf_counter() - t0:.1f} s."]
+    text = "\n".join(report)
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").write_text(text + "\n")
+    print(f"\nwrote {out / 'report.md'}" + ("" if args.no_figures else " and the figures"))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="uav-env", description="uav_env command line")
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("demo", help="fly one fleet with an expert and print its metrics")
+    d.add_argument("--scenario", choices=SCENARIOS, default="fixed_target")
+    d.add_argument("--n-agents", type=int, default=3)
+    d.add_argument("--expert", choices=EXPERTS, default="pso")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument(
+        "--gif", type=Path, default=None, help="also record the flight (.gif, or .mp4 with ffmpeg)"
+    )
+    d.set_defaults(func=_demo)
+    r = sub.add_parser("paper", help="run the paper's experiments: tables and figures")
+    r.add_argument("--runs", type=int, default=20)
+    r.add_argument("--out", default="paper_results")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--n-agents", type=int, default=3)
+    r.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
+    r.add_argument("--planners", nargs="+", choices=EXPERTS, default=list(EXPERTS))
+    r.add_argument("--no-figures", action="store_true")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_paper)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except uav_env.UavEnvError as e:
+        print(f"uav-env: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,343 @@
+"""The paper's experiments (§3.2, §4.2–4.5): run planners on the scenarios over many seeded
+runs at once (one FleetBatch, one fleet per run), compute the metrics of SPEC §7, print tables
+and draw the figures analogous to the paper's.
+
+Every planner sees the same initial conditions: run k of a scenario is fleet k of a batch built
+with the same seed, whatever the planner.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uav_env.batch import FleetBatch
+
+__all__ = [
+    "PAPER_FIGURES",
+    "RunMetrics",
+    "Trace",
+    "markdown_table",
+    "plot_scenario",
+    "run_metrics",
+    "simulate",
+    "summarise",
+]
+
+#: A policy maps observations (E, n, O) to actions (E, n, A).
+Policy = Callable[[NDArray[np.float32]], NDArray[np.float32]]
+
+#: Which of the paper's figures each scenario's plots correspond to.
+PAPER_FIGURES: dict[str, str] = {
+    "fixed_target": "Figs 2–5",
+    "switching_target": "Figs 7–9",
+    "disturbance": "Figs 10–11",
+    "moving_target": "Figs 12–14",
+    "member_failure": "Figs 15–16",
+}
+
+#: Band around the desired distances that counts as converged, m (SPEC §7).
+TOLERANCE = 0.1
+
+
+@dataclass
+class Trace:
+    """Time series of one planner on one scenario, over E runs (fleets)."""
+
+    planner: str
+    scenario: str
+    time: NDArray[np.float64]  # (T+1,)
+    d_t: NDArray[np.float64]  # (T+1, E)
+    d_i: NDArray[np.float64]  # (T+1, E)
+    d_min: NDArray[np.float64]  # (T+1, E)
+    collisions: NDArray[np.float64]  # (T+1, E)
+    desired_d_i: NDArray[np.float64]  # (T+1, E): mean desired distance of the live pairs
+    position: NDArray[np.float64]  # (T+1, E, n, 3)
+    target: NDArray[np.float64]  # (T+1, E, 3)
+    alive: NDArray[np.bool_]  # (T+1, E, n)
+    cost: NDArray[np.float64]  # (T+1, E, n)
+    effort: NDArray[np.float64]  # (T, E): mean ‖action‖ of the live agents
+    target_distance: float
+    lambda_min: float
+    legs: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))  # (T+1,)
+
+
+def _desired_mean(pairs: NDArray[np.float64], alive: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Mean desired distance over the live pairs of each fleet: (E, n) → (E,)."""
+    n = pairs.shape[0]
+    iu = np.triu_indices(n, 1)
+    if len(iu[0]) == 0:
+        return np.full(alive.shape[0], np.nan)
+    live = alive[:, iu[0]] & alive[:, iu[1]]
+    d = pairs[iu]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (live * d).sum(1) / live.sum(1)
+
+
+def simulate(
+    planner: str | Policy,
+    scenario: str = "fixed_target",
+    runs: int = 20,
+    seed: int = 0,
+    n_agents: int = 3,
+    name: str | None = None,
+    num_threads: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    **config: Any,
+) -> Trace:
+    """Fly `runs` fleets of `scenario` for one episode under `planner` (an expert name or a
+    policy on (E, n, O) observations) and record the metrics."""
+    b = FleetBatch(runs, scenario, n_agents, seed, num_threads, autoreset="disabled", **config)
+    steps = b.max_steps
+    pairs = b.pair_distances
+    cfg = b.config
+    target_legs = cfg["target"]["kind"] == "switching"
+    interval = cfg["target"].get("interval", math.inf)
+
+    def record() -> tuple:
+        m = b.metrics
+        return (
+            m[:, 0].copy(),
+            m[:, 1].copy(),
+            m[:, 2].copy(),
+            m[:, 3].copy(),
+            _desired_mean(pairs, b.alive),
+            b.position.copy(),
+            b.target_position.copy(),
+            b.alive.copy(),
+            b.cost.copy(),
+        )
+
+    rows = [record()]
+    effort = []
+    times = [0.0]
+    for _ in range(steps):
+        a = b.expert_actions(planner) if isinstance(planner, str) else planner(b.obs.copy())
+        a = np.asarray(a, np.float32)
+        live = b.alive
+        norms = np.linalg.norm(a, axis=-1)
+        with np.errstate(invalid="ignore"):
+            effort.append((norms * live).sum(1) / np.maximum(live.sum(1), 1))
+        b.step(a)
+        rows.append(record())
+        times.append(float(b.time[0]))
+        if progress is not None:
+            progress(1)
+    cols = list(zip(*rows, strict=True))
+    t = np.asarray(times)
+    legs = np.floor(t / interval + 1e-9).astype(np.int64) if target_legs else np.zeros_like(t, int)
+    # A leg that starts on the episode's last second (the switch due at the very end) has no
+    # time to form: drop it, so "final" means the end of the last full leg.
+    if target_legs:
+        keep = legs <= legs[t <= t[-1] - 1.0].max()
+        rows = [r for r, k in zip(rows, keep, strict=True) if k]
+        cols = list(zip(*rows, strict=True))
+        effort = [x for x, k in zip(effort, keep[1:], strict=True) if k]
+        t, legs = t[keep], legs[keep]
+    return Trace(
+        planner=name or (planner if isinstance(planner, str) else "policy"),
+        scenario=scenario,
+        time=t,
+        d_t=np.stack(cols[0]),
+        d_i=np.stack(cols[1]),
+        d_min=np.stack(cols[2]),
+        collisions=np.stack(cols[3]),
+        desired_d_i=np.stack(cols[4]),
+        position=np.stack(cols[5]),
+        target=np.stack(cols[6]),
+        alive=np.stack(cols[7]),
+        cost=np.stack(cols[8]),
+        effort=np.stack(effort),
+        target_distance=float(cfg["target_distance"]),
+        lambda_min=float(cfg["cost"]["lambda_min"]),
+        legs=legs,
+    )
+
+
+@dataclass
+class RunMetrics:
+    """SPEC §7 metrics of every run of a trace (arrays of length E)."""
+
+    t_c: NDArray[np.float64]  # convergence time (mean over legs), s; NaN if not converged
+    converged: NDArray[np.bool_]
+    final_d_t: NDArray[np.float64]
+    final_d_i: NDArray[np.float64]
+    min_d_min: NDArray[np.float64]
+    collisions: NDArray[np.float64]  # colliding pair-steps
+    overshoot: NDArray[np.float64]  # max(0, d_p − min D_T) after first reaching the ring, m
+    oscillation: NDArray[np.float64]  # std of D_T after t_c, m
+    tracking: NDArray[np.float64]  # mean |D_T − d_p| over the second half, m
+    path_length: NDArray[np.float64]  # mean per live agent, m
+    effort: NDArray[np.float64]  # mean ‖action‖
+    in_dead_band: NDArray[np.float64]  # fraction of live agents with Λ_i < Λ_min at the end
+
+
+def _convergence(t: NDArray, ok: NDArray) -> float:
+    """First time after which `ok` holds to the end (NaN if the last sample fails)."""
+    if not ok[-1]:
+        return math.nan
+    bad = np.flatnonzero(~ok)
+    return float(t[0] if len(bad) == 0 else t[bad[-1] + 1])
+
+
+def run_metrics(tr: Trace) -> RunMetrics:
+    """Compute the SPEC §7 metrics of each run."""
+    e = tr.d_t.shape[1]
+    dp = tr.target_distance
+    ok_t = np.abs(tr.d_t - dp) <= TOLERANCE
+    with np.errstate(invalid="ignore"):
+        ok_i = np.isnan(tr.d_i) | (np.abs(tr.d_i - tr.desired_d_i) <= TOLERANCE)
+    ok = ok_t & ok_i
+    t_c = np.full(e, math.nan)
+    osc = np.full(e, math.nan)
+    over = np.zeros(e)
+    for k in range(e):
+        per_leg, settled = [], []
+        for leg in np.unique(tr.legs):
+            sel = np.flatnonzero(tr.legs == leg)
+            tl = tr.time[sel]
+            c = _convergence(tl, ok[sel, k])
+            per_leg.append(c - tl[0])
+            if not math.isnan(c):
+                settled.append(tr.d_t[sel[tl >= c], k])
+        t_c[k] = float(np.mean(per_leg))
+        if settled and not math.isnan(t_c[k]):
+            osc[k] = float(np.nanstd(np.concatenate(settled)))
+        reached = np.flatnonzero(tr.d_t[:, k] <= dp)
+        if len(reached):
+            over[k] = max(0.0, dp - float(np.nanmin(tr.d_t[reached[0] :, k])))
+    steps = np.linalg.norm(np.diff(tr.position, axis=0), axis=-1)  # (T, E, n)
+    live = tr.alive[:-1] | tr.alive[1:]
+    path = (steps * live).sum(0).sum(-1) / np.maximum(tr.alive[0].sum(-1), 1)
+    half = len(tr.time) // 2
+    alive_end = tr.alive[-1]
+    band = (tr.cost[-1] < tr.lambda_min) & alive_end
+    return RunMetrics(
+        t_c=t_c,
+        converged=~np.isnan(t_c),
+        final_d_t=tr.d_t[-1],
+        final_d_i=tr.d_i[-1],
+        min_d_min=np.nanmin(tr.d_min, axis=0) if tr.alive.shape[-1] > 1 else np.full(e, np.nan),
+        collisions=tr.collisions.sum(0),
+        overshoot=over,
+        oscillation=osc,
+        tracking=np.nanmean(np.abs(tr.d_t[half:] - dp), axis=0),
+        path_length=path,
+        effort=tr.effort.mean(0),
+        in_dead_band=band.sum(-1) / np.maximum(alive_end.sum(-1), 1),
+    )
+
+
+def _ms(x: NDArray[np.float64], digits: int = 2) -> str:
+    x = np.asarray(x, float)
+    x = x[~np.isnan(x)]
+    if len(x) == 0:
+        return "—"
+    return f"{x.mean():.{digits}f} ± {x.std():.{digits}f}"
+
+
+def summarise(tr: Trace) -> dict[str, str]:
+    """One table row: mean ± std over the runs (min for d_min, totals for collisions)."""
+    m = run_metrics(tr)
+    return {
+        "planner": tr.planner,
+        "converged": f"{int(m.converged.sum())}/{len(m.converged)}",
+        "t_c (s)": _ms(m.t_c, 1),
+        "final D_T (m)": _ms(m.final_d_t, 3),
+        "final D_I (m)": _ms(m.final_d_i, 3),
+        "min d_min (m)": f"{np.nanmin(m.min_d_min):.2f}" if np.isfinite(m.min_d_min).any() else "—",
+        "collisions": f"{int(m.collisions.sum())}",
+        "overshoot (m)": _ms(m.overshoot, 2),
+        "osc. std (m)": _ms(m.oscillation, 3),
+        "tracking (m)": _ms(m.tracking, 3),
+        "path (m)": _ms(m.path_length, 1),
+        "dead-band": f"{100 * m.in_dead_band.mean():.0f} %",
+    }
+
+
+def markdown_table(rows: Sequence[dict[str, str]]) -> str:
+    """Rows of equal keys as a markdown table."""
+    if not rows:
+        return ""
+    keys = list(rows[0])
+    out = ["| " + " | ".join(keys) + " |", "|" + "|".join("---" for _ in keys) + "|"]
+    out += ["| " + " | ".join(r[k] for k in keys) + " |" for r in rows]
+    return "\n".join(out)
+
+
+_COLOURS = {"pso": "tab:blue", "apf": "tab:orange", "mpc": "tab:green", "ppo": "tab:red"}
+
+
+def plot_scenario(traces: Sequence[Trace], out: Path, run: int = 0) -> list[Path]:
+    """Write the scenario's figures: trajectories of run `run` per planner, and the mean
+    inter-agent distance and mean distance to target over time (mean and min–max band over
+    runs, desired values dashed). Returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    scen = traces[0].scenario
+    files = []
+    fig, axes = plt.subplots(1, len(traces), figsize=(4.2 * len(traces), 4.2), squeeze=False)
+    for ax, tr in zip(axes[0], traces, strict=True):
+        pos = tr.position[:, run]
+        tgt = tr.target[:, run]
+        ax.plot(tgt[:, 0], tgt[:, 1], "k:", lw=1, label="target path")
+        ring = np.linspace(0, 2 * np.pi, 100)
+        c = tgt[-1]
+        ax.plot(
+            c[0] + tr.target_distance * np.cos(ring),
+            c[1] + tr.target_distance * np.sin(ring),
+            "k--",
+            lw=0.8,
+            label="desired ring",
+        )
+        for i in range(pos.shape[1]):
+            alive = tr.alive[:, run, i]
+            ax.plot(pos[:, i, 0], pos[:, i, 1], lw=1.3)
+            ax.plot(*pos[0, i, :2], "o", ms=5, color="grey")
+            ax.plot(*pos[-1, i, :2], "x" if not alive[-1] else "^", ms=7, color="black")
+        ax.plot(*c[:2], "k*", ms=10)
+        ax.set_title(f"{tr.planner.upper()} — {scen}")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    f = out / f"{scen}_trajectories.png"
+    fig.savefig(f, dpi=110)
+    plt.close(fig)
+    files.append(f)
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    for tr in traces:
+        col = _COLOURS.get(tr.planner, None)
+        for ax, y in ((a1, tr.d_i), (a2, tr.d_t)):
+            ax.plot(tr.time, np.nanmean(y, 1), color=col, label=tr.planner.upper())
+            ax.fill_between(tr.time, np.nanmin(y, 1), np.nanmax(y, 1), color=col, alpha=0.15)
+    tr = traces[0]
+    a1.plot(tr.time, np.nanmean(tr.desired_d_i, 1), "k--", lw=1, label="desired")
+    a2.axhline(tr.target_distance, color="k", ls="--", lw=1, label="desired")
+    a1.set_title("mean inter-agent distance D_I")
+    a2.set_title("mean distance to target D_T")
+    for ax in (a1, a2):
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("m")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{scen} ({PAPER_FIGURES.get(scen, '')}), {tr.d_t.shape[1]} runs")
+    fig.tight_layout()
+    f = out / f"{scen}_distances.png"
+    fig.savefig(f, dpi=110)
+    plt.close(fig)
+    files.append(f)
+    return files
