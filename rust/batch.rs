@@ -149,6 +149,8 @@ pub struct Fleet {
     /// The episode ended on the last step (and, in next-step mode, awaits its reset).
     pub done: bool,
     pub final_obs: Vec<f32>,
+    /// The ending step's infos, packed as [`final_info_dim`] (same-step mode).
+    pub final_info: Vec<f64>,
     rng_scenario: Rng,
     rng_disturbance: Vec<Rng>,
     pub rng_planner: Vec<Rng>,
@@ -220,6 +222,7 @@ impl Fleet {
             truncated: vec![false; n],
             done: false,
             final_obs: vec![0.0; n * sh.obs_dim()],
+            final_info: vec![0.0; final_info_dim(n)],
             rng_scenario: rng::stream(seed, index, rng::FLEET, Stream::Scenario),
             rng_disturbance: Vec::new(),
             rng_planner: Vec::new(),
@@ -580,6 +583,7 @@ impl Fleet {
         self.done = time_up || self.terminated.iter().all(|t| *t);
         if self.done && mode == AutoReset::SameStep {
             self.final_obs.copy_from_slice(&self.obs);
+            self.pack_final_info();
             let (reward, term, trunc) = (
                 self.reward.clone(),
                 self.terminated.clone(),
@@ -608,6 +612,33 @@ impl Fleet {
             let h = p.plan(&view, &mut self.rng_planner[i]);
             planner::action_of(&h, sh.cfg.cost.h_box, a);
         }
+    }
+}
+
+/// Length of one fleet's packed final info: per agent position (3), Λ_i (1), status (1); then
+/// D_T, D_I, d_min, collisions and the episode time.
+pub fn final_info_dim(n: usize) -> usize {
+    5 * n + N_METRICS + 1
+}
+
+impl Fleet {
+    /// Keep the ending step's infos before a same-step reset overwrites them.
+    fn pack_final_info(&mut self) {
+        let n = self.states.len();
+        let f = &mut self.final_info;
+        for i in 0..n {
+            f[3 * i..3 * i + 3].copy_from_slice(self.states[i].p.as_slice());
+            f[3 * n + i] = self.cost[i];
+            f[4 * n + i] = f64::from(self.status[i] as u8);
+        }
+        let m = &self.metrics;
+        f[5 * n..5 * n + N_METRICS].copy_from_slice(&[
+            m.d_t,
+            m.d_i,
+            m.d_min,
+            f64::from(m.collisions),
+        ]);
+        f[5 * n + N_METRICS] = self.time;
     }
 }
 
@@ -673,6 +704,8 @@ pub struct Outputs<'a> {
     pub done: &'a mut [bool],
     /// [E, n, O]: the last observation of an episode that ended this step (same-step mode)
     pub final_obs: &'a mut [f32],
+    /// [E, final_info_dim(n)]: the ending step's infos (same-step mode)
+    pub final_info: &'a mut [f64],
 }
 
 /// One fleet's share of [`Outputs`].
@@ -691,13 +724,14 @@ struct FleetOut<'a> {
     time: &'a mut f64,
     done: &'a mut bool,
     final_obs: &'a mut [f32],
+    final_info: &'a mut [f64],
 }
 
 impl Outputs<'_> {
     fn check(&self, e: usize, sh: &Shared) -> Result<()> {
         let n = sh.n();
         let o = sh.obs_dim();
-        let checks: [(&str, usize, usize); 14] = [
+        let checks: [(&str, usize, usize); 15] = [
             ("obs", self.obs.len(), e * n * o),
             ("reward", self.reward.len(), e * n),
             ("terminated", self.terminated.len(), e * n),
@@ -712,6 +746,7 @@ impl Outputs<'_> {
             ("time", self.time.len(), e),
             ("done", self.done.len(), e),
             ("final_obs", self.final_obs.len(), e * n * o),
+            ("final_info", self.final_info.len(), e * final_info_dim(n)),
         ];
         for (what, got, want) in checks {
             if got != want {
@@ -742,6 +777,7 @@ impl Outputs<'_> {
         let mut time = self.time.iter_mut();
         let mut done = self.done.iter_mut();
         let mut final_obs = self.final_obs.chunks_mut(n * o);
+        let mut final_info = self.final_info.chunks_mut(final_info_dim(n));
         // Lengths were checked by `check`, so every iterator yields exactly `e` items.
         (0..e)
             .filter_map(|_| {
@@ -760,6 +796,7 @@ impl Outputs<'_> {
                     time: time.next()?,
                     done: done.next()?,
                     final_obs: final_obs.next()?,
+                    final_info: final_info.next()?,
                 })
             })
             .collect()
@@ -787,6 +824,7 @@ impl Fleet {
         *out.done = self.done;
         if with_final {
             out.final_obs.copy_from_slice(&self.final_obs);
+            out.final_info.copy_from_slice(&self.final_info);
         }
     }
 }
@@ -1055,6 +1093,7 @@ pub struct OwnedOutputs {
     pub time: Vec<f64>,
     pub done: Vec<bool>,
     pub final_obs: Vec<f32>,
+    pub final_info: Vec<f64>,
 }
 
 impl OwnedOutputs {
@@ -1075,6 +1114,7 @@ impl OwnedOutputs {
             time: vec![0.0; e],
             done: vec![false; e],
             final_obs: vec![0.0; e * n * o],
+            final_info: vec![0.0; e * final_info_dim(n)],
         }
     }
 
@@ -1094,6 +1134,7 @@ impl OwnedOutputs {
             time: &mut self.time,
             done: &mut self.done,
             final_obs: &mut self.final_obs,
+            final_info: &mut self.final_info,
         }
     }
 }

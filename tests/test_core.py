@@ -292,6 +292,29 @@ def test_same_step_autoreset_keeps_the_final_observation() -> None:
     assert np.abs(b.final_obs[0, :, f] - last[0, :, f]).max() < 0.2
 
 
+def test_same_step_autoreset_keeps_the_ending_infos() -> None:
+    b = FleetBatch(2, seed=8, num_threads=1, episode_time=1.0, autoreset="same_step")
+    twin = FleetBatch(2, seed=8, num_threads=1, episode_time=1.0, autoreset="disabled")
+    a = np.full((2, 3, 2), 0.5, np.float32)
+    for _ in range(10):
+        b.step(a)
+        twin.step(a)
+    f = b.final_infos()
+    assert b.done.all() and (b.time == 0).all()
+    assert np.array_equal(f["position"], twin.position)
+    assert np.array_equal(f["cost"], twin.cost)
+    assert np.array_equal(f["status"], twin.status)
+    assert np.allclose(f["time"], 1.0)
+    assert np.array_equal(f["d_t"], twin.metrics[:, 0])
+
+
+def test_config_type_errors_name_the_field() -> None:
+    with pytest.raises(uav_env.ConfigError, match=r"gains\.zeta: invalid type"):
+        FleetBatch(1, gains={"zeta": "x"})
+    with pytest.raises(uav_env.ConfigError, match=r"disturbance\.impulse_rate = -1"):
+        FleetBatch(1, disturbance={"impulse_rate": -1})
+
+
 def test_obs_layout_is_introspectable() -> None:
     b = FleetBatch(1, n_agents=4, seed=0, start_half_width=1.5)
     f = b.obs_fields

@@ -177,6 +177,25 @@ class FleetBatch:
             out[name] = m[:, k].copy()
         return out
 
+    def final_infos(self) -> dict[str, np.ndarray]:
+        """The ending step's infos (copies) of the fleets whose episode ended on the last step,
+        in same-step autoreset mode, where the reset has already overwritten :meth:`infos`.
+        Rows of fleets that did not end are stale. Keys: ``position`` (E, n, 3), ``cost``,
+        ``status``, ``alive`` (E, n), the metrics and ``time`` (E,)."""
+        f = self._core.final_info
+        e, n = self.num_fleets, self.n_agents
+        status = f[:, 4 * n : 5 * n].astype(np.uint8)
+        out = {
+            "position": f[:, : 3 * n].reshape(e, n, 3).copy(),
+            "cost": f[:, 3 * n : 4 * n].copy(),
+            "status": status,
+            "alive": status == 0,
+            "time": f[:, 5 * n + len(_METRICS)].copy(),
+        }
+        for k, name in enumerate(_METRICS):
+            out[name] = f[:, 5 * n + k].copy()
+        return out
+
     # --- introspection --------------------------------------------------------------------
 
     @property

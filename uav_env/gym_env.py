@@ -403,6 +403,9 @@ class UavVectorEnv(VectorEnv):
                 final[e] = fo[e].copy()
             infos["final_obs"] = final
             infos["_final_obs"] = done.copy()
+            # The ending step's infos: the reset has overwritten this step's for those envs.
+            infos["final_info"] = b.final_infos()
+            infos["_final_info"] = done.copy()
         elif self.autoreset_mode == AutoresetMode.DISABLED:
             self._ended |= done
         return (

@@ -175,12 +175,18 @@ class UavVecEnv(VecEnv):
         idx = np.flatnonzero(dones)
         if idx.size:
             final = b.final_obs.reshape(n_slots, -1)
+            ended_metrics = b.final_infos() if fleet_done.any() else None
             for k, is_end, tl in zip(
                 idx.tolist(), fleet_done[idx].tolist(), trunc[idx].tolist(), strict=True
             ):
                 src = final if is_end else obs_now
                 infos[k]["terminal_observation"] = src[k].copy()
                 infos[k]["TimeLimit.truncated"] = bool(tl and is_end)
+                if is_end and ended_metrics is not None:
+                    e = k // b.n_agents
+                    infos[k]["episode_metrics"] = {
+                        m: float(ended_metrics[m][e]) for m in ("d_t", "d_i", "d_min")
+                    }
         self._active = fleet_done | (before & ~died)
         return obs, rewards, dones, infos
 

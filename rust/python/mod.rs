@@ -10,7 +10,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyType;
 use serde_json::Value;
 
-use crate::batch::{AutoReset, Batch, Outputs, N_METRICS};
+use crate::batch::{final_info_dim, AutoReset, Batch, Outputs, N_METRICS};
 use crate::error::Error;
 use crate::params::Config;
 use crate::planner::{PlannerConfig, PlannerKind};
@@ -82,7 +82,16 @@ pub fn resolve_config(
     }
     let mut v = serde_json::to_value(&base).map_err(|e| Error::config(e.to_string()))?;
     overlay(&mut v, user);
-    let cfg: Config = serde_json::from_value(v).map_err(|e| Error::config(e.to_string()))?;
+    // The path names the offending field (e.g. `gains.zeta: invalid type ...`).
+    let cfg: Config = serde_path_to_error::deserialize(v).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        if path == "." {
+            Error::config(inner.to_string())
+        } else {
+            Error::config(format!("{path}: {inner}"))
+        }
+    })?;
     cfg.validate()?;
     Ok(cfg)
 }
@@ -103,6 +112,7 @@ struct Buffers {
     time: Py<PyArray1<f64>>,
     done: Py<PyArray1<bool>>,
     final_obs: Py<PyArray3<f32>>,
+    final_info: Py<PyArray2<f64>>,
 }
 
 impl Buffers {
@@ -122,6 +132,7 @@ impl Buffers {
             time: PyArray1::zeros(py, [e], false).unbind(),
             done: PyArray1::zeros(py, [e], false).unbind(),
             final_obs: PyArray3::zeros(py, [e, n, o], false).unbind(),
+            final_info: PyArray2::zeros(py, [e, final_info_dim(n)], false).unbind(),
         }
     }
 
@@ -145,6 +156,7 @@ impl Buffers {
         let mut time = self.time.bind(py).try_readwrite()?;
         let mut done = self.done.bind(py).try_readwrite()?;
         let mut final_obs = self.final_obs.bind(py).try_readwrite()?;
+        let mut final_info = self.final_info.bind(py).try_readwrite()?;
         let err = |e: numpy::AsSliceError| PyRuntimeError::new_err(e.to_string());
         let mut out = Outputs {
             obs: obs.as_slice_mut().map_err(err)?,
@@ -161,6 +173,7 @@ impl Buffers {
             time: time.as_slice_mut().map_err(err)?,
             done: done.as_slice_mut().map_err(err)?,
             final_obs: final_obs.as_slice_mut().map_err(err)?,
+            final_info: final_info.as_slice_mut().map_err(err)?,
         };
         Ok(py.detach(move || f(&mut out)))
     }
@@ -469,6 +482,11 @@ impl PyFleetBatch {
     #[getter]
     fn final_obs(&self, py: Python<'_>) -> Py<PyArray3<f32>> {
         self.bufs.final_obs.clone_ref(py)
+    }
+    /// (E, 5n + 5): the ending step's infos of episodes that ended this step (same-step mode).
+    #[getter]
+    fn final_info(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
+        self.bufs.final_info.clone_ref(py)
     }
 }
 
