@@ -14,7 +14,8 @@ use rand::RngExt;
 use rayon::prelude::*;
 
 use crate::control;
-use crate::dynamics::{self, RigidState, Wrench};
+use crate::control::PackCtrl;
+use crate::dynamics::{self, lanes_of, Pack, PackParams, RigidState, F, LANES};
 use crate::error::{Error, Result};
 use crate::metrics::{self, Metrics};
 use crate::observe::ObsLayout;
@@ -23,6 +24,7 @@ use crate::planner::{self, cost, LocalView, Neighbour, Planner, PlannerConfig, P
 use crate::rng::{self, Rng, Stream};
 use crate::scenario::disturbance::{self, Gust};
 use crate::scenario::target::TargetState;
+use wide::{CmpGt, CmpLe};
 
 /// What happens to a fleet whose episode ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -161,6 +163,7 @@ pub struct Fleet {
     scratch_alive: Vec<bool>,
     scratch_radius: Vec<f64>,
     scratch_was_active: Vec<bool>,
+    scratch_flying: Vec<usize>,
 }
 
 fn sample_start(cfg: &Config, rng: &mut Rng) -> Vec<Vector3<f64>> {
@@ -239,6 +242,7 @@ impl Fleet {
             scratch_alive: vec![false; n],
             scratch_radius: vec![0.0; n],
             scratch_was_active: Vec::with_capacity(n),
+            scratch_flying: Vec::with_capacity(n),
         };
         f.reseed(seed);
         f.reset(sh);
@@ -369,78 +373,118 @@ impl Fleet {
         }
     }
 
-    /// Stage 3 — integrate: controller every `ctrl_every` substeps, motor lag, RK4, floor.
+    /// Stage 3 — integrate: controller every `ctrl_every` substeps, motor lag, RK4, floor. The
+    /// flying drones go through in packs of [`LANES`], one per SIMD lane.
     fn integrate(&mut self, sh: &Shared) {
         let cfg = &sh.cfg;
-        let dt = cfg.sim_dt;
         let t = &sh.timing;
-        let zero = Vector3::zeros();
-        for i in 0..sh.n() {
-            if !matches!(self.status[i], Status::Active | Status::Failing) {
-                continue;
-            }
-            let dp = &self.params[i];
-            let f_ext = self.gusts[i].accel * dp.mass;
-            let rates =
-                cfg.action_mode == ActionMode::ThrustRates && self.status[i] == Status::Active;
-            let mut s = self.states[i];
-            let mut motors = self.motors[i];
+        let dt = cfg.sim_dt;
+        let (kp, kv) = (F::splat(cfg.gains.kp()), F::splat(cfg.gains.kv()));
+        let k_rate = F::splat(cfg.gains.rate_bandwidth);
+        let lag = cfg.motor_tau > 0.0;
+        let lag_k = F::splat(if lag {
+            1.0 - (-dt / cfg.motor_tau).exp()
+        } else {
+            1.0
+        });
+        let wind = [
+            F::splat(self.wind.x),
+            F::splat(self.wind.y),
+            F::splat(self.wind.z),
+        ];
+        let rates_mode = cfg.action_mode == ActionMode::ThrustRates;
+        let mut flying = std::mem::take(&mut self.scratch_flying);
+        flying.clear();
+        flying.extend(
+            (0..sh.n()).filter(|&i| matches!(self.status[i], Status::Active | Status::Failing)),
+        );
+        for group in flying.chunks(LANES) {
+            let len = group.len();
+            // Missing lanes repeat the first drone; their results are never read.
+            let at = |k: usize| group[k.min(len - 1)];
+            let states: [RigidState; LANES] = std::array::from_fn(|k| self.states[at(k)]);
+            let dps: [&DroneParams; LANES] = std::array::from_fn(|k| &self.params[at(k)]);
+            let pp = PackParams::gather(&dps);
+            let pc = PackCtrl::gather(&dps);
+            let mut pack = Pack::gather(&states);
+            let p_d: [F; 3] = std::array::from_fn(|c| lanes_of(group, |&i| self.reference[i][c]));
+            let f_ext: [F; 3] = std::array::from_fn(|c| {
+                lanes_of(group, |&i| self.gusts[i].accel[c] * self.params[i].mass)
+            });
+            // Lanes on body-rate commands (active drones in the thrust_rates mode); a failing
+            // drone lands under the position controller whatever the mode.
+            let rate_lane: [bool; LANES] =
+                std::array::from_fn(|k| rates_mode && self.status[at(k)] == Status::Active);
+            let any_rates = rate_lane.iter().any(|r| *r);
+            let rate_mask = F::new(rate_lane.map(f64::from)).cmp_gt(F::splat(0.5));
+            let thrust_cmd = lanes_of(group, |&i| self.rate_cmd[i].0);
+            let w_d: [F; 3] = std::array::from_fn(|c| lanes_of(group, |&i| self.rate_cmd[i].1[c]));
+            let mut motors: [F; 4] =
+                std::array::from_fn(|m| lanes_of(group, |&i| self.motors[i][m]));
             let mut cmd = motors;
-            let mut u = control::applied_wrench(&motors, dp);
-            let mut landed = None;
+            let mut u = control::applied_wrench_pack(&motors, &pc);
+            let mut contact: [Option<(RigidState, bool)>; LANES] = [None; LANES];
             let mut ctrl_in = 0;
             for _ in 0..t.substeps {
                 // A countdown rather than `k % ctrl_every`: no integer division per substep.
                 if ctrl_in == 0 {
                     ctrl_in = t.ctrl_every;
-                    let desired = if rates {
-                        let (thrust, w_d) = self.rate_cmd[i];
-                        Wrench {
-                            thrust,
-                            torque: control::rate_torque(&s.w, &w_d, cfg.gains.rate_bandwidth, dp),
+                    let mut w = control::position_control_pack(&pack.x, &p_d, kp, kv, &pc);
+                    if any_rates {
+                        let tr = control::rate_torque_pack(&pack.x, &w_d, k_rate, &pc);
+                        w.thrust = rate_mask.blend(thrust_cmd, w.thrust);
+                        for c in 0..3 {
+                            w.torque[c] = rate_mask.blend(tr[c], w.torque[c]);
                         }
-                    } else {
-                        control::position_control(
-                            &s,
-                            &self.reference[i],
-                            &zero,
-                            0.0,
-                            &cfg.gains,
-                            dp,
-                        )
-                    };
-                    if dp.motor_tau > 0.0 {
-                        cmd = control::motor_commands(desired.thrust, &desired.torque, dp);
-                    } else {
-                        (motors, u) = control::mix_wrench(desired.thrust, &desired.torque, dp);
+                    }
+                    cmd = control::motor_commands_pack(&w, &pc);
+                    if !lag {
+                        motors = cmd;
+                        u = control::applied_wrench_pack(&motors, &pc);
                     }
                 }
                 ctrl_in -= 1;
-                if dp.motor_tau > 0.0 {
-                    motors = control::motor_lag(&motors, &cmd, dp.motor_tau, dt);
-                    u = control::applied_wrench(&motors, dp);
+                if lag {
+                    motors = control::motor_lag_pack(&motors, &cmd, lag_k);
+                    u = control::applied_wrench_pack(&motors, &pc);
                 }
-                s = dynamics::rk4_step(&s, &u, &f_ext, &self.wind, dp, dt);
-                if s.p.z <= 0.0 {
+                pack = dynamics::rk4_pack(&pack, &u, &f_ext, &wind, &pp, dt);
+                if pack.x[2].cmp_le(F::ZERO).any() {
                     // Floor contact: a soft touch is a landing, anything else a crash (SPEC §2).
-                    landed = Some(s.v.norm() <= cfg.landing_speed);
-                    s.p.z = 0.0;
-                    break;
+                    for (k, slot) in contact.iter_mut().enumerate().take(len) {
+                        let s = pack.lane(k);
+                        if slot.is_none() && s.p.z <= 0.0 {
+                            let soft = s.v.norm() <= cfg.landing_speed;
+                            *slot = Some((s, soft));
+                        }
+                    }
+                    if contact[..len].iter().all(Option::is_some) {
+                        break;
+                    }
                 }
             }
-            if let Some(soft) = landed {
-                self.status[i] = if soft {
-                    Status::Landed
-                } else {
-                    Status::Crashed
-                };
-                s.v = Vector3::zeros();
-                s.w = Vector3::zeros();
-                motors = Vector4::zeros();
+            for (k, &i) in group.iter().enumerate() {
+                match contact[k] {
+                    Some((mut s, soft)) => {
+                        self.status[i] = if soft {
+                            Status::Landed
+                        } else {
+                            Status::Crashed
+                        };
+                        s.p.z = 0.0;
+                        s.v = Vector3::zeros();
+                        s.w = Vector3::zeros();
+                        self.states[i] = s;
+                        self.motors[i] = Vector4::zeros();
+                    }
+                    None => {
+                        self.states[i] = pack.lane(k);
+                        self.motors[i] = Vector4::from_fn(|m, _| motors[m].as_array_ref()[k]);
+                    }
+                }
             }
-            self.states[i] = s;
-            self.motors[i] = motors;
         }
+        self.scratch_flying = flying;
     }
 
     /// Stage 4 — events: the clock, scheduled failures, crashes, the moving target.

@@ -1,169 +1,259 @@
 //! The local controller of each drone (eqs. 20–22, SPEC §3) and the X-configuration mixer
 //! (SPEC §2): position loop → desired force → desired attitude → attitude PD → motor thrusts.
+//!
+//! Like the integrator, the controller runs on packs of drones (one per SIMD lane); the
+//! single-drone functions run the same code on one lane. Branches of the scalar law (floors,
+//! saturations, the quaternion sign flip) are lane-wise selects.
 
 use nalgebra::{Quaternion, Vector3, Vector4};
+use wide::{CmpGt, CmpLt};
 
-use crate::dynamics::{RigidState, Wrench};
+use crate::dynamics::{lanes_of, Pack, PackWrench, RigidState, Wrench, F};
 use crate::params::{DroneParams, Gains, G};
 
-/// Position loop (eq. 20) and thrust direction (eq. 21): the desired force
-/// F = m(a_c − g) with a_c = −K_p(p − p_d) − K_v(v − v_d), its horizontal part saturated so that
-/// the tilt stays within the airframe's limit and its norm within T_max.
+/// The per-drone constants of the controller and mixer, packed.
+#[derive(Debug, Clone, Copy)]
+pub struct PackCtrl {
+    pub mass: F,
+    pub thrust_max: F,
+    pub tan_tilt: F,
+    pub motor_max: F,
+    pub k_att: [F; 3],
+    pub k_rate: [F; 3],
+    pub inertia: [F; 3],
+    /// Motor lever arm/√2, m, and its mixer inverse 1/(4·arm/√2).
+    pub arm: F,
+    pub unmix_arm: F,
+    /// Yaw torque per newton km/kf, m, and 1/(4·km/kf).
+    pub yaw: F,
+    pub unmix_yaw: F,
+}
+
+impl PackCtrl {
+    pub fn gather(dp: &[&DroneParams]) -> Self {
+        let l = |f: &dyn Fn(&DroneParams) -> f64| lanes_of(dp, |d| f(d));
+        Self {
+            mass: l(&|d| d.mass),
+            thrust_max: l(&|d| d.thrust_max),
+            tan_tilt: l(&|d| d.tan_tilt),
+            motor_max: l(&|d| d.motor_max),
+            k_att: [l(&|d| d.k_att.x), l(&|d| d.k_att.y), l(&|d| d.k_att.z)],
+            k_rate: [l(&|d| d.k_rate.x), l(&|d| d.k_rate.y), l(&|d| d.k_rate.z)],
+            inertia: [
+                l(&|d| d.inertia.x),
+                l(&|d| d.inertia.y),
+                l(&|d| d.inertia.z),
+            ],
+            arm: l(&|d| 0.25 / d.unmix_arm),
+            unmix_arm: l(&|d| d.unmix_arm),
+            yaw: l(&|d| 0.25 / d.unmix_yaw),
+            unmix_yaw: l(&|d| d.unmix_yaw),
+        }
+    }
+}
+
+/// Position loop (eq. 20) and thrust direction (eq. 21) on a pack: the desired force
+/// F = m(a_c − g) with a_c = −K_p(p − p_d) − K_v v (v_d = 0, SPEC §3), its vertical part at least
+/// 5 % of the weight (a quadrotor cannot push down, and the direction must stay defined), its
+/// horizontal part saturated at the tilt limit (the vertical component has priority), its norm
+/// within T_max.
 #[inline]
-pub fn desired_force(
-    s: &RigidState,
-    p_d: &Vector3<f64>,
-    v_d: &Vector3<f64>,
-    kp: f64,
-    kv: f64,
-    dp: &DroneParams,
-) -> Vector3<f64> {
-    let a_c = -(s.p - p_d) * kp - (s.v - v_d) * kv;
-    let mut f = a_c * dp.mass;
-    f.z += dp.mass * G;
-    // A quadrotor cannot push down: keep a small upward component so the direction is defined.
-    let fz_min = 0.05 * dp.mass * G;
-    if f.z < fz_min {
-        f.z = fz_min;
+pub fn desired_force_pack(x: &[F; 13], p_d: &[F; 3], kp: F, kv: F, c: &PackCtrl) -> [F; 3] {
+    let mut f: [F; 3] = std::array::from_fn(|k| (-(x[k] - p_d[k]) * kp - x[3 + k] * kv) * c.mass);
+    let weight = c.mass * F::splat(G);
+    f[2] = (f[2] + weight).max(F::splat(0.05) * weight);
+    // Compared squared so the unsaturated case needs no square root.
+    let fxy2 = f[0] * f[0] + f[1] * f[1];
+    let fxy_max = f[2] * c.tan_tilt;
+    let tilted = fxy2.cmp_gt(fxy_max * fxy_max);
+    if tilted.any() {
+        let k = tilted.blend(fxy_max / fxy2.sqrt(), F::ONE);
+        f[0] *= k;
+        f[1] *= k;
     }
-    // Tilt saturation: |F_xy| ≤ F_z·tan(tilt_max), the vertical component has priority.
-    // Compared squared so the common, unsaturated case needs no square root.
-    let fxy2 = f.x * f.x + f.y * f.y;
-    let fxy_max = f.z * dp.tan_tilt;
-    if fxy2 > fxy_max * fxy_max {
-        let k = fxy_max / fxy2.sqrt();
-        f.x *= k;
-        f.y *= k;
-    }
-    let n = f.norm();
-    if n > dp.thrust_max {
-        f *= dp.thrust_max / n;
+    let n2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2];
+    let over = n2.cmp_gt(c.thrust_max * c.thrust_max);
+    if over.any() {
+        let k = over.blend(c.thrust_max / n2.sqrt(), F::ONE);
+        for fk in &mut f {
+            *fk *= k;
+        }
     }
     f
 }
 
-/// Desired attitude (eq. 21): the shortest rotation taking b = (0, 0, 1) onto F/‖F‖, composed
-/// with the desired yaw ψ about the body z axis: q_d = q_tilt ⊗ q_z(ψ).
+/// Desired attitude (eq. 21) with zero yaw: the shortest rotation taking b = (0, 0, 1) onto
+/// F/‖F‖. q' = (1 + b·f̂, b × f̂) with b × f̂ = (−f̂_y, f̂_x, 0) is, up to the factor 1/‖F‖ that
+/// normalisation removes, (n + F_z, −F_y, F_x, 0), whose norm is √(2n(n + F_z)); F_z > 0, so this
+/// never divides by zero. Returns (w, x, y) (z = 0).
 #[inline]
-pub fn desired_attitude(f: &Vector3<f64>, yaw: f64) -> Quaternion<f64> {
-    desired_attitude_with_norm(f, f.norm(), yaw)
+fn tilt_attitude_pack(f: &[F; 3], n: F) -> [F; 3] {
+    let w = n + f[2];
+    let k = F::ONE / (F::splat(2.0) * n * w).sqrt();
+    [w * k, -f[1] * k, f[0] * k]
 }
 
-/// [`desired_attitude`] given ‖F‖ = `n`. q' = (1 + b·f̂, b × f̂) with b × f̂ = (−f̂_y, f̂_x, 0) is,
-/// up to the factor 1/n that normalisation removes, (n + F_z, −F_y, F_x, 0), whose norm is
-/// √(2n(n + F_z)); F_z > 0 by construction, so this never divides by zero.
-#[inline]
-pub fn desired_attitude_with_norm(f: &Vector3<f64>, n: f64, yaw: f64) -> Quaternion<f64> {
-    let w = n + f.z;
-    let k = 1.0 / (2.0 * n * w).sqrt();
-    let qt = Quaternion::new(w * k, -f.y * k, f.x * k, 0.0);
-    if yaw == 0.0 {
-        return qt;
-    }
-    let (sy, cy) = (0.5 * yaw).sin_cos();
-    qt * Quaternion::new(cy, 0.0, 0.0, sy)
-}
-
-/// Attitude loop (eq. 22): PD on the rotation-vector error,
+/// Attitude loop (eq. 22) on a pack, for q_d = (a, b, c, 0): PD on the rotation-vector error,
 /// q_e = q_d* ⊗ q (sign flipped to the short way), τ = −K_q·2·vec(q_e) − K_ω·ω.
 #[inline]
-pub fn attitude_torque(
-    q: &Quaternion<f64>,
-    w: &Vector3<f64>,
-    q_d: &Quaternion<f64>,
-    dp: &DroneParams,
-) -> Vector3<f64> {
-    let mut qe = q_d.conjugate() * q;
-    if qe.w < 0.0 {
-        qe = -qe;
-    }
-    let e = qe.imag() * 2.0;
-    -dp.k_att.component_mul(&e) - dp.k_rate.component_mul(w)
+fn attitude_torque_pack(x: &[F; 13], qd: &[F; 3], c: &PackCtrl) -> [F; 3] {
+    let (a, b, cc) = (qd[0], -qd[1], -qd[2]); // q_d* = (a, −b, −c, 0)
+    let (w, qx, qy, qz) = (x[6], x[7], x[8], x[9]);
+    // (a, b, cc, 0) ⊗ (w, qx, qy, qz)
+    let ew = a * w - b * qx - cc * qy;
+    let ex = a * qx + b * w - cc * qz;
+    let ey = a * qy + b * qz + cc * w;
+    let ez = a * qz - b * qy + cc * qx;
+    // Sign flip to the short way round: the error's sign follows ew.
+    let s = ew.cmp_lt(F::ZERO).blend(F::splat(-2.0), F::splat(2.0));
+    let e = [ex * s, ey * s, ez * s];
+    std::array::from_fn(|k| -c.k_att[k] * e[k] - c.k_rate[k] * x[10 + k])
 }
 
-/// Body-rate loop of the `thrust_rates` action mode: τ = J·k·(ω_d − ω) + ω × Jω, i.e. a
+/// The full position controller (eqs. 20–22) on a pack: reference positions to the desired
+/// wrench, before the mixer. F_th = ‖F‖ (eq. 21).
+#[inline]
+pub fn position_control_pack(x: &[F; 13], p_d: &[F; 3], kp: F, kv: F, c: &PackCtrl) -> PackWrench {
+    let f = desired_force_pack(x, p_d, kp, kv, c);
+    let n = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+    let qd = tilt_attitude_pack(&f, n);
+    PackWrench {
+        thrust: n,
+        torque: attitude_torque_pack(x, &qd, c),
+    }
+}
+
+/// Body-rate loop of the `thrust_rates` action mode on a pack: τ = J·k·(ω_d − ω) + ω × Jω, a
 /// first-order rate response of bandwidth k with the gyroscopic term cancelled.
 #[inline]
-pub fn rate_torque(w: &Vector3<f64>, w_d: &Vector3<f64>, k: f64, dp: &DroneParams) -> Vector3<f64> {
-    let jw = dp.inertia.component_mul(w);
-    dp.inertia.component_mul(&(w_d - w)) * k + w.cross(&jw)
+pub fn rate_torque_pack(x: &[F; 13], w_d: &[F; 3], k: F, c: &PackCtrl) -> [F; 3] {
+    let w = [x[10], x[11], x[12]];
+    let jw: [F; 3] = std::array::from_fn(|i| c.inertia[i] * w[i]);
+    let cross = [
+        w[1] * jw[2] - w[2] * jw[1],
+        w[2] * jw[0] - w[0] * jw[2],
+        w[0] * jw[1] - w[1] * jw[0],
+    ];
+    std::array::from_fn(|i| c.inertia[i] * (w_d[i] - w[i]) * k + cross[i])
 }
 
-/// Mixer: the desired wrench to four motor thrusts, each clipped to [0, T_max/4].
+/// Mixer on a pack: the desired wrench to four motor thrusts, each clipped to [0, T_max/4]
+/// (the X mixer's inverse written out: motor k at (±, ±)·arm/√2 with drag-torque sign ±, order
+/// as in `DroneParams::new`).
 #[inline]
-pub fn motor_commands(thrust: f64, torque: &Vector3<f64>, dp: &DroneParams) -> Vector4<f64> {
-    let f = dp.unmix * Vector4::new(thrust, torque.x, torque.y, torque.z);
-    f.map(|fi| fi.clamp(0.0, dp.motor_max))
-}
-
-/// The wrench the (clipped) motor thrusts actually produce.
-#[inline]
-pub fn applied_wrench(motors: &Vector4<f64>, dp: &DroneParams) -> Wrench {
-    let w = dp.mix * motors;
-    Wrench {
-        thrust: w[0],
-        torque: Vector3::new(w[1], w[2], w[3]),
-    }
-}
-
-/// Mixer round trip in one go: the wrench that the motors produce for a desired wrench, and
-/// the motor thrusts. When no motor saturates the desired wrench is produced exactly and the
-/// second matrix product is skipped (the common case in flight).
-#[inline]
-pub fn mix_wrench(thrust: f64, torque: &Vector3<f64>, dp: &DroneParams) -> (Vector4<f64>, Wrench) {
-    // The unmix matrix written out (motor order and signs as in `DroneParams::new`).
-    let t0 = 0.25 * thrust;
-    let tx = torque.x * dp.unmix_arm;
-    let ty = torque.y * dp.unmix_arm;
-    let tz = torque.z * dp.unmix_yaw;
-    let f = Vector4::new(
+pub fn motor_commands_pack(u: &PackWrench, c: &PackCtrl) -> [F; 4] {
+    let t0 = F::splat(0.25) * u.thrust;
+    let tx = u.torque[0] * c.unmix_arm;
+    let ty = u.torque[1] * c.unmix_arm;
+    let tz = u.torque[2] * c.unmix_yaw;
+    [
         t0 - tx - ty + tz,
         t0 + tx + ty + tz,
         t0 + tx - ty - tz,
         t0 - tx + ty - tz,
+    ]
+    .map(|f| f.max(F::ZERO).min(c.motor_max))
+}
+
+/// The wrench that four motor thrusts produce (the X mixer written out).
+#[inline]
+pub fn applied_wrench_pack(m: &[F; 4], c: &PackCtrl) -> PackWrench {
+    PackWrench {
+        thrust: m[0] + m[1] + m[2] + m[3],
+        torque: [
+            c.arm * (-m[0] + m[1] + m[2] - m[3]),
+            -c.arm * (m[0] - m[1] + m[2] - m[3]),
+            c.yaw * (m[0] + m[1] - m[2] - m[3]),
+        ],
+    }
+}
+
+/// First-order motor lag over one step with gain k = 1 − e^{−dt/τ} (exact for a held command).
+#[inline]
+pub fn motor_lag_pack(actual: &[F; 4], cmd: &[F; 4], k: F) -> [F; 4] {
+    std::array::from_fn(|i| actual[i] + (cmd[i] - actual[i]) * k)
+}
+
+// --- single-drone forms: the pack code on one lane ------------------------------------------
+
+fn one(s: &RigidState) -> Pack {
+    Pack::gather(std::slice::from_ref(s))
+}
+
+fn splat3(v: &Vector3<f64>) -> [F; 3] {
+    [F::splat(v.x), F::splat(v.y), F::splat(v.z)]
+}
+
+fn lane0(v: F) -> f64 {
+    v.as_array_ref()[0]
+}
+
+/// Desired force of eqs. 20–21 for one drone (v_d = 0).
+pub fn desired_force(
+    s: &RigidState,
+    p_d: &Vector3<f64>,
+    kp: f64,
+    kv: f64,
+    dp: &DroneParams,
+) -> Vector3<f64> {
+    let f = desired_force_pack(
+        &one(s).x,
+        &splat3(p_d),
+        F::splat(kp),
+        F::splat(kv),
+        &PackCtrl::gather(&[dp]),
     );
-    if f.iter().all(|&fi| (0.0..=dp.motor_max).contains(&fi)) {
-        return (
-            f,
-            Wrench {
-                thrust,
-                torque: *torque,
-            },
-        );
-    }
-    let m = f.map(|fi| fi.clamp(0.0, dp.motor_max));
-    (m, applied_wrench(&m, dp))
+    Vector3::new(lane0(f[0]), lane0(f[1]), lane0(f[2]))
 }
 
-/// First-order motor lag over `dt` (exact for a held command): f ← f + (f_cmd − f)(1 − e^{−dt/τ}).
-#[inline]
-pub fn motor_lag(actual: &Vector4<f64>, cmd: &Vector4<f64>, tau: f64, dt: f64) -> Vector4<f64> {
-    if tau <= 0.0 {
-        return *cmd;
-    }
-    let k = 1.0 - (-dt / tau).exp();
-    actual + (cmd - actual) * k
+/// Desired attitude (eq. 21): the shortest rotation taking b onto F/‖F‖, composed with the
+/// desired yaw ψ about the body z axis: q_d = q_tilt ⊗ q_z(ψ).
+pub fn desired_attitude(f: &Vector3<f64>, yaw: f64) -> Quaternion<f64> {
+    let t = tilt_attitude_pack(&splat3(f), F::splat(f.norm()));
+    let qt = Quaternion::new(lane0(t[0]), lane0(t[1]), lane0(t[2]), 0.0);
+    let (sy, cy) = (0.5 * yaw).sin_cos();
+    qt * Quaternion::new(cy, 0.0, 0.0, sy)
 }
 
-/// Full position controller (eqs. 20–22): reference position (and velocity) to the desired
-/// wrench, before the mixer.
-#[inline]
+/// The position controller (eqs. 20–22) of one drone, before the mixer.
 pub fn position_control(
     s: &RigidState,
     p_d: &Vector3<f64>,
-    v_d: &Vector3<f64>,
-    yaw_d: f64,
     gains: &Gains,
     dp: &DroneParams,
 ) -> Wrench {
-    let f = desired_force(s, p_d, v_d, gains.kp(), gains.kv(), dp);
-    // F_th = ‖F‖ (eq. 21), already within T_max.
-    let thrust = f.norm();
-    let q_d = desired_attitude_with_norm(&f, thrust, yaw_d);
+    let u = position_control_pack(
+        &one(s).x,
+        &splat3(p_d),
+        F::splat(gains.kp()),
+        F::splat(gains.kv()),
+        &PackCtrl::gather(&[dp]),
+    );
     Wrench {
-        thrust,
-        torque: attitude_torque(&s.q, &s.w, &q_d, dp),
+        thrust: lane0(u.thrust),
+        torque: Vector3::new(lane0(u.torque[0]), lane0(u.torque[1]), lane0(u.torque[2])),
     }
+}
+
+/// Mixer round trip of one drone: the (clipped) motor thrusts for a desired wrench, and the
+/// wrench they produce.
+pub fn mix_wrench(thrust: f64, torque: &Vector3<f64>, dp: &DroneParams) -> (Vector4<f64>, Wrench) {
+    let c = PackCtrl::gather(&[dp]);
+    let m = motor_commands_pack(
+        &PackWrench {
+            thrust: F::splat(thrust),
+            torque: splat3(torque),
+        },
+        &c,
+    );
+    let u = applied_wrench_pack(&m, &c);
+    (
+        Vector4::new(lane0(m[0]), lane0(m[1]), lane0(m[2]), lane0(m[3])),
+        Wrench {
+            thrust: lane0(u.thrust),
+            torque: Vector3::new(lane0(u.torque[0]), lane0(u.torque[1]), lane0(u.torque[2])),
+        },
+    )
 }
 
 #[cfg(test)]
@@ -184,7 +274,7 @@ mod tests {
         let mut settle = 0.0;
         let mut peak: f64 = 0.0;
         for k in 0..2000 {
-            let w = position_control(&s, &target, &zero, 0.0, &gains, &dp);
+            let w = position_control(&s, &target, &gains, &dp);
             let (_, u) = mix_wrench(w.thrust, &w.torque, &dp);
             s = rk4_step(&s, &u, &zero, &zero, &dp, dt);
             let x = s.p[axis] - (target[axis] - 1.0);
@@ -224,7 +314,7 @@ mod tests {
         let dp = DroneParams::new(&Airframe::ardrone2(), &Gains::default(), 0.0, 1.0, 1.0, 1.0);
         let s = RigidState::at_rest(Vector3::zeros(), 0.0);
         let far = Vector3::new(100.0, 0.0, 0.0);
-        let f = desired_force(&s, &far, &Vector3::zeros(), 4.0, 3.2, &dp);
+        let f = desired_force(&s, &far, 4.0, 3.2, &dp);
         let tilt = (f.x.hypot(f.y) / f.z).atan().to_degrees();
         assert!((tilt - 20.0).abs() < 1e-9, "tilt {tilt}");
         assert!(f.norm() <= dp.thrust_max + 1e-12);
@@ -234,23 +324,22 @@ mod tests {
     fn mixer_round_trips_and_clips() {
         let dp = DroneParams::new(&Airframe::ardrone2(), &Gains::default(), 0.0, 1.0, 1.0, 1.0);
         let tau = Vector3::new(0.01, -0.02, 0.003);
-        let m = motor_commands(dp.hover_thrust(), &tau, &dp);
-        let w = applied_wrench(&m, &dp);
+        let (m, w) = mix_wrench(dp.hover_thrust(), &tau, &dp);
         assert!((w.thrust - dp.hover_thrust()).abs() < 1e-12);
         assert!((w.torque - tau).norm() < 1e-12);
-        let (m2, w2) = mix_wrench(dp.hover_thrust(), &tau, &dp);
+        // The closed form is the inverse of the mixer matrix.
+        let f = dp.unmix * Vector4::new(dp.hover_thrust(), tau.x, tau.y, tau.z);
         assert!(
-            (m2 - m).norm() < 1e-12,
+            (f - m).norm() < 1e-12,
             "closed form differs from the matrix inverse"
         );
-        assert!((w2.torque - tau).norm() < 1e-12);
+        let back = dp.mix * m;
+        assert!((back[0] - w.thrust).abs() < 1e-12 && (back[3] - w.torque.z).abs() < 1e-12);
         // Saturated: the produced wrench is the clipped motors', not the desired one.
         let (m3, w3) = mix_wrench(10.0 * dp.thrust_max, &Vector3::zeros(), &dp);
         assert!(m3.iter().all(|&f| (f - dp.motor_max).abs() < 1e-12));
         assert!((w3.thrust - dp.thrust_max).abs() < 1e-9);
-        let big = motor_commands(10.0 * dp.thrust_max, &Vector3::zeros(), &dp);
-        assert!(big.iter().all(|&f| (f - dp.motor_max).abs() < 1e-12));
-        let neg = motor_commands(-1.0, &Vector3::zeros(), &dp);
+        let (neg, _) = mix_wrench(-1.0, &Vector3::zeros(), &dp);
         assert!(neg.iter().all(|&f| f == 0.0));
     }
 
@@ -263,7 +352,7 @@ mod tests {
         let zero = Vector3::zeros();
         let hold = s.p;
         for _ in 0..400 {
-            let w = position_control(&s, &hold, &zero, 0.0, &gains, &dp);
+            let w = position_control(&s, &hold, &gains, &dp);
             let (_, u) = mix_wrench(w.thrust, &w.torque, &dp);
             s = rk4_step(&s, &u, &zero, &zero, &dp, 0.005);
         }
@@ -272,13 +361,14 @@ mod tests {
 
     #[test]
     fn motor_lag_converges_to_command() {
-        let cmd = Vector4::new(1.0, 2.0, 0.0, 0.5);
-        let mut m = Vector4::zeros();
+        let cmd = [1.0, 2.0, 0.0, 0.5].map(F::splat);
+        let k = F::splat(1.0 - (-0.005f64 / 0.02).exp());
+        let mut m = [F::ZERO; 4];
         for _ in 0..200 {
-            m = motor_lag(&m, &cmd, 0.02, 0.005);
+            m = motor_lag_pack(&m, &cmd, k);
         }
-        assert!((m - cmd).norm() < 1e-9);
-        let one = motor_lag(&Vector4::zeros(), &cmd, 0.02, 0.02);
-        assert!((one[0] - (1.0 - (-1.0f64).exp())).abs() < 1e-12);
+        assert!((0..4).all(|i| (lane0(m[i]) - lane0(cmd[i])).abs() < 1e-9));
+        let one_tau = motor_lag_pack(&[F::ZERO; 4], &cmd, F::splat(1.0 - (-1.0f64).exp()));
+        assert!((lane0(one_tau[0]) - (1.0 - (-1.0f64).exp())).abs() < 1e-12);
     }
 }

@@ -7,10 +7,20 @@
 //! q̇ = ½ q ⊗ (0, ω)
 //! ω̇ = J⁻¹ (τ − ω × Jω)
 //! ```
+//!
+//! The integrator works on packs of [`LANES`] drones at once, one drone per SIMD lane (the
+//! batch's hot path); the single-drone [`rk4_step`] runs the same code on a pack holding one
+//! drone, so there is one implementation of the equations.
 
 use nalgebra::{Quaternion, Vector3};
+use wide::f64x4;
 
 use crate::params::{DroneParams, G};
+
+/// Drones per pack.
+pub const LANES: usize = 4;
+/// One f64 per lane.
+pub type F = f64x4;
 
 /// One drone's rigid-body state. `q` is a Hamilton unit quaternion (w, x, y, z) rotating body
 /// vectors into the world frame; `w` is the body-frame angular velocity.
@@ -59,103 +69,192 @@ pub fn body_z(q: &Quaternion<f64>) -> Vector3<f64> {
     )
 }
 
-/// q̇ = ½ q ⊗ (0, ω), written out: the pure-vector factor saves a quarter of the products.
+/// Cosine of the tilt (angle between body z and world z).
 #[inline]
-fn half_q_omega(q: &Quaternion<f64>, w: &Vector3<f64>) -> Quaternion<f64> {
-    let (qw, qx, qy, qz) = (q.w, q.i, q.j, q.k);
-    Quaternion::new(
-        -0.5 * (qx * w.x + qy * w.y + qz * w.z),
-        0.5 * (qw * w.x + qy * w.z - qz * w.y),
-        0.5 * (qw * w.y + qz * w.x - qx * w.z),
-        0.5 * (qw * w.z + qx * w.y - qy * w.x),
-    )
+pub fn cos_tilt(q: &Quaternion<f64>) -> f64 {
+    1.0 - 2.0 * (q.i * q.i + q.j * q.j)
 }
 
-/// The state as one flat array (p, v, q, ω), so that RK4's stage sums are plain loops.
-type Flat = [f64; 13];
-
-#[inline]
-fn flatten(s: &RigidState) -> Flat {
-    [
-        s.p.x, s.p.y, s.p.z, s.v.x, s.v.y, s.v.z, s.q.w, s.q.i, s.q.j, s.q.k, s.w.x, s.w.y, s.w.z,
-    ]
+/// The states of a pack of drones, flat as (p, v, q = (w, x, y, z), ω), one drone per lane.
+#[derive(Debug, Clone, Copy)]
+pub struct Pack {
+    pub x: [F; 13],
 }
 
-/// Everything in eq. 19 that is constant over one step, folded once per step.
-struct StepConsts {
-    /// F_th / m, m/s².
-    thrust_accel: f64,
-    /// Drag coefficient / m per axis, 1/s.
-    drag_rate: [f64; 3],
-    /// g + (f_ext + c_d ⊙ wind)/m: the velocity-independent acceleration, m/s².
-    accel: [f64; 3],
-    /// τ ⊘ J, rad/s².
-    torque_accel: [f64; 3],
-    /// Euler's coefficients for diagonal J: ω̇_x = τ_x/J_x + ω_y ω_z (J_y − J_z)/J_x, etc.
-    euler: [f64; 3],
-}
-
-impl StepConsts {
-    #[inline]
-    fn new(u: &Wrench, f_ext: &Vector3<f64>, wind: &Vector3<f64>, dp: &DroneParams) -> Self {
-        let im = dp.inv_mass;
-        let j = &dp.inertia;
-        let a = |k: usize| (f_ext[k] + dp.drag[k] * wind[k]) * im;
+impl Pack {
+    /// Pack up to [`LANES`] states; missing lanes repeat the first state, so every lane holds
+    /// finite, well-conditioned numbers.
+    pub fn gather(states: &[RigidState]) -> Self {
+        let lane = |k: usize| states.get(k).unwrap_or(&states[0]);
+        let flat: [[f64; 13]; LANES] = std::array::from_fn(|k| {
+            let s = lane(k);
+            [
+                s.p.x, s.p.y, s.p.z, s.v.x, s.v.y, s.v.z, s.q.w, s.q.i, s.q.j, s.q.k, s.w.x, s.w.y,
+                s.w.z,
+            ]
+        });
         Self {
-            thrust_accel: u.thrust * im,
-            drag_rate: [dp.drag.x * im, dp.drag.y * im, dp.drag.z * im],
-            accel: [a(0), a(1), a(2) - G],
-            torque_accel: [
-                u.torque.x * dp.inv_inertia.x,
-                u.torque.y * dp.inv_inertia.y,
-                u.torque.z * dp.inv_inertia.z,
+            x: std::array::from_fn(|i| F::new(std::array::from_fn(|k| flat[k][i]))),
+        }
+    }
+
+    /// The state in lane `k`.
+    pub fn lane(&self, k: usize) -> RigidState {
+        let v = |i: usize| self.x[i].as_array_ref()[k];
+        RigidState {
+            p: Vector3::new(v(0), v(1), v(2)),
+            v: Vector3::new(v(3), v(4), v(5)),
+            q: Quaternion::new(v(6), v(7), v(8), v(9)),
+            w: Vector3::new(v(10), v(11), v(12)),
+        }
+    }
+}
+
+/// Gather one f64 field of up to [`LANES`] items into a lane vector (missing lanes repeat the
+/// first item).
+#[inline]
+pub fn lanes_of<T>(items: &[T], f: impl Fn(&T) -> f64) -> F {
+    F::new(std::array::from_fn(|k| {
+        f(items.get(k).unwrap_or(&items[0]))
+    }))
+}
+
+/// A pack's wrench (one per lane).
+#[derive(Debug, Clone, Copy)]
+pub struct PackWrench {
+    pub thrust: F,
+    pub torque: [F; 3],
+}
+
+/// The per-drone constants eq. 19 needs, packed.
+#[derive(Debug, Clone, Copy)]
+pub struct PackParams {
+    pub inv_mass: F,
+    pub drag: [F; 3],
+    pub inv_inertia: [F; 3],
+    /// Euler's coefficients for diagonal J: ω̇_x = τ_x/J_x + ω_y ω_z (J_y − J_z)/J_x, etc.
+    pub euler: [F; 3],
+}
+
+impl PackParams {
+    pub fn gather(dp: &[&DroneParams]) -> Self {
+        let l = |f: &dyn Fn(&DroneParams) -> f64| lanes_of(dp, |d| f(d));
+        Self {
+            inv_mass: l(&|d| d.inv_mass),
+            drag: [l(&|d| d.drag.x), l(&|d| d.drag.y), l(&|d| d.drag.z)],
+            inv_inertia: [
+                l(&|d| d.inv_inertia.x),
+                l(&|d| d.inv_inertia.y),
+                l(&|d| d.inv_inertia.z),
             ],
             euler: [
-                (j.y - j.z) * dp.inv_inertia.x,
-                (j.z - j.x) * dp.inv_inertia.y,
-                (j.x - j.y) * dp.inv_inertia.z,
+                l(&|d| (d.inertia.y - d.inertia.z) * d.inv_inertia.x),
+                l(&|d| (d.inertia.z - d.inertia.x) * d.inv_inertia.y),
+                l(&|d| (d.inertia.x - d.inertia.y) * d.inv_inertia.z),
             ],
         }
     }
 }
 
-/// Eq. 19 on the flat state, with linear drag on the air-relative velocity (SPEC §2, f_ext).
+/// Everything in eq. 19 that is constant over one step, folded once per step.
+struct StepConsts {
+    /// F_th / m, m/s².
+    thrust_accel: F,
+    /// Drag coefficient / m per axis, 1/s.
+    drag_rate: [F; 3],
+    /// g + (f_ext + c_d ⊙ wind)/m: the velocity-independent acceleration, m/s².
+    accel: [F; 3],
+    /// τ ⊘ J, rad/s².
+    torque_accel: [F; 3],
+    euler: [F; 3],
+}
+
+impl StepConsts {
+    #[inline]
+    fn new(u: &PackWrench, f_ext: &[F; 3], wind: &[F; 3], p: &PackParams) -> Self {
+        let im = p.inv_mass;
+        let a = |k: usize| (f_ext[k] + p.drag[k] * wind[k]) * im;
+        Self {
+            thrust_accel: u.thrust * im,
+            drag_rate: [p.drag[0] * im, p.drag[1] * im, p.drag[2] * im],
+            accel: [a(0), a(1), a(2) - F::splat(G)],
+            torque_accel: [
+                u.torque[0] * p.inv_inertia[0],
+                u.torque[1] * p.inv_inertia[1],
+                u.torque[2] * p.inv_inertia[2],
+            ],
+            euler: p.euler,
+        }
+    }
+}
+
+/// Eq. 19 on a pack, with linear drag on the air-relative velocity (SPEC §2, f_ext). The
+/// rotation enters only through body z (the third column of R(q)), and q̇ = ½ q ⊗ (0, ω) is
+/// written out (the pure-vector factor saves a quarter of the products).
 #[inline]
-fn derivative(x: &Flat, c: &StepConsts) -> Flat {
-    let q = Quaternion::new(x[6], x[7], x[8], x[9]);
-    let w = Vector3::new(x[10], x[11], x[12]);
-    let bz = body_z(&q);
-    let dq = half_q_omega(&q, &w);
+fn derivative(x: &[F; 13], c: &StepConsts) -> [F; 13] {
+    let (qw, qx, qy, qz) = (x[6], x[7], x[8], x[9]);
+    let (wx, wy, wz) = (x[10], x[11], x[12]);
+    let two = F::splat(2.0);
+    let half = F::splat(0.5);
+    let bz = [
+        two * (qx * qz + qw * qy),
+        two * (qy * qz - qw * qx),
+        F::ONE - two * (qx * qx + qy * qy),
+    ];
     [
         x[3],
         x[4],
         x[5],
-        bz.x * c.thrust_accel - c.drag_rate[0] * x[3] + c.accel[0],
-        bz.y * c.thrust_accel - c.drag_rate[1] * x[4] + c.accel[1],
-        bz.z * c.thrust_accel - c.drag_rate[2] * x[5] + c.accel[2],
-        dq.w,
-        dq.i,
-        dq.j,
-        dq.k,
-        c.torque_accel[0] + c.euler[0] * w.y * w.z,
-        c.torque_accel[1] + c.euler[1] * w.z * w.x,
-        c.torque_accel[2] + c.euler[2] * w.x * w.y,
+        bz[0] * c.thrust_accel - c.drag_rate[0] * x[3] + c.accel[0],
+        bz[1] * c.thrust_accel - c.drag_rate[1] * x[4] + c.accel[1],
+        bz[2] * c.thrust_accel - c.drag_rate[2] * x[5] + c.accel[2],
+        -half * (qx * wx + qy * wy + qz * wz),
+        half * (qw * wx + qy * wz - qz * wy),
+        half * (qw * wy + qz * wx - qx * wz),
+        half * (qw * wz + qx * wy - qy * wx),
+        c.torque_accel[0] + c.euler[0] * wy * wz,
+        c.torque_accel[1] + c.euler[1] * wz * wx,
+        c.torque_accel[2] + c.euler[2] * wx * wy,
     ]
 }
 
 #[inline]
-fn axpy(x: &Flat, k: &Flat, h: f64) -> Flat {
-    let mut y = *x;
-    for i in 0..13 {
-        y[i] += h * k[i];
-    }
-    y
+fn axpy(x: &[F; 13], k: &[F; 13], h: F) -> [F; 13] {
+    std::array::from_fn(|i| x[i] + h * k[i])
 }
 
-/// One classical RK4 step of eq. 19 with the wrench and external force held constant, then
-/// the quaternion renormalised (SPEC §2). J is diagonal (principal axes), so ω × Jω is
-/// written as Euler's equations.
+/// One classical RK4 step of eq. 19 for a pack, with the wrench and external force held
+/// constant, then each quaternion renormalised (SPEC §2). J is diagonal (principal axes), so
+/// ω × Jω is written as Euler's equations.
 #[inline]
+pub fn rk4_pack(
+    s: &Pack,
+    u: &PackWrench,
+    f_ext: &[F; 3],
+    wind: &[F; 3],
+    p: &PackParams,
+    dt: f64,
+) -> Pack {
+    let c = StepConsts::new(u, f_ext, wind, p);
+    let x = &s.x;
+    let (h, h2, h6) = (F::splat(dt), F::splat(0.5 * dt), F::splat(dt / 6.0));
+    let k1 = derivative(x, &c);
+    let k2 = derivative(&axpy(x, &k1, h2), &c);
+    let k3 = derivative(&axpy(x, &k2, h2), &c);
+    let k4 = derivative(&axpy(x, &k3, h), &c);
+    let two = F::splat(2.0);
+    let mut y: [F; 13] =
+        std::array::from_fn(|i| x[i] + h6 * (k1[i] + two * (k2[i] + k3[i]) + k4[i]));
+    // One division, four products per lane.
+    let inv = F::ONE / (y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9]).sqrt();
+    for q in &mut y[6..10] {
+        *q *= inv;
+    }
+    Pack { x: y }
+}
+
+/// One RK4 step of a single drone (the pack code on one lane).
 pub fn rk4_step(
     s: &RigidState,
     u: &Wrench,
@@ -164,31 +263,20 @@ pub fn rk4_step(
     dp: &DroneParams,
     dt: f64,
 ) -> RigidState {
-    let c = StepConsts::new(u, f_ext, wind, dp);
-    let x = flatten(s);
-    let k1 = derivative(&x, &c);
-    let k2 = derivative(&axpy(&x, &k1, 0.5 * dt), &c);
-    let k3 = derivative(&axpy(&x, &k2, 0.5 * dt), &c);
-    let k4 = derivative(&axpy(&x, &k3, dt), &c);
-    let h6 = dt / 6.0;
-    let mut y = x;
-    for i in 0..13 {
-        y[i] += h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]);
-    }
-    let q = Quaternion::new(y[6], y[7], y[8], y[9]);
-    RigidState {
-        p: Vector3::new(y[0], y[1], y[2]),
-        v: Vector3::new(y[3], y[4], y[5]),
-        // One division, four products: cheaper than dividing each component.
-        q: q * (1.0 / q.norm()),
-        w: Vector3::new(y[10], y[11], y[12]),
-    }
-}
-
-/// Cosine of the tilt (angle between body z and world z).
-#[inline]
-pub fn cos_tilt(q: &Quaternion<f64>) -> f64 {
-    1.0 - 2.0 * (q.i * q.i + q.j * q.j)
+    let splat3 = |v: &Vector3<f64>| [F::splat(v.x), F::splat(v.y), F::splat(v.z)];
+    let u = PackWrench {
+        thrust: F::splat(u.thrust),
+        torque: splat3(&u.torque),
+    };
+    rk4_pack(
+        &Pack::gather(std::slice::from_ref(s)),
+        &u,
+        &splat3(f_ext),
+        &splat3(wind),
+        &PackParams::gather(&[dp]),
+        dt,
+    )
+    .lane(0)
 }
 
 #[cfg(test)]
@@ -301,11 +389,49 @@ mod tests {
     }
 
     #[test]
-    fn quaternion_rate_matches_product() {
-        let q = *nalgebra::UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1).quaternion();
-        let w = Vector3::new(0.7, -1.3, 2.1);
-        let full = q * Quaternion::from_imag(w) * 0.5;
-        assert!((half_q_omega(&q, &w) - full).norm() < 1e-15);
+    fn pack_lanes_are_independent() {
+        // Four different drones in one pack step exactly as each would alone.
+        let dp = params(&Airframe::ardrone2());
+        let states: Vec<RigidState> = (0..4)
+            .map(|k| {
+                let mut s = RigidState::at_rest(Vector3::new(k as f64, 1.0, 2.0), 0.3 * k as f64);
+                s.w = Vector3::new(0.1 * k as f64, -0.2, 0.3);
+                s.v = Vector3::new(0.5, -0.1 * k as f64, 0.2);
+                s
+            })
+            .collect();
+        let thrust = [3.0, 4.0, 5.0, 6.0];
+        let u = PackWrench {
+            thrust: F::new(thrust),
+            torque: [
+                F::splat(1e-3),
+                F::splat(-2e-3),
+                F::new([0.0, 1e-4, 2e-4, 3e-4]),
+            ],
+        };
+        let z = [F::ZERO; 3];
+        let pack = rk4_pack(
+            &Pack::gather(&states),
+            &u,
+            &z,
+            &z,
+            &PackParams::gather(&[&dp; 4]),
+            0.005,
+        );
+        for k in 0..4 {
+            let alone = rk4_step(
+                &states[k],
+                &Wrench {
+                    thrust: thrust[k],
+                    torque: Vector3::new(1e-3, -2e-3, [0.0, 1e-4, 2e-4, 3e-4][k]),
+                },
+                &Vector3::zeros(),
+                &Vector3::zeros(),
+                &dp,
+                0.005,
+            );
+            assert_eq!(pack.lane(k), alone);
+        }
     }
 
     #[test]
