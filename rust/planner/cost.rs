@@ -757,6 +757,38 @@ mod tests {
     }
 
     #[test]
+    fn every_planner_builds_and_plans_through_the_common_interface() {
+        use crate::planner::{build, PlannerKind};
+        let cfg = super::testkit::config();
+        let w = view(v(3.0, 1.0), vec![neighbour(v(0.5, 2.5), 3.0, true)]);
+        for name in PlannerKind::NAMES {
+            let planner = build(PlannerKind::by_name(name).unwrap(), &cfg).unwrap();
+            let h = planner.plan(&w, &mut rng(0));
+            assert!(
+                h.x > 0.0 && h.x <= 0.4 && h.y.abs() <= 0.4 && h.z == 0.0,
+                "{name}: {h}"
+            );
+        }
+    }
+
+    #[test]
+    fn every_planner_plans_in_3d() {
+        use crate::planner::{build, PlannerKind};
+        let mut cfg = super::testkit::config();
+        cfg.planar = false;
+        // Target 3 m ahead and 1 m above: every planner climbs towards it.
+        let w = view(Vector3::new(3.0, 0.0, 1.0), vec![]);
+        for name in PlannerKind::NAMES {
+            let planner = build(PlannerKind::by_name(name).unwrap(), &cfg).unwrap();
+            let h = planner.plan(&w, &mut rng(0));
+            assert!(h.x > 0.0 && h.z > 0.0 && h.amax() <= 0.4, "{name}: {h}");
+        }
+        // PSO finds the box corner nearest to the target, (0.4, 0, 0.4).
+        let h = build(PlannerKind::Pso, &cfg).unwrap().plan(&w, &mut rng(0));
+        assert!((h - Vector3::new(0.4, 0.0, 0.4)).norm() < 1e-4, "{h}");
+    }
+
+    #[test]
     fn check_params_rejects_bad_values() {
         assert!(check_params(&params()).is_ok());
         let mut p = params();
