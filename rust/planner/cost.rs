@@ -376,6 +376,7 @@ pub(crate) mod testkit {
         Pd { kp: f64, kv: f64, a_max: f64 },
     }
 
+    /// SPEC §3's loop; a_max ≈ g·tan 20°, the horizontal acceleration the tilt limit allows.
     pub const PD: Tracking = Tracking::Pd {
         kp: 4.0,
         kv: 3.2,
