@@ -93,7 +93,12 @@ impl Shared {
             plan_dt: cfg.plan_dt,
             pso: Default::default(),
             apf: Default::default(),
-            mpc: Default::default(),
+            // The MPC plans the references of this very position loop (planner::mpc).
+            mpc: crate::planner::mpc::MpcParams {
+                loop_kp: cfg.gains.kp(),
+                loop_kv: cfg.gains.kv(),
+                ..Default::default()
+            },
         };
         Ok(Self {
             timing,
