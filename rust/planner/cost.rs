@@ -190,28 +190,16 @@ impl CostModel {
     /// Λ_i(h) (eq. 13).
     #[inline]
     pub fn eval(&self, h: &Vector3<f64>) -> f64 {
-        let h = project(h, self.planar);
-        let mut total = self.rho
-            * self
-                .phi
-                .eval((self.to_target - h).norm() - self.target_distance);
-        for t in &self.terms[..self.len] {
-            let d = (t.rel - h).norm();
-            // Eq. 8 at the candidate position.
-            let a = 1.0 + exp(self.c_over_sigma - d * self.inv_sigma);
-            let e = d - t.desired;
-            total += if t.obstacle {
-                a * self.phi.eval(e.min(0.0))
-            } else {
-                a * self.phi.eval(e)
-            };
+        // The model's vectors are already projected, so planar planning reads x and y only.
+        if self.planar {
+            self.eval_axes(&[h.x, h.y])
+        } else {
+            self.eval_axes(&[h.x, h.y, h.z])
         }
-        total
     }
 
     /// Λ_i(h) (eq. 13) for h given on the planned axes only (D = 2 in planar planning, 3
-    /// otherwise): the same sum as [`CostModel::eval`] without building or projecting vectors,
-    /// for the PSO's inner loop.
+    /// otherwise), without building or projecting vectors: the PSO's inner loop.
     #[inline]
     pub fn eval_axes<const D: usize>(&self, h: &[f64; D]) -> f64 {
         let dist = |v: &Vector3<f64>| {
@@ -225,6 +213,7 @@ impl CostModel {
         let mut total = self.rho * self.phi.eval(dist(&self.to_target) - self.target_distance);
         for t in &self.terms[..self.len] {
             let d = dist(&t.rel);
+            // Eq. 8 at the candidate position.
             let a = 1.0 + exp(self.c_over_sigma - d * self.inv_sigma);
             let e = d - t.desired;
             total += if t.obstacle {
