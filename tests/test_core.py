@@ -354,3 +354,45 @@ def test_infos_have_documented_shapes() -> None:
     assert i["alive"].dtype == np.bool_ and i["alive"].all()
     assert i["d_t"].shape == (3,)
     assert b.global_state().shape == (3, 4 * 14 + 6)
+
+
+def test_domain_randomisation_is_seeded_and_changes_the_dynamics() -> None:
+    kw = {"n_agents": 1, "num_threads": 1, "randomize": {"mass": 0.3, "thrust": 0.2}}
+    a = np.ones((8, 1, 2), np.float32)
+    r1, r2 = FleetBatch(8, seed=1, **kw), FleetBatch(8, seed=1, **kw)
+    plain = FleetBatch(8, seed=1, n_agents=1, num_threads=1)
+    for _ in range(5):
+        r1.step(a)
+        r2.step(a)
+        plain.step(a)
+    assert np.array_equal(r1.velocity, r2.velocity)
+    # Same starts (the start draws come first in each stream), different drones.
+    speed_r = np.linalg.norm(r1.velocity[:, 0], axis=-1)
+    speed_p = np.linalg.norm(plain.velocity[:, 0], axis=-1)
+    assert np.ptp(speed_p) < 1e-9 < np.ptp(speed_r)
+
+
+def test_motor_lag_still_flies_the_formation() -> None:
+    b = FleetBatch(4, seed=2, num_threads=1, autoreset="disabled", motor_tau=0.03)
+    for _ in range(b.max_steps):
+        b.step(b.expert_actions("pso"))
+    assert (np.abs(b.metrics[:, 0] - 1.9) < 0.1).all()
+    assert b.alive.all()
+
+
+def test_thrust_rates_mode_hovers_and_turns() -> None:
+    b = FleetBatch(1, n_agents=1, seed=0, num_threads=1, action_mode="thrust_rates")
+    assert b.action_dim == 4
+    p0 = b.position.copy()
+    # Zero collective command is T_max/2 = the ardrone2's weight (thrust/weight 2).
+    for _ in range(20):
+        b.step(np.zeros((1, 1, 4), np.float32))
+    assert np.abs(b.position - p0).max() < 1e-3
+    # A yaw-rate command of 0.5·max_rate = 1.5 rad/s for 1 s turns the drone by ≈ 1.5 rad.
+    for _ in range(10):
+        b.step(np.array([[[0.0, 0.0, 0.0, 0.5]]], np.float32))
+    q = b.obs[0, 0, b.obs_fields["attitude"]]
+    yaw = 2 * np.arctan2(q[3], q[0])
+    assert 1.3 < yaw < 1.6, yaw
+    with pytest.raises(uav_env.StateError, match="thrust_rates"):
+        b.expert_actions("pso")
