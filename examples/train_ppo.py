@@ -1,0 +1,415 @@
+"""PPO with parameter sharing on uav_env, tuned for a 2-core CPU.
+
+Every (fleet, agent) is one slot of ``uav_env.vec_env`` and one shared policy acts for all of
+them from local observations (SI units, normalised by VecNormalize). The reward is the env's
+own, −reward_scale·Λ_i (minus collision/crash penalties), unshaped.
+
+    python examples/train_ppo.py --scenario fixed_target --n-agents 3 --timesteps 3000000 \
+        --seed 0 --out runs/ppo_fixed_target
+
+Writes to --out: ``final_model.zip`` + ``vecnormalize.pkl`` (load both with
+``uav_env.policies.load_policy``), ``best_model.zip`` + ``best_vecnormalize.pkl`` (best
+periodic evaluation against PSO), ``checkpoints/``, ``tb/`` (tensorboard --logdir), and
+``run.json`` (command, seed, hyperparameters, wall time, samples/s, env-time fraction,
+evaluation history).
+
+Why these defaults (measured on 2 shared cores, see docs/TRAINING.md): SB3's PPO spends
+almost all its time in gradient updates (batch 64 × 10 epochs); the env steps ~200 k agent
+samples/s on one thread. So: many slots (64 fleets × n agents) with short rollouts
+(n_steps 64 → 12 288 samples per update), minibatches of 2048, 5 epochs, a 2×64 MLP, and one
+torch thread plus one env thread so the two alternate on one core each.
+
+``--benchmark`` instead measures SB3-default PPO against these settings in the same process
+(samples/s and the fraction of wall time spent inside the env) and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.utils import LinearSchedule
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
+
+import uav_env
+from uav_env.evaluate import comparison_callback
+from uav_env.vector import vec_env
+
+# VecNormalize warns about the unbounded Box observation space; the env is in SI units.
+warnings.filterwarnings("ignore", message=".*infinity.*")
+
+#: Tuned defaults (see the module docstring and docs/TRAINING.md).
+TUNED: dict[str, Any] = {
+    "num_fleets": 64,
+    "n_steps": 64,
+    "batch_size": 2048,
+    "n_epochs": 5,
+    "learning_rate": 3e-4,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.0,
+    "net_arch": [64, 64],
+    "log_std_init": -0.5,
+    "lr_schedule": "constant",
+}
+
+
+class EnvTimer(VecEnvWrapper):
+    """Accumulates the wall time spent inside the wrapped VecEnv (reset/step)."""
+
+    def __init__(self, venv: VecEnv) -> None:
+        super().__init__(venv)
+        self.seconds = 0.0
+        self.samples = 0
+
+    def reset(self) -> Any:
+        t = time.perf_counter()
+        obs = self.venv.reset()
+        self.seconds += time.perf_counter() - t
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        t = time.perf_counter()
+        self.venv.step_async(actions)
+        self.seconds += time.perf_counter() - t
+
+    def step_wait(self) -> Any:
+        t = time.perf_counter()
+        out = self.venv.step_wait()
+        self.seconds += time.perf_counter() - t
+        self.samples += self.num_envs
+        return out
+
+
+def floor_obs_std(env: VecNormalize, floor: float) -> None:
+    """Raise the normalisation std of every observation entry to at least `floor`.
+
+    Entries that hardly vary in training (altitude error, vertical speed, yaw, target velocity
+    and d_p in fixed_target, ...) otherwise get std ~1e-6 and VecNormalize blows a millimetre
+    of change in them up to ±clip: the policy then depends on numerical noise and breaks
+    when those entries do move (a moving target, a failed neighbour, a rebuilt core)."""
+    rms = env.obs_rms
+    rms.var = np.maximum(rms.var, floor**2)
+
+
+class ObsStdFloor(BaseCallback):
+    """Applies :func:`floor_obs_std` at the start and after every rollout."""
+
+    def __init__(self, env: VecNormalize, floor: float) -> None:
+        super().__init__()
+        self.env, self.floor = env, floor
+
+    def _on_training_start(self) -> None:
+        floor_obs_std(self.env, self.floor)
+
+    def _on_rollout_end(self) -> None:
+        floor_obs_std(self.env, self.floor)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+class WallClockLimit(BaseCallback):
+    """Stops training after `seconds` of wall time (checked after each env step)."""
+
+    def __init__(self, seconds: float | None) -> None:
+        super().__init__()
+        self.seconds = seconds
+        self.t0 = time.perf_counter()
+
+    def _on_training_start(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        return self.seconds is None or time.perf_counter() - self.t0 < self.seconds
+
+
+def parse_config(items: list[str]) -> dict[str, Any]:
+    """``key=value`` pairs (values parsed as JSON when they parse) → scenario overrides."""
+    out: dict[str, Any] = {}
+    for it in items:
+        k, _, v = it.partition("=")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def train_config(args: argparse.Namespace) -> dict[str, Any]:
+    """The training env's overrides: ``--config`` then ``--reward-config``."""
+    return {**parse_config(args.config), **parse_config(args.reward_config)}
+
+
+def build_env(
+    scenario: str,
+    n_agents: int,
+    num_fleets: int,
+    seed: int,
+    env_threads: int = 1,
+    gamma: float = 0.99,
+    **config: Any,
+) -> tuple[VecNormalize, EnvTimer, Any]:
+    """uav_env VecEnv → EnvTimer → VecMonitor → VecNormalize; returns (top, timer, raw)."""
+    raw = vec_env(
+        num_fleets, scenario, n_agents=n_agents, seed=seed, num_threads=env_threads, **config
+    )
+    timer = EnvTimer(raw)
+    env = VecNormalize(VecMonitor(timer), norm_obs=True, norm_reward=True, gamma=gamma)
+    return env, timer, raw
+
+
+def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose: int = 0) -> PPO:
+    """PPO with the given hyperparameters (keys of :data:`TUNED`)."""
+    lr: Any = hp["learning_rate"]
+    if hp["lr_schedule"] == "linear":
+        lr = LinearSchedule(lr, 0.0, 1.0)
+    elif hp["lr_schedule"] != "constant":
+        raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {hp['lr_schedule']!r}")
+    return PPO(
+        "MlpPolicy",
+        env,
+        n_steps=hp["n_steps"],
+        batch_size=hp["batch_size"],
+        n_epochs=hp["n_epochs"],
+        learning_rate=lr,
+        gamma=hp["gamma"],
+        gae_lambda=hp["gae_lambda"],
+        clip_range=hp["clip_range"],
+        ent_coef=hp["ent_coef"],
+        policy_kwargs={
+            "net_arch": {"pi": list(hp["net_arch"]), "vf": list(hp["net_arch"])},
+            "log_std_init": hp["log_std_init"],
+        },
+        tensorboard_log=tb,
+        seed=seed,
+        device="cpu",
+        verbose=verbose,
+    )
+
+
+def train(
+    model: Any,
+    env: VecNormalize,
+    timer: EnvTimer,
+    args: argparse.Namespace,
+    out: Path,
+    tb_name: str = "ppo",
+    extra: dict[str, Any] | None = None,
+    eval_at_start: bool = False,
+) -> dict[str, Any]:
+    """Learn with periodic PSO comparison, checkpoints and a wall-clock cap; save and report."""
+    config = parse_config(args.config)
+    callbacks: list[BaseCallback] = [
+        WallClockLimit(args.max_minutes * 60 if args.max_minutes else None)
+    ]
+    if args.obs_std_floor > 0:
+        callbacks.insert(0, ObsStdFloor(env, args.obs_std_floor))
+    cmp_cb = None
+    if args.eval_freq > 0:
+        cmp_cb = comparison_callback(
+            args.scenario,
+            args.n_agents,
+            env,
+            args.eval_freq,
+            runs=args.eval_runs,
+            save_dir=out,
+            at_start=eval_at_start,
+            **config,
+        )
+        callbacks.append(cmp_cb)
+    if args.checkpoint_freq > 0:
+        callbacks.append(
+            CheckpointCallback(
+                max(1, args.checkpoint_freq // env.num_envs),
+                str(out / "checkpoints"),
+                name_prefix=tb_name,
+                save_vecnormalize=True,
+            )
+        )
+    t0 = time.perf_counter()
+    timer.seconds, timer.samples = 0.0, 0
+    model.learn(
+        args.timesteps,
+        callback=CallbackList(callbacks),
+        progress_bar=not args.no_progress,
+        tb_log_name=tb_name,
+        reset_num_timesteps=False,
+    )
+    wall = time.perf_counter() - t0
+    final = cmp_cb.run() if cmp_cb is not None else None
+    model.save(out / "final_model.zip")
+    env.save(str(out / "vecnormalize.pkl"))
+    eval_time = cmp_cb.eval_time if cmp_cb is not None else 0.0
+    report = {
+        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+        "seed": args.seed,
+        "scenario": args.scenario,
+        "n_agents": args.n_agents,
+        "config": config,
+        "reward_config": parse_config(args.reward_config),
+        "uav_env": uav_env.__version__,
+        "timesteps": int(timer.samples),
+        "wall_seconds": round(wall, 1),
+        "samples_per_second": round(timer.samples / max(wall - eval_time, 1e-9)),
+        "env_time_fraction": round(timer.seconds / max(wall - eval_time, 1e-9), 4),
+        "eval_seconds": round(eval_time, 1),
+        "torch_threads": torch.get_num_threads(),
+        "final_eval": final,
+        "reference": cmp_cb.reference if cmp_cb is not None else None,
+        "history": cmp_cb.history if cmp_cb is not None else [],
+        **(extra or {}),
+    }
+    (out / "run.json").write_text(json.dumps(report, indent=1) + "\n")
+    print(
+        f"trained {timer.samples} samples in {wall:.0f} s "
+        f"({report['samples_per_second']} samples/s outside evaluation, "
+        f"{100 * report['env_time_fraction']:.1f} % of it in the env); saved to {out}"
+    )
+    return report
+
+
+def benchmark(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
+    """SB3-default PPO vs the tuned settings, same process, same scenario: samples/s."""
+    results = {}
+    config = parse_config(args.config)
+    for label in ("sb3_default", "tuned"):
+        if label == "sb3_default":
+            # SB3 defaults (n_steps 2048 per env, batch 64, 10 epochs, 2×64 MLP) on 4 fleets.
+            env, timer, _ = build_env(args.scenario, args.n_agents, 4, args.seed, **config)
+            model = PPO("MlpPolicy", env, seed=args.seed, device="cpu")
+        else:
+            env, timer, _ = build_env(
+                args.scenario,
+                args.n_agents,
+                hp["num_fleets"],
+                args.seed,
+                args.env_threads,
+                **config,
+            )
+            model = make_ppo(env, args.seed, hp, None)
+        steps = args.benchmark_samples
+        t0 = time.perf_counter()
+        timer.seconds = 0.0
+        model.learn(steps)
+        wall = time.perf_counter() - t0
+        results[label] = {
+            "slots": env.num_envs,
+            "samples": steps,
+            "seconds": round(wall, 2),
+            "samples_per_second": round(steps / wall),
+            "env_time_fraction": round(timer.seconds / wall, 4),
+        }
+        print(label, results[label], flush=True)
+    results["speedup"] = round(
+        results["tuned"]["samples_per_second"] / results["sb3_default"]["samples_per_second"], 2
+    )
+    print(json.dumps(results, indent=1))
+    return results
+
+
+def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
+    """Options shared by the training scripts."""
+    p.add_argument("--scenario", choices=uav_env.SCENARIOS, default="fixed_target")
+    p.add_argument("--n-agents", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timesteps", type=int, default=timesteps, help="agent samples")
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
+    p.add_argument("--torch-threads", type=int, default=1)
+    p.add_argument("--env-threads", type=int, default=1)
+    p.add_argument("--eval-freq", type=int, default=250_000, help="0: no periodic evaluation")
+    p.add_argument("--eval-runs", type=int, default=8)
+    p.add_argument("--checkpoint-freq", type=int, default=1_000_000, help="0: no checkpoints")
+    p.add_argument(
+        "--config",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario overrides for training and evaluation, e.g. episode_time=20",
+    )
+    p.add_argument(
+        "--reward-config",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="overrides for the training env only (its reward), e.g. "
+        '\'cost={"phi": "abs"}\' or reward_scale=0.2; evaluation and the '
+        "PSO reference use the scenario's own config",
+    )
+    p.add_argument(
+        "--obs-std-floor",
+        type=float,
+        default=0.05,
+        help="lower bound of the observation normalisation std (SI units; 0: off)",
+    )
+    p.add_argument("--no-progress", action="store_true")
+
+
+def add_ppo_args(p: argparse.ArgumentParser) -> None:
+    """The tunable PPO hyperparameters (defaults: :data:`TUNED`)."""
+    for k, v in TUNED.items():
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, list):
+            p.add_argument(flag, type=int, nargs="+", default=v)
+        else:
+            p.add_argument(flag, type=type(v), default=v)
+
+
+def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: getattr(args, k) for k in TUNED}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_common_args(p, timesteps=3_000_000)
+    add_ppo_args(p)
+    p.add_argument(
+        "--benchmark",
+        action="store_true",
+        help="measure SB3-default vs tuned PPO samples/s and exit",
+    )
+    p.add_argument(
+        "--benchmark-samples",
+        type=int,
+        default=98_304,
+        help="samples per configuration (4 default rollouts, 8 tuned ones)",
+    )
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.torch_threads)
+    hp = hyperparameters(args)
+    if args.benchmark:
+        res = benchmark(args, hp)
+        if args.out:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / "benchmark.json").write_text(json.dumps(res, indent=1) + "\n")
+        return 0
+    out = args.out or Path("runs") / f"ppo_{args.scenario}_n{args.n_agents}_s{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    env, timer, _ = build_env(
+        args.scenario,
+        args.n_agents,
+        hp["num_fleets"],
+        args.seed,
+        args.env_threads,
+        hp["gamma"],
+        **train_config(args),
+    )
+    model = make_ppo(env, args.seed, hp, str(out / "tb"))
+    train(model, env, timer, args, out, "ppo", {"hyperparameters": hp})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

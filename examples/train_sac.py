@@ -1,0 +1,87 @@
+"""SAC (off-policy baseline) with parameter sharing on uav_env, tuned for a 2-core CPU.
+
+Same options and outputs as ``train_ppo.py`` (VecNormalize, tensorboard, periodic PSO
+comparison, checkpoints, run.json). SAC's cost is one gradient step per ``--train-freq``
+vector steps, independent of the number of slots, so a handful of fleets with a large batch
+and a low update-to-data ratio keep it usable on a CPU:
+
+    python examples/train_sac.py --scenario fixed_target --n-agents 3 --timesteps 1000000 \
+        --seed 0 --out runs/sac_fixed_target
+
+The replay buffer stores raw observations; SB3 normalises them with the current VecNormalize
+statistics when it samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+from stable_baselines3 import SAC
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from train_ppo import add_common_args, build_env, train, train_config
+
+#: Defaults (see the module docstring).
+SAC_DEFAULTS = {
+    "num_fleets": 16,
+    "batch_size": 1024,
+    "buffer_size": 1_000_000,
+    "learning_starts": 10_000,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "learning_rate": 3e-4,
+    "gamma": 0.99,
+    "tau": 0.005,
+    "net_arch": [64, 64],
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_common_args(p, timesteps=1_000_000)
+    for k, v in SAC_DEFAULTS.items():
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, list):
+            p.add_argument(flag, type=int, nargs="+", default=v)
+        else:
+            p.add_argument(flag, type=type(v), default=v)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.torch_threads)
+    hp = {k: getattr(args, k) for k in SAC_DEFAULTS}
+    out = args.out or Path("runs") / f"sac_{args.scenario}_n{args.n_agents}_s{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    env, timer, _ = build_env(
+        args.scenario,
+        args.n_agents,
+        hp["num_fleets"],
+        args.seed,
+        args.env_threads,
+        hp["gamma"],
+        **train_config(args),
+    )
+    model = SAC(
+        "MlpPolicy",
+        env,
+        batch_size=hp["batch_size"],
+        buffer_size=hp["buffer_size"],
+        learning_starts=hp["learning_starts"],
+        train_freq=hp["train_freq"],
+        gradient_steps=hp["gradient_steps"],
+        learning_rate=hp["learning_rate"],
+        gamma=hp["gamma"],
+        tau=hp["tau"],
+        policy_kwargs={"net_arch": list(hp["net_arch"])},
+        tensorboard_log=str(out / "tb"),
+        seed=args.seed,
+        device="cpu",
+    )
+    train(model, env, timer, args, out, "sac", {"hyperparameters": hp})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

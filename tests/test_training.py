@@ -1,0 +1,220 @@
+"""Training side: PPO/SAC/BC scripts train, save, reload and evaluate; policy loading."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import torch
+
+from uav_env.evaluate import evaluate, final_errors, summary_row
+from uav_env.experiments import simulate
+from uav_env.policies import (
+    SB3Policy,
+    load_policy,
+    load_shipped_policy,
+    shipped_policy_info,
+    shipped_policy_path,
+)
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+@pytest.fixture(autouse=True)
+def _quiet() -> None:
+    warnings.filterwarnings("ignore", message=".*infinity.*")
+    torch.set_num_threads(1)
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+SMALL = [
+    "--num-fleets",
+    "4",
+    "--n-steps",
+    "128",
+    "--batch-size",
+    "768",
+    "--n-epochs",
+    "2",
+    "--eval-runs",
+    "2",
+    "--checkpoint-freq",
+    "1536",
+    "--no-progress",
+]
+
+
+@pytest.mark.parametrize("scenario", ["fixed_target", "member_failure"])
+def test_ppo_trains_saves_reloads_evaluates(tmp_path: Path, scenario: str) -> None:
+    train_ppo = _script("train_ppo")
+    out = tmp_path / "ppo"
+    train_ppo.main(
+        [
+            "--scenario",
+            scenario,
+            "--timesteps",
+            "3072",
+            "--eval-freq",
+            "1536",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+            *SMALL,
+        ]
+    )
+    for f in ("final_model.zip", "vecnormalize.pkl", "best_model.zip", "run.json"):
+        assert (out / f).is_file(), f
+    assert list((out / "checkpoints").glob("*.zip"))
+    assert list((out / "tb").iterdir())
+    run = json.loads((out / "run.json").read_text())
+    assert run["seed"] == 1 and run["timesteps"] >= 3072 and run["history"]
+    assert 0.0 < run["env_time_fraction"] < 1.0
+    pol = load_policy(out / "final_model.zip")
+    assert pol.obs_mean is not None  # found vecnormalize.pkl next to the model
+    ev = evaluate({"pso": "pso", "ppo": pol}, [scenario], runs=2, seed=0)
+    assert [tr.planner for tr in ev.traces[scenario]] == ["pso", "ppo"]
+    assert "| ppo |" in ev.markdown
+    assert np.isfinite(final_errors(ev.traces[scenario][1])["d_t_err"])
+
+
+def test_bc_then_ppo(tmp_path: Path) -> None:
+    bc = _script("bc_from_pso")
+    out = tmp_path / "bc"
+    bc.main(
+        [
+            "--timesteps",
+            "1536",
+            "--dagger-rounds",
+            "1",
+            "--round-steps",
+            "20",
+            "--bc-epochs",
+            "2",
+            "--critic-steps",
+            "1536",
+            "--eval-freq",
+            "0",
+            "--out",
+            str(out),
+            *SMALL,
+        ]
+    )
+    run = json.loads((out / "run.json").read_text())
+    assert [r["round"] for r in run["bc"]] == [0, 1]
+    pol = load_policy(out / "bc_model.zip", out / "bc_vecnormalize.pkl")
+    a = pol(np.zeros((2, 3, pol.observation_dim), np.float32))
+    assert a.shape == (2, 3, 2) and np.all(np.abs(a) <= 1)
+    assert (out / "final_model.zip").is_file()
+
+
+def test_sac_trains_and_reloads(tmp_path: Path) -> None:
+    sac = _script("train_sac")
+    out = tmp_path / "sac"
+    sac.main(
+        [
+            "--timesteps",
+            "600",
+            "--num-fleets",
+            "2",
+            "--learning-starts",
+            "200",
+            "--batch-size",
+            "64",
+            "--eval-freq",
+            "0",
+            "--checkpoint-freq",
+            "0",
+            "--no-progress",
+            "--out",
+            str(out),
+        ]
+    )
+    pol = load_policy(out / "final_model.zip")
+    assert type(pol.model).__name__ == "SAC"
+    tr = simulate(pol, "fixed_target", runs=1, seed=0)
+    assert tr.d_t.shape[1] == 1
+
+
+def test_normalisation_matches_vecnormalize(tmp_path: Path) -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from uav_env.vector import vec_env
+
+    env = VecNormalize(vec_env(2, "fixed_target", 3, seed=0, num_threads=1))
+    obs = env.reset()
+    for _ in range(5):
+        obs, *_ = env.step(np.zeros((6, 2), np.float32))
+    model = PPO("MlpPolicy", env, n_steps=8, batch_size=16, seed=0, device="cpu")
+    pol = SB3Policy.from_vec_normalize(model, env)
+    raw = env.get_original_obs()
+    np.testing.assert_allclose(pol.normalize(raw), obs, rtol=1e-5, atol=1e-5)
+    want, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_allclose(pol(raw), want, atol=1e-6)
+    act, state = pol.predict(raw)
+    assert act.shape == (6, 2) and state is None
+
+
+def test_shipped_policy_against_pso() -> None:
+    assert shipped_policy_path().is_file()
+    assert shipped_policy_path().stat().st_size < 1_000_000
+    info = shipped_policy_info()
+    assert {"command", "seed", "metrics"} <= set(info)
+    pol = load_shipped_policy()
+    rows = {}
+    for name, p in (("pso", "pso"), ("ppo", pol)):
+        tr = simulate(p, "fixed_target", runs=4, seed=0, name=name)
+        rows[name] = final_errors(tr)
+        assert summary_row(tr)["planner"] == name
+    # Loose bounds (4 runs): the shipped policy reaches the ring without collisions.
+    assert rows["ppo"]["d_t_err"] < 0.05 and rows["ppo"]["d_i_err"] < 0.1
+    assert rows["ppo"]["collisions"] == 0
+
+
+def test_clear_error_without_sb3(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    with pytest.raises(ImportError, match=r"pip install"):
+        load_policy(shipped_policy_path())
+
+
+def test_eval_cli(tmp_path: Path) -> None:
+    from uav_env.evaluate import main
+
+    assert (
+        main(
+            [
+                "--experts",
+                "pso",
+                "apf",
+                "--shipped",
+                "--scenarios",
+                "fixed_target",
+                "--runs",
+                "2",
+                "--out",
+                str(tmp_path),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    text = (tmp_path / "report.md").read_text()
+    assert "| ppo |" in text and "| pso |" in text
+    assert (tmp_path / "fixed_target_distances.png").is_file()

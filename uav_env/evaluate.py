@@ -1,0 +1,358 @@
+"""Evaluate learned policies and the experts on the paper's scenarios (SPEC §7 metrics).
+
+Every policy flies the same seeded runs (run k of a scenario is fleet k of a batch built with
+the same seed), so a table compares planners on identical initial conditions::
+
+    from uav_env.evaluate import evaluate
+    from uav_env.policies import load_policy
+    ev = evaluate({"pso": "pso", "apf": "apf", "ppo": load_policy("runs/ppo/final_model.zip")},
+                  scenarios=["fixed_target"], runs=20, seed=0, out="eval_results")
+    print(ev.markdown)
+
+Also :func:`comparison_callback`, the SB3 callback the training scripts use to evaluate the
+model being trained against the PSO expert every few thousand steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uav_env.batch import SCENARIOS
+from uav_env.experiments import (
+    PAPER_FIGURES,
+    Policy,
+    Trace,
+    markdown_table,
+    plot_scenario,
+    run_metrics,
+    simulate,
+    summarise,
+)
+
+__all__ = [
+    "Evaluation",
+    "add_arguments",
+    "available_experts",
+    "comparison_callback",
+    "evaluate",
+    "final_errors",
+    "main",
+    "run_cli",
+    "summary_row",
+]
+
+
+def final_errors(tr: Trace) -> dict[str, float]:
+    """Headline numbers of a trace, averaged over its runs.
+
+    ``d_t_err`` = mean |D_T(T) − d_p| and ``d_i_err`` = mean |D_I(T) − d_ij| at the end, m;
+    ``collisions`` = colliding pair-steps summed over runs; ``converged`` = fraction of runs
+    with a convergence time (SPEC §7); ``t_c`` = mean convergence time of those, s.
+    """
+    m = run_metrics(tr)
+    with np.errstate(invalid="ignore"):
+        di = np.abs(tr.d_i[-1] - tr.desired_d_i[-1])
+    return {
+        "d_t_err": float(np.nanmean(np.abs(tr.d_t[-1] - tr.target_distance))),
+        "d_i_err": float(np.nanmean(di)) if np.isfinite(di).any() else math.nan,
+        "collisions": float(m.collisions.sum()),
+        "converged": float(m.converged.mean()),
+        "t_c": float(np.nanmean(m.t_c)) if m.converged.any() else math.nan,
+    }
+
+
+def summary_row(tr: Trace) -> dict[str, str]:
+    """:func:`uav_env.experiments.summarise` plus the mean final errors ``err D_T`` =
+    |D_T − d_p| and ``err D_I`` = |D_I − d_ij| (what the learned-vs-PSO comparison is judged
+    on)."""
+    row = summarise(tr)
+    err = final_errors(tr)
+    out: dict[str, str] = {}
+    for k, v in row.items():
+        out[k] = v
+        if k == "final D_I (m)":
+            out["err D_T (m)"] = f"{err['d_t_err']:.4f}"
+            out["err D_I (m)"] = f"{err['d_i_err']:.4f}"
+    return out
+
+
+@dataclass
+class Evaluation:
+    """Result of :func:`evaluate`: traces per scenario (in policy order) and the report."""
+
+    traces: dict[str, list[Trace]]
+    rows: dict[str, list[dict[str, str]]]
+    markdown: str
+    files: list[Path] = field(default_factory=list)
+    wall_time: float = 0.0
+
+
+def evaluate(
+    policies: Mapping[str, str | Policy],
+    scenarios: Sequence[str] = SCENARIOS,
+    runs: int = 20,
+    seed: int = 0,
+    n_agents: int = 3,
+    out: str | Path | None = None,
+    figures: bool = True,
+    num_threads: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    title: str | None = None,
+    **config: Any,
+) -> Evaluation:
+    """Fly every policy on every scenario for `runs` seeded runs; tabulate and plot.
+
+    Args:
+        policies: label → expert name (``"pso"``, ``"apf"``, ``"mpc"``) or a policy mapping
+            observations (E, n, O) to actions (E, n, A), e.g. an
+            :class:`~uav_env.policies.SB3Policy`.
+        scenarios: scenario names.
+        runs, seed, n_agents: the runs; every policy sees the same initial conditions.
+        out: directory for ``report.md`` and the figures (None: write nothing).
+        figures: draw the distance-over-time and trajectory figures (all policies overlaid).
+        progress: called with 1 after each simulated step (e.g. a tqdm bar's ``update``).
+        **config: scenario overrides, the same for every policy.
+    """
+    t0 = time.perf_counter()
+    traces: dict[str, list[Trace]] = {}
+    rows: dict[str, list[dict[str, str]]] = {}
+    files: list[Path] = []
+    outdir = Path(out) if out is not None else None
+    report = [
+        title or "# Learned policies and experts on the paper's scenarios",
+        "",
+        f"{runs} seeded runs per scenario (seed {seed}; the same initial conditions for every "
+        f"policy), {n_agents} agents; deterministic actions for learned policies. Mean ± std "
+        "over runs; err D_T and err D_I are the mean absolute final errors |D_T − d_p| and "
+        "|D_I − d_ij|; collisions in "
+        "colliding pair-steps summed over runs.",
+    ]
+    for s in scenarios:
+        traces[s] = [
+            simulate(
+                p,
+                s,
+                runs=runs,
+                seed=seed,
+                n_agents=n_agents,
+                name=label,
+                num_threads=num_threads,
+                progress=progress,
+                **config,
+            )
+            for label, p in policies.items()
+        ]
+        rows[s] = [summary_row(tr) for tr in traces[s]]
+        report += ["", f"## {s} ({PAPER_FIGURES.get(s, '')})", "", markdown_table(rows[s])]
+        if outdir is not None and figures:
+            fs = plot_scenario(traces[s], outdir)
+            files += fs
+            report += ["", " ".join(f"![{f.stem}]({f.name})" for f in fs)]
+    wall = time.perf_counter() - t0
+    report += ["", f"Wall time: {wall:.1f} s."]
+    text = "\n".join(report)
+    if outdir is not None:
+        outdir.mkdir(parents=True, exist_ok=True)
+        (outdir / "report.md").write_text(text + "\n")
+        files.append(outdir / "report.md")
+    return Evaluation(traces, rows, text, files, wall)
+
+
+def comparison_callback(
+    scenario: str,
+    n_agents: int,
+    vec_normalize: Any,
+    eval_freq: int,
+    runs: int = 8,
+    seed: int = 10_000,
+    save_dir: str | Path | None = None,
+    expert: str = "pso",
+    verbose: int = 1,
+    at_start: bool = False,
+    **config: Any,
+) -> Any:
+    """An SB3 callback that evaluates the model against an expert every `eval_freq` steps.
+
+    Each evaluation flies `runs` seeded runs (seed `seed`, held out from the usual seed-0
+    test runs) with the current deterministic policy and the current VecNormalize statistics,
+    logs ``eval/d_t_err``, ``eval/d_i_err``, ``eval/collisions``, ``eval/converged`` and the
+    ratios to the expert's errors (``eval/d_t_ratio``, ``eval/d_i_ratio``) to the logger
+    (tensorboard), and with `save_dir` saves ``best_model.zip`` and
+    ``best_vecnormalize.pkl`` whenever the score max(ratio_T, ratio_I) (+1 per collision)
+    improves. With `at_start`, the model is also evaluated when training starts (so a
+    fine-tuned model's "best" can be its starting point). The callback's ``history`` holds
+    every evaluation.
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from uav_env.policies import SB3Policy
+
+    ref = final_errors(simulate(expert, scenario, runs, seed, n_agents, **config))
+
+    class ExpertComparison(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__(verbose)
+            self.reference = ref
+            self.history: list[dict[str, float]] = []
+            self.best = math.inf
+            self.eval_time = 0.0
+            self._last = 0
+
+        def _on_training_start(self) -> None:
+            if at_start and not self.history:
+                self._last = self.num_timesteps
+                self.run()
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps - self._last >= eval_freq:
+                self._last = self.num_timesteps
+                self.run()
+            return True
+
+        def run(self) -> dict[str, float]:
+            t0 = time.perf_counter()
+            pol = SB3Policy.from_vec_normalize(self.model, vec_normalize)
+            err = final_errors(simulate(pol, scenario, runs, seed, n_agents, **config))
+            rt = err["d_t_err"] / max(ref["d_t_err"], 1e-9)
+            ri = err["d_i_err"] / max(ref["d_i_err"], 1e-9)
+            extra = max(0.0, err["collisions"] - ref["collisions"])
+            score = max(rt, ri) + extra
+            rec = {
+                "timesteps": float(self.num_timesteps),
+                **err,
+                "d_t_ratio": rt,
+                "d_i_ratio": ri,
+                "score": score,
+            }
+            self.history.append(rec)
+            for k in ("d_t_err", "d_i_err", "collisions", "converged", "d_t_ratio", "d_i_ratio"):
+                self.logger.record(f"eval/{k}", err.get(k, rec.get(k)))
+            if save_dir is not None and score < self.best:
+                d = Path(save_dir)
+                d.mkdir(parents=True, exist_ok=True)
+                self.model.save(d / "best_model.zip")
+                if vec_normalize is not None:
+                    vec_normalize.save(str(d / "best_vecnormalize.pkl"))
+            self.best = min(self.best, score)
+            self.eval_time += time.perf_counter() - t0
+            if self.verbose:
+                print(
+                    f"[eval @ {self.num_timesteps}] |D_T-d_p| {err['d_t_err']:.4f} "
+                    f"({rt:.2f}x {expert}), |D_I-d_ij| {err['d_i_err']:.4f} ({ri:.2f}x), "
+                    f"collisions {err['collisions']:.0f} ({expert}: {ref['collisions']:.0f}), "
+                    f"converged {err['converged']:.0%}",
+                    flush=True,
+                )
+            return rec
+
+    return ExpertComparison()
+
+
+# --- command line (``uav-env eval`` and examples/evaluate.py) -------------------------------
+
+
+def available_experts(names: Sequence[str], scenario: str = "fixed_target") -> list[str]:
+    """The experts among `names` this build can run (e.g. drops one not implemented yet)."""
+    from uav_env.batch import FleetBatch
+    from uav_env.errors import UavEnvError
+
+    ok = []
+    for name in names:
+        try:
+            FleetBatch(1, scenario, 3, 0, num_threads=1).expert_actions(name)
+        except UavEnvError as e:
+            print(f"uav-env eval: skipping expert {name!r}: {e}", file=sys.stderr)
+            continue
+        ok.append(name)
+    return ok
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``uav-env eval``."""
+    from uav_env.batch import EXPERTS
+
+    p.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="LABEL=PATH[:STATS]",
+        help="a saved SB3 model (repeatable); STATS: its VecNormalize file",
+    )
+    p.add_argument(
+        "--shipped",
+        action="store_true",
+        help="include the pretrained PPO policy shipped in uav_env/data",
+    )
+    p.add_argument("--experts", nargs="*", choices=EXPERTS, default=list(EXPERTS))
+    p.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-agents", type=int, default=3)
+    p.add_argument("--out", default="eval_results")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--torch-threads", type=int, default=1)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def policies_from_args(args: argparse.Namespace) -> dict[str, str | Policy]:
+    """label → policy for the experts, the shipped policy and the ``--model`` entries."""
+    pols: dict[str, str | Policy] = {
+        e: e for e in available_experts(args.experts, args.scenarios[0])
+    }
+    if args.shipped or args.model:
+        import torch
+
+        from uav_env.policies import load_policy, load_shipped_policy
+
+        torch.set_num_threads(args.torch_threads)
+        if args.shipped:
+            pols["ppo"] = load_shipped_policy("ppo")
+        for spec in args.model:
+            label, sep, rest = spec.partition("=")
+            if not sep:
+                label, rest = Path(spec).stem, spec
+            path, _, stats = rest.partition(":")
+            pols[label] = load_policy(path, stats or None, name=label)
+    return pols
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """``uav-env eval``: evaluate, print the report, write it with the figures."""
+    from tqdm import tqdm
+
+    from uav_env.batch import FleetBatch
+
+    pols = policies_from_args(args)
+    steps = sum(FleetBatch(1, s, args.n_agents, 0, num_threads=1).max_steps for s in args.scenarios)
+    with tqdm(total=steps * len(pols), unit="step", desc="eval", disable=args.quiet) as bar:
+        ev = evaluate(
+            pols,
+            args.scenarios,
+            args.runs,
+            args.seed,
+            args.n_agents,
+            args.out,
+            figures=not args.no_figures,
+            progress=bar.update,
+        )
+    print(ev.markdown)
+    print(
+        f"\nwrote {Path(args.out) / 'report.md'}" + ("" if args.no_figures else " and the figures")
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of examples/evaluate.py (the same options as ``uav-env eval``)."""
+    p = argparse.ArgumentParser(prog="evaluate", description="evaluate policies and experts")
+    add_arguments(p)
+    return run_cli(p.parse_args(argv))
