@@ -218,3 +218,17 @@ def test_eval_cli(tmp_path: Path) -> None:
     text = (tmp_path / "report.md").read_text()
     assert "| ppo |" in text and "| pso |" in text
     assert (tmp_path / "fixed_target_distances.png").is_file()
+
+
+def test_cli_eval_and_paper_with_the_shipped_policy(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from uav_env.cli import main
+
+    args = ["--scenarios", "fixed_target", "--runs", "2", "--no-figures", "--quiet"]
+    assert main(["eval", "--experts", "pso", "--shipped", "--out", str(tmp_path / "e"), *args]) == 0
+    assert "| ppo |" in (tmp_path / "e" / "report.md").read_text()
+    assert main(["paper", "--planners", "pso", "ppo", "--out", str(tmp_path / "p"), *args]) == 0
+    text = (tmp_path / "p" / "report.md").read_text()
+    assert "| pso |" in text and "| ppo |" in text
+    capsys.readouterr()

@@ -2,6 +2,7 @@
 
 uav-env paper [--runs 20] [--out DIR]    the paper's experiments: tables and figures
 uav-env demo  [--scenario S] [--expert pso] [--gif FILE]   fly one fleet, print metrics
+uav-env eval  [--model LABEL=PATH] [--shipped]   saved SB3 models vs the experts
 """
 
 from __future__ import annotations
@@ -74,6 +75,19 @@ def _paper(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     planners = list(args.planners)
+    # The shipped PPO policy (uav_env/data, fixed_target n = 3) flies as a fourth planner.
+    policies: dict = {}
+    if "ppo" in planners:
+        try:
+            from uav_env.policies import load_shipped_policy
+
+            policies["ppo"] = load_shipped_policy("ppo")
+            if policies["ppo"].observation_dim != FleetBatch(1, n_agents=args.n_agents).obs_dim:
+                raise uav_env.ConfigError(f"it was trained for 3 agents, not {args.n_agents}")
+        except (ImportError, uav_env.UavEnvError) as e:
+            print(f"uav-env paper: skipping the shipped PPO policy: {e}", file=sys.stderr)
+            planners.remove("ppo")
+            policies.pop("ppo", None)
     jobs = [(s, p) for s in args.scenarios for p in planners]
     probe = {s: FleetBatch(1, s, args.n_agents, 0, num_threads=1).max_steps for s in args.scenarios}
     total = sum(probe[s] for s, _ in jobs)
@@ -93,11 +107,12 @@ def _paper(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"{s}/{p}")
             traces[s].append(
                 simulate(
-                    p,
+                    policies.get(p, p),
                     s,
                     runs=args.runs,
                     seed=args.seed,
                     n_agents=args.n_agents,
+                    name=p,
                     progress=bar.update,
                 )
             )
@@ -134,10 +149,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--n-agents", type=int, default=3)
     r.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
-    r.add_argument("--planners", nargs="+", choices=EXPERTS, default=list(EXPERTS))
+    r.add_argument(
+        "--planners",
+        nargs="+",
+        choices=[*EXPERTS, "ppo"],
+        default=[*EXPERTS, "ppo"],
+        help="ppo: the pretrained policy shipped in uav_env/data (needs stable-baselines3)",
+    )
     r.add_argument("--no-figures", action="store_true")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_paper)
+    from uav_env.evaluate import add_arguments, run_cli
+
+    e = sub.add_parser("eval", help="evaluate saved SB3 models and the experts on the scenarios")
+    add_arguments(e)
+    e.set_defaults(func=run_cli)
     return p
 
 
