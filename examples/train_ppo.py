@@ -26,6 +26,7 @@ torch thread plus one env thread so the two alternate on one core each.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import shlex
 import sys
@@ -238,12 +239,16 @@ def train(
                 save_vecnormalize=True,
             )
         )
+    progress = not args.no_progress
+    if progress and importlib.util.find_spec("rich") is None:
+        print("SB3's progress bar needs rich and tqdm (pip install rich); training without it")
+        progress = False
     t0 = time.perf_counter()
     timer.seconds, timer.samples = 0.0, 0
     model.learn(
         args.timesteps,
         callback=CallbackList(callbacks),
-        progress_bar=not args.no_progress,
+        progress_bar=progress,
         tb_log_name=tb_name,
         reset_num_timesteps=False,
     )
