@@ -157,3 +157,31 @@ def test_ppo_train_checkpoint_restore_evaluate(local_ray, tmp_path) -> None:
         tr = simulate(policy, "fixed_target", runs=1, seed=0, name=policy.name)
     assert tr.planner == "rllib_ppo" or tr.planner == "rllib"
     assert np.isfinite(tr.d_t[-1]).all()
+
+
+def test_per_agent_policies(local_ray, tmp_path) -> None:
+    """One module per fleet member, sampled in the driver; the loaded policy routes member i
+    of every fleet to module uav_i."""
+    config = ppo_config(
+        n_agents=2,
+        num_fleets=2,
+        policies="per_agent",
+        num_env_runners=0,
+        train_batch_size=1200,
+        minibatch_size=600,
+        num_epochs=1,
+        episode_time=10.0,
+    )
+    algo = config.build_algo()
+    try:
+        algo.train()
+        ckpt = save_checkpoint(algo, tmp_path / "ckpt")
+    finally:
+        algo.stop()
+    policy = load_policy(ckpt)
+    assert sorted(policy.modules) == ["uav_0", "uav_1"] and not policy.shared
+    obs = np.random.default_rng(0).normal(size=(3, 2, policy.observation_dim))
+    act = policy(obs)
+    np.testing.assert_allclose(
+        act[:, 1], policy._act(policy.modules["uav_1"], obs[:, 1].astype(np.float32))
+    )
