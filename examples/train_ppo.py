@@ -253,10 +253,12 @@ def train(
         reset_num_timesteps=False,
     )
     wall = time.perf_counter() - t0
+    # Evaluation time inside the training wall time; read before the final evaluation, which
+    # runs after `wall` was taken.
+    eval_time = cmp_cb.eval_time if cmp_cb is not None else 0.0
     final = cmp_cb.run() if cmp_cb is not None else None
     model.save(out / "final_model.zip")
     env.save(str(out / "vecnormalize.pkl"))
-    eval_time = cmp_cb.eval_time if cmp_cb is not None else 0.0
     report = {
         "command": shlex.join([Path(sys.executable).name, *sys.argv]),
         "seed": args.seed,

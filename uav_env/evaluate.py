@@ -303,6 +303,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _is_rllib_checkpoint(path: str) -> bool:
+    """A directory RLlib wrote (needs the ``[rllib]`` extra to load)."""
+    if not Path(path).is_dir():
+        return False
+    from uav_env import rllib
+
+    return rllib.is_checkpoint(path)
+
+
 def policies_from_args(args: argparse.Namespace) -> dict[str, str | Policy]:
     """label → policy for the experts, the shipped policy and the ``--model`` entries."""
     pols: dict[str, str | Policy] = {
@@ -321,7 +330,12 @@ def policies_from_args(args: argparse.Namespace) -> dict[str, str | Policy]:
             if not sep:
                 label, rest = Path(spec).stem, spec
             path, _, stats = rest.partition(":")
-            pols[label] = load_policy(path, stats or None, name=label)
+            if _is_rllib_checkpoint(path):
+                from uav_env import rllib
+
+                pols[label] = rllib.load_policy(path, name=label)
+            else:
+                pols[label] = load_policy(path, stats or None, name=label)
     return pols
 
 

@@ -319,8 +319,9 @@ def plot_scenario(traces: Sequence[Trace], out: Path, run: int = 0) -> list[Path
     files.append(f)
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
-    for tr in traces:
-        col = _COLOURS.get(tr.planner, None)
+    for k, tr in enumerate(traces):
+        # Known planners keep their colour across figures; others take tab10 by position.
+        col = _COLOURS.get(tr.planner, f"C{k % 10}")
         for ax, y in ((a1, tr.d_i), (a2, tr.d_t)):
             ax.plot(tr.time, np.nanmean(y, 1), color=col, label=tr.planner.upper())
             ax.fill_between(tr.time, np.nanmin(y, 1), np.nanmax(y, 1), color=col, alpha=0.15)

@@ -204,7 +204,8 @@ class UavGymEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     def close(self) -> None:
         """Close the render window, if any (safe to call twice)."""
-        if self._window is not None:
+        # getattr: close() also runs when __init__ raised before the window slot existed.
+        if getattr(self, "_window", None) is not None:
             self._window.close()
             self._window = None
 
@@ -447,6 +448,7 @@ class UavVectorEnv(VectorEnv):
 
     def close_extras(self, **kwargs: Any) -> None:
         """Close the render window, if any."""
-        if self._window is not None:
+        # getattr: close() also runs when __init__ raised before the window slot existed.
+        if getattr(self, "_window", None) is not None:
             self._window.close()
             self._window = None
