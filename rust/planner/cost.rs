@@ -224,6 +224,40 @@ impl CostModel {
         }
         total
     }
+
+    /// Λ_i of four candidates at once, one per SIMD lane (the PSO evaluates its swarm this
+    /// way): the same sum as [`CostModel::eval_axes`], with the vectorised exponential.
+    #[inline]
+    pub fn eval_axes4<const D: usize>(&self, h: &[[f64; D]; 4]) -> [f64; 4] {
+        use wide::{f64x4 as F, CmpLt};
+        let hx: [F; D] = std::array::from_fn(|k| F::new([h[0][k], h[1][k], h[2][k], h[3][k]]));
+        let dist = |v: &Vector3<f64>| {
+            let mut s2 = F::ZERO;
+            for k in 0..D {
+                let e = F::splat(v[k]) - hx[k];
+                s2 += e * e;
+            }
+            s2.sqrt()
+        };
+        let phi = |e: F| match self.phi {
+            Phi::Square => e * e,
+            Phi::Abs => e.abs(),
+        };
+        let mut total =
+            F::splat(self.rho) * phi(dist(&self.to_target) - F::splat(self.target_distance));
+        for t in &self.terms[..self.len] {
+            let d = dist(&t.rel);
+            // Eq. 8 at the candidate position.
+            let a = F::ONE + (F::splat(self.c_over_sigma) - d * F::splat(self.inv_sigma)).exp();
+            let e = d - F::splat(t.desired);
+            total += if t.obstacle {
+                a * phi(e.cmp_lt(F::ZERO).blend(e, F::ZERO))
+            } else {
+                a * phi(e)
+            };
+        }
+        total.to_array()
+    }
 }
 
 /// Λ_i(h) of eq. 13 for one candidate h. Build a [`CostModel`] to evaluate many candidates.
@@ -272,14 +306,15 @@ pub fn clamp_axes<const D: usize>(h: &[f64; D], cost: &CostParams) -> [f64; D] {
     let hb = cost.h_box;
     let clip = |v: &[f64; D]| v.map(|x| if x.is_nan() { 0.0 } else { x.clamp(-hb, hb) });
     let v = clip(h);
-    let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-    if n == 0.0 {
+    // Compared squared: the common in-bounds case needs no square root.
+    let n2 = v.iter().map(|x| x * x).sum::<f64>();
+    if n2 == 0.0 {
         v
-    } else if n < cost.h_min {
-        let k = cost.h_min / n;
+    } else if n2 < cost.h_min * cost.h_min {
+        let k = cost.h_min / n2.sqrt();
         clip(&v.map(|x| x * k))
-    } else if n > cost.h_max {
-        let k = cost.h_max / n;
+    } else if n2 > cost.h_max * cost.h_max {
+        let k = cost.h_max / n2.sqrt();
         v.map(|x| x * k)
     } else {
         v
@@ -618,6 +653,40 @@ mod tests {
         assert!(worst < 1e-14, "worst relative error {worst}");
         assert_eq!(exp(0.0), 1.0);
         assert!(exp(-1e6) > 0.0 && exp(1e6).is_finite());
+    }
+
+    #[test]
+    fn four_lane_cost_matches_one_lane() {
+        let mut r = rng(5);
+        for phi in [Phi::Square, Phi::Abs] {
+            for obstacle in [false, true] {
+                let cost = CostParams {
+                    phi,
+                    failed_as_obstacle: obstacle,
+                    ..params()
+                };
+                let vw = view(
+                    Vector3::new(2.5, -1.0, 0.0),
+                    vec![
+                        neighbour(Vector3::new(0.6, 0.3, 0.0), 3.29, true),
+                        neighbour(Vector3::new(-1.0, 2.0, 0.0), 3.29, !obstacle),
+                    ],
+                );
+                let m = CostModel::new(&vw, &cost, true);
+                for _ in 0..200 {
+                    let quad: [[f64; 2]; 4] =
+                        std::array::from_fn(|_| [r.random::<f64>() - 0.5, r.random::<f64>() - 0.5]);
+                    let four = m.eval_axes4(&quad);
+                    for k in 0..4 {
+                        let one = m.eval_axes(&quad[k]);
+                        assert!(
+                            (four[k] - one).abs() <= 1e-12 * one.max(1.0),
+                            "{four:?} vs {one}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]

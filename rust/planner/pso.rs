@@ -173,16 +173,13 @@ pub fn ring_step(view: &LocalView, planar: bool) -> Vector3<f64> {
     }
 }
 
-/// Two U[0, 1) draws from one 64-bit output (32 bits each): r1, r2 only scale the attraction
-/// terms, so 2⁻³² resolution is ample, and it halves the generator's share of a plan.
+/// Four U[0, 1) draws from one 64-bit output (16 bits each): r1, r2 only scale the attraction
+/// terms of eq. 14, so 2⁻¹⁶ resolution is ample, and one generator call serves two axes.
 #[inline]
-fn uniform_pair(rng: &mut Rng) -> (f64, f64) {
-    const SCALE: f64 = 1.0 / 4_294_967_296.0;
+fn uniform_quad(rng: &mut Rng) -> [f64; 4] {
+    const SCALE: f64 = 1.0 / 65_536.0;
     let u = rng.random::<u64>();
-    (
-        f64::from((u >> 32) as u32) * SCALE,
-        f64::from(u as u32) * SCALE,
-    )
+    std::array::from_fn(|k| f64::from((u >> (16 * k)) as u16) * SCALE)
 }
 
 impl Pso {
@@ -247,12 +244,13 @@ impl Pso {
             // evaluated and the bests updated (so P2 changes between rounds, not within one).
             for ((x, vel), p1) in s.x.iter_mut().zip(s.v.iter_mut()).zip(s.best.iter()) {
                 let mut moved = *x;
+                let mut r = [0.5; 4];
                 for d in 0..D {
-                    let (r1, r2) = if self.params.deterministic {
-                        (0.5, 0.5)
-                    } else {
-                        uniform_pair(rng)
-                    };
+                    // (r1, r2) for this axis: a fresh quad every second axis.
+                    if !self.params.deterministic && d % 2 == 0 {
+                        r = uniform_quad(rng);
+                    }
+                    let (r1, r2) = (r[2 * (d % 2)], r[2 * (d % 2) + 1]);
                     // Eq. 14 (eqs. 15–16 with r = ½).
                     vel[d] = a * vel[d] + b1 * r1 * (p1[d] - x[d]) + b2 * r2 * (g[d] - x[d]);
                     moved[d] += vel[d];
@@ -265,17 +263,22 @@ impl Pso {
                 *x = moved;
             }
             let mut round_best = (g_cost, g);
-            for ((x, p1), p1_cost) in
-                s.x.iter()
-                    .zip(s.best.iter_mut())
-                    .zip(s.best_cost.iter_mut())
+            // Four particles per evaluation (SIMD lanes); a short last chunk repeats its first.
+            for ((xs, p1s), p1_costs) in
+                s.x.chunks(4)
+                    .zip(s.best.chunks_mut(4))
+                    .zip(s.best_cost.chunks_mut(4))
             {
-                let c = model.eval_axes(x);
-                if c < *p1_cost {
-                    *p1_cost = c;
-                    *p1 = *x;
-                    if c < round_best.0 {
-                        round_best = (c, *x);
+                let quad: [[f64; D]; 4] = std::array::from_fn(|k| xs[k.min(xs.len() - 1)]);
+                let costs = model.eval_axes4(&quad);
+                for (k, x) in xs.iter().enumerate() {
+                    let c = costs[k];
+                    if c < p1_costs[k] {
+                        p1_costs[k] = c;
+                        p1s[k] = *x;
+                        if c < round_best.0 {
+                            round_best = (c, *x);
+                        }
                     }
                 }
             }
