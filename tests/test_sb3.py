@@ -139,3 +139,19 @@ def test_evaluate_policy_with_experts(name: str) -> None:
         raise
     mean, _ = evaluate_policy(expert, venv, n_eval_episodes=6)
     assert np.isfinite(mean)
+
+
+def test_shared_infos_are_read_only_and_done_infos_writable() -> None:
+    v = uav_env.vec_env(2, "fixed_target", n_agents=3, seed=0, episode_time=0.3)
+    v.reset()
+    a = np.zeros((6, 2), np.float32)
+    _, _, dones, infos = v.step(a)
+    assert not dones.any() and all(i["active"] for i in infos)
+    with pytest.raises(TypeError, match="read-only"):
+        infos[0]["extra"] = 1
+    assert dict(infos[0]) == {"active": True}
+    for _ in range(2):
+        _, _, dones, infos = v.step(a)
+    assert dones.all()
+    infos[0]["episode"] = {"r": 0.0}  # what VecMonitor does to a done slot's info
+    assert "terminal_observation" in infos[1] and infos[1]["TimeLimit.truncated"]

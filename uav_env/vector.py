@@ -20,7 +20,34 @@ from uav_env.batch import FleetBatch, as_float32, check_seed
 from uav_env.errors import NonFiniteError, ShapeError, StateError
 from uav_env.render import FleetRenderer, HumanWindow, check_render_mode
 
-__all__ = ["UavVecEnv", "vec_env"]
+__all__ = ["ReadOnlyInfo", "UavVecEnv", "vec_env"]
+
+
+class ReadOnlyInfo(dict):
+    """The info of a slot whose step ended nothing: one shared, read-only dict per value of
+    ``"active"``. Building thousands of fresh dicts a step (and the garbage collection they
+    trigger) cost a third of a large batch step; SB3 only ever writes to the infos of done
+    slots, which are fresh dicts. Copy it (``dict(info)``) to add keys."""
+
+    __slots__ = ()
+
+    def _readonly(self, *args: Any, **kwargs: Any) -> None:
+        raise TypeError(
+            "this info is shared between slots and read-only; copy it first (dict(info))"
+        )
+
+    __setitem__ = __delitem__ = update = pop = popitem = setdefault = clear = _readonly  # type: ignore[assignment]
+
+    def __ior__(self, other: Any) -> ReadOnlyInfo:  # type: ignore[override]
+        self._readonly()
+        return self
+
+    def __reduce__(self) -> tuple:
+        return (dict, (dict(self),))
+
+
+# Index by the slot's active flag (False → 0, True → 1).
+_SHARED_INFOS = np.array([ReadOnlyInfo(active=False), ReadOnlyInfo(active=True)], dtype=object)
 
 
 class UavVecEnv(VecEnv):
@@ -52,7 +79,10 @@ class UavVecEnv(VecEnv):
     counted by ``VecMonitor`` (returns are exact); drop transitions with
     ``info["active"] == False`` when you need exact per-agent episodes.
 
-    Every info has ``"active"`` (whether the agent acted in this transition). Infos at a
+    Every info has ``"active"`` (whether the agent acted in this transition). Infos of slots
+    that are not done are shared read-only dicts (:class:`ReadOnlyInfo`; building thousands of
+    fresh dicts per step cost a third of a step), so copy one before adding keys; done slots
+    get fresh, writable dicts, as SB3's wrappers expect. Infos at a
     fleet reset describe the new episode. ``get_attr``, ``set_attr`` and ``env_method``
     act on this object, which every slot shares: they return one (identical) entry per
     requested index, and ``env_method`` calls the method once. ``set_options`` is accepted and
@@ -171,7 +201,7 @@ class UavVecEnv(VecEnv):
         rewards = rew_b.reshape(n_slots).copy()
         rewards[~before] = 0.0
 
-        infos: list[dict[str, Any]] = [{"active": x} for x in before.tolist()]
+        infos: list[dict[str, Any]] = _SHARED_INFOS[before.view(np.uint8)].tolist()
         idx = np.flatnonzero(dones)
         if idx.size:
             final = b.final_obs.reshape(n_slots, -1)
@@ -180,8 +210,12 @@ class UavVecEnv(VecEnv):
                 idx.tolist(), fleet_done[idx].tolist(), trunc[idx].tolist(), strict=True
             ):
                 src = final if is_end else obs_now
-                infos[k]["terminal_observation"] = src[k].copy()
-                infos[k]["TimeLimit.truncated"] = bool(tl and is_end)
+                # A done slot gets its own, writable info (VecMonitor and VecNormalize edit it).
+                infos[k] = {
+                    "active": True,
+                    "terminal_observation": src[k].copy(),
+                    "TimeLimit.truncated": bool(tl and is_end),
+                }
                 if is_end and ended_metrics is not None:
                     e = k // b.n_agents
                     infos[k]["episode_metrics"] = {
