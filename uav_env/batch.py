@@ -13,7 +13,14 @@ from numpy.typing import ArrayLike, NDArray
 from uav_env import _core
 from uav_env.errors import ConfigError, InputTypeError, ShapeError
 
-__all__ = ["EXPERTS", "SCENARIOS", "STATUS", "FleetBatch", "resolved_config"]
+__all__ = [
+    "EXPERTS",
+    "SCENARIOS",
+    "STATUS",
+    "FleetBatch",
+    "PicklesByConstructor",
+    "resolved_config",
+]
 
 SCENARIOS: tuple[str, ...] = tuple(_core.SCENARIOS)
 EXPERTS: tuple[str, ...] = tuple(_core.EXPERTS)
@@ -56,6 +63,20 @@ def check_seed(seed: Any) -> int | None:
     if not 0 <= seed < 2**64:
         raise ConfigError(f"seed = {seed} must be in [0, 2**64)")
     return seed
+
+
+class PicklesByConstructor:
+    """Pickles as its constructor arguments (``self._init_kwargs``) and is rebuilt from them:
+    the Rust batch inside cannot be pickled, so a copy (SuperSuit, subprocess vector envs)
+    starts fresh with the same configuration and seed, and needs ``reset()``."""
+
+    _init_kwargs: dict[str, Any]
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self._init_kwargs)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)  # type: ignore[misc]
 
 
 def resolved_config(scenario: str = "fixed_target", n_agents: int = 3, **config: Any) -> dict:

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from uav_env.batch import STATUS, FleetBatch, check_seed
+from uav_env.batch import STATUS, FleetBatch, PicklesByConstructor, check_seed
 from uav_env.errors import InputTypeError, NonFiniteError, ShapeError, StateError, UnknownAgentError
 from uav_env.render import RENDER_MODES, FleetRenderer, HumanWindow, check_render_mode
 
@@ -62,7 +62,7 @@ def fleet_spaces(batch: FleetBatch) -> tuple[spaces.Box, spaces.Box]:
     return obs, act
 
 
-class UavParallelEnv(ParallelEnv[AgentID, ObsType, ActionType]):
+class UavParallelEnv(PicklesByConstructor, ParallelEnv[AgentID, ObsType, ActionType]):
     """One fleet of n quadrotors as a PettingZoo ``ParallelEnv``.
 
     Args:
@@ -134,14 +134,6 @@ class UavParallelEnv(ParallelEnv[AgentID, ObsType, ActionType]):
         self._start_half_width = float(cfg["start_half_width"])
         self._renderer: FleetRenderer | None = None
         self._window: HumanWindow | None = None
-
-    # --- pickling: rebuild from the constructor arguments --------------------------------
-
-    def __getstate__(self) -> dict[str, Any]:
-        return dict(self._init_kwargs)
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(**state)  # type: ignore[misc]
 
     # --- spaces ---------------------------------------------------------------------------
 

@@ -22,7 +22,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
-from uav_env.batch import FleetBatch, as_float32, check_seed
+from uav_env.batch import FleetBatch, PicklesByConstructor, as_float32, check_seed
 from uav_env.errors import ConfigError, InputTypeError, NonFiniteError, ShapeError, StateError
 from uav_env.render import RENDER_MODES, FleetRenderer, HumanWindow, check_render_mode
 
@@ -79,7 +79,7 @@ def _renderer_for(b: FleetBatch) -> FleetRenderer:
     )
 
 
-class UavGymEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+class UavGymEnv(PicklesByConstructor, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     """One fleet as a centralised Gymnasium env (see the module docstring for the view).
 
     Args:
@@ -132,12 +132,6 @@ class UavGymEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._needs_reset = True
         self._renderer: FleetRenderer | None = None
         self._window: HumanWindow | None = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        return dict(self._init_kwargs)
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(**state)  # type: ignore[misc]
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -229,7 +223,7 @@ _CORE_MODE = {
 }
 
 
-class UavVectorEnv(VectorEnv):
+class UavVectorEnv(PicklesByConstructor, VectorEnv):
     """E fleets as a native Gymnasium ``VectorEnv`` backed by one :class:`~uav_env.FleetBatch`.
 
     Each sub-env is the centralised view of :class:`UavGymEnv`; one batch step is one Rust
@@ -314,12 +308,6 @@ class UavVectorEnv(VectorEnv):
         self._ended = np.zeros(self.num_envs, np.bool_)
         self._renderers: list[FleetRenderer] = []
         self._window: HumanWindow | None = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        return dict(self._init_kwargs)
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(**state)  # type: ignore[misc]
 
     def reset(
         self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None

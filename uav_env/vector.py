@@ -16,7 +16,7 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, tile_images
 
-from uav_env.batch import FleetBatch, as_float32, check_seed
+from uav_env.batch import FleetBatch, PicklesByConstructor, as_float32, check_seed
 from uav_env.errors import NonFiniteError, ShapeError, StateError
 from uav_env.render import FleetRenderer, HumanWindow, check_render_mode
 
@@ -50,7 +50,7 @@ class ReadOnlyInfo(dict):
 _SHARED_INFOS = np.array([ReadOnlyInfo(active=False), ReadOnlyInfo(active=True)], dtype=object)
 
 
-class UavVecEnv(VecEnv):
+class UavVecEnv(PicklesByConstructor, VecEnv):
     """E fleets of n drones as an SB3 ``VecEnv`` of E·n slots (one per agent).
 
     Args:
@@ -136,12 +136,6 @@ class UavVecEnv(VecEnv):
         self._needs_reset = True
         self._renderers: list[FleetRenderer] = []
         self._window: HumanWindow | None = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        return dict(self._init_kwargs)
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(**state)  # type: ignore[misc]
 
     # --- stepping -------------------------------------------------------------------------
 
