@@ -34,13 +34,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_ppo import (
     add_common_args,
     add_ppo_args,
-    build_env,
+    build_training_env,
     floor_obs_std,
     hyperparameters,
     make_ppo,
     parse_config,
     train,
-    train_config,
 )
 
 from uav_env.evaluate import final_errors
@@ -156,15 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("runs") / f"bc_ppo_{args.scenario}_n{args.n_agents}_s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    env, timer, raw = build_env(
-        args.scenario,
-        args.n_agents,
-        hp["num_fleets"],
-        args.seed,
-        args.env_threads,
-        hp["gamma"],
-        **train_config(args),
-    )
+    env, timer, raw = build_training_env(args, hp)
     # Labels come from PSO on the scenario's own cost, whatever --reward-config says.
     expert = PSOExpert(
         None,

@@ -153,6 +153,20 @@ def train_config(args: argparse.Namespace) -> dict[str, Any]:
     return {**parse_config(args.config), **parse_config(args.reward_config)}
 
 
+def build_training_env(args: argparse.Namespace, hp: dict[str, Any]) -> tuple[Any, Any, Any]:
+    """:func:`build_env` for a script's parsed arguments and hyperparameters (the training
+    env: scenario config plus the reward-only overrides)."""
+    return build_env(
+        args.scenario,
+        args.n_agents,
+        hp["num_fleets"],
+        args.seed,
+        args.env_threads,
+        hp["gamma"],
+        **train_config(args),
+    )
+
+
 def build_env(
     scenario: str,
     n_agents: int,
@@ -404,15 +418,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     out = args.out or Path("runs") / f"ppo_{args.scenario}_n{args.n_agents}_s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
-    env, timer, _ = build_env(
-        args.scenario,
-        args.n_agents,
-        hp["num_fleets"],
-        args.seed,
-        args.env_threads,
-        hp["gamma"],
-        **train_config(args),
-    )
+    env, timer, _ = build_training_env(args, hp)
     model = make_ppo(env, args.seed, hp, str(out / "tb"))
     train(model, env, timer, args, out, "ppo", {"hyperparameters": hp})
     return 0

@@ -23,7 +23,7 @@ from stable_baselines3 import SAC
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_ppo import add_common_args, build_env, train, train_config
+from train_ppo import add_common_args, build_training_env, train
 
 #: Defaults (see the module docstring).
 SAC_DEFAULTS = {
@@ -54,15 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     hp = {k: getattr(args, k) for k in SAC_DEFAULTS}
     out = args.out or Path("runs") / f"sac_{args.scenario}_n{args.n_agents}_s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
-    env, timer, _ = build_env(
-        args.scenario,
-        args.n_agents,
-        hp["num_fleets"],
-        args.seed,
-        args.env_threads,
-        hp["gamma"],
-        **train_config(args),
-    )
+    env, timer, _ = build_training_env(args, hp)
     model = SAC(
         "MlpPolicy",
         env,

@@ -65,20 +65,6 @@ def check_seed(seed: Any) -> int | None:
     return seed
 
 
-class PicklesByConstructor:
-    """Pickles as its constructor arguments (``self._init_kwargs``) and is rebuilt from them:
-    the Rust batch inside cannot be pickled, so a copy (SuperSuit, subprocess vector envs)
-    starts fresh with the same configuration and seed, and needs ``reset()``."""
-
-    _init_kwargs: dict[str, Any]
-
-    def __getstate__(self) -> dict[str, Any]:
-        return dict(self._init_kwargs)
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(**state)  # type: ignore[misc]
-
-
 def resolved_config(scenario: str = "fixed_target", n_agents: int = 3, **config: Any) -> dict:
     """The full configuration a scenario resolves to with these overrides (a dict)."""
     return json.loads(_core.resolved_config(scenario, int(n_agents), _config_json(config)))
@@ -356,3 +342,39 @@ class FleetBatch:
             f"FleetBatch(num_fleets={self.num_fleets}, scenario={self.scenario!r}, "
             f"n_agents={self.n_agents}, num_threads={self.num_threads})"
         )
+
+
+class PicklesByConstructor:
+    """Pickles as its constructor arguments (``self._init_kwargs``) and is rebuilt from them:
+    the Rust batch inside cannot be pickled, so a copy (SuperSuit, subprocess vector envs)
+    starts fresh with the same configuration and seed, and needs ``reset()``."""
+
+    _init_kwargs: dict[str, Any]
+
+    def _single_fleet(
+        self,
+        scenario: str,
+        n_agents: int,
+        seed: int | None,
+        render_mode: str | None,
+        config: dict[str, Any],
+    ) -> FleetBatch:
+        """The one-fleet batch behind a single-env facade (one thread, the facade resets it),
+        recording the constructor arguments with the seed fixed."""
+        b = FleetBatch(
+            1, scenario, n_agents, seed=seed, num_threads=1, autoreset="disabled", **config
+        )
+        self._init_kwargs = {
+            "scenario": scenario,
+            "n_agents": n_agents,
+            "seed": b.seed,
+            "render_mode": render_mode,
+            **config,
+        }
+        return b
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self._init_kwargs)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)  # type: ignore[misc]

@@ -104,17 +104,7 @@ class UavParallelEnv(PicklesByConstructor, ParallelEnv[AgentID, ObsType, ActionT
         **config: Any,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
-        self._batch = FleetBatch(
-            1, scenario, n_agents, seed=seed, num_threads=1, autoreset="disabled", **config
-        )
-        b = self._batch
-        self._init_kwargs: dict[str, Any] = {
-            "scenario": scenario,
-            "n_agents": n_agents,
-            "seed": b.seed,
-            "render_mode": render_mode,
-            **config,
-        }
+        self._batch = b = self._single_fleet(scenario, n_agents, seed, render_mode, config)
         n = b.n_agents
         self._n, self._a_dim = n, b.action_dim
         self.possible_agents: list[AgentID] = [f"uav_{i}" for i in range(n)]

@@ -111,17 +111,7 @@ class UavGymEnv(PicklesByConstructor, gym.Env[NDArray[np.float32], NDArray[np.fl
         **config: Any,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
-        self._batch = FleetBatch(
-            1, scenario, n_agents, seed=seed, num_threads=1, autoreset="disabled", **config
-        )
-        b = self._batch
-        self._init_kwargs: dict[str, Any] = {
-            "scenario": scenario,
-            "n_agents": n_agents,
-            "seed": b.seed,
-            "render_mode": render_mode,
-            **config,
-        }
+        self._batch = b = self._single_fleet(scenario, n_agents, seed, render_mode, config)
         self.n_agents = b.n_agents
         self.observation_space = spaces.Box(-np.inf, np.inf, (b.n_agents * b.obs_dim,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (b.n_agents * b.action_dim,), np.float32)
