@@ -128,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
         log_std_init=-3.0,
         eval_runs=20,
         reward_config=['cost={"phi": "abs"}'],
+        # The clone was tuned and measured on the plain MLP over normalised observations.
+        extractor="mlp",
         timesteps=2_000_000,
     )
     p.add_argument(
@@ -177,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
             o2, a2 = collect(env, raw, expert, model, args.round_steps, args.dagger_noise, rng)
             obs, act = np.concatenate([obs, o2]), np.concatenate([act, a2])
         epochs = args.bc_epochs if r == 0 else max(5, args.bc_epochs // 2)
-        if args.obs_std_floor > 0:
+        if args.obs_std_floor > 0 and env.norm_obs:
             floor_obs_std(env, args.obs_std_floor)
         t_fit = time.perf_counter()
         loss = fit(model.policy, env.normalize_obs(obs), act, epochs, args.bc_lr)
@@ -204,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     with torch.no_grad():
         model.policy.log_std.fill_(hp["log_std_init"])
-    if args.freeze_obs_stats:
+    if args.freeze_obs_stats and env.norm_obs:
         # The cloned policy is sensitive to its input statistics; VecNormalize keeps updating
         # them (one flag covers observations and returns), so give the current statistics a
         # huge weight: later batches move them by ~1e-10 and the file stays plain SB3.

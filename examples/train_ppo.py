@@ -1,10 +1,13 @@
 """PPO with parameter sharing on uav_env, tuned for a 2-core CPU.
 
 Every (fleet, agent) is one slot of ``uav_env.vec_env`` and one shared policy acts for all of
-them from local observations (SI units, normalised by VecNormalize). The reward is the env's
-own, −reward_scale·Λ_i (minus collision/crash penalties), unshaped.
+them from local observations. By default the policy reads them through
+:class:`uav_env.features.FormationFeatures` (the cost's distance errors, neighbour slots pooled
+symmetrically; raw SI units, so VecNormalize normalises rewards only), and the training reward
+is the env's with φ = |e| and a small action-norm cost (:data:`TRAIN_REWARD`); ``--extractor
+mlp`` and ``--paper-reward`` give the plain MLP and the env's own reward.
 
-    python examples/train_ppo.py --scenario fixed_target --n-agents 3 --timesteps 3000000 \
+    python examples/train_ppo.py --scenario fixed_target --n-agents 3 --timesteps 6000000 \
         --seed 0 --out runs/ppo_fixed_target
 
 Writes to --out: ``final_model.zip`` + ``vecnormalize.pkl`` (load both with
@@ -16,8 +19,8 @@ evaluation history).
 Why these defaults (measured on 2 shared cores, see docs/TRAINING.md): SB3's PPO spends
 almost all its time in gradient updates (batch 64 × 10 epochs); the env steps ~200 k agent
 samples/s on one thread. So: many slots (64 fleets × n agents) with short rollouts
-(n_steps 64 → 12 288 samples per update), minibatches of 2048, 5 epochs, a 2×64 MLP, and one
-torch thread plus one env thread so the two alternate on one core each.
+(n_steps 64 → 12 288 samples per update), minibatches of 2048, 5 epochs, 2×64 MLP heads, and
+one torch thread plus one env thread so the two alternate on one core each.
 
 ``--benchmark`` instead measures SB3-default PPO against these settings in the same process
 (samples/s and the fraction of wall time spent inside the env) and exits.
@@ -44,10 +47,17 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, 
 
 import uav_env
 from uav_env.evaluate import comparison_callback
+from uav_env.features import FormationFeatures
 from uav_env.vector import vec_env
 
 # VecNormalize warns about the unbounded Box observation space; the env is in SI units.
 warnings.filterwarnings("ignore", message=".*infinity.*")
+
+#: The training env's reward overrides unless ``--reward-config``/``--paper-reward`` say
+#: otherwise: the |e| form of the cost (a SPEC §4 option) keeps a slope at the optimum, where
+#: e² is flat, and a small per-step cost of the action norm makes agents settle instead of
+#: drifting. Evaluation and the PSO reference always use the scenario's own config.
+TRAIN_REWARD = ('cost={"phi": "abs"}', "action_penalty=0.02")
 
 #: Tuned defaults (see the module docstring and docs/TRAINING.md).
 TUNED: dict[str, Any] = {
@@ -61,6 +71,7 @@ TUNED: dict[str, Any] = {
     "clip_range": 0.2,
     "ent_coef": 0.0,
     "net_arch": [64, 64],
+    "extractor": "formation",
     "log_std_init": -0.5,
     "lr_schedule": "constant",
 }
@@ -148,9 +159,26 @@ def parse_config(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """`over` on top of `base`, merging nested dicts key by key (``cost``, ``target``, ...)."""
+    out = dict(base)
+    for k, v in over.items():
+        nested = isinstance(v, dict) and isinstance(out.get(k), dict)
+        out[k] = deep_merge(out[k], v) if nested else v
+    return out
+
+
+def reward_items(args: argparse.Namespace) -> list[str]:
+    """The training-reward overrides in effect: ``--reward-config``, else :data:`TRAIN_REWARD`
+    (none with ``--paper-reward``)."""
+    if args.reward_config is not None:
+        return list(args.reward_config)
+    return [] if getattr(args, "paper_reward", False) else list(TRAIN_REWARD)
+
+
 def train_config(args: argparse.Namespace) -> dict[str, Any]:
-    """The training env's overrides: ``--config`` then ``--reward-config``."""
-    return {**parse_config(args.config), **parse_config(args.reward_config)}
+    """The training env's overrides: ``--config``, then the reward overrides on top."""
+    return deep_merge(parse_config(args.config), parse_config(reward_items(args)))
 
 
 def build_training_env(args: argparse.Namespace, hp: dict[str, Any]) -> tuple[Any, Any, Any]:
@@ -163,6 +191,7 @@ def build_training_env(args: argparse.Namespace, hp: dict[str, Any]) -> tuple[An
         args.seed,
         args.env_threads,
         hp["gamma"],
+        norm_obs=hp.get("extractor") != "formation",
         **train_config(args),
     )
 
@@ -174,6 +203,7 @@ def build_env(
     seed: int,
     env_threads: int = 1,
     gamma: float = 0.99,
+    norm_obs: bool = True,
     **config: Any,
 ) -> tuple[VecNormalize, EnvTimer, Any]:
     """uav_env VecEnv → EnvTimer → VecMonitor → VecNormalize; returns (top, timer, raw)."""
@@ -181,7 +211,7 @@ def build_env(
         num_fleets, scenario, n_agents=n_agents, seed=seed, num_threads=env_threads, **config
     )
     timer = EnvTimer(raw)
-    env = VecNormalize(VecMonitor(timer), norm_obs=True, norm_reward=True, gamma=gamma)
+    env = VecNormalize(VecMonitor(timer), norm_obs=norm_obs, norm_reward=True, gamma=gamma)
     return env, timer, raw
 
 
@@ -192,6 +222,19 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         lr = LinearSchedule(lr, 0.0, 1.0)
     elif hp["lr_schedule"] != "constant":
         raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {hp['lr_schedule']!r}")
+    policy_kwargs: dict[str, Any] = {
+        "net_arch": {"pi": list(hp["net_arch"]), "vf": list(hp["net_arch"])},
+        "log_std_init": hp["log_std_init"],
+    }
+    if hp["extractor"] == "formation":
+        # Distance-error features, slot-symmetric (uav_env.features); π and V each get their
+        # own, like their own MLPs.
+        policy_kwargs.update(
+            features_extractor_class=FormationFeatures,
+            share_features_extractor=False,
+        )
+    elif hp["extractor"] != "mlp":
+        raise ValueError(f"extractor must be 'formation' or 'mlp', got {hp['extractor']!r}")
     return PPO(
         "MlpPolicy",
         env,
@@ -203,10 +246,7 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         gae_lambda=hp["gae_lambda"],
         clip_range=hp["clip_range"],
         ent_coef=hp["ent_coef"],
-        policy_kwargs={
-            "net_arch": {"pi": list(hp["net_arch"]), "vf": list(hp["net_arch"])},
-            "log_std_init": hp["log_std_init"],
-        },
+        policy_kwargs=policy_kwargs,
         tensorboard_log=tb,
         seed=seed,
         device="cpu",
@@ -229,7 +269,7 @@ def train(
     callbacks: list[BaseCallback] = [
         WallClockLimit(args.max_minutes * 60 if args.max_minutes else None)
     ]
-    if args.obs_std_floor > 0:
+    if args.obs_std_floor > 0 and env.norm_obs:
         callbacks.insert(0, ObsStdFloor(env, args.obs_std_floor))
     cmp_cb = None
     if args.eval_freq > 0:
@@ -279,7 +319,7 @@ def train(
         "scenario": args.scenario,
         "n_agents": args.n_agents,
         "config": config,
-        "reward_config": parse_config(args.reward_config),
+        "reward_config": parse_config(reward_items(args)),
         "uav_env": uav_env.__version__,
         "timesteps": int(timer.samples),
         "wall_seconds": round(wall, 1),
@@ -363,11 +403,16 @@ def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
     p.add_argument(
         "--reward-config",
         nargs="*",
-        default=[],
+        default=None,
         metavar="KEY=VALUE",
-        help="overrides for the training env only (its reward), e.g. "
-        '\'cost={"phi": "abs"}\' or reward_scale=0.2; evaluation and the '
-        "PSO reference use the scenario's own config",
+        help="overrides for the training env only (its reward); default: "
+        + " ".join(TRAIN_REWARD)
+        + "; evaluation and the PSO reference use the scenario's own config",
+    )
+    p.add_argument(
+        "--paper-reward",
+        action="store_true",
+        help="train on the env's own reward (-0.1·Λ_i with φ = e², no effort term)",
     )
     p.add_argument(
         "--obs-std-floor",
@@ -394,7 +439,7 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_common_args(p, timesteps=3_000_000)
+    add_common_args(p, timesteps=6_000_000)
     add_ppo_args(p)
     p.add_argument(
         "--benchmark",

@@ -140,6 +140,8 @@ pub struct Fleet {
     pub reference: Vec<Vector3<f64>>,
     /// Last displacement command h_i, m.
     pub last_h: Vec<Vector3<f64>>,
+    /// ‖a_i‖₂ of the last (clipped, normalised) action, for the reward's effort term.
+    pub action_norm: Vec<f64>,
     /// `thrust_rates` mode: collective thrust (N) and body rates (rad/s).
     pub rate_cmd: Vec<(f64, Vector3<f64>)>,
     pub gusts: Vec<Gust>,
@@ -208,6 +210,7 @@ impl Fleet {
             status: vec![Status::Active; n],
             reference: vec![Vector3::zeros(); n],
             last_h: vec![Vector3::zeros(); n],
+            action_norm: vec![0.0; n],
             rate_cmd: vec![(0.0, Vector3::zeros()); n],
             gusts: vec![Gust::default(); n],
             wind: Vector3::zeros(),
@@ -304,6 +307,7 @@ impl Fleet {
         self.target = TargetState::reset(&cfg.target, cfg.altitude, rng);
         self.status.iter_mut().for_each(|s| *s = Status::Active);
         self.last_h.iter_mut().for_each(|h| *h = Vector3::zeros());
+        self.action_norm.iter_mut().for_each(|a| *a = 0.0);
         self.gusts.iter_mut().for_each(|g| *g = Gust::default());
         self.step_count = 0;
         self.time = 0.0;
@@ -323,6 +327,11 @@ impl Fleet {
             let a = &actions[i * a_dim..(i + 1) * a_dim];
             let clip = |k: usize| f64::from(a[k]).clamp(-1.0, 1.0);
             let s = &self.states[i];
+            self.action_norm[i] = if self.status[i] == Status::Active {
+                (0..a_dim).map(|k| clip(k) * clip(k)).sum::<f64>().sqrt()
+            } else {
+                0.0
+            };
             match self.status[i] {
                 Status::Active => match cfg.action_mode {
                     ActionMode::Displacement => {
@@ -589,7 +598,8 @@ impl Fleet {
         );
     }
 
-    /// Stage 6 — reward: −scale·Λ_i(0) − penalties for live agents; a crash costs once.
+    /// Stage 6 — reward: −scale·Λ_i(0) − effort and speed terms − penalties for live agents;
+    /// a crash costs once.
     fn reward(&mut self, sh: &Shared, was_active: &[bool]) {
         let cfg = &sh.cfg;
         for i in 0..sh.n() {
@@ -597,6 +607,10 @@ impl Fleet {
             match self.status[i] {
                 Status::Active => {
                     r -= cfg.reward_scale * self.cost[i];
+                    // Off by default (the paper's cost only); a small effort/speed cost makes
+                    // a learned policy settle on the ring instead of drifting along it.
+                    r -= cfg.action_penalty * self.action_norm[i];
+                    r -= cfg.speed_penalty * self.states[i].v.norm();
                     if self.collided[i] {
                         r -= cfg.collision_penalty;
                     }

@@ -439,8 +439,13 @@ pub struct Config {
     pub disturbance: Disturbance,
     pub failures: Vec<Failure>,
     pub randomize: Randomize,
-    /// Reward = −reward_scale·Λ_i − penalties.
+    /// Reward = −reward_scale·Λ_i − action_penalty·‖a_i‖ − speed_penalty·‖v_i‖ − penalties.
     pub reward_scale: f64,
+    /// Per-step cost of the action's Euclidean norm (normalised action units, after clipping
+    /// to [−1, 1]); 0 = the paper's cost only.
+    pub action_penalty: f64,
+    /// Per-step cost of the agent's speed, per m/s; 0 = off.
+    pub speed_penalty: f64,
     pub collision_penalty: f64,
     pub crash_penalty: f64,
     /// Tilt beyond which a drone has crashed, degrees.
@@ -483,6 +488,8 @@ impl Default for Config {
             failures: Vec::new(),
             randomize: Randomize::default(),
             reward_scale: 0.1,
+            action_penalty: 0.0,
+            speed_penalty: 0.0,
             collision_penalty: 10.0,
             crash_penalty: 10.0,
             crash_tilt_deg: 75.0,
@@ -711,6 +718,8 @@ impl Config {
         in_range("randomize.inertia", r.inertia, 0.0, 0.5)?;
         in_range("randomize.thrust", r.thrust, 0.0, 0.4)?;
         non_negative("reward_scale", self.reward_scale)?;
+        non_negative("action_penalty", self.action_penalty)?;
+        non_negative("speed_penalty", self.speed_penalty)?;
         non_negative("collision_penalty", self.collision_penalty)?;
         non_negative("crash_penalty", self.crash_penalty)?;
         in_range("crash_tilt_deg", self.crash_tilt_deg, 10.0, 180.0)?;

@@ -145,6 +145,7 @@ class TestBadInput:
             ({"target": {"kind": "spiral"}}, "unknown variant `spiral`"),
             ({"start_min_separation": 9.0}, "do not fit in the start square"),
             ({"action_mode": "rpm"}, "unknown variant `rpm`"),
+            ({"action_penalty": -0.1}, "action_penalty"),
         ],
     )
     def test_bad_config(self, config: dict, message: str) -> None:
@@ -265,6 +266,24 @@ def test_crash_on_leaving_the_arena_is_terminal_and_penalised() -> None:
     assert b.status[0, 0] == 3
     assert crashed_reward is not None and crashed_reward <= -10.0
     assert b.done[0]
+
+
+def test_effort_and_speed_terms_of_the_reward(rng: np.random.Generator) -> None:
+    """action_penalty·‖a‖ (a clipped to [−1, 1]) and speed_penalty·‖v‖ come off the reward of
+    a twin env with the same seed; the dynamics are untouched."""
+    kw = {"n_agents": 3, "seed": 5, "num_threads": 1}
+    plain, shaped = FleetBatch(4, **kw), FleetBatch(4, action_penalty=0.3, speed_penalty=0.2, **kw)
+    plain.reset(seed=5)
+    shaped.reset(seed=5)
+    for _ in range(40):
+        a = rng.uniform(-1.5, 1.5, (4, 3, 2)).astype(np.float32)
+        o0, r0, _, _ = plain.step(a)
+        o1, r1, _, _ = shaped.step(a)
+        np.testing.assert_array_equal(o0, o1)
+        effort = np.linalg.norm(np.clip(a, -1, 1), axis=-1)
+        speed = np.linalg.norm(o1[..., 3:6].astype(np.float64), axis=-1)
+        np.testing.assert_allclose(r1, r0 - 0.3 * effort - 0.2 * speed, atol=2e-5)
+    assert (r1 < r0).all()
 
 
 def test_next_step_autoreset_returns_a_fresh_episode() -> None:

@@ -60,14 +60,18 @@ SMALL = [
 ]
 
 
-@pytest.mark.parametrize("scenario", ["fixed_target", "member_failure"])
-def test_ppo_trains_saves_reloads_evaluates(tmp_path: Path, scenario: str) -> None:
+@pytest.mark.parametrize(
+    ("scenario", "extractor"), [("fixed_target", "formation"), ("member_failure", "mlp")]
+)
+def test_ppo_trains_saves_reloads_evaluates(tmp_path: Path, scenario: str, extractor: str) -> None:
     train_ppo = _script("train_ppo")
     out = tmp_path / "ppo"
     train_ppo.main(
         [
             "--scenario",
             scenario,
+            "--extractor",
+            extractor,
             "--timesteps",
             "3072",
             "--eval-freq",
@@ -86,12 +90,54 @@ def test_ppo_trains_saves_reloads_evaluates(tmp_path: Path, scenario: str) -> No
     run = json.loads((out / "run.json").read_text())
     assert run["seed"] == 1 and run["timesteps"] >= 3072 and run["history"]
     assert 0.0 < run["env_time_fraction"] < 1.0
+    assert run["reward_config"] == {"cost": {"phi": "abs"}, "action_penalty": 0.02}
     pol = load_policy(out / "final_model.zip")
-    assert pol.obs_mean is not None  # found vecnormalize.pkl next to the model
+    # The MLP reads normalised observations (statistics found in vecnormalize.pkl next to the
+    # model); the formation features read raw SI units.
+    assert (pol.obs_mean is not None) == (extractor == "mlp")
+    if extractor == "formation":
+        assert type(pol.model.policy.features_extractor).__name__ == "FormationFeatures"
     ev = evaluate({"pso": "pso", "ppo": pol}, [scenario], runs=2, seed=0)
     assert [tr.planner for tr in ev.traces[scenario]] == ["pso", "ppo"]
     assert "| ppo |" in ev.markdown
     assert np.isfinite(final_errors(ev.traces[scenario][1])["d_t_err"])
+
+
+def test_formation_features_are_exact_and_slot_symmetric() -> None:
+    from uav_env import FleetBatch
+    from uav_env.features import OWN_DIM, SLOT_DIM, FormationFeatures, slot_count
+
+    b = FleetBatch(4, "fixed_target", n_agents=4, seed=3, num_threads=1)
+    obs = b.reset(seed=3)
+    for _ in range(5):
+        obs, *_ = b.step(np.full((4, 4, 2), 0.3, np.float32))
+    rows = torch.as_tensor(obs.reshape(-1, b.obs_dim))
+    space = __import__("gymnasium").spaces.Box(-np.inf, np.inf, (b.obs_dim,), np.float32)
+    ext = FormationFeatures(space)
+    with torch.no_grad():
+        f = ext(rows).numpy()
+        # e_T·u_T and e_T against a direct computation from the observation.
+        r = obs.reshape(-1, b.obs_dim)[:, 0:3].astype(np.float64)
+        d = np.linalg.norm(r, axis=1)
+        e = d - obs.reshape(-1, b.obs_dim)[:, 16]
+        np.testing.assert_allclose(f[:, 3], e, atol=1e-5)
+        np.testing.assert_allclose(f[:, 0:3], e[:, None] * r / d[:, None], atol=1e-5)
+        # Any order of the neighbour slots gives the same features.
+        k = slot_count(b.obs_dim)
+        assert k == 3
+        slots = rows[:, OWN_DIM:].reshape(-1, k, SLOT_DIM)
+        perm = torch.cat([rows[:, :OWN_DIM], slots[:, [2, 0, 1]].reshape(len(rows), -1)], 1)
+        np.testing.assert_allclose(ext(perm).numpy(), f, atol=1e-5)
+        # A failed neighbour (alive = 0) contributes nothing, wherever it is.
+        dead = slots.clone()
+        dead[:, 2, 7] = 0.0
+        moved = dead.clone()
+        moved[:, 2, 0:6] += 1.5
+        a = ext(torch.cat([rows[:, :OWN_DIM], dead.reshape(len(rows), -1)], 1))
+        c = ext(torch.cat([rows[:, :OWN_DIM], moved.reshape(len(rows), -1)], 1))
+        np.testing.assert_allclose(a.numpy(), c.numpy(), atol=1e-6)
+    with pytest.raises(ValueError, match="not a uav_env per-agent observation"):
+        slot_count(OWN_DIM + 5)
 
 
 def test_bc_then_ppo(tmp_path: Path) -> None:
