@@ -342,10 +342,13 @@ def train(
 
 
 def benchmark(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
-    """SB3-default PPO vs the tuned settings, same process, same scenario: samples/s."""
-    results = {}
+    """SB3-default PPO vs the tuned settings, same process, same scenario: samples/s.
+
+    One short warm-up of each, then ``--benchmark-repeats`` alternating runs of each; the
+    medians are reported (the machine is shared and noisy)."""
     config = parse_config(args.config)
-    for label in ("sb3_default", "tuned"):
+
+    def one(label: str, steps: int) -> dict[str, float]:
         if label == "sb3_default":
             # SB3 defaults (n_steps 2048 per env, batch 64, 10 epochs, 2×64 MLP) on 4 fleets.
             env, timer, _ = build_env(args.scenario, args.n_agents, 4, args.seed, **config)
@@ -357,24 +360,39 @@ def benchmark(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
                 hp["num_fleets"],
                 args.seed,
                 args.env_threads,
+                norm_obs=hp["extractor"] != "formation",
                 **config,
             )
             model = make_ppo(env, args.seed, hp, None)
-        steps = args.benchmark_samples
         t0 = time.perf_counter()
         timer.seconds = 0.0
         model.learn(steps)
         wall = time.perf_counter() - t0
+        return {"samples_per_second": steps / wall, "env_time_fraction": timer.seconds / wall}
+
+    labels = ("sb3_default", "tuned")
+    for label in labels:  # warm-up: imports, allocator, first-call overheads
+        one(label, 24_576)
+    runs: dict[str, list[dict[str, float]]] = {k: [] for k in labels}
+    for r in range(args.benchmark_repeats):
+        for label in labels:
+            runs[label].append(one(label, args.benchmark_samples))
+            print(label, r, {k: round(v, 4) for k, v in runs[label][-1].items()}, flush=True)
+    results: dict[str, Any] = {"samples": args.benchmark_samples}
+    for label in labels:
+        sps = [x["samples_per_second"] for x in runs[label]]
+        frac = [x["env_time_fraction"] for x in runs[label]]
         results[label] = {
-            "slots": env.num_envs,
-            "samples": steps,
-            "seconds": round(wall, 2),
-            "samples_per_second": round(steps / wall),
-            "env_time_fraction": round(timer.seconds / wall, 4),
+            "median_samples_per_second": round(float(np.median(sps))),
+            "median_env_time_fraction": round(float(np.median(frac)), 4),
+            "samples_per_second": [round(x) for x in sps],
+            "env_time_fraction": [round(x, 4) for x in frac],
         }
-        print(label, results[label], flush=True)
+    results["hyperparameters"] = hp
     results["speedup"] = round(
-        results["tuned"]["samples_per_second"] / results["sb3_default"]["samples_per_second"], 2
+        results["tuned"]["median_samples_per_second"]
+        / results["sb3_default"]["median_samples_per_second"],
+        2,
     )
     print(json.dumps(results, indent=1))
     return results
@@ -450,8 +468,9 @@ def main(argv: list[str] | None = None) -> int:
         "--benchmark-samples",
         type=int,
         default=98_304,
-        help="samples per configuration (4 default rollouts, 8 tuned ones)",
+        help="samples per configuration and run (4 default rollouts, 8 tuned ones)",
     )
+    p.add_argument("--benchmark-repeats", type=int, default=5, help="runs per configuration")
     args = p.parse_args(argv)
     torch.set_num_threads(args.torch_threads)
     hp = hyperparameters(args)
