@@ -418,7 +418,8 @@ def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
         metavar="KEY=VALUE",
         help="scenario overrides for training and evaluation, e.g. episode_time=20",
     )
-    p.add_argument(
+    reward = p.add_mutually_exclusive_group()
+    reward.add_argument(
         "--reward-config",
         nargs="*",
         default=None,
@@ -427,7 +428,7 @@ def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
         + " ".join(TRAIN_REWARD)
         + "; evaluation and the PSO reference use the scenario's own config",
     )
-    p.add_argument(
+    reward.add_argument(
         "--paper-reward",
         action="store_true",
         help="train on the env's own reward (-0.1·Λ_i with φ = e², no effort term)",
