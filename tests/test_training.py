@@ -103,6 +103,23 @@ def test_ppo_trains_saves_reloads_evaluates(tmp_path: Path, scenario: str, extra
     assert np.isfinite(final_errors(ev.traces[scenario][1])["d_t_err"])
 
 
+def test_same_seed_trains_the_same_policy(tmp_path: Path) -> None:
+    """The shipped policy is reproducible from its recorded command: a seed fixes the run."""
+    from stable_baselines3 import PPO
+
+    train_ppo = _script("train_ppo")
+
+    def trained(seed: int, out: str) -> torch.Tensor:
+        args = ["--timesteps", "3072", "--eval-freq", "0", "--seed", str(seed), *SMALL]
+        train_ppo.main([*args, "--out", str(tmp_path / out)])
+        model = PPO.load(tmp_path / out / "final_model.zip", device="cpu")
+        return torch.nn.utils.parameters_to_vector(model.policy.parameters())
+
+    first = trained(4, "a")
+    assert torch.equal(first, trained(4, "b"))
+    assert not torch.equal(first, trained(5, "c"))
+
+
 def test_formation_features_are_exact_and_slot_symmetric() -> None:
     from uav_env import FleetBatch
     from uav_env.features import OWN_DIM, SLOT_DIM, FormationFeatures, slot_count
