@@ -151,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         help="let PPO keep updating the observation statistics after cloning",
     )
     args = p.parse_args(argv)
+    if args.mix_scenarios:
+        p.error("--mix-scenarios is not supported here: the PSO labels use --scenario's config")
     torch.set_num_threads(args.torch_threads)
     hp = hyperparameters(args)
     config = parse_config(args.config)

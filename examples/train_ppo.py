@@ -35,6 +35,7 @@ import shlex
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +49,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, 
 import uav_env
 from uav_env.evaluate import comparison_callback
 from uav_env.features import FormationFeatures
-from uav_env.vector import vec_env
+from uav_env.vector import mixed_vec_env, vec_env
 
 # VecNormalize warns about the unbounded Box observation space; the env is in SI units.
 warnings.filterwarnings("ignore", message=".*infinity.*")
@@ -192,6 +193,7 @@ def build_training_env(args: argparse.Namespace, hp: dict[str, Any]) -> tuple[An
         args.env_threads,
         hp["gamma"],
         norm_obs=hp.get("extractor") != "formation",
+        mix=getattr(args, "mix_scenarios", ()),
         **train_config(args),
     )
 
@@ -204,12 +206,21 @@ def build_env(
     env_threads: int = 1,
     gamma: float = 0.99,
     norm_obs: bool = True,
+    mix: Sequence[str] = (),
     **config: Any,
 ) -> tuple[VecNormalize, EnvTimer, Any]:
-    """uav_env VecEnv → EnvTimer → VecMonitor → VecNormalize; returns (top, timer, raw)."""
-    raw = vec_env(
-        num_fleets, scenario, n_agents=n_agents, seed=seed, num_threads=env_threads, **config
-    )
+    """uav_env VecEnv → EnvTimer → VecMonitor → VecNormalize; returns (top, timer, raw).
+
+    With `mix`, the fleets are split evenly over `scenario` and the `mix` scenarios
+    (:func:`uav_env.vector.mixed_vec_env`)."""
+    if mix:
+        raw: Any = mixed_vec_env(
+            [scenario, *mix], num_fleets, n_agents, seed, env_threads, **config
+        )
+    else:
+        raw = vec_env(
+            num_fleets, scenario, n_agents=n_agents, seed=seed, num_threads=env_threads, **config
+        )
     timer = EnvTimer(raw)
     env = VecNormalize(VecMonitor(timer), norm_obs=norm_obs, norm_reward=True, gamma=gamma)
     return env, timer, raw
@@ -317,6 +328,7 @@ def train(
         "command": shlex.join([Path(sys.executable).name, *sys.argv]),
         "seed": args.seed,
         "scenario": args.scenario,
+        "mix_scenarios": list(getattr(args, "mix_scenarios", [])),
         "n_agents": args.n_agents,
         "config": config,
         "reward_config": parse_config(reward_items(args)),
@@ -401,6 +413,14 @@ def benchmark(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
 def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
     """Options shared by the training scripts."""
     p.add_argument("--scenario", choices=uav_env.SCENARIOS, default="fixed_target")
+    p.add_argument(
+        "--mix-scenarios",
+        nargs="*",
+        choices=uav_env.SCENARIOS,
+        default=[],
+        metavar="SCENARIO",
+        help="train on these scenarios too (fleets split evenly); evaluation stays on --scenario",
+    )
     p.add_argument("--n-agents", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timesteps", type=int, default=timesteps, help="agent samples")

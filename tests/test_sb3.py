@@ -155,3 +155,36 @@ def test_shared_infos_are_read_only_and_done_infos_writable() -> None:
     assert dones.all()
     infos[0]["episode"] = {"r": 0.0}  # what VecMonitor does to a done slot's info
     assert "terminal_observation" in infos[1] and infos[1]["TimeLimit.truncated"]
+
+
+def test_mixed_vec_env_is_its_parts_side_by_side() -> None:
+    from uav_env.vector import MixedVecEnv, _part_seed, mixed_vec_env
+
+    mix = mixed_vec_env(["fixed_target", "member_failure"], 3, n_agents=3, seed=11, num_threads=1)
+    assert mix.num_envs == 9 and [p.num_fleets for p in mix.parts] == [2, 1]
+    alone = [
+        vec_env(2, "fixed_target", 3, seed=_part_seed(11, 0), num_threads=1),
+        vec_env(1, "member_failure", 3, seed=_part_seed(11, 1), num_threads=1),
+    ]
+    obs = mix.reset()
+    np.testing.assert_array_equal(obs, np.concatenate([p.reset() for p in alone]))
+    rng = np.random.default_rng(0)
+    for _ in range(60):  # past the failure at 3 s
+        a = rng.uniform(-1, 1, (9, 2)).astype(np.float32)
+        o, r, d, infos = mix.step(a)
+        parts = [alone[0].step(a[:6]), alone[1].step(a[6:])]
+        np.testing.assert_array_equal(o, np.concatenate([p[0] for p in parts]))
+        np.testing.assert_array_equal(r, np.concatenate([p[1] for p in parts]))
+        assert len(infos) == 9
+    assert not mix.active[6]  # member 0 of the member_failure fleet has failed
+    assert mix.expert_actions("pso").shape == (9, 2)
+    assert mix.get_attr("n_agents", [0, 8]) == [3, 3]
+    assert mix.env_method("expert_actions", "apf", indices=[7])[0].shape == (3, 2)
+    mix.seed(11)
+    np.testing.assert_array_equal(mix.reset(), obs)
+    with pytest.raises(uav_env.ShapeError, match=r"expected \(9, 2\)"):
+        mix.step(np.zeros((6, 2), np.float32))
+    with pytest.raises(uav_env.ShapeError, match="same spaces"):
+        MixedVecEnv([vec_env(1, n_agents=3, seed=0), vec_env(1, n_agents=4, seed=0)])
+    with pytest.raises(uav_env.ConfigError, match="fewer than the 2 scenarios"):
+        mixed_vec_env(["fixed_target", "disturbance"], 1, seed=0)

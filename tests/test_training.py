@@ -61,15 +61,20 @@ SMALL = [
 
 
 @pytest.mark.parametrize(
-    ("scenario", "extractor"), [("fixed_target", "formation"), ("member_failure", "mlp")]
+    ("scenario", "extractor", "mix"),
+    [("fixed_target", "formation", []), ("member_failure", "mlp", ["fixed_target"])],
 )
-def test_ppo_trains_saves_reloads_evaluates(tmp_path: Path, scenario: str, extractor: str) -> None:
+def test_ppo_trains_saves_reloads_evaluates(
+    tmp_path: Path, scenario: str, extractor: str, mix: list[str]
+) -> None:
     train_ppo = _script("train_ppo")
     out = tmp_path / "ppo"
     train_ppo.main(
         [
             "--scenario",
             scenario,
+            "--mix-scenarios",
+            *mix,
             "--extractor",
             extractor,
             "--timesteps",
@@ -89,6 +94,7 @@ def test_ppo_trains_saves_reloads_evaluates(tmp_path: Path, scenario: str, extra
     assert list((out / "tb").iterdir())
     run = json.loads((out / "run.json").read_text())
     assert run["seed"] == 1 and run["timesteps"] >= 3072 and run["history"]
+    assert run["mix_scenarios"] == mix
     assert 0.0 < run["env_time_fraction"] < 1.0
     assert run["reward_config"] == {"cost": {"phi": "abs"}, "action_penalty": 0.02}
     pol = load_policy(out / "final_model.zip")

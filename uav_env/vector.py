@@ -17,10 +17,10 @@ from numpy.typing import ArrayLike, NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, tile_images
 
 from uav_env.batch import FleetBatch, PicklesByConstructor, as_float32, check_seed
-from uav_env.errors import NonFiniteError, ShapeError, StateError
+from uav_env.errors import ConfigError, NonFiniteError, ShapeError, StateError
 from uav_env.render import FleetRenderer, HumanWindow, check_render_mode
 
-__all__ = ["ReadOnlyInfo", "UavVecEnv", "vec_env"]
+__all__ = ["MixedVecEnv", "ReadOnlyInfo", "UavVecEnv", "mixed_vec_env", "vec_env"]
 
 
 class ReadOnlyInfo(dict):
@@ -344,3 +344,154 @@ def vec_env(
 ) -> UavVecEnv:
     """An SB3 ``VecEnv`` with one slot per (fleet, agent); see :class:`UavVecEnv`."""
     return UavVecEnv(num_fleets, scenario, n_agents, seed, num_threads, render_mode, **config)
+
+
+def _part_seed(seed: int, k: int) -> int:
+    """Seed of part k of a mixture: distinct per part, fixed by (seed, k)."""
+    return int(np.random.SeedSequence([seed, k]).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+class MixedVecEnv(VecEnv):
+    """Several :class:`UavVecEnv` side by side as one SB3 ``VecEnv`` (slots concatenated in
+    order), to train one shared policy on several scenarios at once.
+
+    The parts must have the same observation and action spaces (same n_agents and neighbour
+    slots). Each part keeps its own batch, autoreset and render; ``seed(s)`` reseeds part k
+    with a seed derived from (s, k), so the same seed gives the same mixture."""
+
+    def __init__(self, parts: Sequence[UavVecEnv]) -> None:
+        if not parts:
+            raise ShapeError("MixedVecEnv needs at least one part")
+        first = parts[0]
+        for p in parts[1:]:
+            if (p.observation_space, p.action_space) != (
+                first.observation_space,
+                first.action_space,
+            ):
+                raise ShapeError(
+                    f"every part needs the same spaces: {p.observation_space}, "
+                    f"{p.action_space} vs {first.observation_space}, {first.action_space}"
+                )
+        self.parts = list(parts)
+        self._bounds = np.cumsum([0] + [p.num_envs for p in self.parts])
+        super().__init__(int(self._bounds[-1]), first.observation_space, first.action_space)
+        self.render_mode = first.render_mode
+
+    def _split(self, x: NDArray[Any]) -> list[NDArray[Any]]:
+        return [x[a:b] for a, b in zip(self._bounds[:-1], self._bounds[1:], strict=True)]
+
+    def reset(self) -> NDArray[np.float32]:
+        obs = np.concatenate([p.reset() for p in self.parts])
+        self.reset_infos = [i for p in self.parts for i in p.reset_infos]
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: ArrayLike) -> None:
+        a = as_float32(actions, "actions")
+        if a.shape != (self.num_envs, *self.action_space.shape):
+            raise ShapeError(
+                f"actions have shape {a.shape}, expected "
+                f"({self.num_envs}, {self.action_space.shape[0]}) (slots of all parts)"
+            )
+        for p, part in zip(self.parts, self._split(a), strict=True):
+            p.step_async(part)
+
+    def step_wait(
+        self,
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], list[dict[str, Any]]]:
+        out = [p.step_wait() for p in self.parts]
+        infos = [i for o in out for i in o[3]]
+        return (
+            np.concatenate([o[0] for o in out]),
+            np.concatenate([o[1] for o in out]),
+            np.concatenate([o[2] for o in out]),
+            infos,
+        )
+
+    def close(self) -> None:
+        for p in self.parts:
+            p.close()
+
+    def _by_part(self, indices: VecEnvIndices) -> list[tuple[UavVecEnv, list[int]]]:
+        idx = self.parts[0]._indices(indices) if indices is not None else range(self.num_envs)
+        out: list[tuple[UavVecEnv, list[int]]] = []
+        for i in idx:
+            if not 0 <= i < self.num_envs:
+                raise ShapeError(f"slot index {i} out of range [0, {self.num_envs})")
+            k = int(np.searchsorted(self._bounds, i, side="right")) - 1
+            local = i - int(self._bounds[k])
+            if out and out[-1][0] is self.parts[k]:
+                out[-1][1].append(local)
+            else:
+                out.append((self.parts[k], [local]))
+        return out
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [v for p, ix in self._by_part(indices) for v in p.get_attr(attr_name, ix)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        for p, ix in self._by_part(indices):
+            p.set_attr(attr_name, value, ix)
+
+    def env_method(
+        self,
+        method_name: str,
+        *method_args: Any,
+        indices: VecEnvIndices = None,
+        **method_kwargs: Any,
+    ) -> list[Any]:
+        return [
+            v
+            for p, ix in self._by_part(indices)
+            for v in p.env_method(method_name, *method_args, indices=ix, **method_kwargs)
+        ]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return [False] * sum(len(ix) for _, ix in self._by_part(indices))
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed part k with a seed derived from (`seed`, k) at the next ``reset()``."""
+        if seed is None:
+            return [s for p in self.parts for s in p.seed(None)]
+        check_seed(seed)
+        return [s for k, p in enumerate(self.parts) for s in p.seed(_part_seed(seed, k))]
+
+    def expert_actions(self, name: str = "pso") -> NDArray[np.float32]:
+        """Actions of the named expert for every slot of every part."""
+        return np.concatenate([p.expert_actions(name) for p in self.parts])
+
+    @property
+    def active(self) -> NDArray[np.bool_]:
+        """Per slot: whether its agent is still active in the current episode."""
+        return np.concatenate([p.active for p in self.parts])
+
+    def get_images(self) -> Sequence[NDArray[np.uint8] | None]:
+        return [im for p in self.parts for im in p.get_images()]
+
+
+def mixed_vec_env(
+    scenarios: Sequence[str],
+    num_fleets: int,
+    n_agents: int = 3,
+    seed: int | None = None,
+    num_threads: int | None = None,
+    **config: Any,
+) -> MixedVecEnv:
+    """`num_fleets` fleets split as evenly as possible over `scenarios` (the first ones get
+    the remainder), as one :class:`MixedVecEnv`; part k is seeded from (seed, k). `config`
+    overrides apply to every part."""
+    if not scenarios:
+        raise ConfigError("mixed_vec_env needs at least one scenario")
+    if num_fleets < len(scenarios):
+        raise ConfigError(
+            f"num_fleets = {num_fleets} is fewer than the {len(scenarios)} scenarios; "
+            "expected at least one fleet per scenario"
+        )
+    base = check_seed(seed) if seed is not None else int(np.random.SeedSequence().entropy % 2**63)
+    q, r = divmod(num_fleets, len(scenarios))
+    parts = [
+        vec_env(q + (k < r), sc, n_agents, _part_seed(base, k), num_threads, **config)
+        for k, sc in enumerate(scenarios)
+    ]
+    return MixedVecEnv(parts)
