@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3.common.policies import BasePolicy
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -97,7 +98,8 @@ def fit(
         loss_sum = 0.0
         for i in range(0, len(x), batch):
             idx = perm[i : i + batch]
-            feat = policy.extract_features(x[idx], policy.pi_features_extractor)
+            # BasePolicy's version: the actor's features whether or not π and V share them.
+            feat = BasePolicy.extract_features(policy, x[idx], policy.pi_features_extractor)
             mean = policy.action_net(policy.mlp_extractor.forward_actor(feat))
             loss = ((mean - y[idx]) ** 2).mean()
             opt.zero_grad()
