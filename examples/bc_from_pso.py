@@ -21,6 +21,7 @@ run.json) plus ``bc_model.zip`` (the cloned policy before fine-tuning).
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 from pathlib import Path
@@ -178,6 +179,12 @@ def main(argv: list[str] | None = None) -> int:
     env.reset()
     obs, act = collect(env, raw, expert, None, args.round_steps, 0.0, rng)
     bc_log = []
+    # Each round is scored on held-out seeds against PSO there; the best round is kept (its
+    # weights and its observation statistics): later rounds do not always improve the clone.
+    ref = final_errors(
+        simulate("pso", args.scenario, args.eval_runs, 10_000, args.n_agents, **config)
+    )
+    best: tuple[float, int, Any, Any] | None = None
     for r in range(args.dagger_rounds + 1):
         if r > 0:
             o2, a2 = collect(env, raw, expert, model, args.round_steps, args.dagger_noise, rng)
@@ -192,12 +199,19 @@ def main(argv: list[str] | None = None) -> int:
         err = final_errors(
             simulate(pol, args.scenario, args.eval_runs, 10_000, args.n_agents, **config)
         )
+        score = max(
+            err["d_t_err"] / max(ref["d_t_err"], 1e-9), err["d_i_err"] / max(ref["d_i_err"], 1e-9)
+        ) + float(err["collisions"])
+        if best is None or score < best[0]:
+            stats = copy.deepcopy(env.obs_rms) if env.norm_obs else None
+            best = (score, r, copy.deepcopy(model.policy.state_dict()), stats)
         bc_log.append(
             {
                 "round": r,
                 "samples": len(obs),
                 "loss": loss,
                 **err,
+                "score": score,
                 "seconds": round(time.perf_counter() - t0, 1),
             }
         )
@@ -208,6 +222,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{time.perf_counter() - t0:.0f} s)",
             flush=True,
         )
+    assert best is not None
+    print(f"[bc] keeping round {best[1]} (score {best[0]:.2f}: max error ratio to PSO)")
+    model.policy.load_state_dict(best[2])
+    if best[3] is not None:
+        env.obs_rms = best[3]
     with torch.no_grad():
         model.policy.log_std.fill_(hp["log_std_init"])
     if args.freeze_obs_stats and env.norm_obs:
@@ -244,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         {
             "hyperparameters": hp,
             "bc": bc_log,
+            "bc_round_kept": best[1],
             "bc_seconds": round(bc_seconds, 1),
             "critic_seconds": round(critic_seconds, 1),
             "total_seconds_before_finetune": round(time.perf_counter() - t0, 1),

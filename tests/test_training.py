@@ -187,6 +187,7 @@ def test_bc_then_ppo(tmp_path: Path) -> None:
     )
     run = json.loads((out / "run.json").read_text())
     assert [r["round"] for r in run["bc"]] == [0, 1]
+    assert run["bc_round_kept"] in (0, 1)
     pol = load_policy(out / "bc_model.zip", out / "bc_vecnormalize.pkl")
     a = pol(np.zeros((2, 3, pol.observation_dim), np.float32))
     assert a.shape == (2, 3, 2) and np.all(np.abs(a) <= 1)
