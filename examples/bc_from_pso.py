@@ -5,11 +5,13 @@ current observation of every agent of every fleet (the PSO is cheap: ~15–20 k 
 cloning drifts off the expert's state distribution (the cloned fleet never quite stops on the
 ring), so after the first round on PSO-flown episodes the script runs DAgger rounds: the
 cloned policy flies (with a little action noise), PSO labels what it visits, and the policy is
-refit on everything so far. Then:
+refit on everything so far. Every round is scored on held-out seeds against PSO and the best
+round's policy (with its observation statistics) is kept. Then:
 
 1. the value function is fitted by PPO with the actor frozen (``--critic-steps``), so the
    first policy updates see sensible advantages instead of a random critic's;
-2. PPO fine-tunes actor and critic together on the env's own reward, from a small action std.
+2. PPO fine-tunes actor and critic together on the training reward (φ = |e|), from a small
+   action std.
 
     python examples/bc_from_pso.py --scenario fixed_target --n-agents 3 --seed 0 \
         --timesteps 3000000 --out runs/bc_ppo_fixed_target
