@@ -192,8 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             o2, a2 = collect(env, raw, expert, model, args.round_steps, args.dagger_noise, rng)
             obs, act = np.concatenate([obs, o2]), np.concatenate([act, a2])
         epochs = args.bc_epochs if r == 0 else max(5, args.bc_epochs // 2)
-        if args.obs_std_floor > 0 and env.norm_obs:
-            floor_obs_std(env, args.obs_std_floor)
+        floor_obs_std(env, args.obs_std_floor)
         t_fit = time.perf_counter()
         loss = fit(model.policy, env.normalize_obs(obs), act, epochs, args.bc_lr)
         t_fit = time.perf_counter() - t_fit

@@ -111,7 +111,10 @@ def floor_obs_std(env: VecNormalize, floor: float) -> None:
     Entries that hardly vary in training (altitude error, vertical speed, yaw, target velocity
     and d_p in fixed_target, ...) otherwise get std ~1e-6 and VecNormalize blows a millimetre
     of change in them up to ±clip: the policy then depends on numerical noise and breaks
-    when those entries do move (a moving target, a failed neighbour, a rebuilt core)."""
+    when those entries do move (a moving target, a failed neighbour, a rebuilt core). A no-op
+    when `floor` ≤ 0 or the observations are not normalised (the formation features)."""
+    if floor <= 0 or not env.norm_obs:
+        return
     rms = env.obs_rms
     rms.var = np.maximum(rms.var, floor**2)
 
@@ -182,6 +185,12 @@ def train_config(args: argparse.Namespace) -> dict[str, Any]:
     return deep_merge(parse_config(args.config), parse_config(reward_items(args)))
 
 
+def normalises_obs(hp: dict[str, Any]) -> bool:
+    """Whether VecNormalize normalises observations: not for the formation features, which
+    read raw SI units (SAC's hyperparameters have no extractor: normalised)."""
+    return hp.get("extractor") != "formation"
+
+
 def build_training_env(args: argparse.Namespace, hp: dict[str, Any]) -> tuple[Any, Any, Any]:
     """:func:`build_env` for a script's parsed arguments and hyperparameters (the training
     env: scenario config plus the reward-only overrides)."""
@@ -192,7 +201,7 @@ def build_training_env(args: argparse.Namespace, hp: dict[str, Any]) -> tuple[An
         args.seed,
         args.env_threads,
         hp["gamma"],
-        norm_obs=hp.get("extractor") != "formation",
+        norm_obs=normalises_obs(hp),
         mix=getattr(args, "mix_scenarios", ()),
         **train_config(args),
     )
@@ -280,8 +289,7 @@ def train(
     callbacks: list[BaseCallback] = [
         WallClockLimit(args.max_minutes * 60 if args.max_minutes else None)
     ]
-    if args.obs_std_floor > 0 and env.norm_obs:
-        callbacks.insert(0, ObsStdFloor(env, args.obs_std_floor))
+    callbacks.insert(0, ObsStdFloor(env, args.obs_std_floor))
     cmp_cb = None
     if args.eval_freq > 0:
         cmp_cb = comparison_callback(
@@ -372,7 +380,7 @@ def benchmark(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
                 hp["num_fleets"],
                 args.seed,
                 args.env_threads,
-                norm_obs=hp["extractor"] != "formation",
+                norm_obs=normalises_obs(hp),
                 **config,
             )
             model = make_ppo(env, args.seed, hp, None)

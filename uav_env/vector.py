@@ -16,7 +16,7 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, tile_images
 
-from uav_env.batch import FleetBatch, PicklesByConstructor, as_float32, check_seed
+from uav_env.batch import FleetBatch, PicklesByConstructor, _new_seed, as_float32, check_seed
 from uav_env.errors import ConfigError, NonFiniteError, ShapeError, StateError
 from uav_env.render import FleetRenderer, HumanWindow, check_render_mode
 
@@ -488,7 +488,7 @@ def mixed_vec_env(
             f"num_fleets = {num_fleets} is fewer than the {len(scenarios)} scenarios; "
             "expected at least one fleet per scenario"
         )
-    base = check_seed(seed) if seed is not None else int(np.random.SeedSequence().entropy % 2**63)
+    base = check_seed(seed) if seed is not None else _new_seed()
     q, r = divmod(num_fleets, len(scenarios))
     parts = [
         vec_env(q + (k < r), sc, n_agents, _part_seed(base, k), num_threads, **config)
