@@ -17,7 +17,7 @@ fn main() {
     let steps = args.get(2).copied().unwrap_or(100);
     let cfg = Config::default();
     let mut b = Batch::new(cfg, fleets, 1, Some(threads), AutoReset::NextStep).unwrap();
-    let mut out = OwnedOutputs::new(&b);
+    let mut out = OwnedOutputs::new(b.num_fleets(), b.dims());
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0);
     let n = fleets * b.shared.n() * b.shared.act_dim;
     let actions: Vec<f32> = (0..n).map(|_| rng.random::<f32>() * 2.0 - 1.0).collect();

@@ -20,7 +20,8 @@ fn main() {
         .fleets
         .iter()
         .flat_map(|f| {
-            f.obs
+            f.res
+                .obs
                 .chunks(o)
                 .map(|r| LocalView::from_obs(r, &layout))
                 .collect::<Vec<_>>()

@@ -1,30 +1,26 @@
-//! Many fleets stepped together (SPEC §2–§7). One env step of one fleet is the named sequence of
-//! stages
+//! Many fleets stepped together (SPEC §2–§7). A fleet is its state ([`FleetState`], a value
+//! that can be saved and restored), the last step's results and scratch; one env step runs the
+//! stages of `stages.rs` on it:
 //!
 //! ```text
-//! plan_hold → disturb → integrate (control + RK4 substeps, floor contact) → events → observe
-//! (observation, Λ_i, metrics) → reward → autoreset
+//! act → disturb → integrate → events → observe → metrics → reward → terminate (→ autoreset)
 //! ```
 //!
 //! Fleets are independent and own their seeded streams, so the batch runs them in parallel on a
 //! dedicated rayon pool and the result is bit-identical for any thread count.
 
-use nalgebra::{Vector3, Vector4};
-use rand::RngExt;
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
-use crate::control;
-use crate::control::PackCtrl;
-use crate::dynamics::{self, lanes_of, Pack, PackParams, RigidState, F, LANES};
 use crate::error::{Error, Result};
-use crate::metrics::{self, Metrics};
-use crate::observe::ObsLayout;
-use crate::params::{ActionMode, Airframe, Config, DroneParams, Timing};
-use crate::planner::{self, cost, LocalView, Neighbour, Planner, PlannerConfig, PlannerKind};
-use crate::rng::{self, Rng, Stream};
-use crate::scenario::disturbance::{self, Gust};
-use crate::scenario::target::TargetState;
-use wide::{CmpGt, CmpLe};
+use crate::metrics::Metrics;
+use crate::outputs::{final_info_dim, Dims, FleetOut, Outputs, N_METRICS};
+use crate::params::{ActionMode, Config, DroneParams};
+use crate::planner::{self, LocalView, Planner, PlannerKind};
+use crate::stages::{self, Scratch, Shared};
+use crate::state::FleetState;
+
+pub use crate::state::Status;
 
 /// What happens to a fleet whose episode ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -51,150 +47,56 @@ impl AutoReset {
             ))),
         }
     }
-}
 
-/// An agent's life cycle.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u8)]
-pub enum Status {
-    /// Flying and planning (δ_i = 1).
-    Active = 0,
-    /// Failed (δ_i = 0) and descending to land (§4.5).
-    Failing = 1,
-    /// On the floor, motors off.
-    Landed = 2,
-    /// Hit the floor too fast, tilted past the limit or left the arena.
-    Crashed = 3,
-}
-
-/// Everything the fleets share: the validated config and what is derived from it.
-#[derive(Debug, Clone)]
-pub struct Shared {
-    pub cfg: Config,
-    pub timing: Timing,
-    pub layout: ObsLayout,
-    pub act_dim: usize,
-    pub airframe: Airframe,
-    /// d_ij, flat n×n.
-    pub desired: Vec<f64>,
-    pub planar: bool,
-    pub cos_crash: f64,
-    pub planner: PlannerConfig,
-}
-
-impl Shared {
-    pub fn new(cfg: Config) -> Result<Self> {
-        cfg.validate()?;
-        let timing = cfg.timing()?;
-        let layout = ObsLayout { slots: cfg.slots() };
-        let planner = PlannerConfig {
-            cost: cfg.cost.clone(),
-            planar: !cfg.planning_3d,
-            plan_dt: cfg.plan_dt,
-            pso: Default::default(),
-            apf: Default::default(),
-            // The MPC plans the references of this very position loop (planner::mpc).
-            mpc: crate::planner::mpc::MpcParams {
-                loop_kp: cfg.gains.kp(),
-                loop_kv: cfg.gains.kv(),
-                ..Default::default()
-            },
-        };
-        Ok(Self {
-            timing,
-            layout,
-            act_dim: cfg.action_dim(),
-            airframe: Airframe::by_name(&cfg.airframe)?,
-            desired: cfg.desired_pairs(),
-            planar: !cfg.planning_3d,
-            cos_crash: cfg.crash_tilt_deg.to_radians().cos(),
-            planner,
-            cfg,
-        })
-    }
-
-    pub fn n(&self) -> usize {
-        self.cfg.n_agents
-    }
-    pub fn obs_dim(&self) -> usize {
-        self.layout.dim()
+    pub fn name(self) -> &'static str {
+        Self::NAMES[self as usize]
     }
 }
 
-/// Number of metrics per fleet in the output: D_T, D_I, d_min, collisions.
-pub const N_METRICS: usize = 4;
-
-/// One fleet: its drones as struct-of-arrays, its scenario state and its streams.
-#[derive(Debug, Clone)]
-pub struct Fleet {
-    pub index: u64,
-    pub step_count: usize,
-    /// Simulated time since the episode started, s.
-    pub time: f64,
-    pub states: Vec<RigidState>,
-    /// Actual motor thrusts, N.
-    pub motors: Vec<Vector4<f64>>,
-    pub params: Vec<DroneParams>,
-    pub status: Vec<Status>,
-    /// Held position reference Y_i (eq. 6), m.
-    pub reference: Vec<Vector3<f64>>,
-    /// Last displacement command h_i, m.
-    pub last_h: Vec<Vector3<f64>>,
-    /// ‖a_i‖₂ of the last (clipped, normalised) action, for the reward's effort term.
-    pub action_norm: Vec<f64>,
-    /// `thrust_rates` mode: collective thrust (N) and body rates (rad/s).
-    pub rate_cmd: Vec<(f64, Vector3<f64>)>,
-    pub gusts: Vec<Gust>,
-    pub wind: Vector3<f64>,
-    pub target: TargetState,
+/// The last step's results of one fleet: what the outputs are copied from. Not state (the
+/// next step recomputes them), but kept in snapshots so a restored batch shows the same
+/// buffers and its experts plan from the same observations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Results {
+    pub obs: Vec<f32>,
     /// Λ_i(0) of each live agent (0 for the others).
     pub cost: Vec<f64>,
     pub metrics: Metrics,
     pub collided: Vec<bool>,
-    pub obs: Vec<f32>,
     pub reward: Vec<f32>,
     pub terminated: Vec<bool>,
     pub truncated: Vec<bool>,
-    /// The episode ended on the last step (and, in next-step mode, awaits its reset).
-    pub done: bool,
     pub final_obs: Vec<f32>,
     /// The ending step's infos, packed as [`final_info_dim`] (same-step mode).
     pub final_info: Vec<f64>,
-    rng_scenario: Rng,
-    rng_disturbance: Vec<Rng>,
-    pub rng_planner: Vec<Rng>,
-    view: LocalView,
-    candidates: Vec<(f64, usize)>,
-    // Per-step scratch, kept to avoid allocating on the hot path.
-    scratch_pos: Vec<Vector3<f64>>,
-    scratch_alive: Vec<bool>,
-    scratch_radius: Vec<f64>,
-    scratch_was_active: Vec<bool>,
-    scratch_flying: Vec<usize>,
 }
 
-fn sample_start(cfg: &Config, rng: &mut Rng) -> Vec<Vector3<f64>> {
-    let n = cfg.n_agents;
-    let w = cfg.start_half_width;
-    let sep2 = cfg.start_min_separation * cfg.start_min_separation;
-    // Rejection sampling; validate() guarantees the square is roomy enough for this to end
-    // quickly, and a restart after many failures avoids getting stuck on a bad prefix.
-    loop {
-        let mut pts: Vec<Vector3<f64>> = Vec::with_capacity(n);
-        let mut tries = 0;
-        while pts.len() < n && tries < 10_000 {
-            tries += 1;
-            let x = (rng.random::<f64>() * 2.0 - 1.0) * w;
-            let y = (rng.random::<f64>() * 2.0 - 1.0) * w;
-            let p = Vector3::new(x, y, cfg.altitude);
-            if pts.iter().all(|q| (q - p).xy().norm_squared() >= sep2) {
-                pts.push(p);
-            }
-        }
-        if pts.len() == n {
-            return pts;
+impl Results {
+    fn new(n: usize, o: usize) -> Self {
+        Self {
+            obs: vec![0.0; n * o],
+            cost: vec![0.0; n],
+            metrics: Metrics::UNDEFINED,
+            collided: vec![false; n],
+            reward: vec![0.0; n],
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            final_obs: vec![0.0; n * o],
+            final_info: vec![0.0; final_info_dim(n)],
         }
     }
+}
+
+/// One fleet: its state, its drones' parameters (derived from the state), its last results.
+#[derive(Debug, Clone)]
+pub struct Fleet {
+    /// Position in the batch; keys the streams on a reseed. Identity, not state: a state
+    /// restored into another fleet keeps that fleet's index.
+    pub index: u64,
+    pub state: FleetState,
+    pub params: Vec<DroneParams>,
+    pub res: Results,
+    scratch: Scratch,
 }
 
 impl Fleet {
@@ -202,463 +104,117 @@ impl Fleet {
         let n = sh.n();
         let mut f = Self {
             index,
-            step_count: 0,
-            time: 0.0,
-            states: vec![RigidState::at_rest(Vector3::zeros(), 0.0); n],
-            motors: vec![Vector4::zeros(); n],
+            state: FleetState::new(n, seed, index),
             params: Vec::with_capacity(n),
-            status: vec![Status::Active; n],
-            reference: vec![Vector3::zeros(); n],
-            last_h: vec![Vector3::zeros(); n],
-            action_norm: vec![0.0; n],
-            rate_cmd: vec![(0.0, Vector3::zeros()); n],
-            gusts: vec![Gust::default(); n],
-            wind: Vector3::zeros(),
-            target: TargetState {
-                position: Vector3::zeros(),
-                velocity: Vector3::zeros(),
-                leg: 0,
-            },
-            cost: vec![0.0; n],
-            metrics: Metrics {
-                d_t: f64::NAN,
-                d_i: f64::NAN,
-                d_min: f64::NAN,
-                collisions: 0,
-            },
-            collided: vec![false; n],
-            obs: vec![0.0; n * sh.obs_dim()],
-            reward: vec![0.0; n],
-            terminated: vec![false; n],
-            truncated: vec![false; n],
-            done: false,
-            final_obs: vec![0.0; n * sh.obs_dim()],
-            final_info: vec![0.0; final_info_dim(n)],
-            rng_scenario: rng::stream(seed, index, rng::FLEET, Stream::Scenario),
-            rng_disturbance: Vec::new(),
-            rng_planner: Vec::new(),
-            view: LocalView {
-                to_target: Vector3::zeros(),
-                velocity: Vector3::zeros(),
-                target_velocity: Vector3::zeros(),
-                target_distance: 0.0,
-                last_h: Vector3::zeros(),
-                neighbours: Vec::with_capacity(sh.layout.slots),
-            },
-            candidates: Vec::with_capacity(n),
-            scratch_pos: vec![Vector3::zeros(); n],
-            scratch_alive: vec![false; n],
-            scratch_radius: vec![0.0; n],
-            scratch_was_active: Vec::with_capacity(n),
-            scratch_flying: Vec::with_capacity(n),
+            res: Results::new(n, sh.obs_dim()),
+            scratch: Scratch::new(n, sh.layout.slots),
         };
-        f.reseed(seed);
         f.reset(sh);
         f
     }
 
     /// Restart every stream of this fleet from `seed`.
     pub fn reseed(&mut self, seed: u64) {
-        let n = self.states.len() as u64;
-        self.rng_scenario = rng::stream(seed, self.index, rng::FLEET, Stream::Scenario);
-        self.rng_disturbance = (0..n)
-            .map(|i| rng::stream(seed, self.index, i, Stream::Disturbance))
-            .collect();
-        self.rng_planner = (0..n)
-            .map(|i| rng::stream(seed, self.index, i, Stream::Planner))
-            .collect();
+        self.state.rng = crate::state::Streams::new(seed, self.index, self.state.n());
     }
 
-    /// Start a new episode (drawing from the fleet's continuing scenario stream).
+    /// Start a new episode (drawing from the fleet's continuing scenario stream) and clear the
+    /// step's results.
     pub fn reset(&mut self, sh: &Shared) {
-        let cfg = &sh.cfg;
-        let n = sh.n();
-        let rng = &mut self.rng_scenario;
-        // Domain randomisation: nominal·U[1 − s, 1 + s]; always three draws per drone so the
-        // rest of the stream does not shift when a spread is changed.
-        let r = &cfg.randomize;
-        self.params.clear();
-        for _ in 0..n {
-            let mut scale = |s: f64| 1.0 + s * (2.0 * rng.random::<f64>() - 1.0);
-            let (m, j, t) = (scale(r.mass), scale(r.inertia), scale(r.thrust));
-            self.params.push(DroneParams::new(
-                &sh.airframe,
-                &cfg.gains,
-                cfg.motor_tau,
-                m,
-                j,
-                t,
-            ));
-        }
-        let starts = sample_start(cfg, rng);
-        for (i, p) in starts.into_iter().enumerate() {
-            let yaw = if cfg.random_yaw {
-                (rng.random::<f64>() * 2.0 - 1.0) * std::f64::consts::PI
-            } else {
-                0.0
-            };
-            self.states[i] = RigidState::at_rest(p, yaw);
-            let hover = self.params[i].hover_thrust();
-            self.motors[i] = Vector4::repeat(hover / 4.0);
-            self.reference[i] = p;
-            self.rate_cmd[i] = (hover, Vector3::zeros());
-        }
-        self.wind = disturbance::episode_wind(&cfg.disturbance, rng);
-        self.target = TargetState::reset(&cfg.target, cfg.altitude, rng);
-        self.status.iter_mut().for_each(|s| *s = Status::Active);
-        self.last_h.iter_mut().for_each(|h| *h = Vector3::zeros());
-        self.action_norm.iter_mut().for_each(|a| *a = 0.0);
-        self.gusts.iter_mut().for_each(|g| *g = Gust::default());
-        self.step_count = 0;
-        self.time = 0.0;
-        self.done = false;
-        self.reward.iter_mut().for_each(|r| *r = 0.0);
-        self.terminated.iter_mut().for_each(|t| *t = false);
-        self.truncated.iter_mut().for_each(|t| *t = false);
+        self.start_episode(sh);
+        let r = &mut self.res;
+        r.reward.iter_mut().for_each(|x| *x = 0.0);
+        r.terminated.iter_mut().for_each(|x| *x = false);
+        r.truncated.iter_mut().for_each(|x| *x = false);
+    }
+
+    fn start_episode(&mut self, sh: &Shared) {
+        stages::reset_episode(sh, &mut self.state, &mut self.params);
         self.observe(sh);
     }
 
-    /// Stage 1 — plan-hold: turn each live agent's action into the reference it holds for one
-    /// planning period (eq. 6), or into thrust/rate commands.
-    fn plan_hold(&mut self, sh: &Shared, actions: &[f32]) {
-        let cfg = &sh.cfg;
-        let a_dim = sh.act_dim;
-        for i in 0..sh.n() {
-            let a = &actions[i * a_dim..(i + 1) * a_dim];
-            let clip = |k: usize| f64::from(a[k]).clamp(-1.0, 1.0);
-            let s = &self.states[i];
-            self.action_norm[i] = if self.status[i] == Status::Active {
-                (0..a_dim).map(|k| clip(k) * clip(k)).sum::<f64>().sqrt()
-            } else {
-                0.0
-            };
-            match self.status[i] {
-                Status::Active => match cfg.action_mode {
-                    ActionMode::Displacement => {
-                        let hb = cfg.cost.h_box;
-                        let mut h = Vector3::new(clip(0) * hb, clip(1) * hb, 0.0);
-                        let mut y = s.p + h;
-                        if sh.planar {
-                            // 2-D planning: altitude held at the flight altitude (SPEC §3).
-                            y.z = cfg.altitude;
-                        } else {
-                            h.z = clip(2) * hb;
-                            y.z = s.p.z + h.z;
-                        }
-                        self.last_h[i] = h;
-                        self.reference[i] = y;
-                    }
-                    ActionMode::ThrustRates => {
-                        let thrust = 0.5 * (clip(0) + 1.0) * self.params[i].thrust_max;
-                        let rates = Vector3::new(clip(1), clip(2), clip(3)) * cfg.max_rate;
-                        self.rate_cmd[i] = (thrust, rates);
-                        self.last_h[i] = Vector3::zeros();
-                    }
-                },
-                Status::Failing => {
-                    // Descend in place at the configured speed; the reference goes a little
-                    // below the floor so the drone keeps settling until contact.
-                    let z =
-                        (self.reference[i].z - cfg.failure_descent_speed * cfg.plan_dt).max(-0.3);
-                    self.reference[i] = Vector3::new(s.p.x, s.p.y, z.min(s.p.z));
-                    self.last_h[i] = Vector3::zeros();
-                }
-                Status::Landed | Status::Crashed => {}
-            }
-        }
-    }
-
-    /// Stage 2 — disturbances: velocity kicks now, gusts held over the step (SPEC §6).
-    fn disturb(&mut self, sh: &Shared) {
-        let d = &sh.cfg.disturbance;
-        if !d.is_active() {
-            return;
-        }
-        for i in 0..sh.n() {
-            let kick = disturbance::step_events(
-                d,
-                &mut self.gusts[i],
-                sh.cfg.plan_dt,
-                &mut self.rng_disturbance[i],
-            );
-            if matches!(self.status[i], Status::Active | Status::Failing) {
-                self.states[i].v += kick;
-            }
-        }
-    }
-
-    /// Stage 3 — integrate: controller every `ctrl_every` substeps, motor lag, RK4, floor. The
-    /// flying drones go through in packs of [`LANES`], one per SIMD lane.
-    fn integrate(&mut self, sh: &Shared) {
-        let cfg = &sh.cfg;
-        let t = &sh.timing;
-        let dt = cfg.sim_dt;
-        let (kp, kv) = (F::splat(cfg.gains.kp()), F::splat(cfg.gains.kv()));
-        let k_rate = F::splat(cfg.gains.rate_bandwidth);
-        let lag = cfg.motor_tau > 0.0;
-        let lag_k = F::splat(if lag {
-            1.0 - (-dt / cfg.motor_tau).exp()
-        } else {
-            1.0
-        });
-        let wind = [
-            F::splat(self.wind.x),
-            F::splat(self.wind.y),
-            F::splat(self.wind.z),
-        ];
-        let rates_mode = cfg.action_mode == ActionMode::ThrustRates;
-        let mut flying = std::mem::take(&mut self.scratch_flying);
-        flying.clear();
-        flying.extend(
-            (0..sh.n()).filter(|&i| matches!(self.status[i], Status::Active | Status::Failing)),
-        );
-        for group in flying.chunks(LANES) {
-            let len = group.len();
-            // Missing lanes repeat the first drone; their results are never read.
-            let at = |k: usize| group[k.min(len - 1)];
-            let states: [RigidState; LANES] = std::array::from_fn(|k| self.states[at(k)]);
-            let dps: [&DroneParams; LANES] = std::array::from_fn(|k| &self.params[at(k)]);
-            let pp = PackParams::gather(&dps);
-            let pc = PackCtrl::gather(&dps);
-            let mut pack = Pack::gather(&states);
-            let p_d: [F; 3] = std::array::from_fn(|c| lanes_of(group, |&i| self.reference[i][c]));
-            let f_ext: [F; 3] = std::array::from_fn(|c| {
-                lanes_of(group, |&i| self.gusts[i].accel[c] * self.params[i].mass)
-            });
-            // Lanes on body-rate commands (active drones in the thrust_rates mode); a failing
-            // drone lands under the position controller whatever the mode.
-            let rate_lane: [bool; LANES] =
-                std::array::from_fn(|k| rates_mode && self.status[at(k)] == Status::Active);
-            let any_rates = rate_lane.iter().any(|r| *r);
-            let rate_mask = F::new(rate_lane.map(f64::from)).cmp_gt(F::splat(0.5));
-            let thrust_cmd = lanes_of(group, |&i| self.rate_cmd[i].0);
-            let w_d: [F; 3] = std::array::from_fn(|c| lanes_of(group, |&i| self.rate_cmd[i].1[c]));
-            let mut motors: [F; 4] =
-                std::array::from_fn(|m| lanes_of(group, |&i| self.motors[i][m]));
-            let mut cmd = motors;
-            let mut u = control::applied_wrench_pack(&motors, &pc);
-            let mut contact: [Option<(RigidState, bool)>; LANES] = [None; LANES];
-            let mut ctrl_in = 0;
-            for _ in 0..t.substeps {
-                // A countdown rather than `k % ctrl_every`: no integer division per substep.
-                if ctrl_in == 0 {
-                    ctrl_in = t.ctrl_every;
-                    let mut w = control::position_control_pack(&pack.x, &p_d, kp, kv, &pc);
-                    if any_rates {
-                        let tr = control::rate_torque_pack(&pack.x, &w_d, k_rate, &pc);
-                        w.thrust = rate_mask.blend(thrust_cmd, w.thrust);
-                        for c in 0..3 {
-                            w.torque[c] = rate_mask.blend(tr[c], w.torque[c]);
-                        }
-                    }
-                    cmd = control::motor_commands_pack(&w, &pc);
-                    if !lag {
-                        motors = cmd;
-                        u = control::applied_wrench_pack(&motors, &pc);
-                    }
-                }
-                ctrl_in -= 1;
-                if lag {
-                    motors = control::motor_lag_pack(&motors, &cmd, lag_k);
-                    u = control::applied_wrench_pack(&motors, &pc);
-                }
-                pack = dynamics::rk4_pack(&pack, &u, &f_ext, &wind, &pp, dt);
-                if pack.x[2].cmp_le(F::ZERO).any() {
-                    // Floor contact: a soft touch is a landing, anything else a crash (SPEC §2).
-                    for (k, slot) in contact.iter_mut().enumerate().take(len) {
-                        let s = pack.lane(k);
-                        if slot.is_none() && s.p.z <= 0.0 {
-                            let soft = s.v.norm() <= cfg.landing_speed;
-                            *slot = Some((s, soft));
-                        }
-                    }
-                    if contact[..len].iter().all(Option::is_some) {
-                        break;
-                    }
-                }
-            }
-            for (k, &i) in group.iter().enumerate() {
-                match contact[k] {
-                    Some((mut s, soft)) => {
-                        self.status[i] = if soft {
-                            Status::Landed
-                        } else {
-                            Status::Crashed
-                        };
-                        s.p.z = 0.0;
-                        s.v = Vector3::zeros();
-                        s.w = Vector3::zeros();
-                        self.states[i] = s;
-                        self.motors[i] = Vector4::zeros();
-                    }
-                    None => {
-                        self.states[i] = pack.lane(k);
-                        self.motors[i] = Vector4::from_fn(|m, _| motors[m].as_array_ref()[k]);
-                    }
-                }
-            }
-        }
-        self.scratch_flying = flying;
-    }
-
-    /// Stage 4 — events: the clock, scheduled failures, crashes, the moving target.
-    fn events(&mut self, sh: &Shared) {
-        let cfg = &sh.cfg;
-        let t0 = self.time;
-        self.step_count += 1;
-        self.time = self.step_count as f64 * cfg.plan_dt;
-        for f in &cfg.failures {
-            // Fires on the step whose interval (t0, t] holds the failure time (t = 0 included).
-            let due = (f.time > t0 || (f.time == 0.0 && self.step_count == 1))
-                && f.time <= self.time + 1e-9;
-            if due && self.status[f.agent] == Status::Active {
-                self.status[f.agent] = Status::Failing;
-                self.reference[f.agent] = self.states[f.agent].p;
-            }
-        }
-        let w = cfg.arena_half_width;
-        for i in 0..sh.n() {
-            if !matches!(self.status[i], Status::Active | Status::Failing) {
-                continue;
-            }
-            let s = &mut self.states[i];
-            let out = s.p.x.abs() > w || s.p.y.abs() > w || s.p.z > cfg.ceiling;
-            if out || dynamics::cos_tilt(&s.q) < sh.cos_crash {
-                self.status[i] = Status::Crashed;
-                s.v = Vector3::zeros();
-                s.w = Vector3::zeros();
-                self.motors[i] = Vector4::zeros();
-            }
-        }
-        self.target
-            .set_time(&cfg.target, self.time, cfg.plan_dt, &mut self.rng_scenario);
-    }
-
-    /// Build agent i's local view (own state relative to the target, the K nearest neighbours
-    /// within range l) into the scratch view.
-    fn build_view(&mut self, sh: &Shared, i: usize) {
-        let n = sh.n();
-        let pi = self.states[i].p;
-        let vi = self.states[i].v;
-        let range = sh.cfg.cost.neighbour_range;
-        self.candidates.clear();
-        for j in 0..n {
-            if j != i {
-                let d = metrics::dist(&(self.states[j].p - pi), sh.planar);
-                if d <= range {
-                    self.candidates.push((d, j));
-                }
-            }
-        }
-        // Nearest first; ties broken by index so the order is deterministic.
-        self.candidates
-            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        let v = &mut self.view;
-        v.to_target = self.target.position - pi;
-        v.velocity = vi;
-        v.target_velocity = self.target.velocity;
-        v.target_distance = sh.cfg.target_distance;
-        v.last_h = self.last_h[i];
-        v.neighbours.clear();
-        for &(_, j) in self.candidates.iter().take(sh.layout.slots) {
-            v.neighbours.push(Neighbour {
-                rel_pos: self.states[j].p - pi,
-                rel_vel: self.states[j].v - vi,
-                desired: sh.desired[i * n + j],
-                alive: self.status[j] == Status::Active,
-            });
-        }
-    }
-
-    /// Stage 5 — observe: observation rows, Λ_i(0), metrics.
+    /// The observe and metrics stages: everything read off the current state.
     fn observe(&mut self, sh: &Shared) {
-        let o_dim = sh.obs_dim();
-        for i in 0..sh.n() {
-            self.build_view(sh, i);
-            let row = &mut self.obs[i * o_dim..(i + 1) * o_dim];
-            write_row(&self.view, &self.states[i], &sh.layout, row);
-            self.cost[i] = if self.status[i] == Status::Active {
-                cost::local_cost(&self.view, &Vector3::zeros(), &sh.cfg.cost, sh.planar)
-            } else {
-                0.0
-            };
-        }
-        for i in 0..sh.n() {
-            self.scratch_pos[i] = self.states[i].p;
-            self.scratch_alive[i] = self.status[i] == Status::Active;
-            self.scratch_radius[i] = self.params[i].body_radius;
-        }
-        self.metrics = metrics::compute(
-            &self.scratch_pos,
-            &self.scratch_alive,
-            &self.scratch_radius,
-            &self.target.position,
-            sh.planar,
-            &mut self.collided,
+        let (st, r, sc) = (&self.state, &mut self.res, &mut self.scratch);
+        stages::observe(sh, st, &mut r.obs, &mut r.cost, sc);
+        r.metrics = stages::metrics(
+            sh,
+            &st.drones,
+            &self.params,
+            &st.world.target,
+            &mut r.collided,
+            sc,
         );
-    }
-
-    /// Stage 6 — reward: −scale·Λ_i(0) − effort and speed terms − penalties for live agents;
-    /// a crash costs once.
-    fn reward(&mut self, sh: &Shared, was_active: &[bool]) {
-        let cfg = &sh.cfg;
-        for i in 0..sh.n() {
-            let mut r = 0.0;
-            match self.status[i] {
-                Status::Active => {
-                    r -= cfg.reward_scale * self.cost[i];
-                    // Off by default (the paper's cost only); a small effort/speed cost makes
-                    // a learned policy settle on the ring instead of drifting along it.
-                    r -= cfg.action_penalty * self.action_norm[i];
-                    r -= cfg.speed_penalty * self.states[i].v.norm();
-                    if self.collided[i] {
-                        r -= cfg.collision_penalty;
-                    }
-                }
-                Status::Crashed if was_active[i] => r -= cfg.crash_penalty,
-                _ => {}
-            }
-            self.reward[i] = r as f32;
-            self.terminated[i] = self.status[i] != Status::Active;
-        }
     }
 
     /// One env step of this fleet (actions already validated), with autoreset.
     pub fn step(&mut self, sh: &Shared, actions: &[f32], mode: AutoReset) {
-        if self.done && mode == AutoReset::NextStep {
+        if self.state.clock.done && mode == AutoReset::NextStep {
             self.reset(sh);
             return;
         }
-        let mut was_active = std::mem::take(&mut self.scratch_was_active);
-        was_active.clear();
-        was_active.extend(self.status.iter().map(|s| *s == Status::Active));
-        self.plan_hold(sh, actions);
-        self.disturb(sh);
-        self.integrate(sh);
-        self.events(sh);
+        let st = &mut self.state;
+        let sc = &mut self.scratch;
+        sc.was_active.clear();
+        sc.was_active
+            .extend(st.drones.status.iter().map(|s| *s == Status::Active));
+        stages::act(sh, actions, &st.drones, &self.params, &mut st.cmd);
+        stages::disturb(
+            sh,
+            &st.drones.status,
+            &mut st.drones.rigid,
+            &mut st.world.gusts,
+            &mut st.rng.disturbance,
+        );
+        stages::integrate(
+            sh,
+            &mut st.drones,
+            &self.params,
+            &st.cmd,
+            &st.world,
+            &mut sc.flying,
+        );
+        stages::events(
+            sh,
+            &mut st.clock,
+            &mut st.drones,
+            &mut st.cmd.reference,
+            &mut st.world.target,
+            &mut st.rng.scenario,
+        );
         self.observe(sh);
-        self.reward(sh, &was_active);
-        self.scratch_was_active = was_active;
-        let time_up = self.step_count >= sh.timing.max_steps;
-        for i in 0..sh.n() {
-            self.truncated[i] = time_up && !self.terminated[i];
-        }
-        self.done = time_up || self.terminated.iter().all(|t| *t);
-        if self.done && mode == AutoReset::SameStep {
-            self.final_obs.copy_from_slice(&self.obs);
+        let (st, r, sc) = (&mut self.state, &mut self.res, &self.scratch);
+        stages::reward(
+            sh,
+            st,
+            &sc.was_active,
+            &r.collided,
+            &r.cost,
+            &mut r.reward,
+            &mut r.terminated,
+        );
+        st.clock.done = stages::terminate(sh, &st.clock, &r.terminated, &mut r.truncated);
+        if st.clock.done && mode == AutoReset::SameStep {
+            r.final_obs.copy_from_slice(&r.obs);
             self.pack_final_info();
-            let (reward, term, trunc) = (
-                self.reward.clone(),
-                self.terminated.clone(),
-                self.truncated.clone(),
-            );
-            self.reset(sh);
-            // The step's own results stand; only the observation is the new episode's.
-            self.reward = reward;
-            self.terminated = term;
-            self.truncated = trunc;
-            self.done = true;
+            // The step's own reward, terminated and truncated stand; the observation is the
+            // new episode's.
+            self.start_episode(sh);
+            self.state.clock.done = true;
         }
+    }
+
+    /// Keep the ending step's infos before a same-step reset overwrites them.
+    fn pack_final_info(&mut self) {
+        let n = self.state.n();
+        let f = &mut self.res.final_info;
+        for i in 0..n {
+            f[3 * i..3 * i + 3].copy_from_slice(self.state.drones.rigid[i].p.as_slice());
+            f[3 * n + i] = self.res.cost[i];
+            f[4 * n + i] = f64::from(self.state.drones.status[i] as u8);
+        }
+        f[5 * n..5 * n + N_METRICS].copy_from_slice(&self.res.metrics.as_array());
+        f[5 * n + N_METRICS] = self.state.clock.time;
     }
 
     /// The planner's actions for every agent of this fleet, from their observations.
@@ -667,234 +223,130 @@ impl Fleet {
         let a_dim = sh.act_dim;
         for i in 0..sh.n() {
             let a = &mut out[i * a_dim..(i + 1) * a_dim];
-            if self.status[i] != Status::Active {
+            if self.state.drones.status[i] != Status::Active {
                 a.iter_mut().for_each(|x| *x = 0.0);
                 continue;
             }
-            let view = LocalView::from_obs(&self.obs[i * o_dim..(i + 1) * o_dim], &sh.layout);
-            let h = p.plan(&view, &mut self.rng_planner[i]);
+            let view = LocalView::from_obs(&self.res.obs[i * o_dim..(i + 1) * o_dim], &sh.layout);
+            let h = p.plan(&view, &mut self.state.rng.planner[i]);
             planner::action_of(&h, sh.cfg.cost.h_box, a);
         }
     }
-}
 
-/// Length of one fleet's packed final info: per agent position (3), Λ_i (1), status (1); then
-/// D_T, D_I, d_min, collisions and the episode time.
-pub fn final_info_dim(n: usize) -> usize {
-    5 * n + N_METRICS + 1
-}
-
-impl Fleet {
-    /// Keep the ending step's infos before a same-step reset overwrites them.
-    fn pack_final_info(&mut self) {
-        let n = self.states.len();
-        let f = &mut self.final_info;
-        for i in 0..n {
-            f[3 * i..3 * i + 3].copy_from_slice(self.states[i].p.as_slice());
-            f[3 * n + i] = self.cost[i];
-            f[4 * n + i] = f64::from(self.status[i] as u8);
-        }
-        let m = &self.metrics;
-        f[5 * n..5 * n + N_METRICS].copy_from_slice(&[
-            m.d_t,
-            m.d_i,
-            m.d_min,
-            f64::from(m.collisions),
-        ]);
-        f[5 * n + N_METRICS] = self.time;
-    }
-}
-
-/// Write one observation row from a view and the agent's own rigid state.
-fn write_row(v: &LocalView, s: &RigidState, layout: &ObsLayout, row: &mut [f32]) {
-    let put3 = |row: &mut [f32], o: usize, x: &Vector3<f64>| {
-        row[o] = x.x as f32;
-        row[o + 1] = x.y as f32;
-        row[o + 2] = x.z as f32;
-    };
-    put3(row, ObsLayout::TARGET_OFFSET, &v.to_target);
-    put3(row, ObsLayout::VELOCITY, &v.velocity);
-    let q = &s.q;
-    row[ObsLayout::ATTITUDE] = q.w as f32;
-    row[ObsLayout::ATTITUDE + 1] = q.i as f32;
-    row[ObsLayout::ATTITUDE + 2] = q.j as f32;
-    row[ObsLayout::ATTITUDE + 3] = q.k as f32;
-    put3(row, ObsLayout::ANGULAR_VELOCITY, &s.w);
-    put3(row, ObsLayout::TARGET_VELOCITY, &v.target_velocity);
-    row[ObsLayout::TARGET_DISTANCE] = v.target_distance as f32;
-    put3(row, ObsLayout::LAST_H, &v.last_h);
-    for k in 0..layout.slots {
-        let o = layout.slot_offset(k);
-        let slot = &mut row[o..o + ObsLayout::SLOT];
-        match v.neighbours.get(k) {
-            Some(nb) => {
-                put3(slot, ObsLayout::SLOT_REL_POS, &nb.rel_pos);
-                put3(slot, ObsLayout::SLOT_REL_VEL, &nb.rel_vel);
-                slot[ObsLayout::SLOT_DESIRED] = nb.desired as f32;
-                slot[ObsLayout::SLOT_ALIVE] = f32::from(u8::from(nb.alive));
-                slot[ObsLayout::SLOT_VALID] = 1.0;
-            }
-            None => slot.iter_mut().for_each(|x| *x = 0.0),
-        }
-    }
-}
-
-/// The caller's output buffers (numpy arrays on the Python side), flat and C-ordered.
-pub struct Outputs<'a> {
-    /// [E, n, O]
-    pub obs: &'a mut [f32],
-    /// [E, n]
-    pub reward: &'a mut [f32],
-    pub terminated: &'a mut [bool],
-    pub truncated: &'a mut [bool],
-    /// [E, n, 3], world, m
-    pub position: &'a mut [f64],
-    /// [E, n, 3], world, m/s
-    pub velocity: &'a mut [f64],
-    /// [E, 3]
-    pub target: &'a mut [f64],
-    /// [E, n]: Λ_i(0)
-    pub cost: &'a mut [f64],
-    /// [E, n]
-    pub alive: &'a mut [bool],
-    /// [E, n]: `Status` as u8
-    pub status: &'a mut [u8],
-    /// [E, N_METRICS]
-    pub metrics: &'a mut [f64],
-    /// [E]: episode time, s
-    pub time: &'a mut [f64],
-    /// [E]: the fleet's episode ended on this step
-    pub done: &'a mut [bool],
-    /// [E, n, O]: the last observation of an episode that ended this step (same-step mode)
-    pub final_obs: &'a mut [f32],
-    /// [E, final_info_dim(n)]: the ending step's infos (same-step mode)
-    pub final_info: &'a mut [f64],
-}
-
-/// One fleet's share of [`Outputs`].
-struct FleetOut<'a> {
-    obs: &'a mut [f32],
-    reward: &'a mut [f32],
-    terminated: &'a mut [bool],
-    truncated: &'a mut [bool],
-    position: &'a mut [f64],
-    velocity: &'a mut [f64],
-    target: &'a mut [f64],
-    cost: &'a mut [f64],
-    alive: &'a mut [bool],
-    status: &'a mut [u8],
-    metrics: &'a mut [f64],
-    time: &'a mut f64,
-    done: &'a mut bool,
-    final_obs: &'a mut [f32],
-    final_info: &'a mut [f64],
-}
-
-impl Outputs<'_> {
-    fn check(&self, e: usize, sh: &Shared) -> Result<()> {
-        let n = sh.n();
-        let o = sh.obs_dim();
-        let checks: [(&str, usize, usize); 15] = [
-            ("obs", self.obs.len(), e * n * o),
-            ("reward", self.reward.len(), e * n),
-            ("terminated", self.terminated.len(), e * n),
-            ("truncated", self.truncated.len(), e * n),
-            ("position", self.position.len(), e * n * 3),
-            ("velocity", self.velocity.len(), e * n * 3),
-            ("target", self.target.len(), e * 3),
-            ("cost", self.cost.len(), e * n),
-            ("alive", self.alive.len(), e * n),
-            ("status", self.status.len(), e * n),
-            ("metrics", self.metrics.len(), e * N_METRICS),
-            ("time", self.time.len(), e),
-            ("done", self.done.len(), e),
-            ("final_obs", self.final_obs.len(), e * n * o),
-            ("final_info", self.final_info.len(), e * final_info_dim(n)),
-        ];
-        for (what, got, want) in checks {
-            if got != want {
-                return Err(Error::Shape {
-                    what: format!("output buffer {what}"),
-                    expected: format!("{want} elements"),
-                    got: format!("{got} elements"),
-                });
-            }
-        }
-        Ok(())
-    }
-
-    fn split(&mut self, e: usize, sh: &Shared) -> Vec<FleetOut<'_>> {
-        let n = sh.n();
-        let o = sh.obs_dim();
-        let mut obs = self.obs.chunks_mut(n * o);
-        let mut reward = self.reward.chunks_mut(n);
-        let mut terminated = self.terminated.chunks_mut(n);
-        let mut truncated = self.truncated.chunks_mut(n);
-        let mut position = self.position.chunks_mut(n * 3);
-        let mut velocity = self.velocity.chunks_mut(n * 3);
-        let mut target = self.target.chunks_mut(3);
-        let mut cost = self.cost.chunks_mut(n);
-        let mut alive = self.alive.chunks_mut(n);
-        let mut status = self.status.chunks_mut(n);
-        let mut metrics = self.metrics.chunks_mut(N_METRICS);
-        let mut time = self.time.iter_mut();
-        let mut done = self.done.iter_mut();
-        let mut final_obs = self.final_obs.chunks_mut(n * o);
-        let mut final_info = self.final_info.chunks_mut(final_info_dim(n));
-        // Lengths were checked by `check`, so every iterator yields exactly `e` items.
-        (0..e)
-            .filter_map(|_| {
-                Some(FleetOut {
-                    obs: obs.next()?,
-                    reward: reward.next()?,
-                    terminated: terminated.next()?,
-                    truncated: truncated.next()?,
-                    position: position.next()?,
-                    velocity: velocity.next()?,
-                    target: target.next()?,
-                    cost: cost.next()?,
-                    alive: alive.next()?,
-                    status: status.next()?,
-                    metrics: metrics.next()?,
-                    time: time.next()?,
-                    done: done.next()?,
-                    final_obs: final_obs.next()?,
-                    final_info: final_info.next()?,
-                })
-            })
-            .collect()
-    }
-}
-
-impl Fleet {
     fn emit(&self, out: &mut FleetOut<'_>, with_final: bool) {
-        out.obs.copy_from_slice(&self.obs);
-        out.reward.copy_from_slice(&self.reward);
-        out.terminated.copy_from_slice(&self.terminated);
-        out.truncated.copy_from_slice(&self.truncated);
-        for (i, s) in self.states.iter().enumerate() {
+        let (st, r) = (&self.state, &self.res);
+        out.obs.copy_from_slice(&r.obs);
+        out.reward.copy_from_slice(&r.reward);
+        out.terminated.copy_from_slice(&r.terminated);
+        out.truncated.copy_from_slice(&r.truncated);
+        for (i, s) in st.drones.rigid.iter().enumerate() {
             out.position[3 * i..3 * i + 3].copy_from_slice(s.p.as_slice());
             out.velocity[3 * i..3 * i + 3].copy_from_slice(s.v.as_slice());
-            out.alive[i] = self.status[i] == Status::Active;
-            out.status[i] = self.status[i] as u8;
+            out.alive[i] = st.drones.status[i] == Status::Active;
+            out.status[i] = st.drones.status[i] as u8;
         }
-        out.target.copy_from_slice(self.target.position.as_slice());
-        out.cost.copy_from_slice(&self.cost);
-        let m = &self.metrics;
-        out.metrics
-            .copy_from_slice(&[m.d_t, m.d_i, m.d_min, f64::from(m.collisions)]);
-        *out.time = self.time;
-        *out.done = self.done;
+        out.target_position
+            .copy_from_slice(st.world.target.position.as_slice());
+        out.cost.copy_from_slice(&r.cost);
+        out.metrics.copy_from_slice(&r.metrics.as_array());
+        out.time[0] = st.clock.time;
+        out.done[0] = st.clock.done;
         if with_final {
-            out.final_obs.copy_from_slice(&self.final_obs);
-            out.final_info.copy_from_slice(&self.final_info);
+            out.final_obs.copy_from_slice(&r.final_obs);
+            out.final_info.copy_from_slice(&r.final_info);
         }
     }
+}
+
+/// Identifies snapshot bytes.
+pub const STATE_FORMAT: &str = "uav_env.state";
+/// Bumped whenever [`FleetState`], [`Results`] or [`Config`] change shape.
+pub const STATE_VERSION: u32 = 1;
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    format: String,
+    version: u32,
+}
+
+/// A snapshot: self-describing CBOR (every f64 bit for bit, NaN included).
+#[derive(Serialize, Deserialize)]
+struct Snapshot {
+    format: String,
+    version: u32,
+    /// The configuration the states belong to; a state only restores into the same one.
+    config: Config,
+    seed: u64,
+    fleets: Vec<(FleetState, Results)>,
+}
+
+fn encode(s: &Snapshot) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    ciborium::into_writer(s, &mut out)
+        .map_err(|e| Error::State(format!("cannot encode the state: {e}")))?;
+    Ok(out)
+}
+
+fn decode(bytes: &[u8]) -> Result<Snapshot> {
+    let bad = |e: &dyn std::fmt::Display| {
+        Error::State(format!(
+            "not a uav_env state (expected bytes from get_state/get_fleet_state): {e}"
+        ))
+    };
+    let h: Header = ciborium::from_reader(bytes).map_err(|e| bad(&e))?;
+    if h.format != STATE_FORMAT {
+        return Err(bad(&format!("format {:?}", h.format)));
+    }
+    if h.version != STATE_VERSION {
+        return Err(Error::State(format!(
+            "state version {} cannot be restored by this uav_env (state version {STATE_VERSION})",
+            h.version
+        )));
+    }
+    ciborium::from_reader(bytes).map_err(|e| bad(&e))
+}
+
+/// The first section where two configurations differ, for the error message.
+fn config_difference(a: &Config, b: &Config) -> String {
+    if a.n_agents != b.n_agents {
+        return format!("n_agents = {} (this batch: {})", a.n_agents, b.n_agents);
+    }
+    let (va, vb) = (serde_json::to_value(a), serde_json::to_value(b));
+    if let (Ok(serde_json::Value::Object(ma)), Ok(serde_json::Value::Object(mb))) = (va, vb) {
+        for (k, x) in &ma {
+            if mb.get(k) != Some(x) {
+                return format!("its `{k}` section differs");
+            }
+        }
+    }
+    "its configuration differs".into()
 }
 
 /// Below this many fleets a step runs on the calling thread: a rayon `install` costs more than
 /// it saves for a handful of fleets (TOOLCHAIN.md).
 const MIN_PARALLEL_FLEETS: usize = 4;
+
+/// The one thread policy of the batch and the experts: `None` = one per core, `0` rejected,
+/// at most 256; more than one thread gets a dedicated pool (`None` inside: run serially).
+pub fn thread_pool(num_threads: Option<usize>) -> Result<Option<rayon::ThreadPool>> {
+    let threads = match num_threads {
+        Some(0) => return Err(Error::config("num_threads = 0 must be >= 1 (or None)")),
+        Some(t) if t > 256 => {
+            return Err(Error::config(format!("num_threads = {t} must be <= 256")))
+        }
+        Some(t) => t,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    if threads == 1 {
+        return Ok(None);
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("uav_env-{i}"))
+        .build()
+        .map(Some)
+        .map_err(|e| Error::config(format!("cannot start {threads} threads: {e}")))
+}
 
 /// E fleets × n agents.
 pub struct Batch {
@@ -919,26 +371,8 @@ impl Batch {
                 "num_fleets = {num_fleets} must be in [1, 1048576]"
             )));
         }
-        let threads = match num_threads {
-            Some(0) => return Err(Error::config("num_threads = 0 must be >= 1 (or None)")),
-            Some(t) if t > 256 => {
-                return Err(Error::config(format!("num_threads = {t} must be <= 256")))
-            }
-            Some(t) => t,
-            None => std::thread::available_parallelism().map_or(1, |n| n.get()),
-        };
+        let pool = thread_pool(num_threads)?;
         let shared = Shared::new(cfg)?;
-        let pool = if threads > 1 {
-            Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .thread_name(|i| format!("uav_env-{i}"))
-                    .build()
-                    .map_err(|e| Error::config(format!("cannot start {threads} threads: {e}")))?,
-            )
-        } else {
-            None
-        };
         let fleets = (0..num_fleets as u64)
             .map(|e| Fleet::new(&shared, seed, e))
             .collect();
@@ -962,13 +396,18 @@ impl Batch {
             .map_or(1, rayon::ThreadPool::current_num_threads)
     }
 
+    pub fn dims(&self) -> Dims {
+        Dims::new(self.shared.n(), self.shared.obs_dim())
+    }
+
     /// Run `f` on every fleet with its output share, in parallel when it pays.
-    fn for_each<F>(&mut self, out: &mut Outputs<'_>, f: F)
+    fn for_each<G>(&mut self, out: &mut Outputs<'_>, f: G)
     where
-        F: Fn(&Shared, &mut Fleet, &mut FleetOut<'_>) + Sync,
+        G: Fn(&Shared, &mut Fleet, &mut FleetOut<'_>) + Sync,
     {
         let e = self.fleets.len();
-        let mut outs = out.split(e, &self.shared);
+        let d = self.dims();
+        let mut outs = out.split(e, d);
         let sh = &self.shared;
         let fleets = &mut self.fleets;
         match &self.pool {
@@ -989,7 +428,7 @@ impl Batch {
 
     /// Reseed every stream from `seed` and start new episodes everywhere.
     pub fn reset(&mut self, seed: u64, out: &mut Outputs<'_>) -> Result<()> {
-        out.check(self.fleets.len(), &self.shared)?;
+        out.check(self.fleets.len(), self.dims())?;
         self.seed = seed;
         self.for_each(out, |sh, fl, o| {
             fl.reseed(seed);
@@ -1010,7 +449,7 @@ impl Batch {
                 got: format!("({},)", mask.len()),
             });
         }
-        out.check(e, &self.shared)?;
+        out.check(e, self.dims())?;
         for (fl, &m) in self.fleets.iter_mut().zip(mask) {
             if m {
                 fl.reset(&self.shared);
@@ -1042,14 +481,14 @@ impl Batch {
     /// One env step of every fleet.
     pub fn step(&mut self, actions: &[f32], out: &mut Outputs<'_>) -> Result<()> {
         self.check_actions(actions)?;
-        out.check(self.fleets.len(), &self.shared)?;
+        out.check(self.fleets.len(), self.dims())?;
         let mode = self.autoreset;
         let per = self.shared.n() * self.shared.act_dim;
         let same = mode == AutoReset::SameStep;
         self.for_each(out, |sh, fl, o| {
             let e = fl.index as usize;
             fl.step(sh, &actions[e * per..(e + 1) * per], mode);
-            fl.emit(o, same && fl.done);
+            fl.emit(o, same && fl.state.clock.done);
         });
         Ok(())
     }
@@ -1058,7 +497,7 @@ impl Batch {
     /// agent's planner stream.
     pub fn expert_actions(&mut self, kind: PlannerKind, out: &mut [f32]) -> Result<()> {
         let (e, n, a) = (self.fleets.len(), self.shared.n(), self.shared.act_dim);
-        if self.shared.cfg.action_mode != ActionMode::Displacement {
+        if self.shared.cfg.sim.action_mode != ActionMode::Displacement {
             return Err(Error::State(
                 "experts output displacement actions; this env uses action_mode='thrust_rates'"
                     .into(),
@@ -1095,10 +534,31 @@ impl Batch {
         Ok(())
     }
 
-    /// Replace the planner parameters used by `expert_actions` (validated on next use).
-    pub fn set_planner_config(&mut self, cfg: PlannerConfig) {
-        self.shared.planner = cfg;
+    /// Replace the configuration's planner sections (`pso`, `apf`, `mpc`); the rest of the
+    /// configuration must be unchanged. Validated before anything changes.
+    pub fn set_planner_sections(&mut self, cfg: Config) -> Result<()> {
+        let cur = &self.shared.cfg;
+        let same_rest = Config {
+            pso: cur.pso.clone(),
+            apf: cur.apf.clone(),
+            mpc: cur.mpc.clone(),
+            ..cfg.clone()
+        } == *cur;
+        if !same_rest {
+            return Err(Error::config(
+                "set_planner_config changes only the planner sections pso, apf and mpc; the \
+                 cost and everything else are set when the env is built (one cost serves the \
+                 reward, the metrics and every planner)",
+            ));
+        }
+        cfg.validate()?;
+        for k in [PlannerKind::Pso, PlannerKind::Apf, PlannerKind::Mpc] {
+            planner::build(k, &cfg.planner_config())?;
+        }
+        self.shared.planner = cfg.planner_config();
+        self.shared.cfg = cfg;
         self.planners = [None, None, None];
+        Ok(())
     }
 
     /// Size of one fleet's global state row (see [`Batch::global_state`]).
@@ -1123,81 +583,282 @@ impl Batch {
                 row[k] = x as f32;
                 k += 1;
             };
-            for (s, st) in fl.states.iter().zip(&fl.status) {
+            let dr = &fl.state.drones;
+            for (s, st) in dr.rigid.iter().zip(&dr.status) {
                 s.p.iter().chain(s.v.iter()).for_each(|x| put(*x));
                 [s.q.w, s.q.i, s.q.j, s.q.k].iter().for_each(|x| put(*x));
                 s.w.iter().for_each(|x| put(*x));
                 put(f64::from(u8::from(*st == Status::Active)));
             }
-            fl.target
-                .position
+            let t = &fl.state.world.target;
+            t.position
                 .iter()
-                .chain(fl.target.velocity.iter())
+                .chain(t.velocity.iter())
                 .for_each(|x| put(*x));
         }
         Ok(())
     }
-}
 
-/// Owned output buffers, for Rust callers and tests.
-#[derive(Debug, Clone)]
-pub struct OwnedOutputs {
-    pub obs: Vec<f32>,
-    pub reward: Vec<f32>,
-    pub terminated: Vec<bool>,
-    pub truncated: Vec<bool>,
-    pub position: Vec<f64>,
-    pub velocity: Vec<f64>,
-    pub target: Vec<f64>,
-    pub cost: Vec<f64>,
-    pub alive: Vec<bool>,
-    pub status: Vec<u8>,
-    pub metrics: Vec<f64>,
-    pub time: Vec<f64>,
-    pub done: Vec<bool>,
-    pub final_obs: Vec<f32>,
-    pub final_info: Vec<f64>,
-}
-
-impl OwnedOutputs {
-    pub fn new(b: &Batch) -> Self {
-        let (e, n, o) = (b.num_fleets(), b.shared.n(), b.shared.obs_dim());
-        Self {
-            obs: vec![0.0; e * n * o],
-            reward: vec![0.0; e * n],
-            terminated: vec![false; e * n],
-            truncated: vec![false; e * n],
-            position: vec![0.0; e * n * 3],
-            velocity: vec![0.0; e * n * 3],
-            target: vec![0.0; e * 3],
-            cost: vec![0.0; e * n],
-            alive: vec![false; e * n],
-            status: vec![0; e * n],
-            metrics: vec![0.0; e * N_METRICS],
-            time: vec![0.0; e],
-            done: vec![false; e],
-            final_obs: vec![0.0; e * n * o],
-            final_info: vec![0.0; e * final_info_dim(n)],
-        }
+    fn snapshot(&self, fleets: Vec<(FleetState, Results)>) -> Result<Vec<u8>> {
+        encode(&Snapshot {
+            format: STATE_FORMAT.into(),
+            version: STATE_VERSION,
+            config: self.shared.cfg.clone(),
+            seed: self.seed,
+            fleets,
+        })
     }
 
-    pub fn view(&mut self) -> Outputs<'_> {
-        Outputs {
-            obs: &mut self.obs,
-            reward: &mut self.reward,
-            terminated: &mut self.terminated,
-            truncated: &mut self.truncated,
-            position: &mut self.position,
-            velocity: &mut self.velocity,
-            target: &mut self.target,
-            cost: &mut self.cost,
-            alive: &mut self.alive,
-            status: &mut self.status,
-            metrics: &mut self.metrics,
-            time: &mut self.time,
-            done: &mut self.done,
-            final_obs: &mut self.final_obs,
-            final_info: &mut self.final_info,
+    /// Every fleet's state and last results as self-describing bytes.
+    pub fn get_state(&self) -> Result<Vec<u8>> {
+        self.snapshot(
+            self.fleets
+                .iter()
+                .map(|f| (f.state.clone(), f.res.clone()))
+                .collect(),
+        )
+    }
+
+    /// Fleet `i`'s state and last results.
+    pub fn get_fleet_state(&self, i: usize) -> Result<Vec<u8>> {
+        let f = self.fleet(i)?;
+        self.snapshot(vec![(f.state.clone(), f.res.clone())])
+    }
+
+    fn fleet(&self, i: usize) -> Result<&Fleet> {
+        self.fleets.get(i).ok_or_else(|| {
+            Error::State(format!(
+                "fleet index {i} is out of range for a batch of {} fleets",
+                self.fleets.len()
+            ))
+        })
+    }
+
+    /// Decode and check a snapshot against this batch: same configuration, well-formed states.
+    fn load(&self, bytes: &[u8], fleets: Option<usize>) -> Result<Snapshot> {
+        let s = decode(bytes)?;
+        if s.config != self.shared.cfg {
+            return Err(Error::State(format!(
+                "the state belongs to another configuration: {}",
+                config_difference(&s.config, &self.shared.cfg)
+            )));
         }
+        if let Some(e) = fleets {
+            if s.fleets.len() != e {
+                return Err(Error::State(format!(
+                    "the state holds {} fleets, this batch has {e} (use set_fleet_state for one \
+                     fleet)",
+                    s.fleets.len()
+                )));
+            }
+        } else if s.fleets.len() != 1 {
+            return Err(Error::State(format!(
+                "set_fleet_state takes one fleet's state (get_fleet_state), this one holds {}",
+                s.fleets.len()
+            )));
+        }
+        let n = self.shared.n();
+        let o = self.shared.obs_dim();
+        for (st, r) in &s.fleets {
+            let d = &st.drones;
+            let ok = [
+                d.rigid.len(),
+                d.motors.len(),
+                d.scales.len(),
+                d.status.len(),
+                st.cmd.reference.len(),
+                st.cmd.last_h.len(),
+                st.cmd.action_norm.len(),
+                st.cmd.rate_cmd.len(),
+                st.world.gusts.len(),
+                st.rng.disturbance.len(),
+                st.rng.planner.len(),
+                r.cost.len(),
+                r.collided.len(),
+                r.reward.len(),
+                r.terminated.len(),
+                r.truncated.len(),
+            ]
+            .iter()
+            .all(|&l| l == n)
+                && r.obs.len() == n * o
+                && r.final_obs.len() == n * o
+                && r.final_info.len() == final_info_dim(n);
+            if !ok {
+                return Err(Error::State(
+                    "the state is corrupted: its arrays do not match the configuration".into(),
+                ));
+            }
+        }
+        Ok(s)
+    }
+
+    fn install(&mut self, i: usize, state: FleetState, res: Results) {
+        let sh = &self.shared;
+        let f = &mut self.fleets[i];
+        f.state = state;
+        f.res = res;
+        f.state
+            .drones
+            .params_into(&sh.cfg, &sh.airframe, &mut f.params);
+    }
+
+    /// Restore every fleet from [`Batch::get_state`] bytes and rewrite the outputs.
+    pub fn set_state(&mut self, bytes: &[u8], out: &mut Outputs<'_>) -> Result<()> {
+        out.check(self.fleets.len(), self.dims())?;
+        let s = self.load(bytes, Some(self.fleets.len()))?;
+        self.seed = s.seed;
+        for (i, (st, r)) in s.fleets.into_iter().enumerate() {
+            self.install(i, st, r);
+        }
+        let same = self.autoreset == AutoReset::SameStep;
+        self.for_each(out, |_, fl, o| fl.emit(o, same && fl.state.clock.done));
+        Ok(())
+    }
+
+    /// Restore fleet `i` from [`Batch::get_fleet_state`] bytes (of any fleet of a batch with
+    /// the same configuration: the clone then replays its source) and rewrite the outputs.
+    pub fn set_fleet_state(&mut self, i: usize, bytes: &[u8], out: &mut Outputs<'_>) -> Result<()> {
+        self.fleet(i)?;
+        out.check(self.fleets.len(), self.dims())?;
+        let s = self.load(bytes, None)?;
+        let (st, r) = s.fleets.into_iter().next().expect("checked: one fleet");
+        self.install(i, st, r);
+        let same = self.autoreset == AutoReset::SameStep;
+        self.for_each(out, |_, fl, o| fl.emit(o, same && fl.state.clock.done));
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::outputs::OwnedOutputs;
+    use crate::rng::{self, Rng, Stream};
+    use rand::RngExt;
+
+    fn batch(name: &str, n: usize, e: usize, threads: usize) -> (Batch, OwnedOutputs) {
+        let cfg = crate::scenario::config(name, n).unwrap();
+        let b = Batch::new(cfg, e, 11, Some(threads), AutoReset::SameStep).unwrap();
+        let out = OwnedOutputs::new(e, b.dims());
+        (b, out)
+    }
+
+    fn actions(b: &Batch, rng: &mut Rng) -> Vec<f32> {
+        let k = b.num_fleets() * b.shared.n() * b.shared.act_dim;
+        (0..k).map(|_| rng.random::<f32>() * 2.2 - 1.1).collect()
+    }
+
+    /// `steps` steps of random actions; every output of every step, concatenated.
+    fn run(b: &mut Batch, out: &mut OwnedOutputs, steps: usize, rng: &mut Rng) -> Vec<u8> {
+        let mut trace = Vec::new();
+        for _ in 0..steps {
+            let a = actions(b, rng);
+            b.step(&a, &mut out.view()).unwrap();
+            trace.extend(out.obs.iter().flat_map(|x| x.to_le_bytes()));
+            trace.extend(out.reward.iter().flat_map(|x| x.to_le_bytes()));
+            trace.extend(out.position.iter().flat_map(|x| x.to_le_bytes()));
+            trace.extend(out.done.iter().map(|d| u8::from(*d)));
+        }
+        trace
+    }
+
+    #[test]
+    fn a_restored_batch_continues_bit_identically() {
+        let (mut b, mut out) = batch("disturbance", 3, 6, 1);
+        let mut rng = rng::stream(5, 0, 0, Stream::Action);
+        run(&mut b, &mut out, 137, &mut rng);
+        let snap = b.get_state().unwrap();
+        let at_snap = out.clone();
+        let rng_at_snap = rng.clone();
+        let first = run(&mut b, &mut out, 250, &mut rng);
+        // Into the same batch, and into a fresh one on another thread count.
+        for threads in [1, 2] {
+            let (mut c, mut cout) = batch("disturbance", 3, 6, threads);
+            c.set_state(&snap, &mut cout.view()).unwrap();
+            assert_eq!(cout, at_snap, "restored outputs differ");
+            let mut r = rng_at_snap.clone();
+            assert_eq!(run(&mut c, &mut cout, 250, &mut r), first);
+        }
+        b.set_state(&snap, &mut out.view()).unwrap();
+        let mut r = rng_at_snap.clone();
+        assert_eq!(run(&mut b, &mut out, 250, &mut r), first);
+    }
+
+    #[test]
+    fn a_cloned_fleet_replays_its_source() {
+        let (mut b, mut out) = batch("disturbance", 3, 4, 1);
+        let mut rng = rng::stream(6, 0, 0, Stream::Action);
+        run(&mut b, &mut out, 20, &mut rng);
+        let s0 = b.get_fleet_state(0).unwrap();
+        b.set_fleet_state(3, &s0, &mut out.view()).unwrap();
+        let per = 3 * b.shared.act_dim;
+        for _ in 0..200 {
+            let mut a = actions(&b, &mut rng);
+            let (src, dst) = a.split_at_mut(3 * per);
+            dst.copy_from_slice(&src[..per]);
+            b.step(&a, &mut out.view()).unwrap();
+            let obs = |f: usize| &out.obs[f * out.obs.len() / 4..(f + 1) * out.obs.len() / 4];
+            assert_eq!(obs(0), obs(3));
+            assert_eq!(out.reward[0..3], out.reward[9..12]);
+        }
+        assert_ne!(b.fleets[0].state, b.fleets[1].state);
+    }
+
+    #[test]
+    fn foreign_or_broken_states_are_rejected_and_change_nothing() {
+        let (mut b, mut out) = batch("fixed_target", 3, 2, 1);
+        let before = b.get_state().unwrap();
+        let (other_n, _) = batch("fixed_target", 4, 2, 1);
+        let (other_sc, _) = batch("member_failure", 3, 2, 1);
+        let (other_e, _) = batch("fixed_target", 3, 3, 1);
+        let cases: Vec<(Vec<u8>, &str)> = vec![
+            (other_n.get_state().unwrap(), "n_agents = 4"),
+            (other_sc.get_state().unwrap(), "`failures` section differs"),
+            (other_e.get_state().unwrap(), "holds 3 fleets"),
+            (b"not a state".to_vec(), "not a uav_env state"),
+            (before[..before.len() / 2].to_vec(), "not a uav_env state"),
+            (
+                encode(&Snapshot {
+                    format: STATE_FORMAT.into(),
+                    version: 99,
+                    config: b.shared.cfg.clone(),
+                    seed: 0,
+                    fleets: vec![],
+                })
+                .unwrap(),
+                "state version 99",
+            ),
+        ];
+        for (bytes, msg) in cases {
+            let e = b
+                .set_state(&bytes, &mut out.view())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(msg), "{e:?} should mention {msg:?}");
+            assert_eq!(b.get_state().unwrap(), before);
+        }
+        let one = b.get_fleet_state(0).unwrap();
+        assert!(b.set_state(&one, &mut out.view()).is_err());
+        assert!(b
+            .set_fleet_state(0, &before, &mut out.view())
+            .unwrap_err()
+            .to_string()
+            .contains("one fleet"));
+        assert!(b.get_fleet_state(2).is_err());
+    }
+
+    #[test]
+    fn planner_sections_are_part_of_the_config() {
+        let (mut b, _) = batch("fixed_target", 3, 1, 1);
+        let mut cfg = b.shared.cfg.clone();
+        cfg.pso.particles = 12;
+        b.set_planner_sections(cfg.clone()).unwrap();
+        assert_eq!(b.shared.planner.pso.particles, 12);
+        assert_eq!(b.shared.cfg.pso.particles, 12);
+        cfg.cost.rho = 1.0;
+        let e = b.set_planner_sections(cfg).unwrap_err().to_string();
+        assert!(e.contains("one cost"), "{e}");
+        assert_eq!(b.shared.cfg.cost.rho, 5.0);
     }
 }

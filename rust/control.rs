@@ -27,6 +27,8 @@ pub struct PackCtrl {
     /// Yaw torque per newton km/kf, m, and 1/(4·km/kf).
     pub yaw: F,
     pub unmix_yaw: F,
+    /// cos and sin of half the desired heading ψ/2 (SPEC §3: q_d = q_tilt ⊗ q_z(ψ)).
+    pub heading: [F; 2],
 }
 
 impl PackCtrl {
@@ -48,6 +50,7 @@ impl PackCtrl {
             unmix_arm: l(&|d| d.unmix_arm),
             yaw: l(&|d| 0.25 / d.unmix_yaw),
             unmix_yaw: l(&|d| d.unmix_yaw),
+            heading: [l(&|d| d.heading_half[0]), l(&|d| d.heading_half[1])],
         }
     }
 }
@@ -82,7 +85,7 @@ pub fn desired_force_pack(x: &[F; 13], p_d: &[F; 3], kp: F, kv: F, c: &PackCtrl)
     f
 }
 
-/// Desired attitude (eq. 21) with zero yaw: the shortest rotation taking b = (0, 0, 1) onto
+/// Desired tilt (eq. 21) before the heading: the shortest rotation taking b = (0, 0, 1) onto
 /// F/‖F‖. q' = (1 + b·f̂, b × f̂) with b × f̂ = (−f̂_y, f̂_x, 0) is, up to the factor 1/‖F‖ that
 /// normalisation removes, (n + F_z, −F_y, F_x, 0), whose norm is √(2n(n + F_z)); F_z > 0, so this
 /// never divides by zero. Returns (w, x, y) (z = 0).
@@ -93,21 +96,36 @@ fn tilt_attitude_pack(f: &[F; 3], n: F) -> [F; 3] {
     [w * k, -f[1] * k, f[0] * k]
 }
 
-/// Attitude loop (eq. 22) on a pack, for q_d = (a, b, c, 0): PD on the rotation-vector error,
-/// q_e = q_d* ⊗ q (sign flipped to the short way), τ = −K_q·2·vec(q_e) − K_ω·ω.
+/// Attitude loop (eq. 22) on a pack, for q_d = (dw, dx, dy, dz): PD on the rotation-vector
+/// error q_e = q_d* ⊗ q (sign flipped to the short way), τ = −K_q·2·vec(q_e) − K_ω·ω. The error
+/// is in the body frame, so the roll/pitch torques act on the right axes at any yaw.
 #[inline]
-fn attitude_torque_pack(x: &[F; 13], qd: &[F; 3], c: &PackCtrl) -> [F; 3] {
-    let (a, b, cc) = (qd[0], -qd[1], -qd[2]); // q_d* = (a, −b, −c, 0)
+fn attitude_torque_pack(x: &[F; 13], qd: &[F; 4], c: &PackCtrl) -> [F; 3] {
+    // q_d* = (a, b, cc, d)
+    let (a, b, cc, d) = (qd[0], -qd[1], -qd[2], -qd[3]);
     let (w, qx, qy, qz) = (x[6], x[7], x[8], x[9]);
-    // (a, b, cc, 0) ⊗ (w, qx, qy, qz)
-    let ew = a * w - b * qx - cc * qy;
-    let ex = a * qx + b * w - cc * qz;
-    let ey = a * qy + b * qz + cc * w;
-    let ez = a * qz - b * qy + cc * qx;
+    // Hamilton product (a, b, cc, d) ⊗ (w, qx, qy, qz).
+    let ew = a * w - b * qx - cc * qy - d * qz;
+    let ex = a * qx + b * w + cc * qz - d * qy;
+    let ey = a * qy + cc * w + d * qx - b * qz;
+    let ez = a * qz + d * w + b * qy - cc * qx;
     // Sign flip to the short way round: the error's sign follows ew.
     let s = ew.cmp_lt(F::ZERO).blend(F::splat(-2.0), F::splat(2.0));
     let e = [ex * s, ey * s, ez * s];
     std::array::from_fn(|k| -c.k_att[k] * e[k] - c.k_rate[k] * x[10 + k])
+}
+
+/// The desired attitude q_d = q_tilt ⊗ q_z(ψ) (eq. 21) from the tilt (w, x, y, 0) and the
+/// heading's half-angle (cos, sin): the body z axis stays on the thrust direction.
+#[inline]
+fn with_heading_pack(t: &[F; 3], h: &[F; 2]) -> [F; 4] {
+    let (ch, sh) = (h[0], h[1]);
+    [
+        t[0] * ch,
+        t[1] * ch + t[2] * sh,
+        t[2] * ch - t[1] * sh,
+        t[0] * sh,
+    ]
 }
 
 /// The full position controller (eqs. 20–22) on a pack: reference positions to the desired
@@ -116,7 +134,7 @@ fn attitude_torque_pack(x: &[F; 13], qd: &[F; 3], c: &PackCtrl) -> [F; 3] {
 pub fn position_control_pack(x: &[F; 13], p_d: &[F; 3], kp: F, kv: F, c: &PackCtrl) -> PackWrench {
     let f = desired_force_pack(x, p_d, kp, kv, c);
     let n = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
-    let qd = tilt_attitude_pack(&f, n);
+    let qd = with_heading_pack(&tilt_attitude_pack(&f, n), &c.heading);
     PackWrench {
         thrust: n,
         torque: attitude_torque_pack(x, &qd, c),
@@ -210,9 +228,9 @@ pub fn desired_force(
 /// desired yaw ψ about the body z axis: q_d = q_tilt ⊗ q_z(ψ).
 pub fn desired_attitude(f: &Vector3<f64>, yaw: f64) -> Quaternion<f64> {
     let t = tilt_attitude_pack(&splat3(f), F::splat(f.norm()));
-    let qt = Quaternion::new(lane0(t[0]), lane0(t[1]), lane0(t[2]), 0.0);
     let (sy, cy) = (0.5 * yaw).sin_cos();
-    qt * Quaternion::new(cy, 0.0, 0.0, sy)
+    let q = with_heading_pack(&t, &[F::splat(cy), F::splat(sy)]);
+    Quaternion::new(lane0(q[0]), lane0(q[1]), lane0(q[2]), lane0(q[3]))
 }
 
 /// The position controller (eqs. 20–22) of one drone, before the mixer.
@@ -262,11 +280,12 @@ mod tests {
     use crate::dynamics::rk4_step;
     use crate::params::Airframe;
 
-    /// Fly a 1 m step in x (and separately z) and return (settling time to 5 %, overshoot).
-    fn step_response(af: &Airframe, axis: usize) -> (f64, f64) {
+    /// Fly a 1 m step along `axis` starting at yaw `yaw0` while the attitude loop holds
+    /// `heading`; return (settling time to 5 %, overshoot), both measured along the step.
+    fn step_response_at(af: &Airframe, axis: usize, yaw0: f64, heading: f64) -> (f64, f64) {
         let gains = Gains::default();
-        let dp = DroneParams::new(af, &gains, 0.0, 1.0, 1.0, 1.0);
-        let mut s = RigidState::at_rest(Vector3::new(0.0, 0.0, 1.0), 0.0);
+        let dp = DroneParams::new(af, &gains, 0.0, 1.0, 1.0, 1.0).with_heading(heading);
+        let mut s = RigidState::at_rest(Vector3::new(0.0, 0.0, 1.0), yaw0);
         let mut target = s.p;
         target[axis] += 1.0;
         let dt = 0.005;
@@ -278,12 +297,72 @@ mod tests {
             let (_, u) = mix_wrench(w.thrust, &w.torque, &dp);
             s = rk4_step(&s, &u, &zero, &zero, &dp, dt);
             let x = s.p[axis] - (target[axis] - 1.0);
+            // Off-axis drift counts too: a wrong-frame attitude error pushes sideways.
+            let off = (s.p - target).norm() - (x - 1.0).abs();
             peak = peak.max(x);
-            if (x - 1.0).abs() > 0.05 {
+            if (x - 1.0).abs() > 0.05 || off > 0.05 {
                 settle = (k + 1) as f64 * dt;
             }
         }
         (settle, peak - 1.0)
+    }
+
+    fn step_response(af: &Airframe, axis: usize) -> (f64, f64) {
+        step_response_at(af, axis, 0.0, 0.0)
+    }
+
+    #[test]
+    fn position_step_is_the_same_at_any_yaw() {
+        // SPEC §3: q_e = q_d* ⊗ q is the body-frame error, so a drone flies the same step
+        // whatever way it faces: held at its own yaw, and while turning to heading 0.
+        use std::f64::consts::PI;
+        for af in [Airframe::ardrone2(), Airframe::cf2x()] {
+            for axis in [0, 1] {
+                let (ts0, os0) = step_response_at(&af, axis, 0.0, 0.0);
+                for yaw in [PI / 2.0, PI, -3.0 * PI / 4.0, 2.6] {
+                    // Held at its own yaw: the same response within 5 %.
+                    let (ts, os) = step_response_at(&af, axis, yaw, yaw);
+                    assert!(
+                        (ts - ts0).abs() <= 0.05 * ts0 && (os - os0).abs() <= 0.05 * os0.max(0.01),
+                        "axis {axis}, yaw {yaw}: settles in {ts} s with overshoot {os}; at yaw \
+                         0: {ts0} s, {os0}"
+                    );
+                    // Turning to heading 0 while it steps: the yaw manoeuvre shares the motors,
+                    // so it may take a little longer, but it must not fly off (the old
+                    // q ⊗ q_d* error reversed roll and pitch near yaw π).
+                    let (ts, os) = step_response_at(&af, axis, yaw, 0.0);
+                    println!("axis {axis} yaw {yaw:+.3} turning to 0: {ts:.3} s, {os:.4}");
+                    assert!(
+                        ts <= 1.2 * ts0 && os <= 0.02,
+                        "axis {axis}, yaw {yaw} turning to 0: settles in {ts} s with overshoot \
+                         {os}; at yaw 0: {ts0} s, {os0}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn heading_is_reached_and_held() {
+        let gains = Gains::default();
+        let psi = 2.0;
+        let dp =
+            DroneParams::new(&Airframe::ardrone2(), &gains, 0.0, 1.0, 1.0, 1.0).with_heading(psi);
+        let mut s = RigidState::at_rest(Vector3::new(0.0, 0.0, 1.0), -1.0);
+        let hold = s.p;
+        let zero = Vector3::zeros();
+        for _ in 0..600 {
+            let w = position_control(&s, &hold, &gains, &dp);
+            let (_, u) = mix_wrench(w.thrust, &w.torque, &dp);
+            s = rk4_step(&s, &u, &zero, &zero, &dp, 0.005);
+        }
+        let yaw = 2.0 * s.q.k.atan2(s.q.w);
+        assert!((yaw - psi).abs() < 1e-3, "yaw {yaw}, wanted {psi}");
+        assert!(
+            (s.p - hold).norm() < 1e-3,
+            "drifted {} m",
+            (s.p - hold).norm()
+        );
     }
 
     #[test]

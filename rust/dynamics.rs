@@ -24,7 +24,7 @@ pub type F = f64x4;
 
 /// One drone's rigid-body state. `q` is a Hamilton unit quaternion (w, x, y, z) rotating body
 /// vectors into the world frame; `w` is the body-frame angular velocity.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RigidState {
     /// Position, world, m.
     pub p: Vector3<f64>,

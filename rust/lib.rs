@@ -5,7 +5,8 @@
 //!
 //! Layout: `params` (airframes, config), `dynamics` (eq. 19), `control` (eqs. 20–22),
 //! `planner` (eqs. 1–18 and the APF/MPC baselines), `scenario` (targets, disturbances),
-//! `observe` (observation layout), `batch` (the stepped fleets), `metrics`, `rng`, `error`;
+//! `observe` (observation layout), `state` (a fleet's state as a value), `stages` (the step's
+//! stage functions), `outputs` (the output table), `batch` (the stepped fleets), `metrics`, `rng`, `error`;
 //! `python` holds the only pyo3 code.
 
 // Struct-of-arrays code indexes several per-agent arrays with one agent index; zipping five
@@ -18,12 +19,16 @@ pub mod dynamics;
 pub mod error;
 pub mod metrics;
 pub mod observe;
+pub mod outputs;
 pub mod params;
 pub mod planner;
 pub mod python;
 pub mod rng;
 pub mod scenario;
+pub mod stages;
+pub mod state;
 
-pub use batch::{AutoReset, Batch, OwnedOutputs, Status};
+pub use batch::{AutoReset, Batch, Status};
 pub use error::{Error, Result};
+pub use outputs::OwnedOutputs;
 pub use params::Config;

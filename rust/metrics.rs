@@ -4,7 +4,7 @@
 use nalgebra::Vector3;
 
 /// One step's metrics of one fleet. Undefined values (no live agent, or fewer than two) are NaN.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Metrics {
     /// Mean distance of live agents to the target, m.
     pub d_t: f64,
@@ -14,6 +14,20 @@ pub struct Metrics {
     pub d_min: f64,
     /// Pairs of live agents closer than the sum of their body radii.
     pub collisions: u32,
+}
+
+impl Metrics {
+    /// Before the first observation: every metric undefined.
+    pub const UNDEFINED: Self = Self {
+        d_t: f64::NAN,
+        d_i: f64::NAN,
+        d_min: f64::NAN,
+        collisions: 0,
+    };
+
+    pub fn as_array(&self) -> [f64; 4] {
+        [self.d_t, self.d_i, self.d_min, f64::from(self.collisions)]
+    }
 }
 
 #[inline]

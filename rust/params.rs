@@ -6,6 +6,10 @@ use nalgebra::{Matrix4, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::planner::apf::ApfParams;
+use crate::planner::mpc::MpcParams;
+use crate::planner::pso::PsoParams;
+use crate::planner::PlannerConfig;
 
 /// Standard gravity, m/s². World gravity is (0, 0, −G) (SPEC §1).
 pub const G: f64 = 9.81;
@@ -131,6 +135,9 @@ pub struct DroneParams {
     /// Attitude-loop gains K_q = J ω_a², K_ω = 2ζ J ω_a (SPEC §3), per body axis.
     pub k_att: Vector3<f64>,
     pub k_rate: Vector3<f64>,
+    /// (cos, sin) of half the desired heading ψ of the attitude loop (SPEC §3); ψ = 0 unless
+    /// set with [`DroneParams::with_heading`].
+    pub heading_half: [f64; 2],
 }
 
 impl DroneParams {
@@ -191,7 +198,15 @@ impl DroneParams {
             unmix_yaw: 0.25 / yaw,
             k_att,
             k_rate,
+            heading_half: [1.0, 0.0],
         }
+    }
+
+    /// The same drone holding heading ψ (rad) instead of 0.
+    pub fn with_heading(mut self, psi: f64) -> Self {
+        let (s, c) = (0.5 * psi).sin_cos();
+        self.heading_half = [c, s];
+        self
     }
 
     /// Thrust that balances gravity, N.
@@ -395,12 +410,10 @@ pub struct Randomize {
     pub thrust: f64,
 }
 
-/// The full configuration of one fleet (all fleets of a batch share it).
+/// Simulation: time steps, airframe, flight mode (SPEC §2–§3).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Config {
-    /// Number of drones per fleet, ≥ 1.
-    pub n_agents: usize,
+pub struct Simulation {
     /// Airframe name ("ardrone2" or "cf2x").
     pub airframe: String,
     /// Physics integration step, s (RK4).
@@ -413,41 +426,313 @@ pub struct Config {
     pub episode_time: f64,
     /// Flight altitude, m: start altitude and the held altitude in 2-D planning.
     pub altitude: f64,
-    /// 3-D planning (h_z free) instead of the paper's 2-D planning.
+    /// Desired heading ψ of every drone's attitude loop, rad (SPEC §3: q_d = q_tilt ⊗ q_z(ψ)).
+    pub heading: f64,
+    /// 3-D planning (h_z free) instead of the paper's 2-D planning. The planners' `planar`
+    /// switch is derived from it.
     pub planning_3d: bool,
     pub action_mode: ActionMode,
     /// Body-rate scale of the `thrust_rates` mode, rad/s.
     pub max_rate: f64,
     /// Motor lag time constant, s (0 = off).
     pub motor_tau: f64,
-    pub gains: Gains,
-    pub cost: CostParams,
+}
+
+impl Default for Simulation {
+    fn default() -> Self {
+        Self {
+            airframe: "ardrone2".into(),
+            sim_dt: 0.005,
+            ctrl_dt: 0.005,
+            plan_dt: 0.1,
+            episode_time: 30.0,
+            altitude: 1.0,
+            heading: 0.0,
+            planning_3d: false,
+            action_mode: ActionMode::Displacement,
+            max_rate: 3.0,
+            motor_tau: 0.0,
+        }
+    }
+}
+
+impl Simulation {
+    pub fn validate(&self) -> Result<()> {
+        Airframe::by_name(&self.airframe)?.validate()?;
+        positive("sim.sim_dt", self.sim_dt)?;
+        positive("sim.ctrl_dt", self.ctrl_dt)?;
+        positive("sim.plan_dt", self.plan_dt)?;
+        positive("sim.episode_time", self.episode_time)?;
+        if self.sim_dt > 0.02 {
+            return Err(Error::config(format!(
+                "sim.sim_dt = {} must be <= 0.02 s for a stable attitude loop",
+                self.sim_dt
+            )));
+        }
+        self.timing()?;
+        positive("sim.altitude", self.altitude)?;
+        finite("sim.heading", self.heading)?;
+        positive("sim.max_rate", self.max_rate)?;
+        non_negative("sim.motor_tau", self.motor_tau)?;
+        Ok(())
+    }
+
+    pub fn timing(&self) -> Result<Timing> {
+        let ctrl_every = whole_ratio("sim.ctrl_dt", self.ctrl_dt, "sim.sim_dt", self.sim_dt)?;
+        let plan = whole_ratio("sim.plan_dt", self.plan_dt, "sim.ctrl_dt", self.ctrl_dt)?;
+        let max_steps = (self.episode_time / self.plan_dt).round().max(1.0) as usize;
+        Ok(Timing {
+            substeps: ctrl_every * plan,
+            ctrl_every,
+            max_steps,
+        })
+    }
+}
+
+impl Gains {
+    pub fn validate(&self) -> Result<()> {
+        positive("gains.pos_bandwidth", self.pos_bandwidth)?;
+        for (k, w) in self.att_bandwidth.iter().enumerate() {
+            positive(&format!("gains.att_bandwidth[{k}]"), *w)?;
+        }
+        positive("gains.zeta", self.zeta)?;
+        positive("gains.rate_bandwidth", self.rate_bandwidth)
+    }
+}
+
+impl CostParams {
+    /// The one check of the cost's parameters, shared by the reward, the metrics and every
+    /// planner (they all use this one `cost`).
+    pub fn validate(&self) -> Result<()> {
+        positive("cost.rho", self.rho)?;
+        positive("cost.sigma", self.sigma)?;
+        non_negative("cost.c", self.c)?;
+        positive("cost.neighbour_range", self.neighbour_range)?;
+        non_negative("cost.lambda_min", self.lambda_min)?;
+        positive("cost.h_box", self.h_box)?;
+        non_negative("cost.h_min", self.h_min)?;
+        positive("cost.h_max", self.h_max)?;
+        if self.h_min > self.h_max {
+            return Err(Error::config(format!(
+                "cost.h_min = {} must be <= cost.h_max = {}",
+                self.h_min, self.h_max
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The desired formation (SPEC §4 geometry) and what each agent observes of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct Geometry {
     /// Desired distance to the target d_p, m.
     pub target_distance: f64,
     /// Desired pairwise distances d_ij as a flat n×n row-major matrix, m; empty = the regular
-    /// n-gon chords of radius d_p (SPEC §4 geometry).
+    /// n-gon chords of radius d_p.
     pub pair_distances: Vec<f64>,
     /// Neighbour slots in the observation (nearest first); `None` = n − 1.
     pub neighbour_slots: Option<usize>,
-    /// Start positions are uniform in [−start_half_width, start_half_width]², m...
-    pub start_half_width: f64,
+}
+
+impl Geometry {
+    pub fn validate(&self, n: usize) -> Result<()> {
+        positive("geometry.target_distance", self.target_distance)?;
+        if !self.pair_distances.is_empty() {
+            if self.pair_distances.len() != n * n {
+                return Err(Error::config(format!(
+                    "geometry.pair_distances has {} entries, expected n_agents² = {} \
+                     (row-major n×n)",
+                    self.pair_distances.len(),
+                    n * n
+                )));
+            }
+            for i in 0..n {
+                for j in 0..n {
+                    let d = self.pair_distances[i * n + j];
+                    if i != j && !(d > 0.0 && d.is_finite()) {
+                        return Err(Error::config(format!(
+                            "geometry.pair_distances[{i}][{j}] = {d} must be a finite number > 0"
+                        )));
+                    }
+                    if (d - self.pair_distances[j * n + i]).abs() > 1e-9 {
+                        return Err(Error::config(format!(
+                            "geometry.pair_distances must be symmetric: [{i}][{j}] = {d} but \
+                             [{j}][{i}] = {}",
+                            self.pair_distances[j * n + i]
+                        )));
+                    }
+                }
+            }
+        }
+        if let Some(k) = self.neighbour_slots {
+            if k > 64 {
+                return Err(Error::config(format!(
+                    "geometry.neighbour_slots = {k} must be <= 64"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Start positions (SPEC §6): uniform in a square at the flight altitude.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Starts {
+    /// Start positions are uniform in [−half_width, half_width]², m...
+    pub half_width: f64,
     /// ... with at least this distance between drones, m.
-    pub start_min_separation: f64,
+    pub min_separation: f64,
     /// Random initial yaw in [−π, π) instead of 0.
     pub random_yaw: bool,
-    pub target: TargetMotion,
-    pub disturbance: Disturbance,
-    pub failures: Vec<Failure>,
-    pub randomize: Randomize,
-    /// Reward = −reward_scale·Λ_i − action_penalty·‖a_i‖ − speed_penalty·‖v_i‖ − penalties.
-    pub reward_scale: f64,
+}
+
+impl Default for Starts {
+    fn default() -> Self {
+        Self {
+            half_width: 5.0,
+            min_separation: 1.0,
+            random_yaw: false,
+        }
+    }
+}
+
+impl Starts {
+    pub fn validate(&self, n: usize) -> Result<()> {
+        positive("start.half_width", self.half_width)?;
+        non_negative("start.min_separation", self.min_separation)?;
+        // Rejection sampling needs room: n discs of radius sep/2 in the square, generously.
+        let side = 2.0 * self.half_width + self.min_separation;
+        let needed = n as f64 * self.min_separation.powi(2);
+        if needed > 0.5 * side * side {
+            return Err(Error::config(format!(
+                "{n} drones {} m apart do not fit in the start square of half width {} m \
+                 (start.min_separation, start.half_width)",
+                self.min_separation, self.half_width
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl TargetMotion {
+    pub fn validate(&self) -> Result<()> {
+        match self {
+            Self::Fixed { position } => finite2("target.position", position),
+            Self::Switching {
+                waypoints,
+                interval,
+            } => {
+                if waypoints.is_empty() {
+                    return Err(Error::config("target.waypoints must not be empty"));
+                }
+                for (k, w) in waypoints.iter().enumerate() {
+                    finite2(&format!("target.waypoints[{k}]"), w)?;
+                }
+                positive("target.interval", *interval)
+            }
+            Self::Circle {
+                center,
+                radius,
+                angular_speed,
+            } => {
+                finite2("target.center", center)?;
+                non_negative("target.radius", *radius)?;
+                finite("target.angular_speed", *angular_speed)
+            }
+            Self::Line { start, end, speed } => {
+                finite2("target.start", start)?;
+                finite2("target.end", end)?;
+                non_negative("target.speed", *speed)
+            }
+            Self::RandomWalk { speed, tau, radius } => {
+                non_negative("target.speed", *speed)?;
+                positive("target.tau", *tau)?;
+                positive("target.radius", *radius)
+            }
+        }
+    }
+}
+
+impl Disturbance {
+    pub fn validate(&self) -> Result<()> {
+        for (k, w) in self.wind.iter().enumerate() {
+            finite(&format!("disturbance.wind[{k}]"), *w)?;
+        }
+        non_negative("disturbance.wind_std", self.wind_std)?;
+        non_negative("disturbance.impulse_rate", self.impulse_rate)?;
+        non_negative("disturbance.impulse_std", self.impulse_std)?;
+        non_negative("disturbance.gust_rate", self.gust_rate)?;
+        non_negative("disturbance.gust_accel", self.gust_accel)?;
+        non_negative("disturbance.gust_duration", self.gust_duration)
+    }
+}
+
+impl Failure {
+    pub fn validate(&self, k: usize, n: usize) -> Result<()> {
+        if self.agent >= n {
+            return Err(Error::config(format!(
+                "failures[{k}].agent = {} does not exist (n_agents = {n})",
+                self.agent
+            )));
+        }
+        non_negative(&format!("failures[{k}].time"), self.time)
+    }
+}
+
+impl Randomize {
+    pub fn validate(&self) -> Result<()> {
+        in_range("randomize.mass", self.mass, 0.0, 0.5)?;
+        in_range("randomize.inertia", self.inertia, 0.0, 0.5)?;
+        in_range("randomize.thrust", self.thrust, 0.0, 0.4)
+    }
+}
+
+/// The reward (SPEC §7 and the training terms): −scale·Λ_i(0) − effort and speed terms −
+/// penalties.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Reward {
+    /// Weight of −Λ_i(0).
+    pub scale: f64,
     /// Per-step cost of the action's Euclidean norm (normalised action units, after clipping
     /// to [−1, 1]); 0 = the paper's cost only.
     pub action_penalty: f64,
     /// Per-step cost of the agent's speed, per m/s; 0 = off.
     pub speed_penalty: f64,
+    /// Per step in collision.
     pub collision_penalty: f64,
+    /// Once, on crashing.
     pub crash_penalty: f64,
+}
+
+impl Default for Reward {
+    fn default() -> Self {
+        Self {
+            scale: 0.1,
+            action_penalty: 0.0,
+            speed_penalty: 0.0,
+            collision_penalty: 10.0,
+            crash_penalty: 10.0,
+        }
+    }
+}
+
+impl Reward {
+    pub fn validate(&self) -> Result<()> {
+        non_negative("reward.scale", self.scale)?;
+        non_negative("reward.action_penalty", self.action_penalty)?;
+        non_negative("reward.speed_penalty", self.speed_penalty)?;
+        non_negative("reward.collision_penalty", self.collision_penalty)?;
+        non_negative("reward.crash_penalty", self.crash_penalty)
+    }
+}
+
+/// When a drone's flight ends: crashes, the arena, landing (SPEC §2, §6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Termination {
     /// Tilt beyond which a drone has crashed, degrees.
     pub crash_tilt_deg: f64,
     /// Half width of the square arena, m; leaving it (or rising above `ceiling`) is a crash.
@@ -459,39 +744,9 @@ pub struct Config {
     pub failure_descent_speed: f64,
 }
 
-impl Default for Config {
+impl Default for Termination {
     fn default() -> Self {
         Self {
-            n_agents: 3,
-            airframe: "ardrone2".into(),
-            sim_dt: 0.005,
-            ctrl_dt: 0.005,
-            plan_dt: 0.1,
-            episode_time: 30.0,
-            altitude: 1.0,
-            planning_3d: false,
-            action_mode: ActionMode::Displacement,
-            max_rate: 3.0,
-            motor_tau: 0.0,
-            gains: Gains::default(),
-            cost: CostParams::default(),
-            target_distance: 1.9,
-            pair_distances: Vec::new(),
-            neighbour_slots: None,
-            start_half_width: 5.0,
-            start_min_separation: 1.0,
-            random_yaw: false,
-            target: TargetMotion::Fixed {
-                position: [0.0, 0.0],
-            },
-            disturbance: Disturbance::default(),
-            failures: Vec::new(),
-            randomize: Randomize::default(),
-            reward_scale: 0.1,
-            action_penalty: 0.0,
-            speed_penalty: 0.0,
-            collision_penalty: 10.0,
-            crash_penalty: 10.0,
             crash_tilt_deg: 75.0,
             arena_half_width: 20.0,
             ceiling: 10.0,
@@ -500,6 +755,117 @@ impl Default for Config {
         }
     }
 }
+
+impl Termination {
+    pub fn validate(&self, altitude: f64) -> Result<()> {
+        in_range(
+            "termination.crash_tilt_deg",
+            self.crash_tilt_deg,
+            10.0,
+            180.0,
+        )?;
+        positive("termination.arena_half_width", self.arena_half_width)?;
+        positive("termination.ceiling", self.ceiling)?;
+        if self.ceiling <= altitude {
+            return Err(Error::config(format!(
+                "termination.ceiling = {} must be above sim.altitude = {altitude}",
+                self.ceiling
+            )));
+        }
+        positive("termination.landing_speed", self.landing_speed)?;
+        positive(
+            "termination.failure_descent_speed",
+            self.failure_descent_speed,
+        )
+    }
+}
+
+/// The full configuration of one fleet (all fleets of a batch share it), in sections that each
+/// validate themselves. The planners' parameters are sections too, so one `cost` serves the
+/// reward, the metrics and every planner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Number of drones per fleet, ≥ 1.
+    pub n_agents: usize,
+    pub sim: Simulation,
+    pub gains: Gains,
+    pub cost: CostParams,
+    pub geometry: Geometry,
+    pub start: Starts,
+    pub target: TargetMotion,
+    pub disturbance: Disturbance,
+    pub failures: Vec<Failure>,
+    pub randomize: Randomize,
+    pub reward: Reward,
+    pub termination: Termination,
+    pub pso: PsoParams,
+    pub apf: ApfParams,
+    pub mpc: MpcParams,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            n_agents: 3,
+            sim: Simulation::default(),
+            gains: Gains::default(),
+            cost: CostParams::default(),
+            geometry: Geometry {
+                target_distance: 1.9,
+                pair_distances: Vec::new(),
+                neighbour_slots: None,
+            },
+            start: Starts::default(),
+            target: TargetMotion::Fixed {
+                position: [0.0, 0.0],
+            },
+            disturbance: Disturbance::default(),
+            failures: Vec::new(),
+            randomize: Randomize::default(),
+            reward: Reward::default(),
+            termination: Termination::default(),
+            pso: PsoParams::default(),
+            apf: ApfParams::default(),
+            mpc: MpcParams::default(),
+        }
+    }
+}
+
+/// Field names of the flat configuration before it had sections, and where each lives now:
+/// `FleetBatch(sim_dt=0.01)` still means `sim={"sim_dt": 0.01}`.
+pub const LEGACY_KEYS: [(&str, &str, &str); 26] = [
+    ("airframe", "sim", "airframe"),
+    ("sim_dt", "sim", "sim_dt"),
+    ("ctrl_dt", "sim", "ctrl_dt"),
+    ("plan_dt", "sim", "plan_dt"),
+    ("episode_time", "sim", "episode_time"),
+    ("altitude", "sim", "altitude"),
+    ("planning_3d", "sim", "planning_3d"),
+    ("action_mode", "sim", "action_mode"),
+    ("max_rate", "sim", "max_rate"),
+    ("motor_tau", "sim", "motor_tau"),
+    ("target_distance", "geometry", "target_distance"),
+    ("pair_distances", "geometry", "pair_distances"),
+    ("neighbour_slots", "geometry", "neighbour_slots"),
+    ("start_half_width", "start", "half_width"),
+    ("start_min_separation", "start", "min_separation"),
+    ("random_yaw", "start", "random_yaw"),
+    ("reward_scale", "reward", "scale"),
+    ("action_penalty", "reward", "action_penalty"),
+    ("speed_penalty", "reward", "speed_penalty"),
+    ("collision_penalty", "reward", "collision_penalty"),
+    ("crash_penalty", "reward", "crash_penalty"),
+    ("crash_tilt_deg", "termination", "crash_tilt_deg"),
+    ("arena_half_width", "termination", "arena_half_width"),
+    ("ceiling", "termination", "ceiling"),
+    ("landing_speed", "termination", "landing_speed"),
+    (
+        "failure_descent_speed",
+        "termination",
+        "failure_descent_speed",
+    ),
+];
 
 fn positive(name: &str, v: f64) -> Result<()> {
     if v > 0.0 && v.is_finite() {
@@ -555,207 +921,74 @@ pub struct Timing {
 }
 
 impl Config {
-    /// Check every value; the error names the field, its value and what is allowed.
+    /// Check every section, then what spans sections; the error names the field path, its
+    /// value and what is allowed.
     pub fn validate(&self) -> Result<()> {
-        if self.n_agents == 0 {
+        let n = self.n_agents;
+        if n == 0 {
             return Err(Error::config("n_agents = 0 must be >= 1"));
         }
-        if self.n_agents > 1024 {
+        if n > 1024 {
+            return Err(Error::config(format!("n_agents = {n} must be <= 1024")));
+        }
+        self.sim.validate()?;
+        self.gains.validate()?;
+        self.cost.validate()?;
+        if self.cost.h_min > self.cost.h_box * std::f64::consts::SQRT_2 && !self.sim.planning_3d {
             return Err(Error::config(format!(
-                "n_agents = {} must be <= 1024",
-                self.n_agents
+                "cost.h_min = {} is unreachable inside the ±{} m box (cost.h_box) in 2-D planning",
+                self.cost.h_min, self.cost.h_box
             )));
         }
-        Airframe::by_name(&self.airframe)?.validate()?;
-        positive("sim_dt", self.sim_dt)?;
-        positive("ctrl_dt", self.ctrl_dt)?;
-        positive("plan_dt", self.plan_dt)?;
-        positive("episode_time", self.episode_time)?;
-        if self.sim_dt > 0.02 {
-            return Err(Error::config(format!(
-                "sim_dt = {} must be <= 0.02 s for a stable attitude loop",
-                self.sim_dt
-            )));
+        self.geometry.validate(n)?;
+        self.start.validate(n)?;
+        self.target.validate()?;
+        self.disturbance.validate()?;
+        for (k, f) in self.failures.iter().enumerate() {
+            f.validate(k, n)?;
         }
-        self.timing()?;
-        positive("altitude", self.altitude)?;
-        positive("max_rate", self.max_rate)?;
-        non_negative("motor_tau", self.motor_tau)?;
-        let g = &self.gains;
-        positive("gains.pos_bandwidth", g.pos_bandwidth)?;
-        for (k, w) in g.att_bandwidth.iter().enumerate() {
-            positive(&format!("gains.att_bandwidth[{k}]"), *w)?;
-        }
-        positive("gains.zeta", g.zeta)?;
-        positive("gains.rate_bandwidth", g.rate_bandwidth)?;
-        let c = &self.cost;
-        positive("cost.rho", c.rho)?;
-        positive("cost.sigma", c.sigma)?;
-        non_negative("cost.c", c.c)?;
-        positive("cost.neighbour_range", c.neighbour_range)?;
-        non_negative("cost.lambda_min", c.lambda_min)?;
-        positive("cost.h_box", c.h_box)?;
-        non_negative("cost.h_min", c.h_min)?;
-        positive("cost.h_max", c.h_max)?;
-        if c.h_min > c.h_max {
-            return Err(Error::config(format!(
-                "cost.h_min = {} must be <= cost.h_max = {}",
-                c.h_min, c.h_max
-            )));
-        }
-        if c.h_min > c.h_box * std::f64::consts::SQRT_2 && !self.planning_3d {
-            return Err(Error::config(format!(
-                "cost.h_min = {} is unreachable inside the ±{} m box",
-                c.h_min, c.h_box
-            )));
-        }
-        positive("target_distance", self.target_distance)?;
-        let n = self.n_agents;
-        if !self.pair_distances.is_empty() {
-            if self.pair_distances.len() != n * n {
-                return Err(Error::config(format!(
-                    "pair_distances has {} entries, expected n_agents² = {} (row-major n×n)",
-                    self.pair_distances.len(),
-                    n * n
-                )));
-            }
-            for i in 0..n {
-                for j in 0..n {
-                    let d = self.pair_distances[i * n + j];
-                    if i != j && !(d > 0.0 && d.is_finite()) {
-                        return Err(Error::config(format!(
-                            "pair_distances[{i}][{j}] = {d} must be a finite number > 0"
-                        )));
-                    }
-                    if (d - self.pair_distances[j * n + i]).abs() > 1e-9 {
-                        return Err(Error::config(format!(
-                            "pair_distances must be symmetric: [{i}][{j}] = {d} but [{j}][{i}] = {}",
-                            self.pair_distances[j * n + i]
-                        )));
-                    }
-                }
-            }
-        }
-        if let Some(k) = self.neighbour_slots {
-            if k > 64 {
-                return Err(Error::config(format!(
-                    "neighbour_slots = {k} must be <= 64"
-                )));
-            }
-        }
-        positive("start_half_width", self.start_half_width)?;
-        non_negative("start_min_separation", self.start_min_separation)?;
-        // Rejection sampling needs room: n discs of radius sep/2 in the square, generously.
-        let side = 2.0 * self.start_half_width + self.start_min_separation;
-        let needed = n as f64 * self.start_min_separation.powi(2);
-        if needed > 0.5 * side * side {
-            return Err(Error::config(format!(
-                "{n} drones {} m apart do not fit in the start square of half width {} m",
-                self.start_min_separation, self.start_half_width
-            )));
-        }
-        match &self.target {
-            TargetMotion::Fixed { position } => finite2("target.position", position)?,
-            TargetMotion::Switching {
-                waypoints,
-                interval,
-            } => {
-                if waypoints.is_empty() {
-                    return Err(Error::config("target.waypoints must not be empty"));
-                }
-                for w in waypoints {
-                    finite2("target.waypoints[..]", w)?;
-                }
-                positive("target.interval", *interval)?;
-            }
-            TargetMotion::Circle {
-                center,
-                radius,
-                angular_speed,
-            } => {
-                finite2("target.center", center)?;
-                non_negative("target.radius", *radius)?;
-                if !angular_speed.is_finite() {
-                    return Err(Error::config("target.angular_speed must be finite"));
-                }
-            }
-            TargetMotion::Line { start, end, speed } => {
-                finite2("target.start", start)?;
-                finite2("target.end", end)?;
-                non_negative("target.speed", *speed)?;
-            }
-            TargetMotion::RandomWalk { speed, tau, radius } => {
-                non_negative("target.speed", *speed)?;
-                positive("target.tau", *tau)?;
-                positive("target.radius", *radius)?;
-            }
-        }
-        let d = &self.disturbance;
-        for (k, w) in d.wind.iter().enumerate() {
-            if !w.is_finite() {
-                return Err(Error::config(format!(
-                    "disturbance.wind[{k}] must be finite"
-                )));
-            }
-        }
-        non_negative("disturbance.wind_std", d.wind_std)?;
-        non_negative("disturbance.impulse_rate", d.impulse_rate)?;
-        non_negative("disturbance.impulse_std", d.impulse_std)?;
-        non_negative("disturbance.gust_rate", d.gust_rate)?;
-        non_negative("disturbance.gust_accel", d.gust_accel)?;
-        non_negative("disturbance.gust_duration", d.gust_duration)?;
-        for f in &self.failures {
-            if f.agent >= n {
-                return Err(Error::config(format!(
-                    "failures: agent {} does not exist (n_agents = {n})",
-                    f.agent
-                )));
-            }
-            non_negative("failures[..].time", f.time)?;
-        }
-        let r = &self.randomize;
-        in_range("randomize.mass", r.mass, 0.0, 0.5)?;
-        in_range("randomize.inertia", r.inertia, 0.0, 0.5)?;
-        in_range("randomize.thrust", r.thrust, 0.0, 0.4)?;
-        non_negative("reward_scale", self.reward_scale)?;
-        non_negative("action_penalty", self.action_penalty)?;
-        non_negative("speed_penalty", self.speed_penalty)?;
-        non_negative("collision_penalty", self.collision_penalty)?;
-        non_negative("crash_penalty", self.crash_penalty)?;
-        in_range("crash_tilt_deg", self.crash_tilt_deg, 10.0, 180.0)?;
-        positive("arena_half_width", self.arena_half_width)?;
-        positive("ceiling", self.ceiling)?;
-        if self.ceiling <= self.altitude {
-            return Err(Error::config(format!(
-                "ceiling = {} must be above altitude = {}",
-                self.ceiling, self.altitude
-            )));
-        }
-        positive("landing_speed", self.landing_speed)?;
-        positive("failure_descent_speed", self.failure_descent_speed)?;
+        self.randomize.validate()?;
+        self.reward.validate()?;
+        self.termination.validate(self.sim.altitude)?;
+        self.pso.validate()?;
+        self.apf.validate()?;
+        self.mpc.validate()?;
         Ok(())
     }
 
     pub fn timing(&self) -> Result<Timing> {
-        let ctrl_every = whole_ratio("ctrl_dt", self.ctrl_dt, "sim_dt", self.sim_dt)?;
-        let plan = whole_ratio("plan_dt", self.plan_dt, "ctrl_dt", self.ctrl_dt)?;
-        let max_steps = (self.episode_time / self.plan_dt).round().max(1.0) as usize;
-        Ok(Timing {
-            substeps: ctrl_every * plan,
-            ctrl_every,
-            max_steps,
-        })
+        self.sim.timing()
+    }
+
+    /// 2-D planning (the paper's), derived from `sim.planning_3d`.
+    pub fn planar(&self) -> bool {
+        !self.sim.planning_3d
+    }
+
+    /// What the planners need: the one `cost`, the planning dimension and period, their own
+    /// sections, and the position loop's gains (the MPC plans that loop's references).
+    pub fn planner_config(&self) -> PlannerConfig {
+        PlannerConfig {
+            cost: self.cost.clone(),
+            planar: self.planar(),
+            plan_dt: self.sim.plan_dt,
+            pso: self.pso.clone(),
+            apf: self.apf.clone(),
+            mpc: self.mpc.clone(),
+            loop_gains: [self.gains.kp(), self.gains.kv()],
+        }
     }
 
     pub fn slots(&self) -> usize {
-        self.neighbour_slots
+        self.geometry
+            .neighbour_slots
             .unwrap_or(self.n_agents.saturating_sub(1))
     }
 
     /// Action dimension of the configured mode.
     pub fn action_dim(&self) -> usize {
-        match self.action_mode {
-            ActionMode::Displacement if self.planning_3d => 3,
+        match self.sim.action_mode {
+            ActionMode::Displacement if self.sim.planning_3d => 3,
             ActionMode::Displacement => 2,
             ActionMode::ThrustRates => 4,
         }
@@ -765,16 +998,17 @@ impl Config {
     /// 2·d_p·sin(π·k/n) of the regular n-gon of radius d_p between agents k places apart.
     pub fn desired_pairs(&self) -> Vec<f64> {
         let n = self.n_agents;
-        if !self.pair_distances.is_empty() {
-            return self.pair_distances.clone();
+        if !self.geometry.pair_distances.is_empty() {
+            return self.geometry.pair_distances.clone();
         }
         let mut d = vec![0.0; n * n];
         for i in 0..n {
             for j in 0..n {
                 if i != j {
                     let k = i.abs_diff(j).min(n - i.abs_diff(j)) as f64;
-                    d[i * n + j] =
-                        2.0 * self.target_distance * (std::f64::consts::PI * k / n as f64).sin();
+                    d[i * n + j] = 2.0
+                        * self.geometry.target_distance
+                        * (std::f64::consts::PI * k / n as f64).sin();
                 }
             }
         }
@@ -787,7 +1021,7 @@ impl Config {
         let mut w = Vec::new();
         let n = self.n_agents;
         let d = self.desired_pairs();
-        let dp = self.target_distance;
+        let dp = self.geometry.target_distance;
         for i in 0..n {
             for j in (i + 1)..n {
                 let dij = d[i * n + j];
@@ -807,7 +1041,7 @@ impl Config {
                 }
             }
         }
-        if n == 3 && !self.pair_distances.is_empty() {
+        if n == 3 && !self.geometry.pair_distances.is_empty() {
             // The triangle inequality on the ring: the three chords must close around the
             // target; the paper's printed 1.732 / 2.464 pair settles on an arc instead.
             let a = d[1];
@@ -826,6 +1060,14 @@ impl Config {
             }
         }
         w
+    }
+}
+
+fn finite(name: &str, v: f64) -> Result<()> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(Error::config(format!("{name} = {v} must be finite")))
     }
 }
 

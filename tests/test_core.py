@@ -141,7 +141,7 @@ class TestBadInput:
             ({"airframe": "dji"}, "valid airframes are: ardrone2, cf2x"),
             ({"cost": {"rho": "big"}}, "invalid type"),
             ({"cost": {"h_min": 0.9}}, "cost.h_min = 0.9 must be <= cost.h_max"),
-            ({"failures": [{"agent": 5, "time": 1.0}]}, "agent 5 does not exist"),
+            ({"failures": [{"agent": 5, "time": 1.0}]}, "failures[0].agent = 5 does not exist"),
             ({"target": {"kind": "spiral"}}, "unknown variant `spiral`"),
             ({"start_min_separation": 9.0}, "do not fit in the start square"),
             ({"action_mode": "rpm"}, "unknown variant `rpm`"),

@@ -154,7 +154,7 @@ def test_pickle_and_deepcopy_rebuild() -> None:
         o1, _ = e.reset(seed=4)
         o2, _ = clone.reset(seed=4)
         np.testing.assert_array_equal(o1["uav_2"], o2["uav_2"])
-        assert clone.batch.config["episode_time"] == 5.0
+        assert clone.batch.config["sim"]["episode_time"] == 5.0
 
 
 def test_expert_actions_dict_or_not_implemented() -> None:

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from uav_env import _core
-from uav_env.errors import ConfigError, InputTypeError, ShapeError
+from uav_env.errors import ConfigError, InputTypeError, ShapeError, StateError
 
 __all__ = [
     "EXPERTS",
@@ -63,6 +63,22 @@ def check_seed(seed: Any) -> int | None:
     if not 0 <= seed < 2**64:
         raise ConfigError(f"seed = {seed} must be in [0, 2**64)")
     return seed
+
+
+def _as_bytes(state: Any) -> bytes:
+    if not isinstance(state, (bytes, bytearray, memoryview)):
+        raise InputTypeError(
+            f"state must be bytes from get_state/get_fleet_state, got {type(state).__name__}"
+        )
+    return bytes(state)
+
+
+def _fleet_index(i: Any, num_fleets: int) -> int:
+    if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
+        raise InputTypeError(f"fleet index must be an int, got {type(i).__name__}")
+    if not 0 <= int(i) < num_fleets:
+        raise StateError(f"fleet index {int(i)} is out of range for {num_fleets} fleets")
+    return int(i)
 
 
 def resolved_config(scenario: str = "fixed_target", n_agents: int = 3, **config: Any) -> dict:
@@ -161,8 +177,58 @@ class FleetBatch:
         return self._core.expert_actions(name)
 
     def set_planner_config(self, **config: Any) -> None:
-        """Override planner parameters, e.g. ``pso={"particles": 40}``, ``apf={"k_a": 2}``."""
+        """Override the configuration's planner sections ``pso``, ``apf``, ``mpc`` after
+        construction, e.g. ``pso={"particles": 40}`` (the same as passing them to the
+        constructor). The cost and everything else are fixed when the batch is built."""
         self._core.set_planner_config(_config_json(config))
+        for k, v in config.items():
+            merged = dict(self._config.get(k) or {})
+            merged.update(v)
+            self._config[k] = merged
+
+    # --- state as a value -----------------------------------------------------------------
+
+    def get_state(self) -> bytes:
+        """Every fleet's state (drones, commands, scenario, clock, random streams) and last
+        results, as versioned self-describing bytes (CBOR). :meth:`set_state` on a batch with
+        the same configuration and number of fleets continues bit-identically, for any thread
+        count."""
+        return self._core.get_state()
+
+    def set_state(self, state: bytes) -> None:
+        """Restore every fleet from :meth:`get_state` bytes; the output buffers show the
+        restored step. Raises :class:`StateError` for bytes of another configuration, number
+        of fleets or version, or corrupted bytes; the batch is then unchanged."""
+        self._core.set_state(_as_bytes(state))
+
+    def get_fleet_state(self, i: int) -> bytes:
+        """Fleet `i`'s state and last results, as bytes."""
+        return self._core.get_fleet_state(_fleet_index(i, self.num_fleets))
+
+    def set_fleet_state(self, i: int, state: bytes) -> None:
+        """Restore fleet `i` from :meth:`get_fleet_state` bytes of any fleet of a batch with
+        the same configuration: the clone then replays its source step for step (until a
+        reseeding ``reset(seed)``, which keys the streams by fleet index)."""
+        self._core.set_fleet_state(_fleet_index(i, self.num_fleets), _as_bytes(state))
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Pickle and deepcopy continue mid-episode: the constructor arguments plus the state.
+        return {
+            "init": {
+                "num_fleets": self.num_fleets,
+                "scenario": self.scenario,
+                "n_agents": self.n_agents,
+                "seed": self.seed,
+                "num_threads": self.num_threads,
+                "autoreset": self.autoreset,
+                **self._config,
+            },
+            "state": self.get_state(),
+        }
+
+    def __setstate__(self, d: dict[str, Any]) -> None:
+        self.__init__(**d["init"])  # type: ignore[misc]
+        self.set_state(d["state"])
 
     def global_state(self) -> NDArray[np.float32]:
         """Centralised state (E, n·14 + 6): per drone p, v, q, ω, alive; target p, v."""

@@ -23,12 +23,12 @@ def _demo(args: argparse.Namespace) -> int:
     b = FleetBatch(1, args.scenario, args.n_agents, args.seed, num_threads=1, autoreset="disabled")
     print(
         f"uav_env {uav_env.__version__}: {args.n_agents} drones, scenario {args.scenario!r}, "
-        f"expert {args.expert!r}, {b.max_steps} steps of {b.config['plan_dt']} s "
+        f"expert {args.expert!r}, {b.max_steps} steps of {b.config['sim']['plan_dt']} s "
         f"({b.substeps} RK4 substeps each)"
     )
     d_ij = b.pair_distances
     desired = d_ij[np.triu_indices(args.n_agents, 1)].mean() if args.n_agents > 1 else np.nan
-    print(f"desired: D_T = {b.config['target_distance']:.3f} m, D_I = {desired:.3f} m")
+    print(f"desired: D_T = {b.config['geometry']['target_distance']:.3f} m, D_I = {desired:.3f} m")
     print("   t (s) |  D_T (m) |  D_I (m) | d_min (m) | live | Λ_i < Λ_min")
     frames = []
     if args.gif:
@@ -37,7 +37,7 @@ def _demo(args: argparse.Namespace) -> int:
         renderer = FleetRenderer()
         frames.append(renderer.draw_batch(b, 0))
     t0 = time.perf_counter()
-    every = max(1, round(2.0 / b.config["plan_dt"]))
+    every = max(1, round(2.0 / b.config["sim"]["plan_dt"]))
     for k in range(b.max_steps):
         b.step(b.expert_actions(args.expert))
         if args.gif:
@@ -57,7 +57,7 @@ def _demo(args: argparse.Namespace) -> int:
     if args.gif:
         from uav_env.render import write_video
 
-        write_video(frames, args.gif, fps=round(1 / b.config["plan_dt"]))
+        write_video(frames, args.gif, fps=round(1 / b.config["sim"]["plan_dt"]))
         print(f"wrote {args.gif}")
     return 0
 

@@ -118,10 +118,10 @@ class UavParallelEnv(PicklesByConstructor, ParallelEnv[AgentID, ObsType, ActionT
             self.observation_spaces[a], self.action_spaces[a] = fleet_spaces(b)
         self.state_space = spaces.Box(-np.inf, np.inf, (b.state_dim,), np.float32)
         cfg = b.config
-        self._plan_dt = float(cfg["plan_dt"])
+        self._plan_dt = float(cfg["sim"]["plan_dt"])
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self._plan_dt)}
-        self._target_distance = float(cfg["target_distance"])
-        self._start_half_width = float(cfg["start_half_width"])
+        self._target_distance = float(cfg["geometry"]["target_distance"])
+        self._start_half_width = float(cfg["start"]["half_width"])
         self._renderer: FleetRenderer | None = None
         self._window: HumanWindow | None = None
 

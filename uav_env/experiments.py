@@ -154,7 +154,7 @@ def simulate(
         alive=np.stack(cols[7]),
         cost=np.stack(cols[8]),
         effort=np.stack(effort),
-        target_distance=float(cfg["target_distance"]),
+        target_distance=float(cfg["geometry"]["target_distance"]),
         lambda_min=float(cfg["cost"]["lambda_min"]),
         legs=legs,
     )

@@ -58,7 +58,8 @@ class Expert:
             stream of (fleet b // n_agents, agent b % n_agents), as the env's own
             ``expert_actions`` does.
         num_threads: threads for batched planning (None: one per core).
-        planner: overrides of the planner parameters, e.g. ``{"pso": {"particles": 40}}``.
+        planner: overrides of the env's planner sections ``pso``, ``apf``, ``mpc``, e.g.
+            ``{"pso": {"particles": 40}}``; the cost is the env's own (it is also the reward's).
         scenario, n_agents, config: used when `env` is None.
     """
 
@@ -89,19 +90,11 @@ class Expert:
             raise ConfigError(
                 "experts output displacement actions; this env uses action_mode='thrust_rates'"
             )
-        pc = batch.planner_config
-        if planner:
-            # Validate and merge through the core so unknown fields are reported by name.
-            probe = FleetBatch(
-                1,
-                scenario=batch.scenario,
-                n_agents=batch.n_agents,
-                seed=0,
-                num_threads=1,
-                **batch.overrides,
-            )
-            probe.set_planner_config(**planner)
-            pc = probe.planner_config
+        # The env's own configuration (one cost, its planner sections, its loop gains) with
+        # `planner`'s sections overlaid, validated in the core so fields are named on error.
+        pc = json.loads(
+            _core.planner_config(batch._core.config_json, json.dumps(dict(planner or {})))
+        )
         self.n_agents = batch.n_agents
         self._seed = check_seed(seed) or 0
         self._core = _core.Expert(

@@ -74,8 +74,8 @@ def _infos(b: FleetBatch, rewards: NDArray[np.float32], terminated: NDArray[np.b
 def _renderer_for(b: FleetBatch) -> FleetRenderer:
     cfg = b.config
     return FleetRenderer(
-        target_distance=float(cfg["target_distance"]),
-        min_half_width=float(cfg["start_half_width"]) + 1.0,
+        target_distance=float(cfg["geometry"]["target_distance"]),
+        min_half_width=float(cfg["start"]["half_width"]) + 1.0,
     )
 
 
@@ -117,7 +117,7 @@ class UavGymEnv(PicklesByConstructor, gym.Env[NDArray[np.float32], NDArray[np.fl
         self.action_space = spaces.Box(-1.0, 1.0, (b.n_agents * b.action_dim,), np.float32)
         self.metadata = {
             **type(self).metadata,
-            "render_fps": round(1.0 / float(b.config["plan_dt"])),
+            "render_fps": round(1.0 / float(b.config["sim"]["plan_dt"])),
         }
         self._needs_reset = True
         self._renderer: FleetRenderer | None = None
@@ -291,7 +291,7 @@ class UavVectorEnv(PicklesByConstructor, VectorEnv):
         self.metadata = {
             **type(self).metadata,
             "autoreset_mode": mode,
-            "render_fps": round(1.0 / float(b.config["plan_dt"])),
+            "render_fps": round(1.0 / float(b.config["sim"]["plan_dt"])),
         }
         self._needs_reset = True
         # DISABLED mode: envs whose episode ended and that were not reset yet.

@@ -126,7 +126,7 @@ class UavVecEnv(PicklesByConstructor, VecEnv):
         super().__init__(b.num_fleets * b.n_agents, obs_space, act_space)
         self.metadata = {
             **self.metadata,
-            "render_fps": round(1.0 / float(b.config["plan_dt"])),
+            "render_fps": round(1.0 / float(b.config["sim"]["plan_dt"])),
         }
         self._seeds[0] = b.seed
         n_slots = self.num_envs
@@ -289,8 +289,8 @@ class UavVecEnv(PicklesByConstructor, VecEnv):
             cfg = b.config
             self._renderers = [
                 FleetRenderer(
-                    target_distance=float(cfg["target_distance"]),
-                    min_half_width=float(cfg["start_half_width"]) + 1.0,
+                    target_distance=float(cfg["geometry"]["target_distance"]),
+                    min_half_width=float(cfg["start"]["half_width"]) + 1.0,
                 )
                 for _ in range(self.num_fleets)
             ]

@@ -33,7 +33,7 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use super::cost::{cap_displacement, check_params, in_dead_band, project};
+use super::cost::{cap_displacement, in_dead_band, project};
 use super::{LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
 use crate::params::CostParams;
@@ -104,7 +104,7 @@ pub struct Apf {
 
 impl Apf {
     pub fn new(cfg: &PlannerConfig) -> Result<Self> {
-        check_params(&cfg.cost)?;
+        cfg.cost.validate()?;
         cfg.apf.validate()?;
         Ok(Self {
             cost: cfg.cost.clone(),

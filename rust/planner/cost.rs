@@ -26,7 +26,6 @@
 use nalgebra::Vector3;
 
 use super::LocalView;
-use crate::error::{Error, Result};
 use crate::params::{CostParams, Phi};
 
 /// Neighbour terms a [`CostModel`] holds: the observation has at most 64 slots
@@ -334,45 +333,6 @@ pub fn cap_displacement(h: &Vector3<f64>, cost: &CostParams, planar: bool) -> Ve
     }
 }
 
-/// Reject cost parameters a planner cannot run with (they would divide by zero or make the
-/// bounds empty). `Config::validate` checks the full set with the same rules; this guards
-/// planners built directly from a `PlannerConfig`.
-pub fn check_params(cost: &CostParams) -> Result<()> {
-    let positive = [
-        ("cost.rho", cost.rho),
-        ("cost.sigma", cost.sigma),
-        ("cost.neighbour_range", cost.neighbour_range),
-        ("cost.h_box", cost.h_box),
-        ("cost.h_max", cost.h_max),
-    ];
-    for (name, v) in positive {
-        if !(v > 0.0 && v.is_finite()) {
-            return Err(Error::config(format!(
-                "{name} = {v} must be a finite number > 0"
-            )));
-        }
-    }
-    let non_negative = [
-        ("cost.c", cost.c),
-        ("cost.lambda_min", cost.lambda_min),
-        ("cost.h_min", cost.h_min),
-    ];
-    for (name, v) in non_negative {
-        if !(v >= 0.0 && v.is_finite()) {
-            return Err(Error::config(format!(
-                "{name} = {v} must be a finite number >= 0"
-            )));
-        }
-    }
-    if cost.h_min > cost.h_max {
-        return Err(Error::config(format!(
-            "cost.h_min = {} must be <= cost.h_max = {}",
-            cost.h_min, cost.h_max
-        )));
-    }
-    Ok(())
-}
-
 /// Shared fixtures for the planner tests: hand-built views and a small closed-loop fleet
 /// simulation (point masses, synchronous snapshots as in eq. 6).
 #[cfg(test)]
@@ -400,6 +360,7 @@ pub(crate) mod testkit {
             pso: pso::PsoParams::default(),
             apf: apf::ApfParams::default(),
             mpc: mpc::MpcParams::default(),
+            loop_gains: [4.0, 3.2],
         }
     }
 
@@ -890,16 +851,13 @@ mod tests {
     }
 
     #[test]
-    fn check_params_rejects_bad_values() {
-        assert!(check_params(&params()).is_ok());
+    fn cost_validation_rejects_bad_values() {
+        assert!(params().validate().is_ok());
         let mut p = params();
         p.sigma = 0.0;
-        assert!(check_params(&p)
-            .unwrap_err()
-            .to_string()
-            .contains("cost.sigma"));
+        assert!(p.validate().unwrap_err().to_string().contains("cost.sigma"));
         let mut p = params();
         p.h_min = 0.8;
-        assert!(check_params(&p).unwrap_err().to_string().contains("h_min"));
+        assert!(p.validate().unwrap_err().to_string().contains("h_min"));
     }
 }

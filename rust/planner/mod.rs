@@ -116,6 +116,9 @@ pub struct PlannerConfig {
     pub pso: pso::PsoParams,
     pub apf: apf::ApfParams,
     pub mpc: mpc::MpcParams,
+    /// The position loop's (K_p, K_v) from `gains` (SPEC §3): the MPC plans that loop's
+    /// references, so it must model the same loop.
+    pub loop_gains: [f64; 2],
 }
 
 /// A planner: one agent's view in, displacement h (m) out. `rng` is the agent's own seeded

@@ -73,7 +73,7 @@ use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, S
 use nalgebra::{Matrix2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::cost::{cap_displacement, check_params, in_dead_band, project};
+use super::cost::{cap_displacement, in_dead_band, project};
 use super::{LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
 use crate::params::CostParams;
@@ -111,10 +111,12 @@ pub struct MpcParams {
     pub scp_iterations: usize,
     /// `acceleration` model: which predicted position becomes h, 1..=horizon (SPEC: 1).
     pub reference_step: usize,
-    /// `position_loop` model: the loop's K_p, 1/s² (SPEC §3: ω_p² = 4). Keep equal to the
-    /// simulator's `gains`.
+    /// `position_loop` model: the loop's K_p, 1/s² (SPEC §3: ω_p² = 4), and K_v, 1/s
+    /// (2ζω_p = 3.2). Not configurable: taken from the env's `gains` when the planner is built
+    /// (`PlannerConfig::loop_gains`), so the model cannot contradict the simulated loop.
+    #[serde(skip, default = "default_loop_kp")]
     pub loop_kp: f64,
-    /// `position_loop` model: the loop's K_v, 1/s (SPEC §3: 2ζω_p = 3.2).
+    #[serde(skip, default = "default_loop_kv")]
     pub loop_kv: f64,
     /// Interior-point iteration limit per subproblem (50).
     pub solver_max_iter: u32,
@@ -142,6 +144,14 @@ impl Default for MpcParams {
     }
 }
 
+fn default_loop_kp() -> f64 {
+    crate::params::Gains::default().kp()
+}
+
+fn default_loop_kv() -> f64 {
+    crate::params::Gains::default().kv()
+}
+
 impl MpcParams {
     pub fn validate(&self) -> Result<()> {
         if !(1..=100).contains(&self.horizon) {
@@ -154,8 +164,6 @@ impl MpcParams {
             ("mpc.max_accel", self.max_accel),
             ("mpc.max_speed", self.max_speed),
             ("mpc.slack_weight", self.slack_weight),
-            ("mpc.loop_kp", self.loop_kp),
-            ("mpc.loop_kv", self.loop_kv),
         ] {
             if !(v > 0.0 && v.is_finite()) {
                 return Err(Error::config(format!(
@@ -328,7 +336,7 @@ impl Qp {
 
 impl Mpc {
     pub fn new(cfg: &PlannerConfig) -> Result<Self> {
-        check_params(&cfg.cost)?;
+        cfg.cost.validate()?;
         cfg.mpc.validate()?;
         if !(cfg.plan_dt > 0.0 && cfg.plan_dt.is_finite()) {
             return Err(Error::config(format!(
@@ -336,12 +344,25 @@ impl Mpc {
                 cfg.plan_dt
             )));
         }
+        let [loop_kp, loop_kv] = cfg.loop_gains;
+        for (name, v) in [("gains: K_p", loop_kp), ("gains: K_v", loop_kv)] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(Error::config(format!(
+                    "{name} = {v} of the position loop must be a finite number > 0"
+                )));
+            }
+        }
+        let params = MpcParams {
+            loop_kp,
+            loop_kv,
+            ..cfg.mpc.clone()
+        };
         Ok(Self {
             cost: cfg.cost.clone(),
             planar: cfg.planar,
             dt: cfg.plan_dt,
-            params: cfg.mpc.clone(),
-            model: Model::new(&cfg.mpc, cfg.plan_dt),
+            model: Model::new(&params, cfg.plan_dt),
+            params,
         })
     }
 

@@ -33,7 +33,7 @@ use nalgebra::Vector3;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
-use super::cost::{check_params, clamp_axes, project, CostModel};
+use super::cost::{clamp_axes, project, CostModel};
 use super::{LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
 use crate::params::CostParams;
@@ -184,7 +184,7 @@ fn uniform_quad(rng: &mut Rng) -> [f64; 4] {
 
 impl Pso {
     pub fn new(cfg: &PlannerConfig) -> Result<Self> {
-        check_params(&cfg.cost)?;
+        cfg.cost.validate()?;
         cfg.pso.validate()?;
         Ok(Self {
             cost: cfg.cost.clone(),

@@ -7,11 +7,13 @@ use numpy::{
 };
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
+use pyo3::types::PyBytes;
 use pyo3::types::PyType;
 use serde_json::Value;
 
-use crate::batch::{final_info_dim, AutoReset, Batch, Outputs, N_METRICS};
+use crate::batch::{AutoReset, Batch};
 use crate::error::Error;
+use crate::outputs::{Dims, Outputs, N_METRICS, OUTPUTS};
 use crate::params::Config;
 use crate::planner::{PlannerConfig, PlannerKind};
 use crate::scenario;
@@ -62,6 +64,82 @@ fn overlay(base: &mut Value, user: Value) {
     }
 }
 
+/// Move the flat keys of the configuration before it had sections into their sections
+/// (`sim_dt` → `sim.sim_dt`, see `params::LEGACY_KEYS`), so old keyword arguments keep working.
+fn sectioned(user: Value) -> crate::Result<Value> {
+    let Value::Object(map) = user else {
+        return Ok(user);
+    };
+    let mut out = serde_json::Map::new();
+    let mut moved: Vec<(&str, &str, Value)> = Vec::new();
+    for (k, v) in map {
+        match crate::params::LEGACY_KEYS
+            .iter()
+            .find(|(old, _, _)| *old == k)
+        {
+            Some((_, section, field)) => moved.push((section, field, v)),
+            None => {
+                out.insert(k, v);
+            }
+        }
+    }
+    for (section, field, v) in moved {
+        let slot = out
+            .entry(section.to_string())
+            .or_insert_with(|| Value::Object(Default::default()));
+        let Value::Object(sec) = slot else {
+            return Err(Error::config(format!(
+                "{section} must be a mapping of field names"
+            )));
+        };
+        if sec.contains_key(field) {
+            return Err(Error::config(format!(
+                "{section}.{field} is given twice (also as a top-level keyword)"
+            )));
+        }
+        sec.insert(field.to_string(), v);
+    }
+    Ok(Value::Object(out))
+}
+
+/// `cfg` with the planner sections of `overrides` (a JSON object with any of `pso`, `apf`,
+/// `mpc`) overlaid and validated.
+fn with_planner_overrides(cfg: &Config, overrides: &str) -> crate::Result<Config> {
+    let user: Value = serde_json::from_str(overrides)
+        .map_err(|e| Error::config(format!("planner config is not valid JSON: {e}")))?;
+    let Value::Object(map) = &user else {
+        return Err(Error::config("planner overrides must be a mapping"));
+    };
+    if let Some(k) = map
+        .keys()
+        .find(|k| !["pso", "apf", "mpc"].contains(&k.as_str()))
+    {
+        return Err(Error::config(format!(
+            "planner overrides take the sections pso, apf and mpc, not {k:?}; the cost and the \
+             rest of the configuration are set when the env is built (one cost serves the \
+             reward, the metrics and every planner)"
+        )));
+    }
+    let mut v = serde_json::to_value(cfg).map_err(|e| Error::config(e.to_string()))?;
+    overlay(&mut v, user);
+    let out = config_from_value(v)?;
+    out.validate()?;
+    Ok(out)
+}
+
+/// Deserialize a full configuration JSON value, naming the offending field path.
+fn config_from_value(v: Value) -> crate::Result<Config> {
+    serde_path_to_error::deserialize(v).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        if path == "." {
+            Error::config(inner.to_string())
+        } else {
+            Error::config(format!("{path}: {inner}"))
+        }
+    })
+}
+
 /// Resolve a scenario name and the user's overrides (a JSON object) into a validated config.
 pub fn resolve_config(
     scenario_name: &str,
@@ -80,104 +158,61 @@ pub fn resolve_config(
             "config overrides must be a mapping of field names to values",
         ));
     }
+    let user = sectioned(user)?;
     let mut v = serde_json::to_value(&base).map_err(|e| Error::config(e.to_string()))?;
     overlay(&mut v, user);
     // The path names the offending field (e.g. `gains.zeta: invalid type ...`).
-    let cfg: Config = serde_path_to_error::deserialize(v).map_err(|e| {
-        let path = e.path().to_string();
-        let inner = e.into_inner();
-        if path == "." {
-            Error::config(inner.to_string())
-        } else {
-            Error::config(format!("{path}: {inner}"))
-        }
-    })?;
+    let cfg = config_from_value(v)?;
     cfg.validate()?;
     Ok(cfg)
 }
 
-/// Preallocated output arrays, reused every step.
-struct Buffers {
-    obs: Py<PyArray3<f32>>,
-    reward: Py<PyArray2<f32>>,
-    terminated: Py<PyArray2<bool>>,
-    truncated: Py<PyArray2<bool>>,
-    position: Py<PyArray3<f64>>,
-    velocity: Py<PyArray3<f64>>,
-    target: Py<PyArray2<f64>>,
-    cost: Py<PyArray2<f64>>,
-    alive: Py<PyArray2<bool>>,
-    status: Py<PyArray2<u8>>,
-    metrics: Py<PyArray2<f64>>,
-    time: Py<PyArray1<f64>>,
-    done: Py<PyArray1<bool>>,
-    final_obs: Py<PyArray3<f32>>,
-    final_info: Py<PyArray2<f64>>,
-}
-
-impl Buffers {
-    fn new(py: Python<'_>, e: usize, n: usize, o: usize) -> Self {
-        Self {
-            obs: PyArray3::zeros(py, [e, n, o], false).unbind(),
-            reward: PyArray2::zeros(py, [e, n], false).unbind(),
-            terminated: PyArray2::zeros(py, [e, n], false).unbind(),
-            truncated: PyArray2::zeros(py, [e, n], false).unbind(),
-            position: PyArray3::zeros(py, [e, n, 3], false).unbind(),
-            velocity: PyArray3::zeros(py, [e, n, 3], false).unbind(),
-            target: PyArray2::zeros(py, [e, 3], false).unbind(),
-            cost: PyArray2::zeros(py, [e, n], false).unbind(),
-            alive: PyArray2::zeros(py, [e, n], false).unbind(),
-            status: PyArray2::zeros(py, [e, n], false).unbind(),
-            metrics: PyArray2::zeros(py, [e, N_METRICS], false).unbind(),
-            time: PyArray1::zeros(py, [e], false).unbind(),
-            done: PyArray1::zeros(py, [e], false).unbind(),
-            final_obs: PyArray3::zeros(py, [e, n, o], false).unbind(),
-            final_info: PyArray2::zeros(py, [e, final_info_dim(n)], false).unbind(),
+macro_rules! define_buffers {
+    ($($name:ident : $t:ty [$($d:tt),*]),* $(,)?) => {
+        /// Preallocated output arrays (one per row of the output table), reused every step.
+        struct Buffers {
+            $($name: Py<PyArrayDyn<$t>>,)*
         }
-    }
 
-    /// Borrow every buffer mutably and run `f` on the flat slices with the GIL released.
-    fn with<R: Send>(
-        &self,
-        py: Python<'_>,
-        f: impl FnOnce(&mut Outputs<'_>) -> R + Send,
-    ) -> PyResult<R> {
-        let mut obs = self.obs.bind(py).try_readwrite()?;
-        let mut reward = self.reward.bind(py).try_readwrite()?;
-        let mut terminated = self.terminated.bind(py).try_readwrite()?;
-        let mut truncated = self.truncated.bind(py).try_readwrite()?;
-        let mut position = self.position.bind(py).try_readwrite()?;
-        let mut velocity = self.velocity.bind(py).try_readwrite()?;
-        let mut target = self.target.bind(py).try_readwrite()?;
-        let mut cost = self.cost.bind(py).try_readwrite()?;
-        let mut alive = self.alive.bind(py).try_readwrite()?;
-        let mut status = self.status.bind(py).try_readwrite()?;
-        let mut metrics = self.metrics.bind(py).try_readwrite()?;
-        let mut time = self.time.bind(py).try_readwrite()?;
-        let mut done = self.done.bind(py).try_readwrite()?;
-        let mut final_obs = self.final_obs.bind(py).try_readwrite()?;
-        let mut final_info = self.final_info.bind(py).try_readwrite()?;
-        let err = |e: numpy::AsSliceError| PyRuntimeError::new_err(e.to_string());
-        let mut out = Outputs {
-            obs: obs.as_slice_mut().map_err(err)?,
-            reward: reward.as_slice_mut().map_err(err)?,
-            terminated: terminated.as_slice_mut().map_err(err)?,
-            truncated: truncated.as_slice_mut().map_err(err)?,
-            position: position.as_slice_mut().map_err(err)?,
-            velocity: velocity.as_slice_mut().map_err(err)?,
-            target: target.as_slice_mut().map_err(err)?,
-            cost: cost.as_slice_mut().map_err(err)?,
-            alive: alive.as_slice_mut().map_err(err)?,
-            status: status.as_slice_mut().map_err(err)?,
-            metrics: metrics.as_slice_mut().map_err(err)?,
-            time: time.as_slice_mut().map_err(err)?,
-            done: done.as_slice_mut().map_err(err)?,
-            final_obs: final_obs.as_slice_mut().map_err(err)?,
-            final_info: final_info.as_slice_mut().map_err(err)?,
-        };
-        Ok(py.detach(move || f(&mut out)))
-    }
+        impl Buffers {
+            fn new(py: Python<'_>, e: usize, d: Dims) -> Self {
+                Self {
+                    $($name: PyArrayDyn::<$t>::zeros(
+                        py,
+                        vec![e $(, $crate::output_dim!(d, $d))*],
+                        false,
+                    )
+                    .unbind(),)*
+                }
+            }
+
+            /// Borrow every buffer mutably and run `f` on the flat slices with the GIL
+            /// released.
+            fn with<R: Send>(
+                &self,
+                py: Python<'_>,
+                f: impl FnOnce(&mut Outputs<'_>) -> R + Send,
+            ) -> PyResult<R> {
+                $(let mut $name = self.$name.bind(py).try_readwrite()?;)*
+                let err = |e: numpy::AsSliceError| PyRuntimeError::new_err(e.to_string());
+                let mut out = Outputs {
+                    $($name: $name.as_slice_mut().map_err(err)?,)*
+                };
+                Ok(py.detach(move || f(&mut out)))
+            }
+
+            /// The buffer called `name`.
+            fn get(&self, py: Python<'_>, name: &str) -> Option<Py<PyAny>> {
+                match name {
+                    $(stringify!($name) => Some(self.$name.clone_ref(py).into_any()),)*
+                    _ => None,
+                }
+            }
+        }
+    };
 }
+
+crate::for_each_output!(define_buffers);
 
 /// E fleets × n drones, stepped in Rust. Use the `uav_env.FleetBatch` facade rather than this
 /// class directly: it converts inputs and documents the API.
@@ -208,7 +243,7 @@ impl PyFleetBatch {
         let cfg = resolve_config(scenario, n_agents, config)?;
         let mode = AutoReset::by_name(autoreset)?;
         let batch = py.detach(|| Batch::new(cfg, num_fleets, seed, num_threads, mode))?;
-        let bufs = Buffers::new(py, num_fleets, batch.shared.n(), batch.shared.obs_dim());
+        let bufs = Buffers::new(py, num_fleets, batch.dims());
         let mut s = Self {
             batch,
             bufs,
@@ -221,7 +256,7 @@ impl PyFleetBatch {
 
     /// Reseed (when `seed` is given) and reset every fleet; returns the observation buffer.
     #[pyo3(signature = (seed=None))]
-    fn reset(&mut self, py: Python<'_>, seed: Option<u64>) -> PyResult<Py<PyArray3<f32>>> {
+    fn reset(&mut self, py: Python<'_>, seed: Option<u64>) -> PyResult<Py<PyArrayDyn<f32>>> {
         let b = &mut self.batch;
         match seed {
             Some(s) => self.bufs.with(py, |out| b.reset(s, out))??,
@@ -238,7 +273,7 @@ impl PyFleetBatch {
         &mut self,
         py: Python<'_>,
         mask: PyReadonlyArrayDyn<'_, bool>,
-    ) -> PyResult<Py<PyArray3<f32>>> {
+    ) -> PyResult<Py<PyArrayDyn<f32>>> {
         let m = mask
             .as_slice()
             .map_err(|e| PyRuntimeError::new_err(e.to_string()))?
@@ -255,10 +290,10 @@ impl PyFleetBatch {
         py: Python<'_>,
         actions: PyReadonlyArrayDyn<'_, f32>,
     ) -> PyResult<(
-        Py<PyArray3<f32>>,
-        Py<PyArray2<f32>>,
-        Py<PyArray2<bool>>,
-        Py<PyArray2<bool>>,
+        Py<PyArrayDyn<f32>>,
+        Py<PyArrayDyn<f32>>,
+        Py<PyArrayDyn<bool>>,
+        Py<PyArrayDyn<bool>>,
     )> {
         let (e, n, a) = (
             self.batch.num_fleets(),
@@ -311,21 +346,52 @@ impl PyFleetBatch {
         Ok(arr)
     }
 
-    /// Replace the planner parameters (JSON object with any of `pso`, `apf`, `mpc`, `cost`).
+    /// Override the configuration's planner sections (a JSON object with any of `pso`, `apf`,
+    /// `mpc`); validated before anything changes.
     fn set_planner_config(&mut self, config: &str) -> PyResult<()> {
-        let mut v = serde_json::to_value(&self.batch.shared.planner)
-            .map_err(|e| Error::config(e.to_string()))?;
-        let user: Value = serde_json::from_str(config)
-            .map_err(|e| Error::config(format!("planner config is not valid JSON: {e}")))?;
-        overlay(&mut v, user);
-        let cfg: PlannerConfig =
-            serde_json::from_value(v).map_err(|e| Error::config(format!("planner config: {e}")))?;
-        // Build each once so a bad value fails here, not on first use.
-        for k in [PlannerKind::Pso, PlannerKind::Apf, PlannerKind::Mpc] {
-            crate::planner::build(k, &cfg)?;
-        }
-        self.batch.set_planner_config(cfg);
+        let cfg = with_planner_overrides(&self.batch.shared.cfg, config)?;
+        self.batch.set_planner_sections(cfg)?;
         Ok(())
+    }
+
+    /// Every fleet's state and last results as versioned, self-describing bytes (CBOR).
+    fn get_state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyBytes>> {
+        let b = &self.batch;
+        let bytes = py.detach(|| b.get_state())?;
+        Ok(PyBytes::new(py, &bytes))
+    }
+
+    /// Restore every fleet from `get_state` bytes of a batch with the same configuration and
+    /// number of fleets.
+    fn set_state(&mut self, py: Python<'_>, state: &[u8]) -> PyResult<()> {
+        let b = &mut self.batch;
+        self.bufs.with(py, |out| b.set_state(state, out))??;
+        Ok(())
+    }
+
+    /// Fleet `i`'s state and last results as bytes.
+    fn get_fleet_state<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyBytes>> {
+        let bytes = self.batch.get_fleet_state(i)?;
+        Ok(PyBytes::new(py, &bytes))
+    }
+
+    /// Restore fleet `i` from `get_fleet_state` bytes (of any fleet with the same
+    /// configuration).
+    fn set_fleet_state(&mut self, py: Python<'_>, i: usize, state: &[u8]) -> PyResult<()> {
+        let b = &mut self.batch;
+        self.bufs
+            .with(py, |out| b.set_fleet_state(i, state, out))??;
+        Ok(())
+    }
+
+    /// The output buffers of the output table (`obs`, `reward`, `position`, ... see
+    /// `_core.OUTPUTS`), as attributes.
+    fn __getattr__(&self, py: Python<'_>, name: &str) -> PyResult<Py<PyAny>> {
+        self.bufs.get(py, name).ok_or_else(|| {
+            pyo3::exceptions::PyAttributeError::new_err(format!(
+                "'FleetBatch' object has no attribute '{name}'"
+            ))
+        })
     }
 
     /// Centralised state (E, n·14 + 6).
@@ -392,11 +458,7 @@ impl PyFleetBatch {
     }
     #[getter]
     fn autoreset(&self) -> &'static str {
-        match self.batch.autoreset {
-            AutoReset::NextStep => "next_step",
-            AutoReset::SameStep => "same_step",
-            AutoReset::Disabled => "disabled",
-        }
+        self.batch.autoreset.name()
     }
     /// The resolved configuration as JSON.
     #[getter]
@@ -425,68 +487,6 @@ impl PyFleetBatch {
     #[getter]
     fn obs_fields(&self) -> Vec<(String, usize, usize)> {
         self.batch.shared.layout.fields()
-    }
-    #[getter]
-    fn obs(&self, py: Python<'_>) -> Py<PyArray3<f32>> {
-        self.bufs.obs.clone_ref(py)
-    }
-    #[getter]
-    fn reward(&self, py: Python<'_>) -> Py<PyArray2<f32>> {
-        self.bufs.reward.clone_ref(py)
-    }
-    #[getter]
-    fn terminated(&self, py: Python<'_>) -> Py<PyArray2<bool>> {
-        self.bufs.terminated.clone_ref(py)
-    }
-    #[getter]
-    fn truncated(&self, py: Python<'_>) -> Py<PyArray2<bool>> {
-        self.bufs.truncated.clone_ref(py)
-    }
-    #[getter]
-    fn position(&self, py: Python<'_>) -> Py<PyArray3<f64>> {
-        self.bufs.position.clone_ref(py)
-    }
-    #[getter]
-    fn velocity(&self, py: Python<'_>) -> Py<PyArray3<f64>> {
-        self.bufs.velocity.clone_ref(py)
-    }
-    #[getter]
-    fn target_position(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.bufs.target.clone_ref(py)
-    }
-    #[getter]
-    fn cost(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.bufs.cost.clone_ref(py)
-    }
-    #[getter]
-    fn alive(&self, py: Python<'_>) -> Py<PyArray2<bool>> {
-        self.bufs.alive.clone_ref(py)
-    }
-    #[getter]
-    fn status(&self, py: Python<'_>) -> Py<PyArray2<u8>> {
-        self.bufs.status.clone_ref(py)
-    }
-    /// (E, 4): D_T, D_I, d_min, collisions.
-    #[getter]
-    fn metrics(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.bufs.metrics.clone_ref(py)
-    }
-    #[getter]
-    fn time(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
-        self.bufs.time.clone_ref(py)
-    }
-    #[getter]
-    fn done(&self, py: Python<'_>) -> Py<PyArray1<bool>> {
-        self.bufs.done.clone_ref(py)
-    }
-    #[getter]
-    fn final_obs(&self, py: Python<'_>) -> Py<PyArray3<f32>> {
-        self.bufs.final_obs.clone_ref(py)
-    }
-    /// (E, 5n + 5): the ending step's infos of episodes that ended this step (same-step mode).
-    #[getter]
-    fn final_info(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.bufs.final_info.clone_ref(py)
     }
 }
 
@@ -543,16 +543,7 @@ impl PyExpert {
             ))
             .into());
         }
-        let threads = num_threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-        let pool = if threads > 1 {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .ok()
-        } else {
-            None
-        };
+        let pool = crate::batch::thread_pool(num_threads)?;
         Ok(Self {
             kind,
             planner,
@@ -652,6 +643,18 @@ impl PyExpert {
     }
 }
 
+/// The planner configuration (JSON) of a full configuration (`FleetBatch.config_json`) with
+/// planner-section overrides applied: what an expert built for that env with those
+/// overrides uses.
+#[pyfunction]
+#[pyo3(signature = (config, overrides="{}"))]
+fn planner_config(config: &str, overrides: &str) -> PyResult<String> {
+    let v: Value = serde_json::from_str(config)
+        .map_err(|e| Error::config(format!("config is not valid JSON: {e}")))?;
+    let cfg = with_planner_overrides(&config_from_value(v)?, overrides)?;
+    serde_json::to_string(&cfg.planner_config()).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+}
+
 /// Resolve a scenario's configuration (JSON) without building a batch.
 #[pyfunction]
 #[pyo3(signature = (scenario, n_agents, config="{}"))]
@@ -665,6 +668,9 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyFleetBatch>()?;
     m.add_class::<PyExpert>()?;
     m.add_function(wrap_pyfunction!(resolved_config, m)?)?;
+    m.add_function(wrap_pyfunction!(planner_config, m)?)?;
+    m.add("OUTPUTS", OUTPUTS.to_vec())?;
+    m.add("STATE_VERSION", crate::batch::STATE_VERSION)?;
     m.add("SCENARIOS", scenario::NAMES.to_vec())?;
     m.add("EXPERTS", PlannerKind::NAMES.to_vec())?;
     m.add("AIRFRAMES", crate::params::Airframe::NAMES.to_vec())?;

@@ -9,7 +9,7 @@ use crate::params::Disturbance;
 use crate::rng::Rng;
 
 /// One drone's active gust.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Gust {
     /// Acceleration of the gust, m/s² (force = m·accel).
     pub accel: Vector3<f64>,

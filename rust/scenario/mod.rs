@@ -34,7 +34,7 @@ pub fn config(name: &str, n_agents: usize) -> Result<Config> {
                 waypoints: vec![[1.5, 1.5], [-1.5, 1.5], [-1.5, -1.5], [1.5, -1.5]],
                 interval: 20.0,
             };
-            c.episode_time = 80.0;
+            c.sim.episode_time = 80.0;
         }
         // §4.3 / Figs 10–11: fixed target under unknown disturbances.
         "disturbance" => {
@@ -52,7 +52,7 @@ pub fn config(name: &str, n_agents: usize) -> Result<Config> {
                 gust_rate: 0.02,
                 ..default_disturbance()
             };
-            c.episode_time = 60.0;
+            c.sim.episode_time = 60.0;
         }
         // §4.5 / Figs 15–16: member 0 fails at t = 3 s, during the approach, lands and leaves.
         "member_failure" => {

@@ -8,7 +8,7 @@ use crate::rng::Rng;
 
 /// The target's running state. Positions are horizontal; z is the flight altitude, so that in
 /// 2-D planning the cost's and the metrics' distances are horizontal (SPEC §4).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TargetState {
     pub position: Vector3<f64>,
     pub velocity: Vector3<f64>,

@@ -1,0 +1,198 @@
+//! The per-step outputs, listed once. [`for_each_output!`] is the table; the batch's buffers
+//! ([`Outputs`], [`OwnedOutputs`]), the Python binding's numpy buffers and attributes, and the
+//! list `_core.OUTPUTS` (which the stubs' test checks `_core.pyi` against) are all generated
+//! from it, so an output is added in one place.
+
+use crate::error::{Error, Result};
+
+/// Number of metrics per fleet in the output: D_T, D_I, d_min, collisions.
+pub const N_METRICS: usize = 4;
+
+/// Length of one fleet's packed final info: per agent position (3), Λ_i (1), status (1); then
+/// D_T, D_I, d_min, collisions and the episode time.
+pub fn final_info_dim(n: usize) -> usize {
+    5 * n + N_METRICS + 1
+}
+
+/// The output table: `name: element type [per-fleet shape]`, with the shape in n (agents),
+/// o (observation size), f ([`final_info_dim`]), m ([`N_METRICS`]) or literals; the batch
+/// axis E comes first. Meanings: obs (E, n, O) observation rows; reward, terminated,
+/// truncated (E, n); position (m), velocity (m/s) (E, n, 3) world frame; target_position (E, 3);
+/// cost Λ_i(0) (E, n); alive, status (`Status` codes) (E, n); metrics D_T, D_I, d_min,
+/// collisions (E, 4); time (s) and done (E,); final_obs, final_info: the ending step's
+/// observation and infos of episodes that ended on this step (same-step autoreset).
+#[macro_export]
+macro_rules! for_each_output {
+    ($m:ident) => {
+        $m! {
+            obs: f32 [n, o],
+            reward: f32 [n],
+            terminated: bool [n],
+            truncated: bool [n],
+            position: f64 [n, 3],
+            velocity: f64 [n, 3],
+            target_position: f64 [3],
+            cost: f64 [n],
+            alive: bool [n],
+            status: u8 [n],
+            metrics: f64 [m],
+            time: f64 [],
+            done: bool [],
+            final_obs: f32 [n, o],
+            final_info: f64 [f],
+        }
+    };
+}
+
+/// One dimension of the table's shapes.
+#[macro_export]
+macro_rules! output_dim {
+    ($d:ident, n) => {
+        $d.n
+    };
+    ($d:ident, o) => {
+        $d.o
+    };
+    ($d:ident, f) => {
+        $d.f
+    };
+    ($d:ident, m) => {
+        $crate::outputs::N_METRICS
+    };
+    ($d:ident, $k:literal) => {
+        $k
+    };
+}
+
+/// The sizes the shapes are written in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dims {
+    pub n: usize,
+    pub o: usize,
+    pub f: usize,
+}
+
+impl Dims {
+    pub fn new(n: usize, obs_dim: usize) -> Self {
+        Self {
+            n,
+            o: obs_dim,
+            f: final_info_dim(n),
+        }
+    }
+}
+
+/// numpy's name for an element type.
+pub trait Elem: Copy + Default {
+    const DTYPE: &'static str;
+}
+impl Elem for f32 {
+    const DTYPE: &'static str = "float32";
+}
+impl Elem for f64 {
+    const DTYPE: &'static str = "float64";
+}
+impl Elem for bool {
+    const DTYPE: &'static str = "bool";
+}
+impl Elem for u8 {
+    const DTYPE: &'static str = "uint8";
+}
+
+macro_rules! define_outputs {
+    ($($name:ident : $t:ty [$($d:tt),*]),* $(,)?) => {
+        /// The caller's output buffers (numpy arrays on the Python side), flat and C-ordered,
+        /// E fleets each.
+        pub struct Outputs<'a> {
+            $(pub $name: &'a mut [$t],)*
+        }
+
+        /// One fleet's share of [`Outputs`].
+        pub struct FleetOut<'a> {
+            $(pub $name: &'a mut [$t],)*
+        }
+
+        /// Owned output buffers, for Rust callers and tests.
+        #[derive(Debug, Clone, PartialEq)]
+        pub struct OwnedOutputs {
+            $(pub $name: Vec<$t>,)*
+        }
+
+        /// (name, numpy dtype, per-fleet shape in the table's symbols) of every output.
+        pub const OUTPUTS: &[(&str, &str, &str)] = &[
+            $((stringify!($name), <$t as Elem>::DTYPE, stringify!($($d),*)),)*
+        ];
+
+        impl Outputs<'_> {
+            /// Every buffer holds `e` fleets' worth.
+            pub fn check(&self, e: usize, d: Dims) -> Result<()> {
+                $(
+                    let want = e * [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>();
+                    if self.$name.len() != want {
+                        return Err(Error::Shape {
+                            what: format!("output buffer {}", stringify!($name)),
+                            expected: format!("{want} elements"),
+                            got: format!("{} elements", self.$name.len()),
+                        });
+                    }
+                )*
+                Ok(())
+            }
+
+            /// One [`FleetOut`] per fleet (lengths checked by [`Outputs::check`]).
+            pub fn split(&mut self, e: usize, d: Dims) -> Vec<FleetOut<'_>> {
+                $(
+                    let mut $name = self.$name.chunks_mut(
+                        [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>(),
+                    );
+                )*
+                (0..e)
+                    .filter_map(|_| Some(FleetOut { $($name: $name.next()?,)* }))
+                    .collect()
+            }
+        }
+
+        impl OwnedOutputs {
+            pub fn new(e: usize, d: Dims) -> Self {
+                Self {
+                    $($name: vec![
+                        <$t>::default();
+                        e * [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>()
+                    ],)*
+                }
+            }
+
+            pub fn view(&mut self) -> Outputs<'_> {
+                Outputs { $($name: &mut self.$name,)* }
+            }
+        }
+    };
+}
+
+for_each_output!(define_outputs);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_shapes_and_checks() {
+        let d = Dims::new(3, 38);
+        let mut o = OwnedOutputs::new(2, d);
+        assert_eq!(o.obs.len(), 2 * 3 * 38);
+        assert_eq!(o.final_info.len(), 2 * (5 * 3 + 5));
+        assert_eq!(o.time.len(), 2);
+        assert_eq!(o.metrics.len(), 2 * N_METRICS);
+        assert!(o.view().check(2, d).is_ok());
+        let e = o.view().check(3, d).unwrap_err().to_string();
+        assert!(e.contains("output buffer obs"), "{e}");
+        let mut v = o.view();
+        let parts = v.split(2, d);
+        assert_eq!(parts.len(), 2);
+        assert_eq!(parts[1].position.len(), 9);
+        let names: Vec<&str> = OUTPUTS.iter().map(|r| r.0).collect();
+        assert_eq!(names.len(), 15);
+        assert!(OUTPUTS.contains(&("obs", "float32", "n, o")));
+        assert!(OUTPUTS.contains(&("done", "bool", "")));
+    }
+}

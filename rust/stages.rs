@@ -1,0 +1,833 @@
+//! One env step of one fleet as a named sequence of free stage functions (SPEC §2–§7):
+//!
+//! ```text
+//! act → disturb → integrate (control + RK4 substeps, floor contact) → events → observe
+//!     → metrics → reward → terminate
+//! ```
+//!
+//! Each stage takes what it reads and writes only what it owns, so each is tested alone
+//! (below). `reset_episode` starts an episode. The batch (`batch.rs`) strings them together.
+
+use nalgebra::{Vector3, Vector4};
+use rand::RngExt;
+use wide::{CmpGt, CmpLe};
+
+use crate::control::{self, PackCtrl};
+use crate::dynamics::{self, lanes_of, Pack, PackParams, RigidState, F, LANES};
+use crate::error::Result;
+use crate::metrics::{self, Metrics};
+use crate::observe::ObsLayout;
+use crate::params::{ActionMode, Airframe, Config, DroneParams, Timing};
+use crate::planner::{cost, LocalView, Neighbour, PlannerConfig};
+use crate::rng::Rng;
+use crate::scenario::disturbance::{self, Gust};
+use crate::scenario::target::TargetState;
+use crate::state::{Clock, Commands, Drones, FleetState, Status, World};
+
+/// Everything the fleets share: the validated config and what is derived from it.
+#[derive(Debug, Clone)]
+pub struct Shared {
+    pub cfg: Config,
+    pub timing: Timing,
+    pub layout: ObsLayout,
+    pub act_dim: usize,
+    pub airframe: Airframe,
+    /// d_ij, flat n×n.
+    pub desired: Vec<f64>,
+    pub planar: bool,
+    pub cos_crash: f64,
+    /// Derived from `cfg` (its `cost`, `pso`, `apf`, `mpc`, `gains`): never set on its own.
+    pub planner: PlannerConfig,
+}
+
+impl Shared {
+    pub fn new(cfg: Config) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            timing: cfg.timing()?,
+            layout: ObsLayout { slots: cfg.slots() },
+            act_dim: cfg.action_dim(),
+            airframe: Airframe::by_name(&cfg.sim.airframe)?,
+            desired: cfg.desired_pairs(),
+            planar: cfg.planar(),
+            cos_crash: cfg.termination.crash_tilt_deg.to_radians().cos(),
+            planner: cfg.planner_config(),
+            cfg,
+        })
+    }
+
+    pub fn n(&self) -> usize {
+        self.cfg.n_agents
+    }
+    pub fn obs_dim(&self) -> usize {
+        self.layout.dim()
+    }
+}
+
+/// Per-step scratch, kept to avoid allocating on the hot path. Never part of the state.
+#[derive(Debug, Clone)]
+pub struct Scratch {
+    view: LocalView,
+    candidates: Vec<(f64, usize)>,
+    pos: Vec<Vector3<f64>>,
+    alive: Vec<bool>,
+    radius: Vec<f64>,
+    pub was_active: Vec<bool>,
+    pub flying: Vec<usize>,
+}
+
+impl Scratch {
+    pub fn new(n: usize, slots: usize) -> Self {
+        Self {
+            view: LocalView {
+                to_target: Vector3::zeros(),
+                velocity: Vector3::zeros(),
+                target_velocity: Vector3::zeros(),
+                target_distance: 0.0,
+                last_h: Vector3::zeros(),
+                neighbours: Vec::with_capacity(slots),
+            },
+            candidates: Vec::with_capacity(n),
+            pos: vec![Vector3::zeros(); n],
+            alive: vec![false; n],
+            radius: vec![0.0; n],
+            was_active: Vec::with_capacity(n),
+            flying: Vec::with_capacity(n),
+        }
+    }
+}
+
+fn sample_start(cfg: &Config, rng: &mut Rng) -> Vec<Vector3<f64>> {
+    let n = cfg.n_agents;
+    let w = cfg.start.half_width;
+    let sep2 = cfg.start.min_separation * cfg.start.min_separation;
+    // Rejection sampling; validate() guarantees the square is roomy enough for this to end
+    // quickly, and a restart after many failures avoids getting stuck on a bad prefix.
+    loop {
+        let mut pts: Vec<Vector3<f64>> = Vec::with_capacity(n);
+        let mut tries = 0;
+        while pts.len() < n && tries < 10_000 {
+            tries += 1;
+            let x = (rng.random::<f64>() * 2.0 - 1.0) * w;
+            let y = (rng.random::<f64>() * 2.0 - 1.0) * w;
+            let p = Vector3::new(x, y, cfg.sim.altitude);
+            if pts.iter().all(|q| (q - p).xy().norm_squared() >= sep2) {
+                pts.push(p);
+            }
+        }
+        if pts.len() == n {
+            return pts;
+        }
+    }
+}
+
+/// Start a new episode: draw parameters, starts, wind and target from the fleet's continuing
+/// scenario stream; everything else back to its initial value. Writes the drones' parameters.
+pub fn reset_episode(sh: &Shared, st: &mut FleetState, params: &mut Vec<DroneParams>) {
+    let cfg = &sh.cfg;
+    let n = sh.n();
+    let rng = &mut st.rng.scenario;
+    // Domain randomisation: nominal·U[1 − s, 1 + s]; always three draws per drone so the rest
+    // of the stream does not shift when a spread is changed.
+    let r = &cfg.randomize;
+    for k in 0..n {
+        let mut scale = |s: f64| 1.0 + s * (2.0 * rng.random::<f64>() - 1.0);
+        st.drones.scales[k] = [scale(r.mass), scale(r.inertia), scale(r.thrust)];
+    }
+    st.drones.params_into(cfg, &sh.airframe, params);
+    let starts = sample_start(cfg, rng);
+    for (i, p) in starts.into_iter().enumerate() {
+        let yaw = if cfg.start.random_yaw {
+            (rng.random::<f64>() * 2.0 - 1.0) * std::f64::consts::PI
+        } else {
+            0.0
+        };
+        st.drones.rigid[i] = RigidState::at_rest(p, yaw);
+        let hover = params[i].hover_thrust();
+        st.drones.motors[i] = Vector4::repeat(hover / 4.0);
+        st.cmd.reference[i] = p;
+        st.cmd.rate_cmd[i] = (hover, Vector3::zeros());
+    }
+    st.world.wind = disturbance::episode_wind(&cfg.disturbance, rng);
+    st.world.target = TargetState::reset(&cfg.target, cfg.sim.altitude, rng);
+    st.world.gusts.iter_mut().for_each(|g| *g = Gust::default());
+    st.drones
+        .status
+        .iter_mut()
+        .for_each(|s| *s = Status::Active);
+    st.cmd.last_h.iter_mut().for_each(|h| *h = Vector3::zeros());
+    st.cmd.action_norm.iter_mut().for_each(|a| *a = 0.0);
+    st.clock = Clock {
+        step_count: 0,
+        time: 0.0,
+        done: false,
+    };
+}
+
+/// Stage 1 — act: turn each live agent's action into the reference it holds for one planning
+/// period (eq. 6), or into thrust/rate commands; a failing member's reference descends.
+pub fn act(
+    sh: &Shared,
+    actions: &[f32],
+    drones: &Drones,
+    params: &[DroneParams],
+    cmd: &mut Commands,
+) {
+    let cfg = &sh.cfg;
+    let a_dim = sh.act_dim;
+    for i in 0..sh.n() {
+        let a = &actions[i * a_dim..(i + 1) * a_dim];
+        let clip = |k: usize| f64::from(a[k]).clamp(-1.0, 1.0);
+        let s = &drones.rigid[i];
+        let status = drones.status[i];
+        cmd.action_norm[i] = if status == Status::Active {
+            (0..a_dim).map(|k| clip(k) * clip(k)).sum::<f64>().sqrt()
+        } else {
+            0.0
+        };
+        match status {
+            Status::Active => match cfg.sim.action_mode {
+                ActionMode::Displacement => {
+                    let hb = cfg.cost.h_box;
+                    let mut h = Vector3::new(clip(0) * hb, clip(1) * hb, 0.0);
+                    let mut y = s.p + h;
+                    if sh.planar {
+                        // 2-D planning: altitude held at the flight altitude (SPEC §3).
+                        y.z = cfg.sim.altitude;
+                    } else {
+                        h.z = clip(2) * hb;
+                        y.z = s.p.z + h.z;
+                    }
+                    cmd.last_h[i] = h;
+                    cmd.reference[i] = y;
+                }
+                ActionMode::ThrustRates => {
+                    let thrust = 0.5 * (clip(0) + 1.0) * params[i].thrust_max;
+                    let rates = Vector3::new(clip(1), clip(2), clip(3)) * cfg.sim.max_rate;
+                    cmd.rate_cmd[i] = (thrust, rates);
+                    cmd.last_h[i] = Vector3::zeros();
+                }
+            },
+            Status::Failing => {
+                // Descend in place at the configured speed; the reference goes a little below
+                // the floor so the drone keeps settling until contact.
+                let z = (cmd.reference[i].z
+                    - cfg.termination.failure_descent_speed * cfg.sim.plan_dt)
+                    .max(-0.3);
+                cmd.reference[i] = Vector3::new(s.p.x, s.p.y, z.min(s.p.z));
+                cmd.last_h[i] = Vector3::zeros();
+            }
+            Status::Landed | Status::Crashed => {}
+        }
+    }
+}
+
+/// Stage 2 — disturb: velocity kicks now, gusts held over the step (SPEC §6). Every drone's
+/// stream advances whatever its status, so streams stay aligned with the step count.
+pub fn disturb(
+    sh: &Shared,
+    status: &[Status],
+    rigid: &mut [RigidState],
+    gusts: &mut [Gust],
+    rngs: &mut [Rng],
+) {
+    let d = &sh.cfg.disturbance;
+    if !d.is_active() {
+        return;
+    }
+    for i in 0..sh.n() {
+        let kick = disturbance::step_events(d, &mut gusts[i], sh.cfg.sim.plan_dt, &mut rngs[i]);
+        if status[i].flying() {
+            rigid[i].v += kick;
+        }
+    }
+}
+
+/// Stage 3 — integrate: controller every `ctrl_every` substeps, motor lag, RK4, floor contact.
+/// The flying drones go through in packs of [`LANES`], one per SIMD lane.
+pub fn integrate(
+    sh: &Shared,
+    drones: &mut Drones,
+    params: &[DroneParams],
+    cmd: &Commands,
+    world: &World,
+    flying: &mut Vec<usize>,
+) {
+    let cfg = &sh.cfg;
+    let t = &sh.timing;
+    let dt = cfg.sim.sim_dt;
+    let (kp, kv) = (F::splat(cfg.gains.kp()), F::splat(cfg.gains.kv()));
+    let k_rate = F::splat(cfg.gains.rate_bandwidth);
+    let lag = cfg.sim.motor_tau > 0.0;
+    let lag_k = F::splat(if lag {
+        1.0 - (-dt / cfg.sim.motor_tau).exp()
+    } else {
+        1.0
+    });
+    let wind = [
+        F::splat(world.wind.x),
+        F::splat(world.wind.y),
+        F::splat(world.wind.z),
+    ];
+    let rates_mode = cfg.sim.action_mode == ActionMode::ThrustRates;
+    flying.clear();
+    flying.extend((0..sh.n()).filter(|&i| drones.status[i].flying()));
+    for group in flying.chunks(LANES) {
+        let len = group.len();
+        // Missing lanes repeat the first drone; their results are never read.
+        let at = |k: usize| group[k.min(len - 1)];
+        let states: [RigidState; LANES] = std::array::from_fn(|k| drones.rigid[at(k)]);
+        let dps: [&DroneParams; LANES] = std::array::from_fn(|k| &params[at(k)]);
+        let pp = PackParams::gather(&dps);
+        let pc = PackCtrl::gather(&dps);
+        let mut pack = Pack::gather(&states);
+        let p_d: [F; 3] = std::array::from_fn(|c| lanes_of(group, |&i| cmd.reference[i][c]));
+        let f_ext: [F; 3] =
+            std::array::from_fn(|c| lanes_of(group, |&i| world.gusts[i].accel[c] * params[i].mass));
+        // Lanes on body-rate commands (active drones in the thrust_rates mode); a failing drone
+        // lands under the position controller whatever the mode.
+        let rate_lane: [bool; LANES] =
+            std::array::from_fn(|k| rates_mode && drones.status[at(k)] == Status::Active);
+        let any_rates = rate_lane.iter().any(|r| *r);
+        let rate_mask = F::new(rate_lane.map(f64::from)).cmp_gt(F::splat(0.5));
+        let thrust_cmd = lanes_of(group, |&i| cmd.rate_cmd[i].0);
+        let w_d: [F; 3] = std::array::from_fn(|c| lanes_of(group, |&i| cmd.rate_cmd[i].1[c]));
+        let mut motors: [F; 4] = std::array::from_fn(|m| lanes_of(group, |&i| drones.motors[i][m]));
+        let mut mcmd = motors;
+        let mut u = control::applied_wrench_pack(&motors, &pc);
+        let mut contact: [Option<(RigidState, bool)>; LANES] = [None; LANES];
+        let mut ctrl_in = 0;
+        for _ in 0..t.substeps {
+            // A countdown rather than `k % ctrl_every`: no integer division per substep.
+            if ctrl_in == 0 {
+                ctrl_in = t.ctrl_every;
+                let mut w = control::position_control_pack(&pack.x, &p_d, kp, kv, &pc);
+                if any_rates {
+                    let tr = control::rate_torque_pack(&pack.x, &w_d, k_rate, &pc);
+                    w.thrust = rate_mask.blend(thrust_cmd, w.thrust);
+                    for c in 0..3 {
+                        w.torque[c] = rate_mask.blend(tr[c], w.torque[c]);
+                    }
+                }
+                mcmd = control::motor_commands_pack(&w, &pc);
+                if !lag {
+                    motors = mcmd;
+                    u = control::applied_wrench_pack(&motors, &pc);
+                }
+            }
+            ctrl_in -= 1;
+            if lag {
+                motors = control::motor_lag_pack(&motors, &mcmd, lag_k);
+                u = control::applied_wrench_pack(&motors, &pc);
+            }
+            pack = dynamics::rk4_pack(&pack, &u, &f_ext, &wind, &pp, dt);
+            if pack.x[2].cmp_le(F::ZERO).any() {
+                // Floor contact: a soft touch is a landing, anything else a crash (SPEC §2).
+                for (k, slot) in contact.iter_mut().enumerate().take(len) {
+                    let s = pack.lane(k);
+                    if slot.is_none() && s.p.z <= 0.0 {
+                        let soft = s.v.norm() <= cfg.termination.landing_speed;
+                        *slot = Some((s, soft));
+                    }
+                }
+                if contact[..len].iter().all(Option::is_some) {
+                    break;
+                }
+            }
+        }
+        for (k, &i) in group.iter().enumerate() {
+            match contact[k] {
+                Some((mut s, soft)) => {
+                    drones.status[i] = if soft {
+                        Status::Landed
+                    } else {
+                        Status::Crashed
+                    };
+                    s.p.z = 0.0;
+                    s.v = Vector3::zeros();
+                    s.w = Vector3::zeros();
+                    drones.rigid[i] = s;
+                    drones.motors[i] = Vector4::zeros();
+                }
+                None => {
+                    drones.rigid[i] = pack.lane(k);
+                    drones.motors[i] = Vector4::from_fn(|m, _| motors[m].as_array_ref()[k]);
+                }
+            }
+        }
+    }
+}
+
+/// Stage 4 — events: the clock, scheduled failures, crashes (arena, tilt), the target's
+/// motion.
+pub fn events(
+    sh: &Shared,
+    clock: &mut Clock,
+    drones: &mut Drones,
+    reference: &mut [Vector3<f64>],
+    target: &mut TargetState,
+    rng: &mut Rng,
+) {
+    let cfg = &sh.cfg;
+    let t0 = clock.time;
+    clock.step_count += 1;
+    clock.time = clock.step_count as f64 * cfg.sim.plan_dt;
+    for f in &cfg.failures {
+        // Fires on the step whose interval (t0, t] holds the failure time (t = 0 included).
+        let due = (f.time > t0 || (f.time == 0.0 && clock.step_count == 1))
+            && f.time <= clock.time + 1e-9;
+        if due && drones.status[f.agent] == Status::Active {
+            drones.status[f.agent] = Status::Failing;
+            reference[f.agent] = drones.rigid[f.agent].p;
+        }
+    }
+    let term = &cfg.termination;
+    let w = term.arena_half_width;
+    for i in 0..sh.n() {
+        if !drones.status[i].flying() {
+            continue;
+        }
+        let s = &mut drones.rigid[i];
+        let out = s.p.x.abs() > w || s.p.y.abs() > w || s.p.z > term.ceiling;
+        if out || dynamics::cos_tilt(&s.q) < sh.cos_crash {
+            drones.status[i] = Status::Crashed;
+            s.v = Vector3::zeros();
+            s.w = Vector3::zeros();
+            drones.motors[i] = Vector4::zeros();
+        }
+    }
+    target.set_time(&cfg.target, clock.time, cfg.sim.plan_dt, rng);
+}
+
+/// Agent i's local view (own state relative to the target, the K nearest neighbours within
+/// range l) into the scratch view.
+fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch) {
+    let n = sh.n();
+    let rigid = &st.drones.rigid;
+    let pi = rigid[i].p;
+    let vi = rigid[i].v;
+    let range = sh.cfg.cost.neighbour_range;
+    let cand = &mut scratch.candidates;
+    cand.clear();
+    for j in 0..n {
+        if j != i {
+            let d = metrics::dist(&(rigid[j].p - pi), sh.planar);
+            if d <= range {
+                cand.push((d, j));
+            }
+        }
+    }
+    // Nearest first; ties broken by index so the order is deterministic.
+    cand.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let v = &mut scratch.view;
+    let target = &st.world.target;
+    v.to_target = target.position - pi;
+    v.velocity = vi;
+    v.target_velocity = target.velocity;
+    v.target_distance = sh.cfg.geometry.target_distance;
+    v.last_h = st.cmd.last_h[i];
+    v.neighbours.clear();
+    for &(_, j) in cand.iter().take(sh.layout.slots) {
+        v.neighbours.push(Neighbour {
+            rel_pos: rigid[j].p - pi,
+            rel_vel: rigid[j].v - vi,
+            desired: sh.desired[i * n + j],
+            alive: st.drones.status[j] == Status::Active,
+        });
+    }
+}
+
+/// Stage 5 — observe: each agent's observation row and its local cost Λ_i(0) (0 for the
+/// agents that are not active).
+pub fn observe(
+    sh: &Shared,
+    st: &FleetState,
+    obs: &mut [f32],
+    cost: &mut [f64],
+    scratch: &mut Scratch,
+) {
+    let o_dim = sh.obs_dim();
+    for i in 0..sh.n() {
+        build_view(sh, st, i, scratch);
+        let row = &mut obs[i * o_dim..(i + 1) * o_dim];
+        write_row(&scratch.view, &st.drones.rigid[i], &sh.layout, row);
+        cost[i] = if st.drones.status[i] == Status::Active {
+            cost::local_cost(&scratch.view, &Vector3::zeros(), &sh.cfg.cost, sh.planar)
+        } else {
+            0.0
+        };
+    }
+}
+
+/// Stage 6 — metrics (SPEC §7): D_T, D_I, d_min, collisions of the live agents; marks each
+/// agent that is part of a colliding pair.
+pub fn metrics(
+    sh: &Shared,
+    drones: &Drones,
+    params: &[DroneParams],
+    target: &TargetState,
+    collided: &mut [bool],
+    scratch: &mut Scratch,
+) -> Metrics {
+    for i in 0..sh.n() {
+        scratch.pos[i] = drones.rigid[i].p;
+        scratch.alive[i] = drones.status[i] == Status::Active;
+        scratch.radius[i] = params[i].body_radius;
+    }
+    metrics::compute(
+        &scratch.pos,
+        &scratch.alive,
+        &scratch.radius,
+        &target.position,
+        sh.planar,
+        collided,
+    )
+}
+
+/// Stage 7 — reward: −scale·Λ_i(0) − effort and speed terms − penalties for live agents; a
+/// crash costs once (on the step it happens). Terminated = no longer active.
+pub fn reward(
+    sh: &Shared,
+    st: &FleetState,
+    was_active: &[bool],
+    collided: &[bool],
+    cost: &[f64],
+    reward: &mut [f32],
+    terminated: &mut [bool],
+) {
+    let r_cfg = &sh.cfg.reward;
+    for i in 0..sh.n() {
+        let mut r = 0.0;
+        match st.drones.status[i] {
+            Status::Active => {
+                r -= r_cfg.scale * cost[i];
+                // Off by default (the paper's cost only); a small effort/speed cost makes a
+                // learned policy settle on the ring instead of drifting along it.
+                r -= r_cfg.action_penalty * st.cmd.action_norm[i];
+                r -= r_cfg.speed_penalty * st.drones.rigid[i].v.norm();
+                if collided[i] {
+                    r -= r_cfg.collision_penalty;
+                }
+            }
+            Status::Crashed if was_active[i] => r -= r_cfg.crash_penalty,
+            _ => {}
+        }
+        reward[i] = r as f32;
+        terminated[i] = st.drones.status[i] != Status::Active;
+    }
+}
+
+/// Stage 8 — terminate: truncation at the episode's end, and whether the episode is over
+/// (time up, or no agent left active). Returns `done`.
+pub fn terminate(sh: &Shared, clock: &Clock, terminated: &[bool], truncated: &mut [bool]) -> bool {
+    let time_up = clock.step_count >= sh.timing.max_steps;
+    for (tr, te) in truncated.iter_mut().zip(terminated) {
+        *tr = time_up && !te;
+    }
+    time_up || terminated.iter().all(|t| *t)
+}
+
+/// Write one observation row from a view and the agent's own rigid state.
+fn write_row(v: &LocalView, s: &RigidState, layout: &ObsLayout, row: &mut [f32]) {
+    let put3 = |row: &mut [f32], o: usize, x: &Vector3<f64>| {
+        row[o] = x.x as f32;
+        row[o + 1] = x.y as f32;
+        row[o + 2] = x.z as f32;
+    };
+    put3(row, ObsLayout::TARGET_OFFSET, &v.to_target);
+    put3(row, ObsLayout::VELOCITY, &v.velocity);
+    let q = &s.q;
+    row[ObsLayout::ATTITUDE] = q.w as f32;
+    row[ObsLayout::ATTITUDE + 1] = q.i as f32;
+    row[ObsLayout::ATTITUDE + 2] = q.j as f32;
+    row[ObsLayout::ATTITUDE + 3] = q.k as f32;
+    put3(row, ObsLayout::ANGULAR_VELOCITY, &s.w);
+    put3(row, ObsLayout::TARGET_VELOCITY, &v.target_velocity);
+    row[ObsLayout::TARGET_DISTANCE] = v.target_distance as f32;
+    put3(row, ObsLayout::LAST_H, &v.last_h);
+    for k in 0..layout.slots {
+        let o = layout.slot_offset(k);
+        let slot = &mut row[o..o + ObsLayout::SLOT];
+        match v.neighbours.get(k) {
+            Some(nb) => {
+                put3(slot, ObsLayout::SLOT_REL_POS, &nb.rel_pos);
+                put3(slot, ObsLayout::SLOT_REL_VEL, &nb.rel_vel);
+                slot[ObsLayout::SLOT_DESIRED] = nb.desired as f32;
+                slot[ObsLayout::SLOT_ALIVE] = f32::from(u8::from(nb.alive));
+                slot[ObsLayout::SLOT_VALID] = 1.0;
+            }
+            None => slot.iter_mut().for_each(|x| *x = 0.0),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::Failure;
+    use crate::scenario;
+
+    fn shared(name: &str, n: usize) -> Shared {
+        Shared::new(scenario::config(name, n).unwrap()).unwrap()
+    }
+
+    /// A fleet of `n` at the start of an episode of scenario `name`.
+    fn fleet(sh: &Shared, seed: u64) -> (FleetState, Vec<DroneParams>) {
+        let mut st = FleetState::new(sh.n(), seed, 0);
+        let mut params = Vec::new();
+        reset_episode(sh, &mut st, &mut params);
+        (st, params)
+    }
+
+    #[test]
+    fn reset_episode_draws_valid_starts_from_the_stream() {
+        let mut cfg = scenario::config("fixed_target", 7).unwrap();
+        cfg.randomize.mass = 0.2;
+        let sh = Shared::new(cfg).unwrap();
+        let (a, pa) = fleet(&sh, 3);
+        let (b, _) = fleet(&sh, 3);
+        let (c, _) = fleet(&sh, 4);
+        assert_eq!(a, b, "same seed, same episode");
+        assert_ne!(a.drones.rigid, c.drones.rigid, "another seed, other starts");
+        let w = sh.cfg.start.half_width;
+        for (i, r) in a.drones.rigid.iter().enumerate() {
+            assert!(r.p.x.abs() <= w && r.p.y.abs() <= w && r.p.z == sh.cfg.sim.altitude);
+            for s in &a.drones.rigid[i + 1..] {
+                assert!((r.p - s.p).norm() >= sh.cfg.start.min_separation);
+            }
+            let m = pa[i].mass / Airframe::ardrone2().mass;
+            assert!((0.8..=1.2).contains(&m) && m != 1.0, "mass scale {m}");
+            assert!((a.drones.motors[i].sum() - pa[i].hover_thrust()).abs() < 1e-12);
+        }
+        assert_eq!(a.clock.step_count, 0);
+        assert!(a.drones.status.iter().all(|s| *s == Status::Active));
+    }
+
+    #[test]
+    fn act_holds_the_displacement_and_lands_failing_members() {
+        let sh = shared("fixed_target", 3);
+        let (mut st, params) = fleet(&sh, 0);
+        st.drones.status[1] = Status::Failing;
+        st.drones.status[2] = Status::Landed;
+        let before = st.cmd.clone();
+        // Agent 0 asks for (+1, −2): clipped to (+1, −1) → h = (0.4, −0.4).
+        let actions = [1.0, -2.0, 0.5, 0.5, 0.3, 0.3];
+        act(&sh, &actions, &st.drones, &params, &mut st.cmd);
+        let p0 = st.drones.rigid[0].p;
+        let y = st.cmd.reference[0];
+        assert!((y.x - (p0.x + 0.4)).abs() < 1e-12 && (y.y - (p0.y - 0.4)).abs() < 1e-12);
+        assert_eq!(y.z, sh.cfg.sim.altitude, "2-D planning holds the altitude");
+        assert!((st.cmd.action_norm[0] - 2f64.sqrt()).abs() < 1e-12);
+        // The failing member descends from its reference at the descent speed, in place.
+        let p1 = st.drones.rigid[1].p;
+        let dz = sh.cfg.termination.failure_descent_speed * sh.cfg.sim.plan_dt;
+        assert!((st.cmd.reference[1].z - (before.reference[1].z - dz)).abs() < 1e-12);
+        assert_eq!(st.cmd.reference[1].xy(), p1.xy());
+        assert_eq!(st.cmd.action_norm[1], 0.0);
+        assert_eq!(
+            st.cmd.reference[2], before.reference[2],
+            "landed: untouched"
+        );
+    }
+
+    #[test]
+    fn disturb_kicks_flying_drones_and_always_advances_streams() {
+        let mut cfg = scenario::config("disturbance", 3).unwrap();
+        cfg.disturbance.impulse_rate = 1e6; // a kick every step
+        let sh = Shared::new(cfg).unwrap();
+        let (mut st, _) = fleet(&sh, 1);
+        st.drones.status[2] = Status::Landed;
+        let v0: Vec<_> = st.drones.rigid.iter().map(|r| r.v).collect();
+        let mut twin = st.rng.disturbance.clone();
+        disturb(
+            &sh,
+            &st.drones.status,
+            &mut st.drones.rigid,
+            &mut st.world.gusts,
+            &mut st.rng.disturbance,
+        );
+        assert!(st.drones.rigid[0].v != v0[0] && st.drones.rigid[1].v != v0[1]);
+        assert_eq!(st.drones.rigid[2].v, v0[2], "a landed drone is not kicked");
+        // Every stream moved by the same number of draws, landed or not.
+        let mut g = [Gust::default(); 3];
+        for i in 0..3 {
+            disturbance::step_events(&sh.cfg.disturbance, &mut g[i], 0.1, &mut twin[i]);
+        }
+        assert_eq!(twin, st.rng.disturbance);
+    }
+
+    #[test]
+    fn integrate_hovers_at_the_reference_and_detects_the_floor() {
+        let sh = shared("fixed_target", 3);
+        let (mut st, params) = fleet(&sh, 2);
+        let p0 = st.drones.rigid[0].p;
+        // Agent 1 falls onto the floor fast (a crash), agent 2 is already landed.
+        st.drones.rigid[1].p.z = 0.01;
+        st.drones.rigid[1].v.z = -3.0;
+        st.drones.status[2] = Status::Landed;
+        let landed = st.drones.rigid[2];
+        let mut flying = Vec::new();
+        for _ in 0..10 {
+            integrate(
+                &sh,
+                &mut st.drones,
+                &params,
+                &st.cmd,
+                &st.world,
+                &mut flying,
+            );
+        }
+        assert!((st.drones.rigid[0].p - p0).norm() < 1e-9, "hover drifted");
+        assert_eq!(st.drones.status[1], Status::Crashed);
+        assert_eq!(st.drones.rigid[1].p.z, 0.0);
+        assert_eq!(
+            st.drones.rigid[2], landed,
+            "landed drones are not integrated"
+        );
+        assert_eq!(flying, vec![0]);
+    }
+
+    #[test]
+    fn events_advance_the_clock_fire_failures_and_crash_drones() {
+        let mut cfg = scenario::config("fixed_target", 3).unwrap();
+        cfg.failures = vec![Failure {
+            agent: 0,
+            time: 0.2,
+        }];
+        let sh = Shared::new(cfg).unwrap();
+        let (mut st, _) = fleet(&sh, 0);
+        st.drones.rigid[1].p.x = sh.cfg.termination.arena_half_width + 0.1;
+        st.drones.rigid[2].q =
+            *nalgebra::UnitQuaternion::from_euler_angles(1.5, 0.0, 0.0).quaternion();
+        let s = &mut st;
+        events(
+            &sh,
+            &mut s.clock,
+            &mut s.drones,
+            &mut s.cmd.reference,
+            &mut s.world.target,
+            &mut s.rng.scenario,
+        );
+        assert_eq!((s.clock.step_count, s.clock.time), (1, 0.1));
+        assert_eq!(
+            s.drones.status,
+            [Status::Active, Status::Crashed, Status::Crashed]
+        );
+        events(
+            &sh,
+            &mut s.clock,
+            &mut s.drones,
+            &mut s.cmd.reference,
+            &mut s.world.target,
+            &mut s.rng.scenario,
+        );
+        assert_eq!(
+            s.drones.status[0],
+            Status::Failing,
+            "fails in the step holding t = 0.2"
+        );
+        assert_eq!(s.cmd.reference[0], s.drones.rigid[0].p);
+    }
+
+    #[test]
+    fn observe_writes_own_block_nearest_neighbours_and_cost() {
+        let mut cfg = scenario::config("fixed_target", 4).unwrap();
+        cfg.geometry.neighbour_slots = Some(3);
+        let sh = Shared::new(cfg).unwrap();
+        let (mut st, _) = fleet(&sh, 0);
+        let z = sh.cfg.sim.altitude;
+        let at = [(0.0, 0.0), (1.0, 0.0), (0.0, 2.0), (30.0, 0.0)];
+        for (r, (x, y)) in st.drones.rigid.iter_mut().zip(at) {
+            r.p = Vector3::new(x, y, z);
+        }
+        st.world.target.position = Vector3::new(3.0, 4.0, z);
+        st.drones.status[3] = Status::Crashed;
+        let o = sh.obs_dim();
+        let mut obs = vec![0.0; 4 * o];
+        let mut cost = vec![0.0; 4];
+        let mut sc = Scratch::new(4, 3);
+        observe(&sh, &st, &mut obs, &mut cost, &mut sc);
+        let row = &obs[..o];
+        assert_eq!(&row[0..3], &[3.0, 4.0, 0.0], "P_d − x_0");
+        let slot = |k: usize| &row[sh.layout.slot_offset(k)..sh.layout.slot_offset(k) + 9];
+        assert_eq!(&slot(0)[0..3], &[1.0, 0.0, 0.0], "nearest first");
+        assert_eq!(&slot(1)[0..3], &[0.0, 2.0, 0.0]);
+        assert_eq!(slot(0)[8], 1.0);
+        assert!(
+            slot(2).iter().all(|x| *x == 0.0),
+            "agent 3 is beyond range l = 5 m"
+        );
+        let view = LocalView::from_obs(row, &sh.layout);
+        let want = cost::local_cost(&view, &Vector3::zeros(), &sh.cfg.cost, true);
+        assert!((cost[0] - want).abs() < 1e-6 * want.max(1.0));
+        assert_eq!(cost[3], 0.0, "no cost for a crashed agent");
+    }
+
+    #[test]
+    fn metrics_of_a_known_formation() {
+        let sh = shared("fixed_target", 3);
+        let (mut st, params) = fleet(&sh, 0);
+        let z = sh.cfg.sim.altitude;
+        for (r, (x, y)) in st
+            .drones
+            .rigid
+            .iter_mut()
+            .zip([(3.0, 0.0), (0.0, 4.0), (0.3, 4.0)])
+        {
+            r.p = Vector3::new(x, y, z);
+        }
+        st.world.target.position = Vector3::new(0.0, 0.0, z);
+        let mut collided = vec![false; 3];
+        let mut sc = Scratch::new(3, 2);
+        let m = metrics(
+            &sh,
+            &st.drones,
+            &params,
+            &st.world.target,
+            &mut collided,
+            &mut sc,
+        );
+        // A = (3, 0), B = (0, 4), C = (0.3, 4) around the origin; B and C 0.3 m apart, closer
+        // than two body radii (0.4 m).
+        let d_t = (3.0 + 4.0 + 0.3f64.hypot(4.0)) / 3.0;
+        let d_i = (5.0 + 2.7f64.hypot(4.0) + 0.3) / 3.0;
+        assert!((m.d_t - d_t).abs() < 1e-12, "D_T {} != {d_t}", m.d_t);
+        assert!((m.d_i - d_i).abs() < 1e-12, "D_I {} != {d_i}", m.d_i);
+        assert!((m.d_min - 0.3).abs() < 1e-12);
+        assert_eq!(m.collisions, 1);
+        assert_eq!(collided, [false, true, true]);
+    }
+
+    #[test]
+    fn reward_and_terminate() {
+        let sh = shared("fixed_target", 3);
+        let (mut st, _) = fleet(&sh, 0);
+        st.drones.status = vec![Status::Active, Status::Crashed, Status::Crashed];
+        st.cmd.action_norm[0] = 0.5;
+        let was_active = [true, true, false];
+        let cost = [2.0, 0.0, 0.0];
+        let collided = [true, false, false];
+        let (mut r, mut term, mut trunc) = (vec![0.0; 3], vec![false; 3], vec![false; 3]);
+        reward(&sh, &st, &was_active, &collided, &cost, &mut r, &mut term);
+        let c = &sh.cfg.reward;
+        assert_eq!(r[0], (-c.scale * 2.0 - c.collision_penalty) as f32);
+        assert_eq!(r[1], -c.crash_penalty as f32, "crashing costs once");
+        assert_eq!(r[2], 0.0, "already crashed: no cost");
+        assert_eq!(term, [false, true, true]);
+        st.clock.step_count = sh.timing.max_steps - 1;
+        assert!(!terminate(&sh, &st.clock, &term, &mut trunc));
+        assert_eq!(trunc, [false; 3]);
+        st.clock.step_count = sh.timing.max_steps;
+        assert!(terminate(&sh, &st.clock, &term, &mut trunc));
+        assert_eq!(
+            trunc,
+            [true, false, false],
+            "only the live agent is truncated"
+        );
+        st.clock.step_count = 1;
+        assert!(
+            terminate(&sh, &st.clock, &[true; 3], &mut trunc),
+            "no agent left"
+        );
+    }
+}

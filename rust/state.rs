@@ -1,0 +1,169 @@
+//! A fleet's state as a value (SPEC §1): everything that decides its future and nothing else —
+//! the drones, what they were commanded, the scenario's running parts, the clock and the
+//! positions of every random stream. Outputs and scratch live elsewhere (`batch`), so a state
+//! can be saved, restored, cloned into another fleet or sent to a file and the continuation is
+//! bit-identical.
+
+use nalgebra::{Vector3, Vector4};
+use serde::{Deserialize, Serialize};
+
+use crate::dynamics::RigidState;
+use crate::params::{Airframe, Config, DroneParams};
+use crate::rng::{self, Rng, Stream};
+use crate::scenario::disturbance::Gust;
+use crate::scenario::target::TargetState;
+
+/// An agent's life cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[repr(u8)]
+pub enum Status {
+    /// Flying and planning (δ_i = 1).
+    Active = 0,
+    /// Failed (δ_i = 0) and descending to land (§4.5).
+    Failing = 1,
+    /// On the floor, motors off.
+    Landed = 2,
+    /// Hit the floor too fast, tilted past the limit or left the arena.
+    Crashed = 3,
+}
+
+impl Status {
+    /// In the air: integrated, disturbed, and a physical body for the others.
+    pub fn flying(self) -> bool {
+        matches!(self, Self::Active | Self::Failing)
+    }
+}
+
+/// The physical drones, one entry per agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Drones {
+    pub rigid: Vec<RigidState>,
+    /// Actual motor thrusts, N.
+    pub motors: Vec<Vector4<f64>>,
+    /// This episode's domain-randomisation factors (mass, inertia, thrust); the drones'
+    /// [`DroneParams`] are derived from them.
+    pub scales: Vec<[f64; 3]>,
+    pub status: Vec<Status>,
+}
+
+impl Drones {
+    /// Each drone's parameters for this episode, into `out` (a pure function of the config
+    /// and `scales`, so a restored state needs no more).
+    pub fn params_into(&self, cfg: &Config, af: &Airframe, out: &mut Vec<DroneParams>) {
+        out.clear();
+        out.extend(self.scales.iter().map(|&[m, j, t]| {
+            DroneParams::new(af, &cfg.gains, cfg.sim.motor_tau, m, j, t)
+                .with_heading(cfg.sim.heading)
+        }));
+    }
+}
+
+/// What each agent was last commanded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Commands {
+    /// Held position reference Y_i (eq. 6), m.
+    pub reference: Vec<Vector3<f64>>,
+    /// Last displacement command h_i, m.
+    pub last_h: Vec<Vector3<f64>>,
+    /// ‖a_i‖₂ of the last (clipped, normalised) action, for the reward's effort term.
+    pub action_norm: Vec<f64>,
+    /// `thrust_rates` mode: collective thrust (N) and body rates (rad/s).
+    pub rate_cmd: Vec<(f64, Vector3<f64>)>,
+}
+
+/// The scenario's running parts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct World {
+    pub target: TargetState,
+    /// This episode's steady wind, m/s.
+    pub wind: Vector3<f64>,
+    /// Each drone's active gust.
+    pub gusts: Vec<Gust>,
+}
+
+/// The episode clock.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Clock {
+    pub step_count: usize,
+    /// Simulated time since the episode started, s.
+    pub time: f64,
+    /// The episode ended on the last step (in next-step mode it awaits its reset).
+    pub done: bool,
+}
+
+/// Every random stream of one fleet, at its current position (SPEC §5 seeding).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Streams {
+    /// Starts, randomised parameters, wind, target walk.
+    pub scenario: Rng,
+    /// One per agent: impulses and gusts.
+    pub disturbance: Vec<Rng>,
+    /// One per agent: the planner's (PSO particles).
+    pub planner: Vec<Rng>,
+}
+
+impl Streams {
+    /// Fleet `fleet`'s streams under `seed` (keyed, so independent of threads and batch size).
+    pub fn new(seed: u64, fleet: u64, n: usize) -> Self {
+        let n = n as u64;
+        Self {
+            scenario: rng::stream(seed, fleet, rng::FLEET, Stream::Scenario),
+            disturbance: (0..n)
+                .map(|i| rng::stream(seed, fleet, i, Stream::Disturbance))
+                .collect(),
+            planner: (0..n)
+                .map(|i| rng::stream(seed, fleet, i, Stream::Planner))
+                .collect(),
+        }
+    }
+}
+
+/// One fleet's whole state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FleetState {
+    pub clock: Clock,
+    pub drones: Drones,
+    pub cmd: Commands,
+    pub world: World,
+    pub rng: Streams,
+}
+
+impl FleetState {
+    /// A fleet of `n` drones at rest at the origin with fresh streams; `stages::reset_episode`
+    /// then starts its first episode.
+    pub fn new(n: usize, seed: u64, fleet: u64) -> Self {
+        Self {
+            clock: Clock {
+                step_count: 0,
+                time: 0.0,
+                done: false,
+            },
+            drones: Drones {
+                rigid: vec![RigidState::at_rest(Vector3::zeros(), 0.0); n],
+                motors: vec![Vector4::zeros(); n],
+                scales: vec![[1.0; 3]; n],
+                status: vec![Status::Active; n],
+            },
+            cmd: Commands {
+                reference: vec![Vector3::zeros(); n],
+                last_h: vec![Vector3::zeros(); n],
+                action_norm: vec![0.0; n],
+                rate_cmd: vec![(0.0, Vector3::zeros()); n],
+            },
+            world: World {
+                target: TargetState {
+                    position: Vector3::zeros(),
+                    velocity: Vector3::zeros(),
+                    leg: 0,
+                },
+                wind: Vector3::zeros(),
+                gusts: vec![Gust::default(); n],
+            },
+            rng: Streams::new(seed, fleet, n),
+        }
+    }
+
+    pub fn n(&self) -> usize {
+        self.drones.rigid.len()
+    }
+}
