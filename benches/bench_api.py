@@ -26,8 +26,8 @@ import gymnasium as gym
 import numpy as np
 
 import uav_env
-from uav_env.env import parallel_env
-from uav_env.registration import register_envs
+from uav_env.envs.pettingzoo import parallel_env
+from uav_env.envs.registration import register_envs
 
 
 def median_rate(run: Callable[[], int], runs: int) -> float:
@@ -148,7 +148,7 @@ def main() -> None:
     print(f"  make_vec VectorEnv                   {r_vec * e * n:12,.0f} agent-steps/s")
     print(f"  ratio make_vec / raw                 {ratio:12.2f}")
     try:
-        from uav_env.vector import vec_env
+        from uav_env.envs.sb3 import vec_env
 
         raw_s = uav_env.FleetBatch(e, "fixed_target", n, seed=0, autoreset="same_step")
         raw_s.reset(seed=0)

@@ -46,10 +46,10 @@ from train_ppo import (
     train,
 )
 
-from uav_env.evaluate import final_errors
-from uav_env.experiments import simulate
+from uav_env.eval.evaluate import final_errors
+from uav_env.eval.experiments import simulate
 from uav_env.experts import PSOExpert
-from uav_env.policies import SB3Policy
+from uav_env.learn.policies import SB3Policy
 
 
 def collect(

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import sys
 
-from uav_env.evaluate import main
+from uav_env.eval.evaluate import main
 
 if __name__ == "__main__":
     sys.exit(main())

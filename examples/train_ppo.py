@@ -2,16 +2,16 @@
 
 Every (fleet, agent) is one slot of ``uav_env.vec_env`` and one shared policy acts for all of
 them from local observations. By default the policy reads them through
-:class:`uav_env.features.FormationFeatures` (the cost's distance errors, neighbour slots pooled
-symmetrically; raw SI units, so VecNormalize normalises rewards only), and the training reward
-is the env's with φ = |e| and a small action-norm cost (:data:`TRAIN_REWARD`); ``--extractor
+:class:`uav_env.learn.features.FormationFeatures` (the cost's distance errors, neighbour slots
+pooled symmetrically; raw SI units, so VecNormalize normalises rewards only), and the training
+reward is the env's with φ = |e| and a small action-norm cost (:data:`TRAIN_REWARD`); ``--extractor
 mlp`` and ``--paper-reward`` give the plain MLP and the env's own reward.
 
     python examples/train_ppo.py --scenario fixed_target --n-agents 3 --timesteps 6000000 \
         --seed 0 --out runs/ppo_fixed_target
 
 Writes to --out: ``final_model.zip`` + ``vecnormalize.pkl`` (load both with
-``uav_env.policies.load_policy``), ``best_model.zip`` + ``best_vecnormalize.pkl`` (best
+``uav_env.learn.policies.load_policy``), ``best_model.zip`` + ``best_vecnormalize.pkl`` (best
 periodic evaluation against PSO), ``checkpoints/``, ``tb/`` (tensorboard --logdir), and
 ``run.json`` (command, seed, hyperparameters, wall time, samples/s, env-time fraction,
 evaluation history).
@@ -47,9 +47,9 @@ from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
 
 import uav_env
-from uav_env.evaluate import comparison_callback
-from uav_env.features import FormationFeatures
-from uav_env.vector import mixed_vec_env, vec_env
+from uav_env.envs.sb3 import mixed_vec_env, vec_env
+from uav_env.eval.evaluate import comparison_callback
+from uav_env.learn.features import FormationFeatures
 
 # VecNormalize warns about the unbounded Box observation space; the env is in SI units.
 warnings.filterwarnings("ignore", message=".*infinity.*")
@@ -221,7 +221,7 @@ def build_env(
     """uav_env VecEnv → EnvTimer → VecMonitor → VecNormalize; returns (top, timer, raw).
 
     With `mix`, the fleets are split evenly over `scenario` and the `mix` scenarios
-    (:func:`uav_env.vector.mixed_vec_env`)."""
+    (:func:`uav_env.envs.sb3.mixed_vec_env`)."""
     if mix:
         raw: Any = mixed_vec_env(
             [scenario, *mix], num_fleets, n_agents, seed, env_threads, **config
@@ -247,7 +247,7 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         "log_std_init": hp["log_std_init"],
     }
     if hp["extractor"] == "formation":
-        # Distance-error features, slot-symmetric (uav_env.features); π and V each get their
+        # Distance-error features, slot-symmetric (uav_env.learn.features); π and V each get their
         # own, like their own MLPs.
         policy_kwargs.update(
             features_extractor_class=FormationFeatures,

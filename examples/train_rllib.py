@@ -12,7 +12,7 @@
 Each iteration prints the agent steps sampled, agent steps/s, the mean return per agent and
 the fleets' final D_T and D_I. Every --checkpoint-every iterations (and at the end) it writes
 ``<out>/checkpoint_<iter>`` (RLlib's checkpoint plus ``uav_env_rllib.json``); ``<out>/final``
-is the last one. Load one as a batch policy with ``uav_env.rllib.load_policy(path)``; at the
+is the last one. Load one as a batch policy with ``uav_env.envs.rllib.load_policy(path)``; at the
 end the script flies it on --eval-runs seeded runs beside PSO, APF and MPC (the same initial
 conditions) and prints the table (``--eval-runs 0`` skips that).
 
@@ -33,7 +33,7 @@ from typing import Any
 import ray
 
 import uav_env
-from uav_env.rllib import BACKENDS, POLICY_MODES, load_policy, ppo_config, save_checkpoint
+from uav_env.envs.rllib import BACKENDS, POLICY_MODES, load_policy, ppo_config, save_checkpoint
 
 
 def build_config(args: argparse.Namespace, **over: Any) -> Any:
@@ -78,7 +78,7 @@ def progress_line(r: dict[str, Any], wall: float) -> str:
 
 def evaluate_policy(args: argparse.Namespace, ckpt: Path) -> str:
     """The trained policy beside the experts on the same seeded runs (a markdown table)."""
-    from uav_env.experiments import markdown_table, simulate, summarise
+    from uav_env.eval.experiments import markdown_table, simulate, summarise
 
     rows = []
     pols: dict[str, Any] = {e: e for e in args.experts}

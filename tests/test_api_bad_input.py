@@ -23,10 +23,10 @@ from uav_env import (
     UnknownAgentError,
     UnknownScenarioError,
 )
-from uav_env.env import env as aec_env
-from uav_env.env import parallel_env
-from uav_env.gym_env import UavGymEnv, UavVectorEnv
-from uav_env.registration import register_envs
+from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv
+from uav_env.envs.pettingzoo import env as aec_env
+from uav_env.envs.pettingzoo import parallel_env
+from uav_env.envs.registration import register_envs
 
 register_envs()
 
@@ -134,7 +134,7 @@ BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
     [
         parallel_env,
         UavGymEnv,
-        lambda **k: UavVectorEnv(num_envs=2, **k),
+        lambda **k: UavGymVectorEnv(num_envs=2, **k),
         lambda **k: gym.make("uav_env/FixedTarget-v0", **k),
     ],
     ids=["parallel_env", "gym", "vector", "gym.make"],
@@ -189,7 +189,7 @@ VEC_BAD_STEP: list[tuple[str, Any, type[Exception], str]] = [
     ("case", "action", "err", "match"), VEC_BAD_STEP, ids=[c[0] for c in VEC_BAD_STEP]
 )
 def test_vector_bad_actions(case: str, action: Any, err: type, match: str) -> None:
-    e, twin = UavVectorEnv(2, seed=0, num_threads=1), UavVectorEnv(2, seed=0, num_threads=1)
+    e, twin = UavGymVectorEnv(2, seed=0, num_threads=1), UavGymVectorEnv(2, seed=0, num_threads=1)
     e.reset(seed=1)
     twin.reset(seed=1)
     with pytest.raises(err, match=match):
@@ -217,7 +217,7 @@ VEC_BAD_RESET: list[tuple[str, dict, type[Exception], str]] = [
     ("case", "kwargs", "err", "match"), VEC_BAD_RESET, ids=[c[0] for c in VEC_BAD_RESET]
 )
 def test_vector_bad_reset(case: str, kwargs: dict, err: type, match: str) -> None:
-    e, twin = UavVectorEnv(2, seed=0, num_threads=1), UavVectorEnv(2, seed=0, num_threads=1)
+    e, twin = UavGymVectorEnv(2, seed=0, num_threads=1), UavGymVectorEnv(2, seed=0, num_threads=1)
     for x in (e, twin):
         x.reset(seed=1)
         x.step(np.zeros((2, 6), np.float32))
@@ -229,14 +229,14 @@ def test_vector_bad_reset(case: str, kwargs: dict, err: type, match: str) -> Non
 
 def test_vector_bad_mode_and_order() -> None:
     with pytest.raises(ConfigError, match=r"AutoresetMode\.NEXT_STEP"):
-        UavVectorEnv(2, autoreset_mode="sometimes")
-    e = UavVectorEnv(2, seed=0)
+        UavGymVectorEnv(2, autoreset_mode="sometimes")
+    e = UavGymVectorEnv(2, seed=0)
     with pytest.raises(StateError, match="call reset"):
         e.step(np.zeros((2, 6)))
     with pytest.raises(StateError, match="partial reset"):
         e.reset(options={"reset_mask": np.ones(2, bool)})
     with pytest.raises(ConfigError, match="num_threads"):
-        UavVectorEnv(2, num_threads=0)
+        UavGymVectorEnv(2, num_threads=0)
 
 
 # --- SB3 VecEnv -----------------------------------------------------------------------------
@@ -244,7 +244,7 @@ def test_vector_bad_mode_and_order() -> None:
 
 def test_sb3_bad_input() -> None:
     pytest.importorskip("stable_baselines3")
-    from uav_env.vector import vec_env
+    from uav_env.envs.sb3 import vec_env
 
     e, twin = vec_env(2, n_agents=2, seed=0), vec_env(2, n_agents=2, seed=0)
     with pytest.raises(StateError, match="call reset"):

@@ -11,8 +11,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from uav_env.gym_env import UavGymEnv, UavVectorEnv
-from uav_env.registration import GYM_IDS, register_envs
+from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv
+from uav_env.envs.registration import GYM_IDS, register_envs
 
 register_envs()  # `import uav_env` does this once the package exports it
 
@@ -36,7 +36,7 @@ def test_check_env(env_id: str) -> None:
 
 
 def test_centralised_view_matches_pettingzoo() -> None:
-    from uav_env.env import parallel_env
+    from uav_env.envs.pettingzoo import parallel_env
 
     g = gym.make("uav_env/MemberFailure-v0", n_agents=3, seed=0)
     p = parallel_env("member_failure", 3, seed=0)
@@ -64,7 +64,7 @@ def test_centralised_view_matches_pettingzoo() -> None:
 
 def test_make_vec_is_native() -> None:
     v = make_vec(num_envs=4, seed=0)
-    assert isinstance(v.unwrapped, UavVectorEnv) and not isinstance(v, SyncVectorEnv)
+    assert isinstance(v.unwrapped, UavGymVectorEnv) and not isinstance(v, SyncVectorEnv)
     assert v.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
     assert v.num_envs == 4 and v.observation_space.shape == (4, 3 * 38)
     assert v.action_space.shape == (4, 6)
@@ -186,7 +186,7 @@ def test_public_exports_and_registration_on_import() -> None:
 
     import uav_env
 
-    assert uav_env.parallel_env is not None and uav_env.UavVectorEnv is UavVectorEnv
+    assert uav_env.parallel_env is not None and uav_env.UavGymVectorEnv is UavGymVectorEnv
     code = "import uav_env, gymnasium as g; print(sorted(i for i in g.registry if 'uav_env' in i))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == str(sorted(GYM_IDS))

@@ -11,7 +11,7 @@ import pytest
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 import uav_env
-from uav_env.env import UavParallelEnv, env, parallel_env
+from uav_env.envs.pettingzoo import UavParallelEnv, env, parallel_env
 
 
 @pytest.fixture(autouse=True)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import uav_env
-from uav_env.experiments import run_metrics, simulate
+from uav_env.eval.experiments import run_metrics, simulate
 from uav_env.experts import APFExpert, MPCExpert, PSOExpert, make_expert
 
 D_P = 1.9
@@ -14,7 +14,7 @@ D_IJ = 2 * 1.9 * np.cos(np.pi / 6)
 
 
 @pytest.fixture(scope="module")
-def pso_fixed() -> uav_env.experiments.Trace:
+def pso_fixed() -> uav_env.eval.experiments.Trace:
     return simulate("pso", "fixed_target", runs=20, seed=0)
 
 

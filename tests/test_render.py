@@ -13,8 +13,8 @@ import pytest
 from PIL import Image
 
 import uav_env
-from uav_env.env import parallel_env
-from uav_env.registration import register_envs
+from uav_env.envs.pettingzoo import parallel_env
+from uav_env.envs.registration import register_envs
 from uav_env.render import FleetRenderer, record_episode, write_video
 
 register_envs()

@@ -13,7 +13,7 @@ pytest.importorskip("ray.rllib", reason="Ray RLlib not installed (pip install -e
 import ray
 from ray.rllib.utils.pre_checks.env import check_multiagent_environments
 
-from uav_env.rllib import (
+from uav_env.envs.rllib import (
     FleetMultiAgentEnv,
     PettingZooFleetEnv,
     is_checkpoint,
@@ -145,14 +145,14 @@ def test_ppo_train_checkpoint_restore_evaluate(local_ray, tmp_path) -> None:
     act = policy(np.zeros((2, 3, policy.observation_dim), np.float32))
     assert act.shape == (2, 3, 2) and np.all(np.abs(act) <= 1)
     try:  # `uav-env eval`'s code path when this build has it; simulate() is what it calls
-        from uav_env.evaluate import evaluate
+        from uav_env.eval.evaluate import evaluate
     except ImportError:
         evaluate = None
     if evaluate is not None:
         ev = evaluate({"pso": "pso", "rllib": policy}, ["fixed_target"], runs=1, figures=False)
         tr = ev.traces["fixed_target"][1]
     else:
-        from uav_env.experiments import simulate
+        from uav_env.eval.experiments import simulate
 
         tr = simulate(policy, "fixed_target", runs=1, seed=0, name=policy.name)
     assert tr.planner == "rllib_ppo" or tr.planner == "rllib"

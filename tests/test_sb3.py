@@ -17,9 +17,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
 import uav_env
+from uav_env.envs.registration import GYM_IDS, register_envs
+from uav_env.envs.sb3 import UavSB3VecEnv, vec_env
 from uav_env.experts import make_expert
-from uav_env.registration import GYM_IDS, register_envs
-from uav_env.vector import UavVecEnv, vec_env
 
 register_envs()
 
@@ -105,7 +105,7 @@ def test_attr_methods_and_images() -> None:
     assert len(images) == 4 and images[0] is images[1] and images[0].shape == (480, 480, 3)
     assert v.render().shape[2] == 3
     clone = cloudpickle.loads(cloudpickle.dumps(v))
-    assert isinstance(clone, UavVecEnv) and clone.num_envs == 4
+    assert isinstance(clone, UavSB3VecEnv) and clone.num_envs == 4
 
 
 def test_vecnormalize_vecmonitor_ppo() -> None:
@@ -158,7 +158,7 @@ def test_shared_infos_are_read_only_and_done_infos_writable() -> None:
 
 
 def test_mixed_vec_env_is_its_parts_side_by_side() -> None:
-    from uav_env.vector import MixedVecEnv, _part_seed, mixed_vec_env
+    from uav_env.envs.sb3 import MixedVecEnv, _part_seed, mixed_vec_env
 
     mix = mixed_vec_env(["fixed_target", "member_failure"], 3, n_agents=3, seed=11, num_threads=1)
     assert mix.num_envs == 9 and [p.num_fleets for p in mix.parts] == [2, 1]

@@ -15,9 +15,9 @@ pytest.importorskip("stable_baselines3")
 
 import torch
 
-from uav_env.evaluate import evaluate, final_errors, summary_row
-from uav_env.experiments import simulate
-from uav_env.policies import (
+from uav_env.eval.evaluate import evaluate, final_errors, summary_row
+from uav_env.eval.experiments import simulate
+from uav_env.learn.policies import (
     SB3Policy,
     load_policy,
     load_shipped_policy,
@@ -128,7 +128,7 @@ def test_same_seed_trains_the_same_policy(tmp_path: Path) -> None:
 
 def test_formation_features_are_exact_and_slot_symmetric() -> None:
     from uav_env import FleetBatch
-    from uav_env.features import OWN_DIM, SLOT_DIM, FormationFeatures, slot_count
+    from uav_env.learn.features import OWN_DIM, SLOT_DIM, FormationFeatures, slot_count
 
     b = FleetBatch(4, "fixed_target", n_agents=4, seed=3, num_threads=1)
     obs = b.reset(seed=3)
@@ -226,7 +226,7 @@ def test_normalisation_matches_vecnormalize(tmp_path: Path) -> None:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from uav_env.vector import vec_env
+    from uav_env.envs.sb3 import vec_env
 
     env = VecNormalize(vec_env(2, "fixed_target", 3, seed=0, num_threads=1))
     obs = env.reset()
@@ -265,7 +265,7 @@ def test_clear_error_without_sb3(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_eval_cli(tmp_path: Path) -> None:
-    from uav_env.evaluate import main
+    from uav_env.eval.evaluate import main
 
     assert (
         main(
@@ -293,7 +293,7 @@ def test_eval_cli(tmp_path: Path) -> None:
 def test_cli_eval_and_paper_with_the_shipped_policy(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from uav_env.cli import main
+    from uav_env.eval.cli import main
 
     args = ["--scenarios", "fixed_target", "--runs", "2", "--no-figures", "--quiet"]
     assert main(["eval", "--experts", "pso", "--shipped", "--out", str(tmp_path / "e"), *args]) == 0

@@ -7,9 +7,12 @@ distributed PSO path planner of Liu et al., "A multi-UAV distributed path planni
 
 from __future__ import annotations
 
+from uav_env import _compat
 from uav_env._core import __version__
 from uav_env.batch import EXPERTS, SCENARIOS, STATUS, FleetBatch, resolved_config
-from uav_env.env import UavParallelEnv, env, parallel_env
+from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv, UavVectorEnv
+from uav_env.envs.pettingzoo import UavParallelEnv, env, parallel_env
+from uav_env.envs.registration import GYM_IDS, register_envs
 from uav_env.errors import (
     ConfigError,
     InputTypeError,
@@ -20,8 +23,6 @@ from uav_env.errors import (
     UnknownAgentError,
     UnknownScenarioError,
 )
-from uav_env.gym_env import UavGymEnv, UavVectorEnv
-from uav_env.registration import GYM_IDS, register_envs
 from uav_env.render import FleetRenderer, record_episode
 
 __all__ = [
@@ -38,6 +39,7 @@ __all__ = [
     "StateError",
     "UavEnvError",
     "UavGymEnv",
+    "UavGymVectorEnv",
     "UavParallelEnv",
     "UavVectorEnv",
     "UnknownAgentError",
@@ -51,13 +53,16 @@ __all__ = [
 ]
 
 register_envs()
+# The 0.1 module paths (uav_env.env, uav_env.vector, ...) stay importable as aliases.
+_compat.install()
 
 
 def __getattr__(name: str) -> object:
-    # The SB3 VecEnv (uav_env.vec_env, uav_env.UavVecEnv) loads lazily, and stays out of
-    # __all__: importing stable-baselines3 imports torch (seconds), and SB3 is an extra.
-    if name in ("UavVecEnv", "vec_env"):
-        from uav_env import vector
+    # The SB3 VecEnv (uav_env.vec_env, uav_env.UavSB3VecEnv and its 0.1 name UavVecEnv) loads
+    # lazily, and stays out of __all__: importing stable-baselines3 imports torch (seconds),
+    # and SB3 is an extra.
+    if name in ("UavSB3VecEnv", "UavVecEnv", "vec_env"):
+        from uav_env.envs import sb3
 
-        return getattr(vector, name)
+        return getattr(sb3, name)
     raise AttributeError(f"module 'uav_env' has no attribute {name!r}")

@@ -27,7 +27,7 @@ from PIL import Image, ImageDraw
 
 from uav_env.errors import ConfigError, StateError
 
-__all__ = ["FleetRenderer", "HumanWindow", "record_episode", "write_video"]
+__all__ = ["FleetRenderMixin", "FleetRenderer", "HumanWindow", "record_episode", "write_video"]
 
 #: Render modes every uav_env env supports.
 RENDER_MODES: tuple[str, ...] = ("human", "rgb_array")
@@ -192,6 +192,87 @@ class FleetRenderer:
     def draw_batch(self, batch: Any, fleet: int = 0) -> NDArray[np.uint8]:
         """One frame of fleet `fleet` of a :class:`uav_env.FleetBatch`."""
         return self.draw(batch.global_state()[fleet], batch.status[fleet], float(batch.time[fleet]))
+
+
+def renderer_for(batch: Any) -> FleetRenderer:
+    """A renderer sized for a batch's geometry (its ring radius d_p and start square)."""
+    cfg = batch.config
+    return FleetRenderer(
+        target_distance=float(cfg["target_distance"]),
+        min_half_width=float(cfg["start_half_width"]) + 1.0,
+    )
+
+
+class FleetRenderMixin:
+    """Rendering and closing for every env facade over a :class:`~uav_env.FleetBatch`.
+
+    The host sets ``render_mode`` (checked by :func:`check_render_mode`), ``_batch`` and
+    ``metadata["render_fps"]``. The mixin gives single-fleet envs their ``render()`` (fleet
+    0's frame, or shown in a window) and ``close()``; vector envs override ``render`` and use
+    the helpers. Renderers (one per fleet, each keeps its fleet's trails) and the window are
+    created on first use, so an env that never renders pays nothing.
+    """
+
+    render_mode: str | None
+    metadata: dict[str, Any]
+    _batch: Any
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """A top-down frame (``"rgb_array"``), or draw it in a window (``"human"``)."""
+        if not self._check_can_render():
+            return None
+        return self._present(self._fleet_frame(0))
+
+    def close(self) -> None:
+        """Close the render window, if any (safe to call twice)."""
+        self._close_window()
+
+    def _check_can_render(self) -> bool:
+        if self.render_mode is None:
+            warnings.warn(
+                f"{type(self).__name__}.render() called without a render_mode; build the env "
+                "with render_mode='rgb_array' or 'human'",
+                stacklevel=3,
+            )
+            return False
+        return True
+
+    def _renderers(self) -> list[FleetRenderer]:
+        rs: list[FleetRenderer] | None = self.__dict__.get("_fleet_renderers")
+        if rs is None:
+            rs = [renderer_for(self._batch) for _ in range(self._batch.num_fleets)]
+            self.__dict__["_fleet_renderers"] = rs
+        return rs
+
+    def _fleet_frame(self, fleet: int) -> NDArray[np.uint8]:
+        return self._renderers()[fleet].draw_batch(self._batch, fleet)
+
+    def _fleet_frames(self) -> list[NDArray[np.uint8]]:
+        """One frame per fleet (the state is read from Rust once for all of them)."""
+        b = self._batch
+        state, status, time = b.global_state(), b.status, b.time
+        return [
+            r.draw(state[e], status[e], float(time[e])) for e, r in enumerate(self._renderers())
+        ]
+
+    def _present(self, frame: NDArray[np.uint8]) -> NDArray[np.uint8] | None:
+        """`frame` in ``"rgb_array"`` mode; shown in the window (and None) in ``"human"``."""
+        if self.render_mode != "human":
+            return frame
+        self._show(frame)
+        return None
+
+    def _show(self, frame: NDArray[np.uint8]) -> None:
+        window: HumanWindow | None = self.__dict__.get("_window")
+        if window is None:
+            window = self.__dict__["_window"] = HumanWindow(fps=self.metadata["render_fps"])
+        window.show(frame)
+
+    def _close_window(self) -> None:
+        # __dict__: close() also runs when __init__ raised before anything was set.
+        window: HumanWindow | None = self.__dict__.pop("_window", None)
+        if window is not None:
+            window.close()
 
 
 _NON_INTERACTIVE = ("agg", "pdf", "ps", "svg", "cairo", "template", "pgf")

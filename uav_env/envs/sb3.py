@@ -18,9 +18,9 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from uav_env.batch import FleetBatch, PicklesByConstructor, _new_seed, as_float32, check_seed
 from uav_env.errors import ConfigError, NonFiniteError, ShapeError, StateError
-from uav_env.render import FleetRenderer, HumanWindow, check_render_mode
+from uav_env.render import FleetRenderMixin, check_render_mode
 
-__all__ = ["MixedVecEnv", "ReadOnlyInfo", "UavVecEnv", "mixed_vec_env", "vec_env"]
+__all__ = ["MixedVecEnv", "ReadOnlyInfo", "UavSB3VecEnv", "UavVecEnv", "mixed_vec_env", "vec_env"]
 
 
 class ReadOnlyInfo(dict):
@@ -50,7 +50,7 @@ class ReadOnlyInfo(dict):
 _SHARED_INFOS = np.array([ReadOnlyInfo(active=False), ReadOnlyInfo(active=True)], dtype=object)
 
 
-class UavVecEnv(PicklesByConstructor, VecEnv):
+class UavSB3VecEnv(PicklesByConstructor, FleetRenderMixin, VecEnv):
     """E fleets of n drones as an SB3 ``VecEnv`` of E·n slots (one per agent).
 
     Args:
@@ -134,8 +134,6 @@ class UavVecEnv(PicklesByConstructor, VecEnv):
         self._frozen = np.zeros((n_slots, b.obs_dim), np.float32)
         self._actions: NDArray[np.float32] | None = None
         self._needs_reset = True
-        self._renderers: list[FleetRenderer] = []
-        self._window: HumanWindow | None = None
 
     # --- stepping -------------------------------------------------------------------------
 
@@ -218,12 +216,6 @@ class UavVecEnv(PicklesByConstructor, VecEnv):
         self._active = fleet_done | (before & ~died)
         return obs, rewards, dones, infos
 
-    def close(self) -> None:
-        """Close the render window, if any (safe to call twice)."""
-        if self._window is not None:
-            self._window.close()
-            self._window = None
-
     # --- slot views -----------------------------------------------------------------------
 
     def _indices(self, indices: VecEnvIndices) -> list[int]:
@@ -283,20 +275,6 @@ class UavVecEnv(PicklesByConstructor, VecEnv):
         """(E·n,): slots whose agent is flying in the current episode (a copy)."""
         return self._active.copy()
 
-    def _fleet_frames(self) -> list[NDArray[np.uint8]]:
-        b = self._batch
-        if not self._renderers:
-            cfg = b.config
-            self._renderers = [
-                FleetRenderer(
-                    target_distance=float(cfg["target_distance"]),
-                    min_half_width=float(cfg["start_half_width"]) + 1.0,
-                )
-                for _ in range(self.num_fleets)
-            ]
-        state, status, time = b.global_state(), b.status, b.time
-        return [r.draw(state[e], status[e], float(time[e])) for e, r in enumerate(self._renderers)]
-
     def get_images(self) -> Sequence[NDArray[np.uint8] | None]:
         """One frame per slot (its fleet's; drawn once per fleet) in ``"rgb_array"`` mode."""
         if self.render_mode != "rgb_array":
@@ -308,7 +286,7 @@ class UavVecEnv(PicklesByConstructor, VecEnv):
         frames = self._fleet_frames()
         return [frames[k // self.n_agents] for k in range(self.num_envs)]
 
-    def render(self, mode: str | None = None) -> NDArray[np.uint8] | None:
+    def render(self, mode: str | None = None) -> NDArray[np.uint8] | None:  # type: ignore[override]
         """Tile of the fleets' frames (``"rgb_array"``) or fleet 0 in a window (``"human"``)."""
         mode = mode or self.render_mode
         if self.render_mode is None or mode not in ("human", "rgb_array"):
@@ -319,18 +297,17 @@ class UavVecEnv(PicklesByConstructor, VecEnv):
             )
             return None
         if self.render_mode == "human":
-            frame = self._fleet_frames()[0]
-            if self._window is None:
-                self._window = HumanWindow(fps=self.metadata["render_fps"])
-            self._window.show(frame)
+            self._show(self._fleet_frame(0))
             return None
         big = tile_images(self._fleet_frames())
         if mode == "human":
-            if self._window is None:
-                self._window = HumanWindow(fps=self.metadata["render_fps"])
-            self._window.show(big)
+            self._show(big)
             return None
         return big
+
+
+#: The 0.1 name of :class:`UavSB3VecEnv`.
+UavVecEnv = UavSB3VecEnv
 
 
 def vec_env(
@@ -341,9 +318,9 @@ def vec_env(
     num_threads: int | None = None,
     render_mode: str | None = None,
     **config: Any,
-) -> UavVecEnv:
-    """An SB3 ``VecEnv`` with one slot per (fleet, agent); see :class:`UavVecEnv`."""
-    return UavVecEnv(num_fleets, scenario, n_agents, seed, num_threads, render_mode, **config)
+) -> UavSB3VecEnv:
+    """An SB3 ``VecEnv`` with one slot per (fleet, agent); see :class:`UavSB3VecEnv`."""
+    return UavSB3VecEnv(num_fleets, scenario, n_agents, seed, num_threads, render_mode, **config)
 
 
 def _part_seed(seed: int, k: int) -> int:
@@ -352,14 +329,14 @@ def _part_seed(seed: int, k: int) -> int:
 
 
 class MixedVecEnv(VecEnv):
-    """Several :class:`UavVecEnv` side by side as one SB3 ``VecEnv`` (slots concatenated in
+    """Several :class:`UavSB3VecEnv` side by side as one SB3 ``VecEnv`` (slots concatenated in
     order), to train one shared policy on several scenarios at once.
 
     The parts must have the same observation and action spaces (same n_agents and neighbour
     slots). Each part keeps its own batch, autoreset and render; ``seed(s)`` reseeds part k
     with a seed derived from (s, k), so the same seed gives the same mixture."""
 
-    def __init__(self, parts: Sequence[UavVecEnv]) -> None:
+    def __init__(self, parts: Sequence[UavSB3VecEnv]) -> None:
         if not parts:
             raise ShapeError("MixedVecEnv needs at least one part")
         first = parts[0]
@@ -413,9 +390,9 @@ class MixedVecEnv(VecEnv):
         for p in self.parts:
             p.close()
 
-    def _by_part(self, indices: VecEnvIndices) -> list[tuple[UavVecEnv, list[int]]]:
+    def _by_part(self, indices: VecEnvIndices) -> list[tuple[UavSB3VecEnv, list[int]]]:
         idx = self.parts[0]._indices(indices) if indices is not None else range(self.num_envs)
-        out: list[tuple[UavVecEnv, list[int]]] = []
+        out: list[tuple[UavSB3VecEnv, list[int]]] = []
         for i in idx:
             if not 0 <= i < self.num_envs:
                 raise ShapeError(f"slot index {i} out of range [0, {self.num_envs})")

@@ -15,7 +15,7 @@ default) or one per fleet member ``"uav_{i}"`` (``policies="per_agent"``; member
 fleet maps to the same module)::
 
     import ray
-    from uav_env.rllib import ppo_config
+    from uav_env.envs.rllib import ppo_config
     ray.init(num_cpus=2)
     algo = ppo_config("fixed_target", n_agents=3, num_fleets=16).build_algo()
     algo.train()
@@ -23,7 +23,7 @@ fleet maps to the same module)::
     pol = load_policy("/tmp/ckpt")          # obs (E, n, O) -> actions (E, n, A)
 
 A loaded :class:`RLlibPolicy` is a batch policy like the experts' names and SB3 policies, so
-``uav_env.experiments.simulate(pol, ...)`` and ``uav_env.evaluate.evaluate`` fly it on the
+``uav_env.eval.experiments.simulate(pol, ...)`` and ``uav_env.eval.evaluate.evaluate`` fly it on the
 same seeded runs as PSO, APF and MPC. Needs ``pip install 'uav_env[rllib]'``.
 """
 
@@ -44,12 +44,12 @@ try:
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 except ImportError as e:  # pragma: no cover - depends on the install
     raise ImportError(
-        "uav_env.rllib needs Ray RLlib: pip install 'uav_env[rllib]' "
+        "uav_env.envs.rllib needs Ray RLlib: pip install 'uav_env[rllib]' "
         "(or pip install -e '.[rllib]' from a checkout)"
     ) from e
 
 from uav_env.batch import FleetBatch, as_float32
-from uav_env.env import fleet_spaces, parallel_env
+from uav_env.envs.pettingzoo import fleet_spaces, parallel_env
 from uav_env.errors import ConfigError, ShapeError, UnknownAgentError
 
 __all__ = [

@@ -3,8 +3,8 @@
 Every policy flies the same seeded runs (run k of a scenario is fleet k of a batch built with
 the same seed), so a table compares planners on identical initial conditions::
 
-    from uav_env.evaluate import evaluate
-    from uav_env.policies import load_policy
+    from uav_env.eval.evaluate import evaluate
+    from uav_env.learn.policies import load_policy
     ev = evaluate({"pso": "pso", "apf": "apf", "ppo": load_policy("runs/ppo/final_model.zip")},
                   scenarios=["fixed_target"], runs=20, seed=0, out="eval_results")
     print(ev.markdown)
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from uav_env.batch import SCENARIOS
-from uav_env.experiments import (
+from uav_env.eval.experiments import (
     PAPER_FIGURES,
     Policy,
     Trace,
@@ -71,7 +71,7 @@ def final_errors(tr: Trace) -> dict[str, float]:
 
 
 def summary_row(tr: Trace) -> dict[str, str]:
-    """:func:`uav_env.experiments.summarise` plus the mean final errors ``err D_T`` =
+    """:func:`uav_env.eval.experiments.summarise` plus the mean final errors ``err D_T`` =
     |D_T − d_p| and ``err D_I`` = |D_I − d_ij| (what the learned-vs-PSO comparison is judged
     on)."""
     row = summarise(tr)
@@ -114,7 +114,7 @@ def evaluate(
     Args:
         policies: label → expert name (``"pso"``, ``"apf"``, ``"mpc"``) or a policy mapping
             observations (E, n, O) to actions (E, n, A), e.g. an
-            :class:`~uav_env.policies.SB3Policy`.
+            :class:`~uav_env.learn.policies.SB3Policy`.
         scenarios: scenario names.
         runs, seed, n_agents: the runs; every policy sees the same initial conditions.
         out: directory for ``report.md`` and the figures (None: write nothing).
@@ -194,7 +194,7 @@ def comparison_callback(
     """
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from uav_env.policies import SB3Policy
+    from uav_env.learn.policies import SB3Policy
 
     ref = final_errors(simulate(expert, scenario, runs, seed, n_agents, **config))
 
@@ -307,7 +307,7 @@ def _is_rllib_checkpoint(path: str) -> bool:
     """A directory RLlib wrote (needs the ``[rllib]`` extra to load)."""
     if not Path(path).is_dir():
         return False
-    from uav_env import rllib
+    from uav_env.envs import rllib
 
     return rllib.is_checkpoint(path)
 
@@ -320,7 +320,7 @@ def policies_from_args(args: argparse.Namespace) -> dict[str, str | Policy]:
     if args.shipped or args.model:
         import torch
 
-        from uav_env.policies import load_policy, load_shipped_policy
+        from uav_env.learn.policies import load_policy, load_shipped_policy
 
         torch.set_num_threads(args.torch_threads)
         if args.shipped:
@@ -331,7 +331,7 @@ def policies_from_args(args: argparse.Namespace) -> dict[str, str | Policy]:
                 label, rest = Path(spec).stem, spec
             path, _, stats = rest.partition(":")
             if _is_rllib_checkpoint(path):
-                from uav_env import rllib
+                from uav_env.envs import rllib
 
                 pols[label] = rllib.load_policy(path, name=label)
             else:

@@ -10,9 +10,10 @@ id                                      scenario
 ``uav_env/MemberFailure-v0``            ``member_failure``
 ======================================  ====================
 
-``gymnasium.make(id, n_agents=..., seed=..., **config)`` builds :class:`~uav_env.gym_env.UavGymEnv`;
-``gymnasium.make_vec(id, num_envs=E, vectorization_mode="vector_entry_point", ...)`` builds the
-native :class:`~uav_env.gym_env.UavVectorEnv`.
+``gymnasium.make(id, n_agents=..., seed=..., **config)`` builds
+:class:`~uav_env.envs.gymnasium.UavGymEnv`; ``gymnasium.make_vec(id, num_envs=E,
+vectorization_mode="vector_entry_point", ...)`` builds the native
+:class:`~uav_env.envs.gymnasium.UavGymVectorEnv`.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def register_envs() -> None:
             continue
         gymnasium.register(
             id=env_id,
-            entry_point="uav_env.gym_env:UavGymEnv",
-            vector_entry_point="uav_env.gym_env:UavVectorEnv",
+            entry_point="uav_env.envs.gymnasium:UavGymEnv",
+            vector_entry_point="uav_env.envs.gymnasium:UavGymVectorEnv",
             kwargs={"scenario": scenario},
         )

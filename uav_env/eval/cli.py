@@ -65,7 +65,7 @@ def _demo(args: argparse.Namespace) -> int:
 def _paper(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from uav_env.experiments import (
+    from uav_env.eval.experiments import (
         PAPER_FIGURES,
         markdown_table,
         plot_scenario,
@@ -79,7 +79,7 @@ def _paper(args: argparse.Namespace) -> int:
     policies: dict = {}
     if "ppo" in planners:
         try:
-            from uav_env.policies import load_shipped_policy
+            from uav_env.learn.policies import load_shipped_policy
 
             policies["ppo"] = load_shipped_policy("ppo")
             if policies["ppo"].observation_dim != FleetBatch(1, n_agents=args.n_agents).obs_dim:
@@ -159,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_paper)
-    from uav_env.evaluate import add_arguments, run_cli
+    from uav_env.eval.evaluate import add_arguments, run_cli
 
     e = sub.add_parser("eval", help="evaluate saved SB3 models and the experts on the scenarios")
     add_arguments(e)

@@ -17,16 +17,16 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import logger, spaces
+from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
 from uav_env.batch import FleetBatch, PicklesByConstructor, as_float32, check_seed
 from uav_env.errors import ConfigError, InputTypeError, NonFiniteError, ShapeError, StateError
-from uav_env.render import RENDER_MODES, FleetRenderer, HumanWindow, check_render_mode
+from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
 
-__all__ = ["UavGymEnv", "UavVectorEnv"]
+__all__ = ["UavGymEnv", "UavGymVectorEnv", "UavVectorEnv"]
 
 _METRICS = ("d_t", "d_i", "d_min", "collisions")
 
@@ -71,15 +71,9 @@ def _infos(b: FleetBatch, rewards: NDArray[np.float32], terminated: NDArray[np.b
     return out
 
 
-def _renderer_for(b: FleetBatch) -> FleetRenderer:
-    cfg = b.config
-    return FleetRenderer(
-        target_distance=float(cfg["target_distance"]),
-        min_half_width=float(cfg["start_half_width"]) + 1.0,
-    )
-
-
-class UavGymEnv(PicklesByConstructor, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+class UavGymEnv(
+    PicklesByConstructor, FleetRenderMixin, gym.Env[NDArray[np.float32], NDArray[np.float32]]
+):
     """One fleet as a centralised Gymnasium env (see the module docstring for the view).
 
     Args:
@@ -120,8 +114,6 @@ class UavGymEnv(PicklesByConstructor, gym.Env[NDArray[np.float32], NDArray[np.fl
             "render_fps": round(1.0 / float(b.config["plan_dt"])),
         }
         self._needs_reset = True
-        self._renderer: FleetRenderer | None = None
-        self._window: HumanWindow | None = None
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -171,28 +163,6 @@ class UavGymEnv(PicklesByConstructor, gym.Env[NDArray[np.float32], NDArray[np.fl
         """The underlying one-fleet :class:`~uav_env.FleetBatch`."""
         return self._batch
 
-    def render(self) -> NDArray[np.uint8] | None:  # type: ignore[override]
-        """A top-down frame (``"rgb_array"``), or draw it in a window (``"human"``)."""
-        if self.render_mode is None:
-            logger.warn("render() called without a render_mode; pass render_mode= to make()")
-            return None
-        if self._renderer is None:
-            self._renderer = _renderer_for(self._batch)
-        frame = self._renderer.draw_batch(self._batch, 0)
-        if self.render_mode == "human":
-            if self._window is None:
-                self._window = HumanWindow(fps=self.metadata["render_fps"])
-            self._window.show(frame)
-            return None
-        return frame
-
-    def close(self) -> None:
-        """Close the render window, if any (safe to call twice)."""
-        # getattr: close() also runs when __init__ raised before the window slot existed.
-        if getattr(self, "_window", None) is not None:
-            self._window.close()
-            self._window = None
-
 
 def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
     if isinstance(mode, AutoresetMode):
@@ -213,7 +183,7 @@ _CORE_MODE = {
 }
 
 
-class UavVectorEnv(PicklesByConstructor, VectorEnv):
+class UavGymVectorEnv(PicklesByConstructor, FleetRenderMixin, VectorEnv):
     """E fleets as a native Gymnasium ``VectorEnv`` backed by one :class:`~uav_env.FleetBatch`.
 
     Each sub-env is the centralised view of :class:`UavGymEnv`; one batch step is one Rust
@@ -296,8 +266,6 @@ class UavVectorEnv(PicklesByConstructor, VectorEnv):
         self._needs_reset = True
         # DISABLED mode: envs whose episode ended and that were not reset yet.
         self._ended = np.zeros(self.num_envs, np.bool_)
-        self._renderers: list[FleetRenderer] = []
-        self._window: HumanWindow | None = None
 
     def reset(
         self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
@@ -404,29 +372,21 @@ class UavVectorEnv(PicklesByConstructor, VectorEnv):
         """The underlying :class:`~uav_env.FleetBatch`."""
         return self._batch
 
-    def render(self) -> tuple[NDArray[np.uint8], ...] | None:
+    def render(self) -> tuple[NDArray[np.uint8], ...] | None:  # type: ignore[override]
         """One frame per env (``"rgb_array"``), or env 0 in a window (``"human"``)."""
-        if self.render_mode is None:
-            logger.warn("render() called without a render_mode; pass render_mode= to make_vec()")
+        if not self._check_can_render():
             return None
-        if not self._renderers:
-            self._renderers = [_renderer_for(self._batch) for _ in range(self.num_envs)]
         if self.render_mode == "human":
-            frame = self._renderers[0].draw_batch(self._batch, 0)
-            if self._window is None:
-                self._window = HumanWindow(fps=self.metadata["render_fps"])
-            self._window.show(frame)
-            return None
-        state = self._batch.global_state()
-        status = self._batch.status
-        time = self._batch.time
-        return tuple(
-            r.draw(state[e], status[e], float(time[e])) for e, r in enumerate(self._renderers)
-        )
+            return self._present(self._fleet_frame(0))
+        return tuple(self._fleet_frames())
+
+    # Gymnasium's close() (it sets ``closed``, then calls close_extras), not the mixin's.
+    close = VectorEnv.close
 
     def close_extras(self, **kwargs: Any) -> None:
         """Close the render window, if any."""
-        # getattr: close() also runs when __init__ raised before the window slot existed.
-        if getattr(self, "_window", None) is not None:
-            self._window.close()
-            self._window = None
+        self._close_window()
+
+
+#: The 0.1 name of :class:`UavGymVectorEnv`.
+UavVectorEnv = UavGymVectorEnv

@@ -19,14 +19,14 @@ from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
-from gymnasium import logger, spaces
+from gymnasium import spaces
 from numpy.typing import NDArray
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from uav_env.batch import STATUS, FleetBatch, PicklesByConstructor, check_seed
 from uav_env.errors import InputTypeError, NonFiniteError, ShapeError, StateError, UnknownAgentError
-from uav_env.render import RENDER_MODES, FleetRenderer, HumanWindow, check_render_mode
+from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
 
 __all__ = ["UavParallelEnv", "env", "parallel_env"]
 
@@ -62,7 +62,9 @@ def fleet_spaces(batch: FleetBatch) -> tuple[spaces.Box, spaces.Box]:
     return obs, act
 
 
-class UavParallelEnv(PicklesByConstructor, ParallelEnv[AgentID, ObsType, ActionType]):
+class UavParallelEnv(
+    PicklesByConstructor, FleetRenderMixin, ParallelEnv[AgentID, ObsType, ActionType]
+):
     """One fleet of n quadrotors as a PettingZoo ``ParallelEnv``.
 
     Args:
@@ -120,10 +122,6 @@ class UavParallelEnv(PicklesByConstructor, ParallelEnv[AgentID, ObsType, ActionT
         cfg = b.config
         self._plan_dt = float(cfg["plan_dt"])
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self._plan_dt)}
-        self._target_distance = float(cfg["target_distance"])
-        self._start_half_width = float(cfg["start_half_width"])
-        self._renderer: FleetRenderer | None = None
-        self._window: HumanWindow | None = None
 
     # --- spaces ---------------------------------------------------------------------------
 
@@ -277,32 +275,6 @@ class UavParallelEnv(PicklesByConstructor, ParallelEnv[AgentID, ObsType, ActionT
     def batch(self) -> FleetBatch:
         """The underlying one-fleet :class:`~uav_env.FleetBatch` (its buffers are views)."""
         return self._batch
-
-    # --- rendering ------------------------------------------------------------------------
-
-    def render(self) -> NDArray[np.uint8] | None:
-        """A top-down frame (``"rgb_array"``), or draw it in a window (``"human"``)."""
-        if self.render_mode is None:
-            logger.warn("render() called without a render_mode; pass render_mode= to the env")
-            return None
-        if self._renderer is None:
-            self._renderer = FleetRenderer(
-                target_distance=self._target_distance,
-                min_half_width=self._start_half_width + 1.0,
-            )
-        frame = self._renderer.draw_batch(self._batch, 0)
-        if self.render_mode == "human":
-            if self._window is None:
-                self._window = HumanWindow(fps=self.metadata["render_fps"])
-            self._window.show(frame)
-            return None
-        return frame
-
-    def close(self) -> None:
-        """Close the render window, if any (safe to call twice)."""
-        if self._window is not None:
-            self._window.close()
-            self._window = None
 
     def __repr__(self) -> str:
         return f"UavParallelEnv(scenario={self._batch.scenario!r}, n_agents={self._batch.n_agents})"

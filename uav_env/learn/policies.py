@@ -3,11 +3,11 @@
 A :class:`SB3Policy` maps raw observations (SI units) of any leading shape, e.g. (E, n, O), to
 actions (E, n, A): it applies the VecNormalize observation statistics the model was trained
 with, then the model's deterministic action. So it plugs into
-:func:`uav_env.experiments.simulate` and :func:`uav_env.evaluate.evaluate` like an expert
+:func:`uav_env.eval.experiments.simulate` and :func:`uav_env.eval.evaluate.evaluate` like an expert
 name::
 
-    from uav_env.policies import load_shipped_policy
-    from uav_env.experiments import simulate, summarise
+    from uav_env.learn.policies import load_shipped_policy
+    from uav_env.eval.experiments import simulate, summarise
     ppo = load_shipped_policy()              # PPO, fixed_target, n = 3 (uav_env/data/)
     print(summarise(simulate(ppo, "fixed_target", runs=20, seed=0, name="ppo")))
 
