@@ -27,6 +27,7 @@ from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv
 from uav_env.envs.pettingzoo import env as aec_env
 from uav_env.envs.pettingzoo import parallel_env
 from uav_env.envs.registration import register_envs
+from uav_env.experts import make_expert
 
 register_envs()
 
@@ -122,7 +123,7 @@ BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"seed": -3}, ConfigError, "must be in"),
     ({"render_mode": "ascii"}, ConfigError, "expected None or one of"),
     ({"sim_dt": -1.0}, ConfigError, "must be a finite number > 0"),
-    ({"no_such_field": 1}, ConfigError, "expected one of"),
+    ({"no_such_field": 1}, ConfigError, "unexpected keyword argument 'no_such_field'"),
     ({"gains": {"zeta": "x"}}, ConfigError, "expected f64"),
     ({"gains": {"zetta": 1.0}}, ConfigError, "expected one of"),
 ]
@@ -142,6 +143,58 @@ BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
 def test_bad_config(factory: Callable[..., Any], kwargs: dict, err: type, match: str) -> None:
     with pytest.raises(err, match=match):
         factory(**kwargs)
+
+
+def _constructors() -> list[tuple[str, Callable[..., Any]]]:
+    """Every public constructor that forwards keyword arguments to the configuration."""
+    out: list[tuple[str, Callable[..., Any]]] = [
+        ("FleetBatch", uav_env.FleetBatch),
+        ("resolved_config", uav_env.resolved_config),
+        ("parallel_env", parallel_env),
+        ("env", aec_env),
+        ("UavParallelEnv", uav_env.UavParallelEnv),
+        ("UavGymEnv", UavGymEnv),
+        ("UavGymVectorEnv", lambda **k: UavGymVectorEnv(2, **k)),
+        ("UavGymEnv", lambda **k: gym.make("uav_env/FixedTarget-v0", **k)),
+        (
+            "UavGymVectorEnv",
+            lambda **k: gym.make_vec(
+                "uav_env/FixedTarget-v0", 2, vectorization_mode="vector_entry_point", **k
+            ),
+        ),
+        ("PSOExpert", lambda **k: make_expert("pso", **k)),
+        ("MPCExpert", lambda **k: make_expert("mpc", **k)),
+    ]
+    try:
+        from uav_env.envs import sb3
+    except ImportError:  # SB3 is an extra; its constructors are checked where it is installed
+        return out
+    out += [
+        ("vec_env", sb3.vec_env),
+        ("UavSB3VecEnv", sb3.UavSB3VecEnv),
+        ("mixed_vec_env", lambda **k: sb3.mixed_vec_env(["fixed_target"], 1, **k)),
+    ]
+    return out
+
+
+@pytest.mark.parametrize(("owner", "factory"), _constructors(), ids=lambda x: str(x)[:20])
+def test_unknown_keyword_is_a_type_error(owner: str, factory: Callable[..., Any]) -> None:
+    # TorchRL's GymEnv probes `frameskip` and retries without it on exactly this wording.
+    with pytest.raises(
+        TypeError, match=rf"^{owner}\(\) got an unexpected keyword argument 'frameskip'"
+    ):
+        factory(frameskip=4)
+    with pytest.raises(uav_env.UnknownArgumentError, match="did you mean 'sim_dt'") as e:
+        factory(sim_dtt=0.01)
+    assert isinstance(e.value, ConfigError) and isinstance(e.value, TypeError)
+    assert "plan_dt" in str(e.value)  # the valid fields are listed
+
+
+def test_torchrl_frameskip_probe_wording() -> None:
+    # The substring TorchRL's GymEnv looks for (torchrl/envs/libs/gym.py).
+    with pytest.raises(TypeError) as e:
+        gym.make("uav_env/MemberFailure-v0", frameskip=1)
+    assert "unexpected keyword argument 'frameskip'" in str(e.value)
 
 
 # --- Gymnasium single env -------------------------------------------------------------------

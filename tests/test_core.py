@@ -135,7 +135,8 @@ class TestBadInput:
     @pytest.mark.parametrize(
         ("config", "message"),
         [
-            ({"sim_dtt": 0.01}, "unknown field `sim_dtt`"),
+            ({"sim_dtt": 0.01}, "unexpected keyword argument 'sim_dtt'; did you mean 'sim_dt'"),
+            ({"gains": {"zetta": 1.0}}, "unknown field `zetta`"),
             ({"sim_dt": -1.0}, "sim_dt = -1 must be a finite number > 0"),
             ({"plan_dt": 0.1234}, "plan_dt = 0.1234 must be a whole multiple"),
             ({"airframe": "dji"}, "valid airframes are: ardrone2, cf2x"),

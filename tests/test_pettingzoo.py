@@ -8,7 +8,15 @@ import warnings
 
 import numpy as np
 import pytest
-from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
+from pettingzoo.test import (
+    api_test,
+    max_cycles_test,
+    parallel_api_test,
+    parallel_seed_test,
+    performance_benchmark,
+    render_test,
+    seed_test,
+)
 
 import uav_env
 from uav_env.envs.pettingzoo import UavParallelEnv, env, parallel_env
@@ -27,13 +35,79 @@ def test_parallel_api(scenario: str, n: int) -> None:
     parallel_api_test(parallel_env(scenario, n, seed=n), num_cycles=1000)
 
 
-@pytest.mark.parametrize("scenario", ["fixed_target", "member_failure"])
+# PettingZoo's own battery, on both envs, for every scenario.
+
+
+@pytest.mark.parametrize("scenario", uav_env.SCENARIOS)
 def test_aec_api(scenario: str) -> None:
     api_test(env(scenario, 3, seed=0), num_cycles=400)
 
 
-def test_pettingzoo_seed_test() -> None:
-    parallel_seed_test(lambda: parallel_env("disturbance", 3))
+@pytest.mark.parametrize("scenario", uav_env.SCENARIOS)
+def test_pettingzoo_seed_tests(scenario: str) -> None:
+    # Both only compare short stretches (parallel_seed_test the first step, see
+    # test_multi_step_determinism for 400 steps with a reset).
+    seed_test(lambda: env(scenario, 3), num_cycles=100)
+    parallel_seed_test(lambda: parallel_env(scenario, 3), num_cycles=100)
+
+
+class _Module:
+    """A scenario's envs as the module PettingZoo's max_cycles_test expects."""
+
+    def __init__(self, scenario: str) -> None:
+        self.scenario = scenario
+
+    def parallel_env(self, **kwargs: object) -> UavParallelEnv:
+        return parallel_env(self.scenario, 3, seed=0, **kwargs)
+
+    def env(self, **kwargs: object) -> object:
+        return env(self.scenario, 3, seed=0, **kwargs)
+
+
+@pytest.mark.parametrize("scenario", uav_env.SCENARIOS)
+def test_pettingzoo_max_cycles_test(scenario: str) -> None:
+    max_cycles_test(_Module(scenario))
+
+
+@pytest.mark.parametrize("scenario", uav_env.SCENARIOS)
+def test_pettingzoo_render_test(scenario: str) -> None:
+    with warnings.catch_warnings():
+        # "human" on a headless (Agg) backend draws nothing and says so.
+        warnings.filterwarnings("ignore", message=".*interactive matplotlib backend.*")
+        render_test(lambda render_mode=None: env(scenario, 3, seed=0, render_mode=render_mode))
+
+
+@pytest.mark.parametrize("scenario", uav_env.SCENARIOS)
+def test_pettingzoo_performance_benchmark(scenario: str, capsys: pytest.CaptureFixture) -> None:
+    # Runs for 5 s (PettingZoo's fixed budget) and prints its rates.
+    performance_benchmark(env(scenario, 3, seed=0))
+    out = capsys.readouterr().out
+    turns = float(out.split(" turns per second")[0].split()[-1])
+    assert "Finished performance benchmark" in out and turns > 1000, out
+
+
+def test_max_cycles_sets_the_episode_length() -> None:
+    e = parallel_env("switching_target", 2, seed=0, max_cycles=7)
+    assert e.max_cycles == e.batch.max_steps == 7
+    assert e.batch.config["episode_time"] == pytest.approx(7 * e.batch.config["plan_dt"])
+    e.reset(seed=0)
+    for k in range(1, 8):
+        _, _, term, trunc, _ = e.step({a: np.zeros(2, np.float32) for a in e.agents})
+        assert all(trunc.values()) == (k == 7) and not any(term.values())
+    assert e.agents == []
+    clone = pickle.loads(pickle.dumps(e))
+    assert (
+        clone.max_cycles == 7
+        and clone.batch.config["episode_time"] == e.batch.config["episode_time"]
+    )
+    cfg = uav_env.resolved_config("fixed_target")
+    assert parallel_env("fixed_target").max_cycles == round(cfg["episode_time"] / cfg["plan_dt"])
+    with pytest.raises(uav_env.ConfigError, match="max_cycles and episode_time"):
+        parallel_env(max_cycles=5, episode_time=2.0)
+    with pytest.raises(uav_env.ConfigError, match="max_cycles = 0"):
+        env(max_cycles=0)
+    with pytest.raises(uav_env.InputTypeError, match="max_cycles must be an int"):
+        parallel_env(max_cycles=2.5)
 
 
 def _assert_same(a: object, b: object) -> None:
@@ -96,7 +170,10 @@ def test_member_failure_agent_leaves() -> None:
             assert e.agents == ["uav_0", "uav_1", "uav_2"]
         if k == 30:
             assert term == {"uav_0": True, "uav_1": False, "uav_2": False}
-            assert infos["uav_0"]["alive"] is False and infos["uav_0"]["status"] == "failing"
+            assert (
+                infos["uav_0"]["alive"] is False
+                and uav_env.STATUS_NAMES[infos["uav_0"]["status"]] == "failing"
+            )
             assert e.agents == ["uav_1", "uav_2"]
     # Actions for a done agent are ignored rather than rejected.
     e.step({"uav_0": zero, "uav_1": zero, "uav_2": zero})
@@ -168,3 +245,27 @@ def test_expert_actions_dict_or_not_implemented() -> None:
         raise
     assert set(acts) == set(e.agents)
     e.step(acts)
+
+
+def _is_numeric(v: object) -> bool:
+    if isinstance(v, np.ndarray):
+        return v.dtype.kind in "biuf"
+    return isinstance(v, (bool, int, float, np.bool_, np.integer, np.floating))
+
+
+@pytest.mark.parametrize("scenario", uav_env.SCENARIOS)
+def test_every_info_is_numeric(scenario: str) -> None:
+    # Libraries turn infos into tensors (TorchRL's PettingZooWrapper): no strings.
+    e = parallel_env(scenario, 3, seed=0)
+    _, infos = e.reset(seed=0)
+    seen_status: set[int] = set()
+    for _ in range(60):
+        for info in infos.values():
+            assert all(_is_numeric(v) for v in info.values()), info
+            seen_status.add(info["status"])
+        if not e.agents:
+            break
+        _, _, _, _, infos = e.step({a: e.action_space(a).sample() for a in e.agents})
+    assert seen_status <= set(range(len(uav_env.STATUS_NAMES)))
+    if scenario == "member_failure":
+        assert uav_env.STATUS_NAMES.index("failing") in seen_status

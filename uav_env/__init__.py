@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from uav_env import _compat
 from uav_env._core import __version__
-from uav_env.batch import EXPERTS, SCENARIOS, STATUS, FleetBatch, resolved_config
+from uav_env.batch import EXPERTS, SCENARIOS, STATUS, STATUS_NAMES, FleetBatch, resolved_config
 from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv, UavVectorEnv
 from uav_env.envs.pettingzoo import UavParallelEnv, env, parallel_env
 from uav_env.envs.registration import GYM_IDS, register_envs
@@ -21,6 +21,7 @@ from uav_env.errors import (
     StateError,
     UavEnvError,
     UnknownAgentError,
+    UnknownArgumentError,
     UnknownScenarioError,
 )
 from uav_env.render import FleetRenderer, record_episode
@@ -30,6 +31,7 @@ __all__ = [
     "GYM_IDS",
     "SCENARIOS",
     "STATUS",
+    "STATUS_NAMES",
     "ConfigError",
     "FleetBatch",
     "FleetRenderer",
@@ -43,6 +45,7 @@ __all__ = [
     "UavParallelEnv",
     "UavVectorEnv",
     "UnknownAgentError",
+    "UnknownArgumentError",
     "UnknownScenarioError",
     "__version__",
     "env",

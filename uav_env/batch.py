@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import difflib
+import functools
 import json
 import secrets
 from collections.abc import Mapping
@@ -11,21 +13,28 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from uav_env import _core
-from uav_env.errors import ConfigError, InputTypeError, ShapeError
+from uav_env.errors import ConfigError, InputTypeError, ShapeError, UnknownArgumentError
 
 __all__ = [
     "EXPERTS",
     "SCENARIOS",
     "STATUS",
+    "STATUS_NAMES",
     "FleetBatch",
     "PicklesByConstructor",
+    "check_config_keywords",
+    "config_fields",
     "resolved_config",
 ]
 
 SCENARIOS: tuple[str, ...] = tuple(_core.SCENARIOS)
 EXPERTS: tuple[str, ...] = tuple(_core.EXPERTS)
-#: Meaning of the codes in :attr:`FleetBatch.status`.
-STATUS: dict[int, str] = {0: "active", 1: "failing", 2: "landed", 3: "crashed"}
+#: Names of the agent status codes (:attr:`FleetBatch.status`, the envs' ``status`` infos):
+#: ``STATUS_NAMES[code]``. 0 active (flying its mission), 1 failing (descending after a
+#: failure), 2 landed, 3 crashed.
+STATUS_NAMES: tuple[str, ...] = ("active", "failing", "landed", "crashed")
+#: The same table as a dict code → name.
+STATUS: dict[int, str] = dict(enumerate(STATUS_NAMES))
 _METRICS = ("d_t", "d_i", "d_min", "collisions")
 
 
@@ -67,7 +76,35 @@ def check_seed(seed: Any) -> int | None:
 
 def resolved_config(scenario: str = "fixed_target", n_agents: int = 3, **config: Any) -> dict:
     """The full configuration a scenario resolves to with these overrides (a dict)."""
+    check_config_keywords(config, "resolved_config")
     return json.loads(_core.resolved_config(scenario, int(n_agents), _config_json(config)))
+
+
+@functools.cache
+def config_fields() -> frozenset[str]:
+    """Names of the top-level configuration fields: the keyword arguments every constructor
+    forwards to the core (the same for every scenario)."""
+    fields = json.loads(_core.resolved_config("fixed_target", 3, "{}"))
+    # n_agents is every constructor's own argument, never a forwarded keyword.
+    return frozenset(fields) - {"n_agents"}
+
+
+def check_config_keywords(config: Mapping[str, Any], owner: str) -> None:
+    """Reject a keyword argument of `owner` (a callable's name) that is not a config field.
+
+    Raises :class:`~uav_env.errors.UnknownArgumentError`, with Python's wording for an
+    unknown keyword, before anything is built.
+    """
+    fields = config_fields()
+    for key in config:
+        if key in fields:
+            continue
+        close = difflib.get_close_matches(str(key), fields, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise UnknownArgumentError(
+            f"{owner}() got an unexpected keyword argument {key!r}; {hint}expected one of its "
+            f"own arguments or a configuration field: {', '.join(sorted(fields))}"
+        )
 
 
 class FleetBatch:
@@ -98,6 +135,7 @@ class FleetBatch:
         autoreset: str = "next_step",
         **config: Any,
     ) -> None:
+        check_config_keywords(config, "FleetBatch")
         seed = check_seed(seed)
         if seed is None:
             seed = _new_seed()
@@ -361,6 +399,7 @@ class PicklesByConstructor:
     ) -> FleetBatch:
         """The one-fleet batch behind a single-env facade (one thread, the facade resets it),
         recording the constructor arguments with the seed fixed."""
+        check_config_keywords(config, type(self).__name__)
         b = FleetBatch(
             1, scenario, n_agents, seed=seed, num_threads=1, autoreset="disabled", **config
         )

@@ -14,6 +14,7 @@ __all__ = [
     "StateError",
     "UavEnvError",
     "UnknownAgentError",
+    "UnknownArgumentError",
     "UnknownScenarioError",
 ]
 
@@ -28,6 +29,15 @@ class ConfigError(UavEnvError, ValueError):
 
 class UnknownScenarioError(ConfigError):
     """A scenario name or Gymnasium id that is not registered; the message lists the valid ones."""
+
+
+class UnknownArgumentError(ConfigError, TypeError):
+    """A constructor got a keyword argument that is neither its own nor a configuration field.
+
+    Also a ``TypeError`` whose message has Python's own wording ("got an unexpected keyword
+    argument 'x'"): libraries probe optional keywords that way (TorchRL's ``GymEnv`` retries
+    without ``frameskip`` on exactly that error).
+    """
 
 
 class ShapeError(UavEnvError, ValueError):

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from uav_env import _core
-from uav_env.batch import FleetBatch, as_float32, check_seed
+from uav_env.batch import FleetBatch, as_float32, check_config_keywords, check_seed
 from uav_env.errors import ConfigError, InputTypeError, ShapeError
 
 __all__ = ["APFExpert", "Expert", "MPCExpert", "PSOExpert", "make_expert"]
@@ -75,6 +75,7 @@ class Expert:
         n_agents: int = 3,
         **config: Any,
     ) -> None:
+        check_config_keywords(config, type(self).__name__)
         batch = _find_batch(env) if env is not None else None
         if env is not None and batch is None:
             raise InputTypeError(

@@ -22,7 +22,13 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
-from uav_env.batch import FleetBatch, PicklesByConstructor, as_float32, check_seed
+from uav_env.batch import (
+    FleetBatch,
+    PicklesByConstructor,
+    as_float32,
+    check_config_keywords,
+    check_seed,
+)
 from uav_env.errors import ConfigError, InputTypeError, NonFiniteError, ShapeError, StateError
 from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
 
@@ -227,6 +233,7 @@ class UavGymVectorEnv(PicklesByConstructor, FleetRenderMixin, VectorEnv):
         render_mode: str | None = None,
         **config: Any,
     ) -> None:
+        check_config_keywords(config, type(self).__name__)
         self.render_mode = check_render_mode(render_mode)
         mode = _autoreset_mode(autoreset_mode)
         self._batch = FleetBatch(

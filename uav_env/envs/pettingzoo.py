@@ -24,8 +24,21 @@ from numpy.typing import NDArray
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from uav_env.batch import STATUS, FleetBatch, PicklesByConstructor, check_seed
-from uav_env.errors import InputTypeError, NonFiniteError, ShapeError, StateError, UnknownAgentError
+from uav_env.batch import (
+    FleetBatch,
+    PicklesByConstructor,
+    check_config_keywords,
+    check_seed,
+    resolved_config,
+)
+from uav_env.errors import (
+    ConfigError,
+    InputTypeError,
+    NonFiniteError,
+    ShapeError,
+    StateError,
+    UnknownAgentError,
+)
 from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
 
 __all__ = ["UavParallelEnv", "env", "parallel_env"]
@@ -74,6 +87,9 @@ class UavParallelEnv(
             restarts the streams from `s`; ``reset()`` continues them.
         render_mode: None, ``"rgb_array"`` (``render()`` returns an (480, 480, 3) uint8 frame)
             or ``"human"`` (a matplotlib window).
+        max_cycles: episode length in steps (planning periods), after which every live agent
+            is truncated, as in PettingZoo's MPE; None keeps the scenario's ``episode_time``.
+            It sets ``episode_time = max_cycles · plan_dt``, so the two cannot both be given.
         **config: scenario overrides, see :func:`uav_env.resolved_config`.
 
     ``step(actions)`` needs one action for every agent in :attr:`agents`. A name that is not
@@ -84,7 +100,7 @@ class UavParallelEnv(
 
     Infos per agent: ``position`` (3,) and ``velocity`` (3,) world frame m, m/s;
     ``target_position`` (3,) m; ``cost`` Λ_i(0) (0 once not active); ``alive`` (bool);
-    ``status`` (a name of :data:`uav_env.STATUS`); ``time`` s.
+    ``status`` (an int code, named by :data:`uav_env.STATUS_NAMES`); ``time`` s.
 
     The env pickles (and deep-copies) by being rebuilt from its constructor arguments, with
     the seed resolved: a copy starts fresh and needs ``reset()``.
@@ -103,10 +119,19 @@ class UavParallelEnv(
         n_agents: int = 3,
         seed: int | None = None,
         render_mode: str | None = None,
+        max_cycles: int | None = None,
         **config: Any,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
-        self._batch = b = self._single_fleet(scenario, n_agents, seed, render_mode, config)
+        check_config_keywords(config, type(self).__name__)
+        fleet_config = _with_max_cycles(scenario, n_agents, max_cycles, config)
+        self._batch = b = self._single_fleet(scenario, n_agents, seed, render_mode, fleet_config)
+        # Rebuilt (pickling) from max_cycles, not from the episode_time it resolved to.
+        self._init_kwargs = {**self._init_kwargs, "max_cycles": max_cycles}
+        if max_cycles is not None:
+            del self._init_kwargs["episode_time"]
+        #: Episode length in steps (``max_cycles`` if given, else the scenario's).
+        self.max_cycles: int = b.max_steps
         n = b.n_agents
         self._n, self._a_dim = n, b.action_dim
         self.possible_agents: list[AgentID] = [f"uav_{i}" for i in range(n)]
@@ -247,7 +272,7 @@ class UavParallelEnv(
                 "target_position": tgt.copy(),
                 "cost": cost[i],
                 "alive": alive[i],
-                "status": STATUS[status[i]],
+                "status": status[i],
                 "time": t,
             }
         return out
@@ -280,15 +305,35 @@ class UavParallelEnv(
         return f"UavParallelEnv(scenario={self._batch.scenario!r}, n_agents={self._batch.n_agents})"
 
 
+def _with_max_cycles(
+    scenario: str, n_agents: int, max_cycles: int | None, config: dict[str, Any]
+) -> dict[str, Any]:
+    """`config` with ``episode_time`` set from `max_cycles` (checked), or unchanged."""
+    if max_cycles is None:
+        return config
+    if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)):
+        raise InputTypeError(f"max_cycles must be an int or None, got {type(max_cycles).__name__}")
+    if max_cycles < 1:
+        raise ConfigError(f"max_cycles = {max_cycles} must be >= 1 (or None)")
+    if "episode_time" in config:
+        raise ConfigError(
+            "max_cycles and episode_time both set the episode length; give one of them"
+        )
+    plan_dt = float(resolved_config(scenario, n_agents, **config)["plan_dt"])
+    return {**config, "episode_time": int(max_cycles) * plan_dt}
+
+
 def parallel_env(
     scenario: str = "fixed_target",
     n_agents: int = 3,
     seed: int | None = None,
     render_mode: str | None = None,
+    max_cycles: int | None = None,
     **config: Any,
 ) -> UavParallelEnv:
     """A PettingZoo ``ParallelEnv`` over one fleet; see :class:`UavParallelEnv`."""
-    return UavParallelEnv(scenario, n_agents, seed, render_mode, **config)
+    check_config_keywords(config, "parallel_env")
+    return UavParallelEnv(scenario, n_agents, seed, render_mode, max_cycles, **config)
 
 
 def env(
@@ -296,7 +341,11 @@ def env(
     n_agents: int = 3,
     seed: int | None = None,
     render_mode: str | None = None,
+    max_cycles: int | None = None,
     **config: Any,
 ) -> AECEnv:
     """The AEC version of :func:`parallel_env` (PettingZoo's ``parallel_to_aec``)."""
-    return parallel_to_aec(UavParallelEnv(scenario, n_agents, seed, render_mode, **config))
+    check_config_keywords(config, "env")
+    return parallel_to_aec(
+        UavParallelEnv(scenario, n_agents, seed, render_mode, max_cycles, **config)
+    )

@@ -16,7 +16,14 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, tile_images
 
-from uav_env.batch import FleetBatch, PicklesByConstructor, _new_seed, as_float32, check_seed
+from uav_env.batch import (
+    FleetBatch,
+    PicklesByConstructor,
+    _new_seed,
+    as_float32,
+    check_config_keywords,
+    check_seed,
+)
 from uav_env.errors import ConfigError, NonFiniteError, ShapeError, StateError
 from uav_env.render import FleetRenderMixin, check_render_mode
 
@@ -99,6 +106,7 @@ class UavSB3VecEnv(PicklesByConstructor, FleetRenderMixin, VecEnv):
         render_mode: str | None = None,
         **config: Any,
     ) -> None:
+        check_config_keywords(config, type(self).__name__)
         self.render_mode = check_render_mode(render_mode)
         self._batch = FleetBatch(
             num_fleets,
@@ -320,6 +328,7 @@ def vec_env(
     **config: Any,
 ) -> UavSB3VecEnv:
     """An SB3 ``VecEnv`` with one slot per (fleet, agent); see :class:`UavSB3VecEnv`."""
+    check_config_keywords(config, "vec_env")
     return UavSB3VecEnv(num_fleets, scenario, n_agents, seed, num_threads, render_mode, **config)
 
 
@@ -458,6 +467,7 @@ def mixed_vec_env(
     """`num_fleets` fleets split as evenly as possible over `scenarios` (the first ones get
     the remainder), as one :class:`MixedVecEnv`; part k is seeded from (seed, k). `config`
     overrides apply to every part."""
+    check_config_keywords(config, "mixed_vec_env")
     if not scenarios:
         raise ConfigError("mixed_vec_env needs at least one scenario")
     if num_fleets < len(scenarios):
