@@ -165,15 +165,23 @@ def _constructors() -> list[tuple[str, Callable[..., Any]]]:
         ("PSOExpert", lambda **k: make_expert("pso", **k)),
         ("MPCExpert", lambda **k: make_expert("mpc", **k)),
     ]
+    # The extras' constructors are checked where the extra is installed.
     try:
         from uav_env.envs import sb3
-    except ImportError:  # SB3 is an extra; its constructors are checked where it is installed
-        return out
-    out += [
-        ("vec_env", sb3.vec_env),
-        ("UavSB3VecEnv", sb3.UavSB3VecEnv),
-        ("mixed_vec_env", lambda **k: sb3.mixed_vec_env(["fixed_target"], 1, **k)),
-    ]
+    except ImportError:
+        pass
+    else:
+        out += [
+            ("vec_env", sb3.vec_env),
+            ("UavSB3VecEnv", sb3.UavSB3VecEnv),
+            ("mixed_vec_env", lambda **k: sb3.mixed_vec_env(["fixed_target"], 1, **k)),
+        ]
+    try:
+        from uav_env.envs.torchrl import FleetEnv
+    except ImportError:
+        pass
+    else:
+        out.append(("FleetEnv", FleetEnv))
     return out
 
 

@@ -68,4 +68,8 @@ def __getattr__(name: str) -> object:
         from uav_env.envs import sb3
 
         return getattr(sb3, name)
+    if name == "torchrl":  # uav_env.torchrl without importing it first (the [torchrl] extra)
+        import importlib
+
+        return importlib.import_module("uav_env.torchrl")
     raise AttributeError(f"module 'uav_env' has no attribute {name!r}")

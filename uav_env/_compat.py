@@ -1,10 +1,11 @@
-"""The module paths of uav_env 0.1's flat layout, kept importable.
+"""The module paths of uav_env 0.1's flat layout, kept importable, and short public paths.
 
 ``uav_env.env``, ``uav_env.vector``, ``uav_env.policies`` ... moved into ``uav_env.envs``,
 ``uav_env.eval`` and ``uav_env.learn``. Each old path is an *alias* of its new module (the
 same module object, so classes, private helpers and monkeypatching are shared), not a copy:
 an old path loads its module only when imported, so ``import uav_env`` still does not import
-stable-baselines3, Ray or torch.
+stable-baselines3, Ray or torch. ``uav_env.torchrl`` is the short path of
+``uav_env.envs.torchrl`` in the same way.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import importlib.util
 import sys
 from types import CodeType, ModuleType
 
-__all__ = ["MOVED_MODULES", "install"]
+__all__ = ["MOVED_MODULES", "SHORT_PATHS", "install"]
 
 #: Old module path → new module path.
 MOVED_MODULES: dict[str, str] = {
@@ -31,6 +32,10 @@ MOVED_MODULES: dict[str, str] = {
     "uav_env.features": "uav_env.learn.features",
     "uav_env.policies": "uav_env.learn.policies",
 }
+#: Short public paths of modules that live deeper in the package.
+SHORT_PATHS: dict[str, str] = {"uav_env.torchrl": "uav_env.envs.torchrl"}
+
+_ALIASES: dict[str, str] = {**MOVED_MODULES, **SHORT_PATHS}
 
 
 class _AliasLoader(importlib.abc.Loader):
@@ -66,7 +71,7 @@ class _AliasFinder(importlib.abc.MetaPathFinder):
     def find_spec(
         self, fullname: str, path: object = None, target: object = None
     ) -> importlib.machinery.ModuleSpec | None:
-        new = MOVED_MODULES.get(fullname)
+        new = _ALIASES.get(fullname)
         if new is None:
             return None
         return importlib.machinery.ModuleSpec(fullname, _AliasLoader(new))
@@ -79,7 +84,7 @@ def install() -> None:
     does not rebind the package attribute: ``uav_env.env`` stays the PettingZoo AEC factory
     function even after ``import uav_env.env`` (which gives the module, as it always did).
     """
-    for old, new in MOVED_MODULES.items():
+    for old, new in _ALIASES.items():
         if old not in sys.modules and new in sys.modules:
             sys.modules[old] = sys.modules[new]
     if not any(isinstance(f, _AliasFinder) for f in sys.meta_path):

@@ -7,6 +7,8 @@ module             what it holds
 ``gymnasium``      ``UavGymEnv`` (one fleet, centralised) and the native vector env
 ``sb3``            the Stable-Baselines3 ``VecEnv`` (one slot per agent), ``MixedVecEnv``
 ``rllib``          Ray RLlib ``MultiAgentEnv`` s and the PPO config (needs ``[rllib]``)
+``torchrl``        the batched TorchRL ``FleetEnv`` and expert policies (needs ``[torchrl]``;
+                   also importable as ``uav_env.torchrl``)
 ``registration``   the Gymnasium ids
 =================  ==========================================================================
 

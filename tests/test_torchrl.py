@@ -1,0 +1,230 @@
+"""TorchRL: the native batched FleetEnv, the expert policies, and TorchRL's own wrappers of the
+PettingZoo and Gymnasium envs (specs checked by TorchRL's check_env_specs)."""
+
+from __future__ import annotations
+
+import importlib
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torchrl", reason="TorchRL is the [torchrl] extra: pip install -e '.[torchrl]'")
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import SyncDataCollector
+from torchrl.envs import GymEnv
+from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+from torchrl.envs.utils import check_env_specs
+from uav_env.torchrl import GROUP, METRICS, ExpertPolicy, FleetEnv
+
+import uav_env
+
+
+@pytest.fixture(autouse=True)
+def _quiet() -> None:
+    warnings.filterwarnings("ignore", message=".*infinity.*")
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+
+def _ends(td: TensorDict) -> torch.Tensor:
+    """(E, T) bool: the fleet's episode ended on that step."""
+    return td["next", "done"][..., 0]
+
+
+# --- TorchRL's wrappers of our PettingZoo and Gymnasium envs ----------------------------------
+
+
+@pytest.mark.parametrize("scenario", uav_env.SCENARIOS)
+def test_pettingzoo_wrapper(scenario: str) -> None:
+    # done_on_any=False: the episode ends when every drone is done (a failed one leaves).
+    env = PettingZooWrapper(
+        env=uav_env.parallel_env(scenario, 3, seed=0, max_cycles=120),
+        use_mask=True,
+        done_on_any=False,
+    )
+    check_env_specs(env)
+    td = env.rollout(300, break_when_any_done=False)
+    assert td.batch_size == (300,) and _ends(td[None]).sum() == 2  # steps 120 and 240
+    status = td["next", "uav", "info", "status"]  # the int codes (TorchRL stores floats)
+    assert set(status.unique().tolist()) <= set(range(len(uav_env.STATUS_NAMES)))
+    if scenario == "member_failure":
+        assert status[:, 0].eq(uav_env.STATUS_NAMES.index("failing")).any()
+
+
+@pytest.mark.parametrize("env_id", sorted(uav_env.GYM_IDS))
+def test_gym_env(env_id: str) -> None:
+    env = GymEnv(env_id, episode_time=12.0)  # built through the frameskip probe
+    check_env_specs(env)
+    td = env.rollout(300, break_when_any_done=False)
+    assert td.batch_size == (300,) and td["next", "done"].sum() == 2
+
+
+# --- the native env --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("scenario", "n"), [("fixed_target", 3), ("member_failure", 5)])
+def test_fleet_env_specs_and_autoreset_rollout(scenario: str, n: int) -> None:
+    env = FleetEnv(64, scenario, n, seed=0, num_threads=1, episode_time=12.0)
+    check_env_specs(env)
+    td = env.rollout(300, break_when_any_done=False)
+    assert td.batch_size == (64, 300)
+    obs = td["next", GROUP, "observation"]
+    assert obs.shape == (64, 300, n, env.batch.obs_dim) and obs.dtype == torch.float32
+    assert td[GROUP, "action"].shape == (64, 300, n, env.batch.action_dim)
+    # Two autoresets (120 steps an episode), all fleets in step.
+    ends = _ends(td)
+    assert ends.sum(dim=1).eq(2).all() and ends[:, 119].all() and ends[:, 239].all()
+    assert td["next", "truncated"][:, 119].all() and not td["next", "terminated"].any()
+    # The step after an end starts the new episode: the reset observation, mask all live.
+    assert td[GROUP, "mask"][:, 120].all()
+    assert not torch.equal(
+        td[GROUP, "observation"][:, 120], td["next", GROUP, "observation"][:, 119]
+    )
+    for m in METRICS:
+        assert td["next", "metrics", m].shape == (64, 300, 1)
+    assert torch.isfinite(td["next", "metrics", "d_t"]).all()
+    if scenario == "member_failure":
+        # uav_0 fails at t = 3 s: terminated (and masked) from then until its fleet resets.
+        term = td["next", GROUP, "terminated"][:, :, 0, 0]
+        assert not term[:, :29].any() and term[:, 29:120].all() and not term[:, 120:149].any()
+        assert not td["next", GROUP, "mask"][:, 29:120, 0].any()
+        assert td["next", GROUP, "mask"][:, :, 1:].all()
+        assert not td["next", "done"][:, 29:119].any()  # the fleet flies on
+
+
+def _replay_on_batch(
+    td: TensorDict, scenario: str, n: int, seed: int, **config: object
+) -> dict[str, np.ndarray]:
+    """Replays a FleetEnv rollout's actions on a plain FleetBatch (reset where it ended)."""
+    e, steps = td.batch_size
+    b = uav_env.FleetBatch(e, scenario, n, seed=seed, num_threads=1, autoreset="disabled", **config)
+    b.reset(seed)
+    actions = td[GROUP, "action"].numpy()
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("obs0", "obs", "rew", "term", "met")}
+    for t in range(steps):
+        out["obs0"].append(b.obs.copy())
+        obs, rew, term, _ = b.step(actions[:, t])
+        out["obs"].append(obs.copy())
+        out["rew"].append(rew.copy())
+        out["term"].append(term.copy())
+        out["met"].append(b.metrics.copy())
+        if b.done.any():
+            b.reset_fleets(b.done.copy())
+    return {k: np.stack(v, axis=1) for k, v in out.items()}
+
+
+def test_trajectories_equal_fleet_batch() -> None:
+    config = {"episode_time": 4.0}
+    env = FleetEnv(16, "member_failure", 5, seed=7, num_threads=1, **config)
+    torch.manual_seed(0)
+    td = env.rollout(130, break_when_any_done=False)
+    ref = _replay_on_batch(td, "member_failure", 5, 7, **config)
+    np.testing.assert_array_equal(td[GROUP, "observation"].numpy(), ref["obs0"])
+    np.testing.assert_array_equal(td["next", GROUP, "observation"].numpy(), ref["obs"])
+    np.testing.assert_array_equal(td["next", GROUP, "reward"][..., 0].numpy(), ref["rew"])
+    np.testing.assert_array_equal(td["next", GROUP, "terminated"][..., 0].numpy(), ref["term"])
+    for k, m in enumerate(METRICS):
+        np.testing.assert_array_equal(td["next", "metrics", m][..., 0].numpy(), ref["met"][..., k])
+    assert _ends(td).sum() == 16 * 3  # steps 40, 80, 120
+
+
+def test_partial_reset_and_seeding() -> None:
+    env = FleetEnv(6, "disturbance", 3, seed=1, num_threads=1)
+    ref = uav_env.FleetBatch(6, "disturbance", 3, seed=99, num_threads=1, autoreset="disabled")
+    td = env.reset()
+    np.testing.assert_array_equal(td[GROUP, "observation"].numpy(), ref.reset(1))
+    act = torch.full((6, 3, 2), 0.3)
+    td[GROUP, "action"] = act
+    nxt = env.step(td)["next"]
+    ref.step(act.numpy())
+    mask = torch.tensor([True, False, False, True, False, False])
+    nxt["_reset"] = mask[:, None]
+    out = env.reset(nxt)
+    ref_obs = ref.reset_fleets(mask.numpy())
+    np.testing.assert_array_equal(out[GROUP, "observation"].numpy(), ref_obs)
+    # set_seed takes effect at the next full reset and restarts every fleet's streams.
+    env.set_seed(5)
+    np.testing.assert_array_equal(env.reset()[GROUP, "observation"].numpy(), ref.reset(5))
+    twin = FleetEnv(6, "disturbance", 3, seed=5, num_threads=1)
+    np.testing.assert_array_equal(twin.reset()[GROUP, "observation"].numpy(), ref.reset(5))
+
+
+def test_same_seed_same_rollout() -> None:
+    rolls = []
+    for _ in range(2):
+        env = FleetEnv(8, "moving_target", 3, seed=3, episode_time=5.0, info=True, state=True)
+        torch.manual_seed(1)
+        rolls.append(env.rollout(120, break_when_any_done=False))
+    assert (rolls[0] == rolls[1]).all()
+    info = rolls[0]["next", GROUP, "info"]
+    assert info["position"].shape == (8, 120, 3, 3) and info["status"].dtype == torch.uint8
+    assert rolls[0]["next", "state"].shape == (8, 120, 3 * 14 + 6)
+
+
+def test_bad_use_raises_uav_env_errors() -> None:
+    with pytest.raises(TypeError, match=r"FleetEnv\(\) got an unexpected keyword argument 'x'"):
+        FleetEnv(2, x=1)
+    env = FleetEnv(2, seed=0, episode_time=0.2)
+    with pytest.raises(uav_env.StateError, match="call reset"):
+        env.rand_step(env.full_action_spec.zero().update(env.full_done_spec.zero()))
+    td = env.reset()
+    bad = td.clone()
+    bad[GROUP] = bad[GROUP].clone()
+    with pytest.raises(uav_env.ShapeError, match=r"expected \(2, 3, 2\)"):
+        env._step(TensorDict({GROUP: {"action": torch.zeros(2, 3, 3)}}, batch_size=[2]))
+    td[GROUP, "action"] = torch.full((2, 3, 2), float("nan"))
+    with pytest.raises(uav_env.NonFiniteError):
+        env.step(td)
+    for _ in range(2):
+        td = env.rand_step(td)["next"].clone()
+    assert td["done"].all()
+    with pytest.raises(uav_env.StateError, match=r"fleets \[0, 1\] ended"):
+        env.rand_step(td)
+
+
+def test_pickles_by_constructor() -> None:
+    env = FleetEnv(4, "switching_target", 2, seed=11, episode_time=3.0)
+    clone = pickle.loads(pickle.dumps(env))
+    assert isinstance(clone, FleetEnv) and clone.batch.config == env.batch.config
+    torch.testing.assert_close(
+        clone.reset()[GROUP, "observation"], env.reset()[GROUP, "observation"]
+    )
+
+
+# --- the experts as policies -----------------------------------------------------------------
+
+
+def test_expert_policy_flies_the_formation() -> None:
+    env = FleetEnv(4, "fixed_target", 3, seed=0, num_threads=1)
+    pol = ExpertPolicy(env, "pso")
+    assert isinstance(pol, TensorDictModuleBase)
+    assert pol.in_keys == [(GROUP, "observation")] and pol.out_keys == [(GROUP, "action")]
+    td = env.rollout(300, policy=pol, break_when_any_done=False)
+    d_p = env.batch.config["target_distance"]
+    final = td["next", "metrics", "d_t"][:, -1, 0]
+    assert (final - d_p).abs().max() < 0.1, final
+    # The same actions as the expert called on the observations directly.
+    direct = uav_env.experts.PSOExpert(env.batch, seed=0)
+    obs = td[GROUP, "observation"][:, 0].numpy()
+    np.testing.assert_array_equal(td[GROUP, "action"][:, 0].numpy(), direct.act(obs))
+
+
+def test_expert_policy_in_a_collector() -> None:
+    env = FleetEnv(8, "member_failure", 3, seed=0, num_threads=1, episode_time=3.0)
+    collector = SyncDataCollector(
+        env, ExpertPolicy(env, "apf"), frames_per_batch=8 * 40, total_frames=8 * 80
+    )
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and all(b.batch_size == (8, 40) for b in batches)
+    assert batches[1]["next", "done"].any()  # the 30-step episodes reset inside the collector
+
+
+def test_short_import_path() -> None:
+    short = importlib.import_module("uav_env.torchrl")
+    assert short is importlib.import_module("uav_env.envs.torchrl") and short.FleetEnv is FleetEnv
+    assert uav_env.torchrl is short
