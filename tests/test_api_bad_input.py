@@ -23,10 +23,11 @@ from uav_env import (
     UnknownAgentError,
     UnknownScenarioError,
 )
-from uav_env.env import env as aec_env
-from uav_env.env import parallel_env
-from uav_env.gym_env import UavGymEnv, UavVectorEnv
-from uav_env.registration import register_envs
+from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv
+from uav_env.envs.pettingzoo import env as aec_env
+from uav_env.envs.pettingzoo import parallel_env
+from uav_env.envs.registration import register_envs
+from uav_env.experts import make_expert
 
 register_envs()
 
@@ -122,7 +123,7 @@ BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"seed": -3}, ConfigError, "must be in"),
     ({"render_mode": "ascii"}, ConfigError, "expected None or one of"),
     ({"sim_dt": -1.0}, ConfigError, "must be a finite number > 0"),
-    ({"no_such_field": 1}, ConfigError, "expected one of"),
+    ({"no_such_field": 1}, ConfigError, "unexpected keyword argument 'no_such_field'"),
     ({"gains": {"zeta": "x"}}, ConfigError, "expected f64"),
     ({"gains": {"zetta": 1.0}}, ConfigError, "expected one of"),
 ]
@@ -134,7 +135,7 @@ BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
     [
         parallel_env,
         UavGymEnv,
-        lambda **k: UavVectorEnv(num_envs=2, **k),
+        lambda **k: UavGymVectorEnv(num_envs=2, **k),
         lambda **k: gym.make("uav_env/FixedTarget-v0", **k),
     ],
     ids=["parallel_env", "gym", "vector", "gym.make"],
@@ -142,6 +143,66 @@ BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
 def test_bad_config(factory: Callable[..., Any], kwargs: dict, err: type, match: str) -> None:
     with pytest.raises(err, match=match):
         factory(**kwargs)
+
+
+def _constructors() -> list[tuple[str, Callable[..., Any]]]:
+    """Every public constructor that forwards keyword arguments to the configuration."""
+    out: list[tuple[str, Callable[..., Any]]] = [
+        ("FleetBatch", uav_env.FleetBatch),
+        ("resolved_config", uav_env.resolved_config),
+        ("parallel_env", parallel_env),
+        ("env", aec_env),
+        ("UavParallelEnv", uav_env.UavParallelEnv),
+        ("UavGymEnv", UavGymEnv),
+        ("UavGymVectorEnv", lambda **k: UavGymVectorEnv(2, **k)),
+        ("UavGymEnv", lambda **k: gym.make("uav_env/FixedTarget-v0", **k)),
+        (
+            "UavGymVectorEnv",
+            lambda **k: gym.make_vec(
+                "uav_env/FixedTarget-v0", 2, vectorization_mode="vector_entry_point", **k
+            ),
+        ),
+        ("PSOExpert", lambda **k: make_expert("pso", **k)),
+        ("MPCExpert", lambda **k: make_expert("mpc", **k)),
+    ]
+    # The extras' constructors are checked where the extra is installed.
+    try:
+        from uav_env.envs import sb3
+    except ImportError:
+        pass
+    else:
+        out += [
+            ("vec_env", sb3.vec_env),
+            ("UavSB3VecEnv", sb3.UavSB3VecEnv),
+            ("mixed_vec_env", lambda **k: sb3.mixed_vec_env(["fixed_target"], 1, **k)),
+        ]
+    try:
+        from uav_env.envs.torchrl import FleetEnv
+    except ImportError:
+        pass
+    else:
+        out.append(("FleetEnv", FleetEnv))
+    return out
+
+
+@pytest.mark.parametrize(("owner", "factory"), _constructors(), ids=lambda x: str(x)[:20])
+def test_unknown_keyword_is_a_type_error(owner: str, factory: Callable[..., Any]) -> None:
+    # TorchRL's GymEnv probes `frameskip` and retries without it on exactly this wording.
+    with pytest.raises(
+        TypeError, match=rf"^{owner}\(\) got an unexpected keyword argument 'frameskip'"
+    ):
+        factory(frameskip=4)
+    with pytest.raises(uav_env.UnknownArgumentError, match="did you mean 'sim_dt'") as e:
+        factory(sim_dtt=0.01)
+    assert isinstance(e.value, ConfigError) and isinstance(e.value, TypeError)
+    assert "plan_dt" in str(e.value)  # the valid fields are listed
+
+
+def test_torchrl_frameskip_probe_wording() -> None:
+    # The substring TorchRL's GymEnv looks for (torchrl/envs/libs/gym.py).
+    with pytest.raises(TypeError) as e:
+        gym.make("uav_env/MemberFailure-v0", frameskip=1)
+    assert "unexpected keyword argument 'frameskip'" in str(e.value)
 
 
 # --- Gymnasium single env -------------------------------------------------------------------
@@ -189,7 +250,7 @@ VEC_BAD_STEP: list[tuple[str, Any, type[Exception], str]] = [
     ("case", "action", "err", "match"), VEC_BAD_STEP, ids=[c[0] for c in VEC_BAD_STEP]
 )
 def test_vector_bad_actions(case: str, action: Any, err: type, match: str) -> None:
-    e, twin = UavVectorEnv(2, seed=0, num_threads=1), UavVectorEnv(2, seed=0, num_threads=1)
+    e, twin = UavGymVectorEnv(2, seed=0, num_threads=1), UavGymVectorEnv(2, seed=0, num_threads=1)
     e.reset(seed=1)
     twin.reset(seed=1)
     with pytest.raises(err, match=match):
@@ -217,7 +278,7 @@ VEC_BAD_RESET: list[tuple[str, dict, type[Exception], str]] = [
     ("case", "kwargs", "err", "match"), VEC_BAD_RESET, ids=[c[0] for c in VEC_BAD_RESET]
 )
 def test_vector_bad_reset(case: str, kwargs: dict, err: type, match: str) -> None:
-    e, twin = UavVectorEnv(2, seed=0, num_threads=1), UavVectorEnv(2, seed=0, num_threads=1)
+    e, twin = UavGymVectorEnv(2, seed=0, num_threads=1), UavGymVectorEnv(2, seed=0, num_threads=1)
     for x in (e, twin):
         x.reset(seed=1)
         x.step(np.zeros((2, 6), np.float32))
@@ -229,14 +290,14 @@ def test_vector_bad_reset(case: str, kwargs: dict, err: type, match: str) -> Non
 
 def test_vector_bad_mode_and_order() -> None:
     with pytest.raises(ConfigError, match=r"AutoresetMode\.NEXT_STEP"):
-        UavVectorEnv(2, autoreset_mode="sometimes")
-    e = UavVectorEnv(2, seed=0)
+        UavGymVectorEnv(2, autoreset_mode="sometimes")
+    e = UavGymVectorEnv(2, seed=0)
     with pytest.raises(StateError, match="call reset"):
         e.step(np.zeros((2, 6)))
     with pytest.raises(StateError, match="partial reset"):
         e.reset(options={"reset_mask": np.ones(2, bool)})
     with pytest.raises(ConfigError, match="num_threads"):
-        UavVectorEnv(2, num_threads=0)
+        UavGymVectorEnv(2, num_threads=0)
 
 
 # --- SB3 VecEnv -----------------------------------------------------------------------------
@@ -244,7 +305,7 @@ def test_vector_bad_mode_and_order() -> None:
 
 def test_sb3_bad_input() -> None:
     pytest.importorskip("stable_baselines3")
-    from uav_env.vector import vec_env
+    from uav_env.envs.sb3 import vec_env
 
     e, twin = vec_env(2, n_agents=2, seed=0), vec_env(2, n_agents=2, seed=0)
     with pytest.raises(StateError, match="call reset"):

@@ -7,9 +7,12 @@ distributed PSO path planner of Liu et al., "A multi-UAV distributed path planni
 
 from __future__ import annotations
 
+from uav_env import _compat
 from uav_env._core import __version__
-from uav_env.batch import EXPERTS, SCENARIOS, STATUS, FleetBatch, resolved_config
-from uav_env.env import UavParallelEnv, env, parallel_env
+from uav_env.batch import EXPERTS, SCENARIOS, STATUS, STATUS_NAMES, FleetBatch, resolved_config
+from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv, UavVectorEnv
+from uav_env.envs.pettingzoo import UavParallelEnv, env, parallel_env
+from uav_env.envs.registration import GYM_IDS, register_envs
 from uav_env.errors import (
     ConfigError,
     InputTypeError,
@@ -18,10 +21,9 @@ from uav_env.errors import (
     StateError,
     UavEnvError,
     UnknownAgentError,
+    UnknownArgumentError,
     UnknownScenarioError,
 )
-from uav_env.gym_env import UavGymEnv, UavVectorEnv
-from uav_env.registration import GYM_IDS, register_envs
 from uav_env.render import FleetRenderer, record_episode
 
 __all__ = [
@@ -29,6 +31,7 @@ __all__ = [
     "GYM_IDS",
     "SCENARIOS",
     "STATUS",
+    "STATUS_NAMES",
     "ConfigError",
     "FleetBatch",
     "FleetRenderer",
@@ -38,9 +41,11 @@ __all__ = [
     "StateError",
     "UavEnvError",
     "UavGymEnv",
+    "UavGymVectorEnv",
     "UavParallelEnv",
     "UavVectorEnv",
     "UnknownAgentError",
+    "UnknownArgumentError",
     "UnknownScenarioError",
     "__version__",
     "env",
@@ -51,13 +56,20 @@ __all__ = [
 ]
 
 register_envs()
+# The 0.1 module paths (uav_env.env, uav_env.vector, ...) stay importable as aliases.
+_compat.install()
 
 
 def __getattr__(name: str) -> object:
-    # The SB3 VecEnv (uav_env.vec_env, uav_env.UavVecEnv) loads lazily, and stays out of
-    # __all__: importing stable-baselines3 imports torch (seconds), and SB3 is an extra.
-    if name in ("UavVecEnv", "vec_env"):
-        from uav_env import vector
+    # The SB3 VecEnv (uav_env.vec_env, uav_env.UavSB3VecEnv and its 0.1 name UavVecEnv) loads
+    # lazily, and stays out of __all__: importing stable-baselines3 imports torch (seconds),
+    # and SB3 is an extra.
+    if name in ("UavSB3VecEnv", "UavVecEnv", "vec_env"):
+        from uav_env.envs import sb3
 
-        return getattr(vector, name)
+        return getattr(sb3, name)
+    if name == "torchrl":  # uav_env.torchrl without importing it first (the [torchrl] extra)
+        import importlib
+
+        return importlib.import_module("uav_env.torchrl")
     raise AttributeError(f"module 'uav_env' has no attribute {name!r}")

@@ -670,6 +670,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(resolved_config, m)?)?;
     m.add_function(wrap_pyfunction!(planner_config, m)?)?;
     m.add("OUTPUTS", OUTPUTS.to_vec())?;
+    m.add("LEGACY_KEYS", crate::params::LEGACY_KEYS.to_vec())?;
     m.add("STATE_VERSION", crate::batch::STATE_VERSION)?;
     m.add("SCENARIOS", scenario::NAMES.to_vec())?;
     m.add("EXPERTS", PlannerKind::NAMES.to_vec())?;
