@@ -94,30 +94,6 @@ pub fn compute(
     }
 }
 
-/// Convergence time t_c (SPEC §7): the first sample time after which |D_T − d_p| ≤ tol and
-/// |D_I − d_ij| ≤ tol hold until the end; `None` if the last sample violates them. `d_i` may be
-/// NaN throughout (one agent), in which case only D_T counts.
-pub fn convergence_time(
-    times: &[f64],
-    d_t: &[f64],
-    d_i: &[f64],
-    d_p: f64,
-    d_ij: f64,
-    tol: f64,
-) -> Option<f64> {
-    let ok =
-        |k: usize| (d_t[k] - d_p).abs() <= tol && (d_i[k].is_nan() || (d_i[k] - d_ij).abs() <= tol);
-    let mut first = None;
-    for k in (0..times.len()).rev() {
-        if ok(k) {
-            first = Some(times[k]);
-        } else {
-            break;
-        }
-    }
-    first
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -183,14 +159,5 @@ mod tests {
         );
         assert_eq!(m.collisions, 1);
         assert_eq!(col, [true, true, false]);
-    }
-
-    #[test]
-    fn convergence_time_is_last_entry_into_band() {
-        let t = [0.0, 1.0, 2.0, 3.0, 4.0];
-        let dt = [5.0, 1.95, 2.5, 1.95, 1.9];
-        let di = [1.0, 3.3, 3.3, 3.3, 3.29];
-        assert_eq!(convergence_time(&t, &dt, &di, 1.9, 3.29, 0.1), Some(3.0));
-        assert_eq!(convergence_time(&t, &[5.0; 5], &di, 1.9, 3.29, 0.1), None);
     }
 }

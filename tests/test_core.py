@@ -416,3 +416,28 @@ def test_thrust_rates_mode_hovers_and_turns() -> None:
     assert 1.3 < yaw < 1.6, yaw
     with pytest.raises(uav_env.StateError, match="thrust_rates"):
         b.expert_actions("pso")
+
+
+def test_the_stubs_declare_every_output_of_the_table() -> None:
+    # The outputs are defined once (rust/outputs.rs); the stub must type each of them.
+    import pathlib
+    import re
+
+    from uav_env import _core
+
+    stub = (pathlib.Path(uav_env.__file__).parent / "_core.pyi").read_text()
+    declared = set(re.findall(r"def (\w+)\(self\) -> NDArray\[(np\.\w+)\]", stub))
+    dtype = {
+        "float32": "np.float32",
+        "float64": "np.float64",
+        "bool": "np.bool_",
+        "uint8": "np.uint8",
+    }
+    b = FleetBatch(2, n_agents=4, num_threads=1)
+    for name, dt, _shape in _core.OUTPUTS:
+        assert (name, dtype[dt]) in declared, f"_core.pyi lacks the output {name}: {dt}"
+        assert getattr(b._core, name).dtype == np.dtype(dt)
+    assert b._core.obs.shape == (2, 4, b.obs_dim)
+    assert b._core.final_info.shape == (2, 5 * 4 + 5)
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        _ = b._core.nope

@@ -151,3 +151,63 @@ def test_deterministic_pso_variant_runs_and_converges() -> None:
     for _ in range(b.max_steps):
         b.step(b.expert_actions("pso"))
     assert (np.abs(b.metrics[:, 0] - D_P) <= 0.15).all()
+
+
+@pytest.mark.parametrize("att_bandwidth", [[20.0, 20.0, 10.0], [20.0, 20.0, 0.5]])
+def test_pso_forms_the_same_triangle_at_any_initial_yaw(att_bandwidth, pso_fixed) -> None:
+    # SPEC §3: the attitude error q_d* ⊗ q is in the body frame, so drones that start facing
+    # any way (and, with a 0.5 rad/s yaw loop, keep facing it for seconds) fly the same
+    # formation as at yaw 0: the figures of test_pso_reproduces_the_paper_formation, the tilt
+    # within its 20° limit, and paths as short.
+    tr = simulate(
+        "pso",
+        "fixed_target",
+        runs=20,
+        seed=0,
+        start={"random_yaw": True},
+        gains={"att_bandwidth": att_bandwidth},
+    )
+    m, m0 = run_metrics(tr), run_metrics(pso_fixed)
+    assert m.converged.all() and m.collisions.sum() == 0
+    assert (tr.cost[-1] < tr.lambda_min).all()
+    assert (tr.d_min > 0.5).all()
+    assert abs(m.t_c.mean() - m0.t_c.mean()) < 1.0, (m.t_c.mean(), m0.t_c.mean())
+    assert abs(m.final_d_t.mean() - 1.895) < 0.02
+    assert abs(m.final_d_i.mean() - 3.268) < 0.04
+    assert m.path_length.mean() < 1.1 * m0.path_length.mean(), (m.path_length, m0.path_length)
+
+
+def test_one_cost_serves_reward_metrics_and_every_planner() -> None:
+    # cost.rho changed once, at construction: the reward, the cost output and all three
+    # planners use it.
+    base = uav_env.FleetBatch(4, seed=0, num_threads=1)
+    b = uav_env.FleetBatch(4, seed=0, num_threads=1, cost={"rho": 9.0})
+    assert b.config["cost"]["rho"] == 9.0 and b.planner_config["cost"]["rho"] == 9.0
+    f = b.obs_fields
+    e_t = np.linalg.norm(b.obs[..., f["target_offset"]][..., :2], axis=-1) - D_P
+    e_t0 = np.linalg.norm(base.obs[..., f["target_offset"]][..., :2], axis=-1) - D_P
+    # Same starts, so Λ_i(0) differs by exactly (9 − 5)·e_T²: the target term's weight.
+    np.testing.assert_allclose(b.cost - base.cost, 4.0 * e_t**2, rtol=1e-5)
+    np.testing.assert_array_equal(e_t, e_t0)
+    a = np.zeros((4, 3, 2), np.float32)
+    r, r0 = b.step(a)[1].copy(), base.step(a)[1].copy()
+    np.testing.assert_allclose(r, -0.1 * b.cost, rtol=1e-5)
+    assert not np.allclose(r, r0)
+    for cls in (PSOExpert, APFExpert, MPCExpert):
+        ex = cls(b, seed=0)
+        assert ex.planner_config["cost"]["rho"] == 9.0, cls
+        np.testing.assert_array_equal(ex.act(b.obs), b.expert_actions(cls.name))
+    assert not np.array_equal(b.expert_actions("pso"), base.expert_actions("pso"))
+    # The planners' copy of the cost is not a second setting.
+    with pytest.raises(uav_env.ConfigError, match="one cost serves"):
+        b.set_planner_config(cost={"rho": 1.0})
+    with pytest.raises(uav_env.ConfigError, match="one cost serves"):
+        PSOExpert(b, planner={"cost": {"rho": 1.0}})
+    # Planner sections are configuration like any other, and survive into experts.
+    b.set_planner_config(pso={"particles": 12})
+    assert b.config["pso"]["particles"] == 12
+    assert PSOExpert(b).planner_config["pso"]["particles"] == 12
+    c = uav_env.FleetBatch(1, pso={"particles": 40}, mpc={"horizon": 5})
+    assert c.config["pso"]["particles"] == 40 and c.planner_config["mpc"]["horizon"] == 5
+    assert c.planner_config["planar"] is True
+    assert uav_env.FleetBatch(1, planning_3d=True).planner_config["planar"] is False

@@ -28,6 +28,7 @@ __all__ = [
     "STATUS_NAMES",
     "FleetBatch",
     "PicklesByConstructor",
+    "PicklesMidEpisode",
     "check_config_keywords",
     "config_fields",
     "resolved_config",
@@ -402,6 +403,19 @@ class FleetBatch:
         return self._core.obs
 
     @property
+    def reward(self) -> NDArray[np.float32]:
+        """Rewards of the last step (E, n)."""
+        return self._core.reward
+
+    @property
+    def terminated(self) -> NDArray[np.bool_]:
+        return self._core.terminated
+
+    @property
+    def truncated(self) -> NDArray[np.bool_]:
+        return self._core.truncated
+
+    @property
     def position(self) -> NDArray[np.float64]:
         """Drone positions (E, n, 3), world frame, m."""
         return self._core.position
@@ -455,12 +469,15 @@ class FleetBatch:
         )
 
 
-class PicklesByConstructor:
-    """Pickles as its constructor arguments (``self._init_kwargs``) and is rebuilt from them:
-    the Rust batch inside cannot be pickled, so a copy (SuperSuit, subprocess vector envs)
-    starts fresh with the same configuration and seed, and needs ``reset()``."""
+class PicklesMidEpisode:
+    """Pickles and deep-copies an env facade mid-episode: every attribute, the
+    :class:`FleetBatch` with its state (see :meth:`FleetBatch.get_state`), the spaces with
+    their random generators; only render windows and renderers are left out (rebuilt on the
+    next ``render()``). A copy continues exactly as the original would. ``self._init_kwargs``
+    keeps the constructor arguments for code that wants a fresh env of the same kind."""
 
     _init_kwargs: dict[str, Any]
+    _TRANSIENT: tuple[str, ...] = ("_fleet_renderers", "_window")
 
     def _single_fleet(
         self,
@@ -486,7 +503,11 @@ class PicklesByConstructor:
         return b
 
     def __getstate__(self) -> dict[str, Any]:
-        return dict(self._init_kwargs)
+        return {k: v for k, v in self.__dict__.items() if k not in self._TRANSIENT}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(**state)  # type: ignore[misc]
+        self.__dict__.update(state)
+
+
+#: The name this mixin had when copies were rebuilt from the constructor.
+PicklesByConstructor = PicklesMidEpisode

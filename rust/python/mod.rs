@@ -655,6 +655,13 @@ fn planner_config(config: &str, overrides: &str) -> PyResult<String> {
     serde_json::to_string(&cfg.planner_config()).map_err(|e| PyRuntimeError::new_err(e.to_string()))
 }
 
+/// Named slices (name, start, stop) of an observation row with `slots` neighbour slots: the
+/// layout of `rust/observe.rs`, for code that only knows the row's size.
+#[pyfunction]
+fn obs_layout(slots: usize) -> Vec<(String, usize, usize)> {
+    crate::observe::ObsLayout { slots }.fields()
+}
+
 /// Resolve a scenario's configuration (JSON) without building a batch.
 #[pyfunction]
 #[pyo3(signature = (scenario, n_agents, config="{}"))]
@@ -669,6 +676,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyExpert>()?;
     m.add_function(wrap_pyfunction!(resolved_config, m)?)?;
     m.add_function(wrap_pyfunction!(planner_config, m)?)?;
+    m.add_function(wrap_pyfunction!(obs_layout, m)?)?;
     m.add("OUTPUTS", OUTPUTS.to_vec())?;
     m.add("LEGACY_KEYS", crate::params::LEGACY_KEYS.to_vec())?;
     m.add("STATE_VERSION", crate::batch::STATE_VERSION)?;

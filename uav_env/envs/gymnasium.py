@@ -24,7 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from uav_env.batch import (
     FleetBatch,
-    PicklesByConstructor,
+    PicklesMidEpisode,
     as_float32,
     check_config_keywords,
     check_seed,
@@ -78,7 +78,7 @@ def _infos(b: FleetBatch, rewards: NDArray[np.float32], terminated: NDArray[np.b
 
 
 class UavGymEnv(
-    PicklesByConstructor, FleetRenderMixin, gym.Env[NDArray[np.float32], NDArray[np.float32]]
+    PicklesMidEpisode, FleetRenderMixin, gym.Env[NDArray[np.float32], NDArray[np.float32]]
 ):
     """One fleet as a centralised Gymnasium env (see the module docstring for the view).
 
@@ -189,7 +189,7 @@ _CORE_MODE = {
 }
 
 
-class UavGymVectorEnv(PicklesByConstructor, FleetRenderMixin, VectorEnv):
+class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
     """E fleets as a native Gymnasium ``VectorEnv`` backed by one :class:`~uav_env.FleetBatch`.
 
     Each sub-env is the centralised view of :class:`UavGymEnv`; one batch step is one Rust

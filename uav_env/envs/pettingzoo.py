@@ -26,7 +26,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from uav_env.batch import (
     FleetBatch,
-    PicklesByConstructor,
+    PicklesMidEpisode,
     check_config_keywords,
     check_seed,
     resolved_config,
@@ -76,7 +76,7 @@ def fleet_spaces(batch: FleetBatch) -> tuple[spaces.Box, spaces.Box]:
 
 
 class UavParallelEnv(
-    PicklesByConstructor, FleetRenderMixin, ParallelEnv[AgentID, ObsType, ActionType]
+    PicklesMidEpisode, FleetRenderMixin, ParallelEnv[AgentID, ObsType, ActionType]
 ):
     """One fleet of n quadrotors as a PettingZoo ``ParallelEnv``.
 

@@ -18,7 +18,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from uav_env.batch import (
     FleetBatch,
-    PicklesByConstructor,
+    PicklesMidEpisode,
     _new_seed,
     as_float32,
     check_config_keywords,
@@ -57,7 +57,7 @@ class ReadOnlyInfo(dict):
 _SHARED_INFOS = np.array([ReadOnlyInfo(active=False), ReadOnlyInfo(active=True)], dtype=object)
 
 
-class UavSB3VecEnv(PicklesByConstructor, FleetRenderMixin, VecEnv):
+class UavSB3VecEnv(PicklesMidEpisode, FleetRenderMixin, VecEnv):
     """E fleets of n drones as an SB3 ``VecEnv`` of E·n slots (one per agent).
 
     Args:

@@ -16,11 +16,22 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from uav_env import _core
+
 __all__ = ["OWN_DIM", "SLOT_DIM", "FormationFeatures", "slot_count"]
 
-#: Size of the own block and of one neighbour slot (``ObsLayout`` in ``rust/observe.rs``).
-OWN_DIM = 20
-SLOT_DIM = 9
+# The observation layout, read from the core (``ObsLayout`` in ``rust/observe.rs``) rather
+# than written out again: (start, stop) of each own field, and of each field within a slot.
+_ONE = {name: (a, b) for name, a, b in _core.obs_layout(1)}
+#: Size of the own block and of one neighbour slot.
+OWN_DIM = _ONE["neighbour_0.rel_pos"][0]
+SLOT_DIM = max(b for _, b in _ONE.values()) - OWN_DIM
+_OWN = {k: slice(*v) for k, v in _ONE.items() if not k.startswith("neighbour_")}
+_SLOT = {
+    k.split(".", 1)[1]: slice(a - OWN_DIM, b - OWN_DIM)
+    for k, (a, b) in _ONE.items()
+    if k.startswith("neighbour_0.")
+}
 
 
 def slot_count(obs_dim: int) -> int:
@@ -64,20 +75,24 @@ class FormationFeatures(BaseFeaturesExtractor):
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         o = observations
-        r = o[:, 0:3]
+        r = o[:, _OWN["target_offset"]]
         dist = torch.linalg.vector_norm(r, dim=1, keepdim=True).clamp_min(1e-6)
         u = r / dist
-        e = dist - o[:, 16:17]
-        own = torch.cat([e * u, e, u, o[:, 3:16], o[:, 17:20]], dim=1)
+        e = dist - o[:, _OWN["target_distance"]]
+        # v_i, q_i, ω_i and the target velocity are contiguous in the row.
+        motion = slice(_OWN["velocity"].start, _OWN["target_velocity"].stop)
+        own = torch.cat([e * u, e, u, o[:, motion], o[:, _OWN["last_h"]]], dim=1)
         if self.k == 0:
             return own
         s = o[:, OWN_DIM:].reshape(-1, self.k, SLOT_DIM)
-        rel = s[..., 0:3]
+        rel = s[..., _SLOT["rel_pos"]]
         dj = torch.linalg.vector_norm(rel, dim=2, keepdim=True).clamp_min(1e-6)
-        mask = s[..., 7:8] * s[..., 8:9]
+        mask = s[..., _SLOT["alive"]] * s[..., _SLOT["valid"]]
         uj = rel / dj
-        ej = dj - s[..., 6:7]
+        ej = dj - s[..., _SLOT["desired"]]
         pull = ej * uj * mask
-        feats = torch.cat([pull, uj * mask, ej * mask, s[..., 3:6], torch.exp(-dj) * mask, mask], 2)
+        feats = torch.cat(
+            [pull, uj * mask, ej * mask, s[..., _SLOT["rel_vel"]], torch.exp(-dj) * mask, mask], 2
+        )
         pooled = (self.phi(feats) * mask).sum(dim=1)
         return torch.cat([own, pull.sum(dim=1), pooled], dim=1)
