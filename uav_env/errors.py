@@ -10,6 +10,8 @@ __all__ = [
     "ConfigError",
     "InputTypeError",
     "NonFiniteError",
+    "ReplayError",
+    "ReplayVersionError",
     "ShapeError",
     "StateError",
     "UavEnvError",
@@ -48,3 +50,13 @@ class UnknownAgentError(UavEnvError, ValueError):
 
 class StateError(UavEnvError, RuntimeError):
     """A call that is not valid now, e.g. stepping before reset or after every agent is done."""
+
+
+class ReplayError(UavEnvError, ValueError):
+    """A replay file that cannot be used: missing, not a replay, corrupted, truncated or
+    inconsistent, or a replay that cannot be re-simulated; the message names the problem."""
+
+
+class ReplayVersionError(ReplayError):
+    """A replay file written in a format version this uav_env cannot read; the message names
+    the file's version and the supported one."""
