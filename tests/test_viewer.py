@@ -1,0 +1,163 @@
+"""The 3-D viewer page: self-contained and small, and, in headless Chromium, loads from disk
+without console errors, draws the drones where they are, and its timeline seeks and plays."""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import time
+from collections.abc import Iterator
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import uav_env
+from uav_env import viewer
+from uav_env.replay import Replay
+from uav_env.viewer.browser import Browser, find_chromium
+
+BACKGROUND = (247, 247, 244)  # scene.background in viewer.js
+
+
+@pytest.fixture(scope="module")
+def fixed_target() -> Replay:
+    return Replay.record(uav_env.parallel_env("fixed_target", 3), "pso", 300, seed=0)
+
+
+@pytest.fixture(scope="module")
+def page(fixed_target: Replay, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return fixed_target.to_html(tmp_path_factory.mktemp("viewer") / "fixed_target.html")
+
+
+def test_page_is_small_and_self_contained(page: Path) -> None:
+    text = page.read_text(encoding="utf-8")
+    assert page.stat().st_size <= 2_000_000  # a 30 s, 3-drone episode
+    # Nothing is fetched: no external scripts, styles or images.
+    assert re.search(r"<(script|link|img)\b[^>]*\b(src|href)\s*=", text) is None
+    assert "three.js authors" in text  # the vendored library's licence notice travels along
+    assert "{{" not in text
+
+
+def test_vendored_three_and_its_licence() -> None:
+    vendor = resources.files("uav_env") / "viewer" / "vendor" / "three"
+    licence = (vendor / "LICENSE").read_text()
+    assert "MIT License" in licence and "three.js authors" in licence
+    core = (vendor / "three.core.js").read_text()
+    assert f"const REVISION = '{viewer.THREE_VERSION.split('.')[1]}'" in core
+
+
+def test_page_needs_replays(tmp_path: Path) -> None:
+    with pytest.raises(uav_env.ConfigError, match="no replays"):
+        viewer.page([])
+    with pytest.raises(uav_env.InputTypeError, match="Replay"):
+        viewer.page(["x.npz"])  # type: ignore[list-item]
+
+
+# --- in the browser ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    if find_chromium() is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(
+                "CI=true but no Chromium on PATH: .ci/run installs it (apt-get install "
+                "chromium), and the browser tests must run in CI"
+            )
+        pytest.skip("no Chromium on PATH (apt-get install chromium): browser tests not run")
+    with Browser(1000, 800) as b:
+        yield b
+
+
+def _png(data: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB")).astype(np.int16)
+
+
+def _rect(b: Browser, selector: str) -> dict[str, float]:
+    return b.evaluate(
+        f"(() => {{ const r = document.querySelector({selector!r}).getBoundingClientRect();"
+        " return {x: r.x, y: r.y, w: r.width, h: r.height}; })()"
+    )
+
+
+def _open(b: Browser, path: Path, fragment: str = "") -> None:
+    b.errors.clear()
+    b.open(path.resolve().as_uri() + fragment, ready=viewer.READY)
+    assert b.errors == [] and b.evaluate("uavViewer.errors") == []
+
+
+def test_page_in_chromium(browser: Browser, page: Path, fixed_target: Replay) -> None:
+    t0 = time.perf_counter()
+    _open(browser, page)
+    wall = time.perf_counter() - t0
+    # Opened and drawn within 2 s (the page's own clock, from navigation to the first frame).
+    assert browser.evaluate("uavViewer.readyMs") < 2000, wall
+    assert browser.evaluate("uavViewer.duration") == pytest.approx(30.0)
+    label = "document.getElementById('time-label').textContent"
+    assert browser.evaluate(label).startswith("t = 0.00 s")
+
+    view = _rect(browser, "#scene")
+    hud = _rect(browser, "#hud")
+    mask = np.zeros((800, 1000), bool)
+    mask[int(view["y"]) : int(view["y"] + view["h"]), : int(view["w"])] = True
+    mask[: int(hud["y"] + hud["h"]) + 2, : int(hud["x"] + hud["w"]) + 2] = False  # the HUD text
+
+    shot0 = _png(browser.screenshot())
+    at0 = browser.evaluate("uavViewer.project()")
+    assert browser.evaluate("uavViewer.seek(10)") == pytest.approx(10.0)
+    assert browser.evaluate(label).startswith("t = 10.00 s")
+    shot10 = _png(browser.screenshot())
+    at10 = browser.evaluate("uavViewer.project()")
+    changed = (shot0 != shot10).any(axis=2) & mask
+    assert changed.sum() > 500  # the 3-D view itself changed, not only the labels
+    assert len(at10) == 3 and at10 != at0
+
+    # The drones are drawn where they are: hiding them changes the pixels at each projected
+    # position, and those pixels are not the background.
+    browser.evaluate("uavViewer.setDronesVisible(false)")
+    bare = _png(browser.screenshot())
+    browser.evaluate("uavViewer.setDronesVisible(true)")
+    for d in at10:
+        x, y = round(d["x"]), round(d["y"])
+        assert mask[y, x], d
+        win = (slice(y - 4, y + 5), slice(x - 4, x + 5))
+        drawn = (shot10[win] != bare[win]).any(axis=2)
+        assert drawn.sum() >= 10, d
+        assert (np.abs(shot10[win] - BACKGROUND).sum(axis=2) > 30).sum() >= 10, d
+
+    # The timeline control: a click at 3/4 of the slider seeks there.
+    bar = _rect(browser, "#timeline")
+    browser.click(bar["x"] + 0.75 * bar["w"], bar["y"] + bar["h"] / 2)
+    t = browser.evaluate("uavViewer.time()")
+    assert t == pytest.approx(22.5, abs=1.5)
+    assert browser.evaluate(label).startswith(f"t = {t:.2f} s")
+    assert browser.evaluate("location.hash") == f"#t={t:.2f}"  # a link to this moment
+    # Playback at any speed.
+    browser.evaluate("uavViewer.seek(0); uavViewer.setSpeed(16); uavViewer.play()")
+    time.sleep(0.5)
+    browser.evaluate("uavViewer.pause()")
+    assert 1.0 < browser.evaluate("uavViewer.time()") <= 30.0
+    assert browser.errors == [] and browser.evaluate("uavViewer.errors") == []
+
+    # A link with #t=12.5 opens at that time.
+    _open(browser, page, "#t=12.5")
+    assert browser.evaluate("uavViewer.time()") == pytest.approx(12.5)
+
+
+def test_side_by_side_in_chromium(browser: Browser, tmp_path: Path) -> None:
+    env = uav_env.parallel_env("member_failure", 3)
+    pso = Replay.record(env, "pso", 300, seed=1)
+    apf = Replay.record(env, "apf", 300, seed=1)
+    path = pso.to_html(tmp_path / "both.html", apf)
+    _open(browser, path, "#t=30")
+    drones = browser.evaluate("uavViewer.project()")
+    assert [(d["replay"], d["drone"]) for d in drones] == [(r, j) for r in (0, 1) for j in range(3)]
+    left = max(d["x"] for d in drones if d["replay"] == 0)
+    right = min(d["x"] for d in drones if d["replay"] == 1)
+    assert left < right  # side by side, in order
+    hud = browser.evaluate("document.getElementById('hud').textContent")
+    assert hud.count("uav_0 landed") == 2 and "pso" in hud and "apf" in hud
