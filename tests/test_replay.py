@@ -225,3 +225,62 @@ def test_bad_arguments() -> None:
         Replay.record(b, lambda obs: np.zeros((2, 2)), 5, seed=0)
     with pytest.raises(uav_env.InputTypeError, match="seed"):
         Recorder(env, seed=None)  # type: ignore[arg-type]
+
+
+# --- the command line and record_episode -----------------------------------------------------
+
+
+def test_demo_writes_a_replay_and_view_a_page(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from uav_env.cli import main
+
+    rp = tmp_path / "demo.npz"
+    assert main(["demo", "--scenario", "member_failure", "--seed", "3", "--replay", str(rp)]) == 0
+    r = Replay.load(rp)
+    assert (r.scenario, r.policy, r.seed, r.steps) == ("member_failure", "pso", 3, 300)
+    assert r.resimulate().differences(r) == []
+    other = replay.record(
+        uav_env.parallel_env("member_failure"), "apf", 300, seed=3, path=tmp_path / "apf.npz"
+    )
+    assert main(["view", str(rp), str(other), "-o", str(tmp_path / "both.html")]) == 0
+    assert (tmp_path / "both.html").stat().st_size < 2_000_000
+    assert main(["view", str(rp)]) == 0 and (tmp_path / "demo.html").is_file()
+    capsys.readouterr()
+    assert main(["view", str(tmp_path / "missing.npz")]) == 2
+    assert "no replay file" in capsys.readouterr().err
+
+
+def test_paper_replays_are_run_0(tmp_path: Path) -> None:
+    from uav_env.cli import main
+    from uav_env.experiments import simulate
+
+    args = ["paper", "--runs", "2", "--scenarios", "disturbance", "--planners", "pso", "apf"]
+    assert main([*args, "--no-figures", "--quiet", "--replays", "--out", str(tmp_path)]) == 0
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [
+        "disturbance_apf.npz",
+        "disturbance_pso.npz",
+        "disturbance_replays.html",
+        "report.md",
+    ]
+    assert "disturbance_replays.html" in (tmp_path / "report.md").read_text()
+    trace = simulate("pso", "disturbance", runs=2, seed=0)
+    r = Replay.load(tmp_path / "disturbance_pso.npz")
+    assert r.metrics[:, 0].tobytes() == trace.d_t[:, 0].tobytes()  # run 0, exactly
+    assert r.resimulate().differences(r) == []
+
+
+def test_record_episode_writes_the_same_episode_as_a_replay(tmp_path: Path) -> None:
+    from uav_env.render import record_episode
+
+    env = uav_env.parallel_env("member_failure", render_mode="rgb_array")
+    pso = PSOExpert(env)
+    record_episode(env, tmp_path / "ep.gif", policy=pso.act, steps=40, replay=tmp_path / "ep.npz")
+    r = Replay.load(tmp_path / "ep.npz")
+    assert r.steps == 40 and r.policy == "pso" and r.resimulate().differences(r) == []
+    g = gym.make("uav_env/Disturbance-v0", render_mode="rgb_array", episode_time=2.0)
+    record_episode(g, tmp_path / "g.gif", seed=5, replay=tmp_path / "g.npz")
+    r = Replay.load(tmp_path / "g.npz")
+    assert (r.steps, r.seed, r.policy) == (20, 5, "random")
+    assert r.resimulate().differences(r) == []

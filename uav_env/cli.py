@@ -1,7 +1,8 @@
 """The ``uav-env`` command line.
 
 uav-env paper [--runs 20] [--out DIR]    the paper's experiments: tables and figures
-uav-env demo  [--scenario S] [--expert pso] [--gif FILE]   fly one fleet, print metrics
+uav-env demo  [--scenario S] [--expert pso] [--gif FILE] [--replay FILE]   fly one fleet
+uav-env view  FILE [FILE ...] [-o PAGE.html] [--screenshot PNG --at T]   3-D viewer page
 uav-env eval  [--model LABEL=PATH] [--shipped]   saved SB3 models vs the experts
 """
 
@@ -31,6 +32,12 @@ def _demo(args: argparse.Namespace) -> int:
     print(f"desired: D_T = {b.config['target_distance']:.3f} m, D_I = {desired:.3f} m")
     print("   t (s) |  D_T (m) |  D_I (m) | d_min (m) | live | Λ_i < Λ_min")
     frames = []
+    rec = None
+    if args.replay:
+        from uav_env.replay import Recorder
+
+        b.reset(seed=args.seed)  # the replay's initial state is this seed's reset
+        rec = Recorder(b, args.seed, args.expert)
     if args.gif:
         from uav_env.render import FleetRenderer
 
@@ -39,7 +46,7 @@ def _demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     every = max(1, round(2.0 / b.config["plan_dt"]))
     for k in range(b.max_steps):
-        b.step(b.expert_actions(args.expert))
+        (b if rec is None else rec).step(b.expert_actions(args.expert))
         if args.gif:
             frames.append(renderer.draw_batch(b, 0))
         if (k + 1) % every == 0 or k + 1 == b.max_steps:
@@ -59,6 +66,8 @@ def _demo(args: argparse.Namespace) -> int:
 
         write_video(frames, args.gif, fps=round(1 / b.config["plan_dt"]))
         print(f"wrote {args.gif}")
+    if rec is not None:
+        print(f"wrote {rec.replay().save(args.replay)} (view it: uav-env view {args.replay})")
     return 0
 
 
@@ -122,12 +131,39 @@ def _paper(args: argparse.Namespace) -> int:
         if not args.no_figures:
             files = plot_scenario(traces[s], out)
             report += ["", " ".join(f"![{f.stem}]({f.name})" for f in files)]
+        if args.replays:
+            from uav_env.replay import record_planners
+
+            files = record_planners(
+                s, planners, out, seed=args.seed, n_agents=args.n_agents, policies=policies
+            )
+            links = ", ".join(f"[{f.name}]({f.name})" for f in files)
+            report += ["", f"Replays of run 0 (`uav-env view FILE`): {links}"]
     report += ["", f"Wall time: {time.perf_counter() - t0:.1f} s."]
     text = "\n".join(report)
     print(text)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").write_text(text + "\n")
     print(f"\nwrote {out / 'report.md'}" + ("" if args.no_figures else " and the figures"))
+    return 0
+
+
+def _view(args: argparse.Namespace) -> int:
+    from uav_env import viewer
+    from uav_env.replay import Replay
+
+    replays = [Replay.load(f) for f in args.files]
+    out = args.out or args.files[0].with_suffix(".html")
+    page = viewer.write_html(replays, out, title=args.title)
+    print(f"wrote {page} ({page.stat().st_size / 1e6:.2f} MB)")
+    if args.screenshot is not None:
+        try:
+            w, h = (int(x) for x in args.size.lower().split("x"))
+        except ValueError:
+            raise uav_env.ConfigError(
+                f"--size {args.size!r}: expected WxH, e.g. 1000x800"
+            ) from None
+        print(f"wrote {viewer.screenshot(page, args.screenshot, args.at, w, h)}")
     return 0
 
 
@@ -141,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument(
         "--gif", type=Path, default=None, help="also record the flight (.gif, or .mp4 with ffmpeg)"
+    )
+    d.add_argument(
+        "--replay", type=Path, default=None, help="also save the flight as a replay (.npz)"
     )
     d.set_defaults(func=_demo)
     r = sub.add_parser("paper", help="run the paper's experiments: tables and figures")
@@ -157,8 +196,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="ppo: the pretrained policy shipped in uav_env/data (needs stable-baselines3)",
     )
     r.add_argument("--no-figures", action="store_true")
+    r.add_argument(
+        "--replays",
+        action="store_true",
+        help="also save run 0 of each scenario and planner as a replay (.npz) and a 3-D page",
+    )
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_paper)
+    v = sub.add_parser("view", help="write the 3-D viewer page (HTML) of replay files")
+    v.add_argument("files", nargs="+", type=Path, help="replay files, shown side by side")
+    v.add_argument("-o", "--out", type=Path, default=None, help="page (default: FILE.html)")
+    v.add_argument("--title", default=None)
+    v.add_argument("--screenshot", type=Path, default=None, help="also save a PNG (Chromium)")
+    v.add_argument("--at", type=float, default=0.0, help="time of the screenshot, s")
+    v.add_argument("--size", default="1000x800", help="screenshot size WxH, px")
+    v.set_defaults(func=_view)
     from uav_env.evaluate import add_arguments, run_cli
 
     e = sub.add_parser("eval", help="evaluate saved SB3 models and the experts on the scenarios")

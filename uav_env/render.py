@@ -302,6 +302,7 @@ def record_episode(
     steps: int | None = None,
     seed: int | None = None,
     fps: float | None = None,
+    replay: str | Path | None = None,
 ) -> Path:
     """Run one episode and write its frames to `path` (``.gif``, or ``.mp4`` with ffmpeg).
 
@@ -313,6 +314,8 @@ def record_episode(
         steps: stop after this many steps (None: at the end of the episode).
         seed: passed to ``reset``.
         fps: frame rate of the file (default: the env's ``metadata["render_fps"]``).
+        replay: also save the episode as a replay file (:mod:`uav_env.replay`) there; a seed
+            is drawn when `seed` is None, so that the replay has one.
 
     Returns:
         The path written.
@@ -326,7 +329,14 @@ def record_episode(
         raise ConfigError(f"steps = {steps} must be >= 0 (or None)")
     fps = float(fps if fps is not None else env.metadata.get("render_fps", 10))
     parallel = hasattr(env, "possible_agents")
+    if replay is not None:
+        from uav_env.batch import _new_seed
+        from uav_env.replay import Recorder, _policy_label
+
+        seed = _new_seed() if seed is None else seed
     obs, _ = env.reset(seed=seed)
+    rec = None if replay is None else Recorder(env, seed, _policy_label(policy))
+    step = env.step if rec is None else rec.step
     frames = [env.render()]
     k = 0
     while steps is None or k < steps:
@@ -337,12 +347,14 @@ def record_episode(
                 action = {a: env.action_space(a).sample() for a in env.agents}
             else:
                 action = policy(obs)
-            obs, _, _, _, _ = env.step(action)
+            obs, _, _, _, _ = step(action)
         else:
             action = env.action_space.sample() if policy is None else policy(obs)
-            obs, _, terminated, truncated, _ = env.step(action)
+            obs, _, terminated, truncated, _ = step(action)
         frames.append(env.render())
         k += 1
         if not parallel and (terminated or truncated):
             break
+    if rec is not None:
+        rec.replay().save(replay)
     return write_video(frames, path, fps)
