@@ -108,6 +108,14 @@ function frameAt(r, t) {
   return [lo, (t - T[lo]) / (T[hi] - T[lo])];
 }
 
+// A round axis step near `raw`: 1, 2 or 5 × 10^k.
+function niceStep(raw) {
+  if (!(raw > 0)) return 1;
+  const p = 10 ** Math.floor(Math.log10(raw));
+  const m = raw / p;
+  return (m < 1.5 ? 1 : m < 3.5 ? 2 : m < 7.5 ? 5 : 10) * p;
+}
+
 function fmt(x, digits = 3) {
   return Number.isFinite(x) ? x.toFixed(digits) : '—';
 }
@@ -288,7 +296,7 @@ async function main() {
   let playing = false;
   let speed = 1;
   let dirty = true;
-  let trails = true;
+  let trailSeconds = Infinity; // how much of the past each trail shows (0: none)
   const requestRender = () => { dirty = true; };
   controls.addEventListener('change', requestRender);
 
@@ -327,8 +335,9 @@ async function main() {
         d.drop.geometry.attributes.position.setXYZ(0, x, y, 0);
         d.drop.geometry.attributes.position.setXYZ(1, x, y, z);
         d.drop.geometry.attributes.position.needsUpdate = true;
-        d.trail.visible = trails;
-        d.trail.geometry.setDrawRange(0, k + 1);
+        const first = Number.isFinite(trailSeconds) ? frameAt(r, t - trailSeconds)[0] : 0;
+        d.trail.visible = trailSeconds > 0;
+        d.trail.geometry.setDrawRange(first, k + 1 - first);
       }
     }
   }
@@ -379,8 +388,10 @@ async function main() {
       c.textBaseline = 'middle';
       for (const v of [p.lo, (p.lo + p.hi) / 2, p.hi]) c.fillText(v.toFixed(2), p.x0 - 36, Y(v));
       c.textBaseline = 'top';
-      const tick = duration > 40 ? 10 : 5;
-      for (let tt = 0; tt <= duration + 1e-9; tt += tick) c.fillText(String(tt), X(tt) - 4, p.y1 + 4);
+      const tick = niceStep(duration / 5);
+      for (let m = 0; m * tick <= duration + 1e-9; m++) {
+        c.fillText(String(+(m * tick).toPrecision(6)), X(m * tick) - 4, p.y1 + 4);
+      }
       const dashed = (ys) => {
         c.save();
         c.setLineDash([4, 3]);
@@ -518,7 +529,7 @@ async function main() {
   timeline.addEventListener('input', () => seek(timeline.value));
   speedInput.addEventListener('change', () => setSpeed(speedInput.value));
   document.getElementById('trails').addEventListener('change', (ev) => {
-    trails = ev.target.checked;
+    trailSeconds = Number(ev.target.value);
     dirty = true;
   });
   window.addEventListener('keydown', (ev) => {
