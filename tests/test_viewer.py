@@ -161,3 +161,18 @@ def test_side_by_side_in_chromium(browser: Browser, tmp_path: Path) -> None:
     assert left < right  # side by side, in order
     hud = browser.evaluate("document.getElementById('hud').textContent")
     assert hud.count("uav_0 landed") == 2 and "pso" in hud and "apf" in hud
+
+
+def test_browser_reports_page_errors(browser: Browser, tmp_path: Path) -> None:
+    # The console-error checks above are only worth something if errors are seen.
+    page = tmp_path / "broken.html"
+    page.write_text(
+        "<!doctype html><script>console.error('boom'); window.ok = true;</script>"
+        "<script>undefinedFunction();</script>"
+    )
+    browser.errors.clear()
+    browser.open(page.as_uri(), ready="window.ok")
+    assert any("boom" in e for e in browser.errors)
+    assert any("undefinedFunction" in e for e in browser.errors)
+    with pytest.raises(uav_env.StateError, match="JavaScript error"):
+        browser.evaluate("null.x")
