@@ -176,3 +176,20 @@ def test_browser_reports_page_errors(browser: Browser, tmp_path: Path) -> None:
     assert any("undefinedFunction" in e for e in browser.errors)
     with pytest.raises(uav_env.StateError, match="JavaScript error"):
         browser.evaluate("null.x")
+
+
+def test_view_screenshot_command(
+    browser: Browser, fixed_target: Replay, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # `browser` only for its Chromium check: the command starts a browser of its own.
+    from uav_env.cli import main
+
+    rp = fixed_target.save(tmp_path / "ft.npz")
+    png = tmp_path / "shot.png"
+    args = ["view", str(rp), "--screenshot", str(png), "--at", "10", "--size", "400x300"]
+    assert main(args) == 0
+    with Image.open(png) as im:
+        assert im.size == (400, 300)
+    capsys.readouterr()
+    assert main([*args[:-1], "big"]) == 2
+    assert "expected WxH" in capsys.readouterr().err
