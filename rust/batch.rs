@@ -3,7 +3,8 @@
 //! stages of `stages.rs` on it:
 //!
 //! ```text
-//! act → disturb → integrate → events → observe → metrics → reward → terminate (→ autoreset)
+//! act → disturb → integrate → events → broadcast → observe → metrics → reward → terminate
+//!     (→ autoreset)
 //! ```
 //!
 //! Fleets are independent and own their seeded streams, so the batch runs them in parallel on a
@@ -61,6 +62,8 @@ pub struct Results {
     pub obs: Vec<f32>,
     /// Λ_i(0) of each live agent (0 for the others).
     pub cost: Vec<f64>,
+    /// Λ_i(0) is inside agent i's dead-band.
+    pub dead_band: Vec<bool>,
     pub metrics: Metrics,
     pub collided: Vec<bool>,
     pub reward: Vec<f32>,
@@ -76,6 +79,7 @@ impl Results {
         Self {
             obs: vec![0.0; n * o],
             cost: vec![0.0; n],
+            dead_band: vec![false; n],
             metrics: Metrics::UNDEFINED,
             collided: vec![false; n],
             reward: vec![0.0; n],
@@ -136,7 +140,7 @@ impl Fleet {
     /// The observe and metrics stages: everything read off the current state.
     fn observe(&mut self, sh: &Shared) {
         let (st, r, sc) = (&self.state, &mut self.res, &mut self.scratch);
-        stages::observe(sh, st, &mut r.obs, &mut r.cost, sc);
+        stages::observe(sh, st, &mut r.obs, &mut r.cost, &mut r.dead_band, sc);
         r.metrics = stages::metrics(
             sh,
             &st.drones,
@@ -182,6 +186,7 @@ impl Fleet {
             &mut st.world.target,
             &mut st.rng.scenario,
         );
+        stages::broadcast(&st.drones, &mut st.heard);
         self.observe(sh);
         let (st, r, sc) = (&mut self.state, &mut self.res, &self.scratch);
         stages::reward(
@@ -248,6 +253,7 @@ impl Fleet {
         out.target_position
             .copy_from_slice(st.world.target.position.as_slice());
         out.cost.copy_from_slice(&r.cost);
+        out.dead_band.copy_from_slice(&r.dead_band);
         out.metrics.copy_from_slice(&r.metrics.as_array());
         out.time[0] = st.clock.time;
         out.done[0] = st.clock.done;
@@ -261,7 +267,7 @@ impl Fleet {
 /// Identifies snapshot bytes.
 pub const STATE_FORMAT: &str = "uav_env.state";
 /// Bumped whenever [`FleetState`], [`Results`] or [`Config`] change shape.
-pub const STATE_VERSION: u32 = 1;
+pub const STATE_VERSION: u32 = 2;
 
 #[derive(Serialize, Deserialize)]
 struct Header {
@@ -674,6 +680,7 @@ impl Batch {
                 st.rng.disturbance.len(),
                 st.rng.planner.len(),
                 r.cost.len(),
+                r.dead_band.len(),
                 r.collided.len(),
                 r.reward.len(),
                 r.terminated.len(),
@@ -683,7 +690,17 @@ impl Batch {
             .all(|&l| l == n)
                 && r.obs.len() == n * o
                 && r.final_obs.len() == n * o
-                && r.final_info.len() == final_info_dim(n);
+                && r.final_info.len() == final_info_dim(n)
+                && st.heard.len()
+                    == if self.shared.cfg.comm.latency > 0 {
+                        self.shared.cfg.comm.latency + 1
+                    } else {
+                        0
+                    }
+                && st
+                    .heard
+                    .iter()
+                    .all(|b| b.p.len() == n && b.v.len() == n && b.active.len() == n);
             if !ok {
                 return Err(Error::State(
                     "the state is corrupted: its arrays do not match the configuration".into(),

@@ -18,6 +18,7 @@ pub mod control;
 pub mod dynamics;
 pub mod error;
 pub mod metrics;
+pub mod neighbours;
 pub mod observe;
 pub mod outputs;
 pub mod params;

@@ -5,11 +5,11 @@
 
 use crate::error::{Error, Result};
 
-/// Number of metrics per fleet in the output: D_T, D_I, d_min, collisions.
-pub const N_METRICS: usize = 4;
+/// Number of metrics per fleet in the output: D_T, D_I, d_min, collisions, E_F.
+pub const N_METRICS: usize = 5;
 
 /// Length of one fleet's packed final info: per agent position (3), Λ_i (1), status (1); then
-/// D_T, D_I, d_min, collisions and the episode time.
+/// the metrics and the episode time.
 pub fn final_info_dim(n: usize) -> usize {
     5 * n + N_METRICS + 1
 }
@@ -18,8 +18,8 @@ pub fn final_info_dim(n: usize) -> usize {
 /// o (observation size), f ([`final_info_dim`]), m ([`N_METRICS`]) or literals; the batch
 /// axis E comes first. Meanings: obs (E, n, O) observation rows; reward, terminated,
 /// truncated (E, n); position (m), velocity (m/s) (E, n, 3) world frame; target_position (E, 3);
-/// cost Λ_i(0) (E, n); alive, status (`Status` codes) (E, n); metrics D_T, D_I, d_min,
-/// collisions (E, 4); time (s) and done (E,); final_obs, final_info: the ending step's
+/// cost Λ_i(0) and dead_band (Λ_i(0) inside the agent's dead-band) (E, n); alive, status (`Status` codes) (E, n); metrics D_T, D_I, d_min,
+/// collisions, E_F (E, 5); time (s) and done (E,); final_obs, final_info: the ending step's
 /// observation and infos of episodes that ended on this step (same-step autoreset).
 #[macro_export]
 macro_rules! for_each_output {
@@ -33,6 +33,7 @@ macro_rules! for_each_output {
             velocity: f64 [n, 3],
             target_position: f64 [3],
             cost: f64 [n],
+            dead_band: bool [n],
             alive: bool [n],
             status: u8 [n],
             metrics: f64 [m],
@@ -180,7 +181,7 @@ mod tests {
         let d = Dims::new(3, 38);
         let mut o = OwnedOutputs::new(2, d);
         assert_eq!(o.obs.len(), 2 * 3 * 38);
-        assert_eq!(o.final_info.len(), 2 * (5 * 3 + 5));
+        assert_eq!(o.final_info.len(), 2 * (5 * 3 + N_METRICS + 1));
         assert_eq!(o.time.len(), 2);
         assert_eq!(o.metrics.len(), 2 * N_METRICS);
         assert!(o.view().check(2, d).is_ok());
@@ -191,7 +192,7 @@ mod tests {
         assert_eq!(parts.len(), 2);
         assert_eq!(parts[1].position.len(), 9);
         let names: Vec<&str> = OUTPUTS.iter().map(|r| r.0).collect();
-        assert_eq!(names.len(), 15);
+        assert_eq!(names.len(), 16);
         assert!(OUTPUTS.contains(&("obs", "float32", "n, o")));
         assert!(OUTPUTS.contains(&("done", "bool", "")));
     }

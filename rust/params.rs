@@ -288,7 +288,9 @@ pub struct CostParams {
     pub sigma: f64,
     /// Safety distance c of a_ij, m (paper: 0.5).
     pub c: f64,
-    /// Neighbourhood radius l of eq. 1, m.
+    /// Neighbourhood radius l of eq. 1, m: the communication range `comm.range`, copied in by
+    /// [`Config::planner_config`] so the cost and the observation use one l. Not a setting.
+    #[serde(skip, default = "default_range")]
     pub neighbour_range: f64,
     /// Dead-band Λ_min (paper: 0.1).
     pub lambda_min: f64,
@@ -507,7 +509,6 @@ impl CostParams {
         positive("cost.rho", self.rho)?;
         positive("cost.sigma", self.sigma)?;
         non_negative("cost.c", self.c)?;
-        positive("cost.neighbour_range", self.neighbour_range)?;
         non_negative("cost.lambda_min", self.lambda_min)?;
         positive("cost.h_box", self.h_box)?;
         non_negative("cost.h_min", self.h_min)?;
@@ -522,6 +523,83 @@ impl CostParams {
     }
 }
 
+fn default_range() -> f64 {
+    Comm::default().range
+}
+
+/// Communication between agents (SPEC §10): whom an agent hears, and how well. It shapes each
+/// agent's observation and so what every planner plans with; the metrics use the true state.
+/// The default is perfect communication within l = 5 m.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Comm {
+    /// Range l, m (eq. 1): a neighbour farther away is not heard. Also the cost's l.
+    pub range: f64,
+    /// Per-link, per-period probability that a neighbour's message is lost.
+    pub dropout: f64,
+    /// Delay of every message in planning periods: neighbours are seen as they were
+    /// `latency` periods ago.
+    pub latency: usize,
+    /// Std of the noise on the position a neighbour reports, m (per axis).
+    pub range_noise: f64,
+}
+
+impl Default for Comm {
+    fn default() -> Self {
+        Self {
+            range: 5.0,
+            dropout: 0.0,
+            latency: 0,
+            range_noise: 0.0,
+        }
+    }
+}
+
+/// Longest message delay kept, planning periods: the history ring buffer holds this many
+/// past states per fleet.
+pub const MAX_LATENCY: usize = 100;
+
+impl Comm {
+    pub fn validate(&self) -> Result<()> {
+        positive("comm.range", self.range)?;
+        in_range("comm.dropout", self.dropout, 0.0, 1.0)?;
+        if self.latency > MAX_LATENCY {
+            return Err(Error::config(format!(
+                "comm.latency = {} must be <= {MAX_LATENCY} planning periods",
+                self.latency
+            )));
+        }
+        non_negative("comm.range_noise", self.range_noise)
+    }
+
+    /// Anything but perfect, instantaneous communication.
+    pub fn is_perfect(&self) -> bool {
+        self.dropout == 0.0 && self.latency == 0 && self.range_noise == 0.0
+    }
+}
+
+/// The default ring radius for `n` agents (SPEC §10): d_p(n) = max(d_p, s/(2·sin(π/n))) with
+/// s = d_p, so ring neighbours are never closer than at n = 6 (1.9 m by default) and the ring
+/// grows with n from n = 7 (n = 12: 3.67 m; n = 48: 14.5 m).
+pub fn swarm_radius(d_p: f64, n: usize) -> f64 {
+    let r = d_p / (2.0 * (std::f64::consts::PI / n.max(2) as f64).sin());
+    // At n = 6 the two agree up to rounding (sin(π/6) is not exactly ½): keep d_p itself.
+    if r <= d_p * (1.0 + 1e-12) {
+        d_p
+    } else {
+        r
+    }
+}
+
+/// The default start half width for `n` drones `sep` apart (SPEC §10): 5 m, or about √n m when
+/// that is too small, so rejection sampling stays well below the packing limit.
+pub fn start_half_width(n: usize, sep: f64) -> f64 {
+    5f64.max(0.75 * (n as f64).sqrt() * sep)
+}
+
+/// Default neighbour slots K: min(n − 1, 6), so one policy flies any fleet size (SPEC §10).
+pub const DEFAULT_SLOTS: usize = 6;
+
 /// The desired formation (SPEC §4 geometry) and what each agent observes of it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
@@ -531,7 +609,7 @@ pub struct Geometry {
     /// Desired pairwise distances d_ij as a flat n×n row-major matrix, m; empty = the regular
     /// n-gon chords of radius d_p.
     pub pair_distances: Vec<f64>,
-    /// Neighbour slots in the observation (nearest first); `None` = n − 1.
+    /// Neighbour slots K in the observation (nearest first); `None` = min(n − 1, 6).
     pub neighbour_slots: Option<usize>,
 }
 
@@ -617,6 +695,18 @@ impl Starts {
 }
 
 impl TargetMotion {
+    /// The farthest the target gets from the origin, m (horizontal).
+    pub fn extent(&self) -> f64 {
+        let r = |p: &[f64; 2]| p[0].hypot(p[1]);
+        match self {
+            Self::Fixed { position } => r(position),
+            Self::Switching { waypoints, .. } => waypoints.iter().map(r).fold(0.0, f64::max),
+            Self::Circle { center, radius, .. } => r(center) + radius,
+            Self::Line { start, end, .. } => r(start).max(r(end)),
+            Self::RandomWalk { radius, .. } => *radius,
+        }
+    }
+
     pub fn validate(&self) -> Result<()> {
         match self {
             Self::Fixed { position } => finite2("target.position", position),
@@ -799,6 +889,7 @@ pub struct Config {
     pub randomize: Randomize,
     pub reward: Reward,
     pub termination: Termination,
+    pub comm: Comm,
     pub pso: PsoParams,
     pub apf: ApfParams,
     pub mpc: MpcParams,
@@ -825,6 +916,7 @@ impl Default for Config {
             randomize: Randomize::default(),
             reward: Reward::default(),
             termination: Termination::default(),
+            comm: Comm::default(),
             pso: PsoParams::default(),
             apf: ApfParams::default(),
             mpc: MpcParams::default(),
@@ -950,6 +1042,8 @@ impl Config {
         self.randomize.validate()?;
         self.reward.validate()?;
         self.termination.validate(self.sim.altitude)?;
+        self.comm.validate()?;
+        self.validate_geometry()?;
         self.pso.validate()?;
         self.apf.validate()?;
         self.mpc.validate()?;
@@ -958,6 +1052,60 @@ impl Config {
 
     pub fn timing(&self) -> Result<Timing> {
         self.sim.timing()
+    }
+
+    /// What can be flown at all (SPEC §10): ring neighbours farther apart than two bodies, and
+    /// the ring, the starts and the target's path inside the arena.
+    fn validate_geometry(&self) -> Result<()> {
+        let n = self.n_agents;
+        let af = Airframe::by_name(&self.sim.airframe)?;
+        let body = 2.0 * af.body_radius;
+        if n >= 2 {
+            let d = self.desired_pairs();
+            let (mut closest, mut pair) = (f64::INFINITY, (0, 1));
+            for i in 0..n {
+                for j in (i + 1)..n {
+                    if d[i * n + j] < closest {
+                        closest = d[i * n + j];
+                        pair = (i, j);
+                    }
+                }
+            }
+            if closest <= body {
+                return Err(Error::config(format!(
+                    "agents {} and {} would hold {closest:.3} m apart, within two body radii \
+                     ({body} m): raise geometry.target_distance (ring radius for n = {n}) or \
+                     set geometry.pair_distances",
+                    pair.0, pair.1
+                )));
+            }
+        }
+        if self.comm.range <= body {
+            return Err(Error::config(format!(
+                "comm.range = {} m must exceed two body radii ({body} m): drones must hear a \
+                 neighbour before they touch it",
+                self.comm.range
+            )));
+        }
+        let reach = self.target.extent() + self.geometry.target_distance;
+        let arena = self.termination.arena_half_width;
+        if reach >= arena {
+            return Err(Error::config(format!(
+                "the ring (radius geometry.target_distance = {}) around the target's path (up \
+                 to {:.3} m from the origin) leaves the arena of half width \
+                 termination.arena_half_width = {arena}",
+                self.geometry.target_distance,
+                self.target.extent()
+            )));
+        }
+        if self.start.half_width >= arena {
+            return Err(Error::config(format!(
+                "the start square (start.half_width = {}) leaves the arena \
+                 (termination.arena_half_width = {arena})",
+                self.start.half_width
+            )));
+        }
+        Ok(())
     }
 
     /// 2-D planning (the paper's), derived from `sim.planning_3d`.
@@ -969,7 +1117,10 @@ impl Config {
     /// sections, and the position loop's gains (the MPC plans that loop's references).
     pub fn planner_config(&self) -> PlannerConfig {
         PlannerConfig {
-            cost: self.cost.clone(),
+            cost: CostParams {
+                neighbour_range: self.comm.range,
+                ..self.cost.clone()
+            },
             planar: self.planar(),
             plan_dt: self.sim.plan_dt,
             pso: self.pso.clone(),
@@ -982,7 +1133,7 @@ impl Config {
     pub fn slots(&self) -> usize {
         self.geometry
             .neighbour_slots
-            .unwrap_or(self.n_agents.saturating_sub(1))
+            .unwrap_or(self.n_agents.saturating_sub(1).min(DEFAULT_SLOTS))
     }
 
     /// Action dimension of the configured mode.
@@ -1032,13 +1183,18 @@ impl Config {
                         2.0 * dp
                     ));
                 }
-                if dij >= self.cost.neighbour_range {
-                    w.push(format!(
-                        "d_{i}{j} = {dij} >= neighbour_range = {}: the pair term never acts at \
-                         the desired distance",
-                        self.cost.neighbour_range
-                    ));
-                }
+            }
+        }
+        // With index chords only ring neighbours (k = 1) must hear each other; farther pairs
+        // beyond range l are the normal case in a swarm.
+        if n >= 2 {
+            let ring = d[1];
+            if ring >= self.comm.range {
+                w.push(format!(
+                    "ring neighbours are {ring:.3} m apart, beyond comm.range = {}: no pair term \
+                     ever acts, the fleet cannot keep its spacing",
+                    self.comm.range
+                ));
             }
         }
         if n == 3 && !self.geometry.pair_distances.is_empty() {

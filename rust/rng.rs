@@ -20,6 +20,8 @@ pub enum Stream {
     Planner = 3,
     /// Sampling actions (e.g. random actions in benchmarks).
     Action = 4,
+    /// The communication model's counter-based draws (a key, see [`key`]).
+    Comm = 5,
 }
 
 #[inline]
@@ -33,11 +35,23 @@ fn splitmix(mut z: u64) -> u64 {
 /// The stream for `purpose` of agent `agent` (use `u64::MAX` for fleet-wide streams) in fleet
 /// `fleet`, under the user's `seed`.
 pub fn stream(seed: u64, fleet: u64, agent: u64, purpose: Stream) -> Rng {
+    Rng::seed_from_u64(key(seed, fleet, agent, purpose))
+}
+
+/// The 64-bit key of (seed, fleet, agent, purpose), for counter-based draws.
+pub fn key(seed: u64, fleet: u64, agent: u64, purpose: Stream) -> u64 {
     let mut k = splitmix(seed);
     k = splitmix(k ^ fleet);
     k = splitmix(k ^ agent);
-    k = splitmix(k ^ purpose as u64);
-    Rng::seed_from_u64(k)
+    splitmix(k ^ purpose as u64)
+}
+
+/// A uniform draw in [0, 1) that is a pure function of `key` and the counters `a`, `b`, `c`.
+#[inline]
+pub fn unit(key: u64, a: u64, b: u64, c: u64) -> f64 {
+    let h = splitmix(splitmix(splitmix(key ^ a) ^ b) ^ c);
+    // The top 53 bits as a fraction, as rand does for f64.
+    (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
 /// Fleet-wide agent index for `stream`.

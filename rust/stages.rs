@@ -1,8 +1,8 @@
 //! One env step of one fleet as a named sequence of free stage functions (SPEC §2–§7):
 //!
 //! ```text
-//! act → disturb → integrate (control + RK4 substeps, floor contact) → events → observe
-//!     → metrics → reward → terminate
+//! act → disturb → integrate (control + RK4 substeps, floor contact) → events → broadcast
+//!     → observe → metrics → reward → terminate
 //! ```
 //!
 //! Each stage takes what it reads and writes only what it owns, so each is tested alone
@@ -16,13 +16,14 @@ use crate::control::{self, PackCtrl};
 use crate::dynamics::{self, lanes_of, Pack, PackParams, RigidState, F, LANES};
 use crate::error::Result;
 use crate::metrics::{self, Metrics};
+use crate::neighbours::Grid;
 use crate::observe::ObsLayout;
 use crate::params::{ActionMode, Airframe, Config, DroneParams, Timing};
 use crate::planner::{cost, LocalView, Neighbour, PlannerConfig};
-use crate::rng::Rng;
+use crate::rng::{self, Rng};
 use crate::scenario::disturbance::{self, Gust};
 use crate::scenario::target::TargetState;
-use crate::state::{Clock, Commands, Drones, FleetState, Status, World};
+use crate::state::{Broadcast, Clock, Commands, Drones, FleetState, Status, World};
 
 /// Everything the fleets share: the validated config and what is derived from it.
 #[derive(Debug, Clone)]
@@ -34,10 +35,23 @@ pub struct Shared {
     pub airframe: Airframe,
     /// d_ij, flat n×n.
     pub desired: Vec<f64>,
+    /// d_{i,i+1 mod n} of the ring-neighbour pairs, for E_F (one pair for n = 2, none below).
+    pub ring: Vec<f64>,
     pub planar: bool,
     pub cos_crash: f64,
     /// Derived from `cfg` (its `cost`, `pso`, `apf`, `mpc`, `gains`): never set on its own.
     pub planner: PlannerConfig,
+}
+
+fn ring_pairs(cfg: &Config) -> Vec<f64> {
+    let n = cfg.n_agents;
+    let d = cfg.desired_pairs();
+    let pairs = match n {
+        0 | 1 => 0,
+        2 => 1,
+        _ => n,
+    };
+    (0..pairs).map(|i| d[i * n + (i + 1) % n]).collect()
 }
 
 impl Shared {
@@ -49,6 +63,7 @@ impl Shared {
             act_dim: cfg.action_dim(),
             airframe: Airframe::by_name(&cfg.sim.airframe)?,
             desired: cfg.desired_pairs(),
+            ring: ring_pairs(&cfg),
             planar: cfg.planar(),
             cos_crash: cfg.termination.crash_tilt_deg.to_radians().cos(),
             planner: cfg.planner_config(),
@@ -69,6 +84,11 @@ impl Shared {
 pub struct Scratch {
     view: LocalView,
     candidates: Vec<(f64, usize)>,
+    grid: Grid,
+    /// What the agents hear this step: the broadcast of `comm.latency` periods ago.
+    heard_p: Vec<Vector3<f64>>,
+    heard_v: Vec<Vector3<f64>>,
+    heard_active: Vec<bool>,
     pos: Vec<Vector3<f64>>,
     alive: Vec<bool>,
     radius: Vec<f64>,
@@ -88,6 +108,10 @@ impl Scratch {
                 neighbours: Vec::with_capacity(slots),
             },
             candidates: Vec::with_capacity(n),
+            grid: Grid::default(),
+            heard_p: vec![Vector3::zeros(); n],
+            heard_v: vec![Vector3::zeros(); n],
+            heard_active: vec![false; n],
             pos: vec![Vector3::zeros(); n],
             alive: vec![false; n],
             radius: vec![0.0; n],
@@ -102,11 +126,13 @@ fn sample_start(cfg: &Config, rng: &mut Rng) -> Vec<Vector3<f64>> {
     let w = cfg.start.half_width;
     let sep2 = cfg.start.min_separation * cfg.start.min_separation;
     // Rejection sampling; validate() guarantees the square is roomy enough for this to end
-    // quickly, and a restart after many failures avoids getting stuck on a bad prefix.
+    // quickly, and a restart after many failures avoids getting stuck on a bad prefix. The
+    // budget grows with n: every drone needs its own tries.
+    let budget = 10_000 + 200 * n;
     loop {
         let mut pts: Vec<Vector3<f64>> = Vec::with_capacity(n);
         let mut tries = 0;
-        while pts.len() < n && tries < 10_000 {
+        while pts.len() < n && tries < budget {
             tries += 1;
             let x = (rng.random::<f64>() * 2.0 - 1.0) * w;
             let y = (rng.random::<f64>() * 2.0 - 1.0) * w;
@@ -150,6 +176,21 @@ pub fn reset_episode(sh: &Shared, st: &mut FleetState, params: &mut Vec<DronePar
     }
     st.world.wind = disturbance::episode_wind(&cfg.disturbance, rng);
     st.world.target = TargetState::reset(&cfg.target, cfg.sim.altitude, rng);
+    if sh.n() > 3 {
+        // SPEC §10: index chords need drones in ring order, so the starts are numbered by
+        // their angle around the target (for n ≤ 3 every chord is equal and the draw order
+        // stands). Sorting consumes no draw.
+        let c = st.world.target.position;
+        let angle = |p: &Vector3<f64>| (p.y - c.y).atan2(p.x - c.x);
+        let mut order: Vec<usize> = (0..n).collect();
+        let rigid = &st.drones.rigid;
+        order.sort_by(|&a, &b| angle(&rigid[a].p).total_cmp(&angle(&rigid[b].p)));
+        let sorted: Vec<RigidState> = order.iter().map(|&k| rigid[k]).collect();
+        for (i, r) in sorted.into_iter().enumerate() {
+            st.drones.rigid[i] = r;
+            st.cmd.reference[i] = r.p;
+        }
+    }
     st.world.gusts.iter_mut().for_each(|g| *g = Gust::default());
     st.drones
         .status
@@ -162,6 +203,27 @@ pub fn reset_episode(sh: &Shared, st: &mut FleetState, params: &mut Vec<DronePar
         time: 0.0,
         done: false,
     };
+    st.heard.clear();
+    if cfg.comm.latency > 0 {
+        let now = Broadcast::of(&st.drones);
+        st.heard
+            .extend(std::iter::repeat_n(now, cfg.comm.latency + 1));
+    }
+}
+
+/// Stage 5 — broadcast: with latency k, each agent's position, velocity and δ join the
+/// message history, which keeps the last k + 1 (agents hear the oldest). Reuses the oldest
+/// buffer, so the step does not allocate.
+pub fn broadcast(drones: &Drones, heard: &mut std::collections::VecDeque<Broadcast>) {
+    let Some(mut b) = heard.pop_front() else {
+        return;
+    };
+    for (i, r) in drones.rigid.iter().enumerate() {
+        b.p[i] = r.p;
+        b.v[i] = r.v;
+        b.active[i] = drones.status[i] == Status::Active;
+    }
+    heard.push_back(b);
 }
 
 /// Stage 1 — act: turn each live agent's action into the reference it holds for one planning
@@ -399,25 +461,41 @@ pub fn events(
     target.set_time(&cfg.target, clock.time, cfg.sim.plan_dt, rng);
 }
 
-/// Agent i's local view (own state relative to the target, the K nearest neighbours within
-/// range l) into the scratch view.
+/// A standard normal draw from the comm model's counters (Box–Muller on two hashed uniforms).
+fn comm_gauss(key: u64, step: u64, link: u64, axis: u64) -> f64 {
+    let u1 = rng::unit(key ^ 0x006e_6f69_7365, step, link, 2 * axis);
+    let u2 = rng::unit(key ^ 0x006e_6f69_7365, step, link, 2 * axis + 1);
+    (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// Agent i's local view into the scratch view: its own state relative to the target, and the
+/// K nearest neighbours it hears (SPEC §10: within range l, not dropped this period, as they
+/// were `comm.latency` periods ago, their reported position with the configured noise). The
+/// scratch's `heard_*` and grid hold this step's broadcast (see [`observe`]).
 fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch) {
     let n = sh.n();
+    let comm = &sh.cfg.comm;
     let rigid = &st.drones.rigid;
     let pi = rigid[i].p;
     let vi = rigid[i].v;
-    let range = sh.cfg.cost.neighbour_range;
-    let cand = &mut scratch.candidates;
+    let range = comm.range;
+    let step = st.clock.step_count as u64;
+    let (hp, cand) = (&scratch.heard_p, &mut scratch.candidates);
     cand.clear();
-    for j in 0..n {
-        if j != i {
-            let d = metrics::dist(&(rigid[j].p - pi), sh.planar);
-            if d <= range {
-                cand.push((d, j));
-            }
+    scratch.grid.for_each_near(&pi, |j| {
+        if j == i {
+            return;
         }
-    }
-    // Nearest first; ties broken by index so the order is deterministic.
+        let d = metrics::dist(&(hp[j] - pi), sh.planar);
+        // A lost message (per link, per period) hides the neighbour this period.
+        let lost =
+            comm.dropout > 0.0 && rng::unit(st.rng.comm, step, i as u64, j as u64) < comm.dropout;
+        if d <= range && !lost {
+            cand.push((d, j));
+        }
+    });
+    // Nearest first; ties broken by index so the order is deterministic (and independent of
+    // the grid's visiting order).
     cand.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let v = &mut scratch.view;
     let target = &st.world.target;
@@ -428,38 +506,67 @@ fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch) {
     v.last_h = st.cmd.last_h[i];
     v.neighbours.clear();
     for &(_, j) in cand.iter().take(sh.layout.slots) {
+        let mut rel_pos = scratch.heard_p[j] - pi;
+        if comm.range_noise > 0.0 {
+            let link = (i * n + j) as u64;
+            for (axis, x) in rel_pos.iter_mut().enumerate() {
+                *x += comm.range_noise * comm_gauss(st.rng.comm, step, link, axis as u64);
+            }
+        }
         v.neighbours.push(Neighbour {
-            rel_pos: rigid[j].p - pi,
-            rel_vel: rigid[j].v - vi,
+            rel_pos,
+            rel_vel: scratch.heard_v[j] - vi,
             desired: sh.desired[i * n + j],
-            alive: st.drones.status[j] == Status::Active,
+            alive: scratch.heard_active[j],
         });
     }
 }
 
-/// Stage 5 — observe: each agent's observation row and its local cost Λ_i(0) (0 for the
-/// agents that are not active).
+/// Stage 6 — observe: each agent's observation row, its local cost Λ_i(0) and whether that is
+/// inside its dead-band (0 and false for the agents that are not active).
 pub fn observe(
     sh: &Shared,
     st: &FleetState,
     obs: &mut [f32],
     cost: &mut [f64],
+    dead_band: &mut [bool],
     scratch: &mut Scratch,
 ) {
     let o_dim = sh.obs_dim();
+    match st.heard.front() {
+        Some(b) => {
+            scratch.heard_p.copy_from_slice(&b.p);
+            scratch.heard_v.copy_from_slice(&b.v);
+            scratch.heard_active.copy_from_slice(&b.active);
+        }
+        None => {
+            for (k, r) in st.drones.rigid.iter().enumerate() {
+                scratch.heard_p[k] = r.p;
+                scratch.heard_v[k] = r.v;
+                scratch.heard_active[k] = st.drones.status[k] == Status::Active;
+            }
+        }
+    }
+    scratch.grid.build(&scratch.heard_p, sh.cfg.comm.range);
     for i in 0..sh.n() {
         build_view(sh, st, i, scratch);
         let row = &mut obs[i * o_dim..(i + 1) * o_dim];
         write_row(&scratch.view, &st.drones.rigid[i], &sh.layout, row);
-        cost[i] = if st.drones.status[i] == Status::Active {
-            cost::local_cost(&scratch.view, &Vector3::zeros(), &sh.cfg.cost, sh.planar)
+        (cost[i], dead_band[i]) = if st.drones.status[i] == Status::Active {
+            let c = cost::local_cost(
+                &scratch.view,
+                &Vector3::zeros(),
+                &sh.planner.cost,
+                sh.planar,
+            );
+            (c, c < sh.planner.cost.lambda_min)
         } else {
-            0.0
+            (0.0, false)
         };
     }
 }
 
-/// Stage 6 — metrics (SPEC §7): D_T, D_I, d_min, collisions of the live agents; marks each
+/// Stage 7 — metrics (SPEC §7): D_T, D_I, d_min, collisions of the live agents; marks each
 /// agent that is part of a colliding pair.
 pub fn metrics(
     sh: &Shared,
@@ -474,17 +581,18 @@ pub fn metrics(
         scratch.alive[i] = drones.status[i] == Status::Active;
         scratch.radius[i] = params[i].body_radius;
     }
-    metrics::compute(
-        &scratch.pos,
-        &scratch.alive,
-        &scratch.radius,
-        &target.position,
-        sh.planar,
-        collided,
-    )
+    let fleet = metrics::Fleet {
+        alive: &scratch.alive,
+        radius: &scratch.radius,
+        ring: &sh.ring,
+        target: &target.position,
+        planar: sh.planar,
+        range: sh.cfg.comm.range,
+    };
+    metrics::compute(&scratch.pos, &fleet, &mut scratch.grid, collided)
 }
 
-/// Stage 7 — reward: −scale·Λ_i(0) − effort and speed terms − penalties for live agents; a
+/// Stage 8 — reward: −scale·Λ_i(0) − effort and speed terms − penalties for live agents; a
 /// crash costs once (on the step it happens). Terminated = no longer active.
 pub fn reward(
     sh: &Shared,
@@ -517,7 +625,7 @@ pub fn reward(
     }
 }
 
-/// Stage 8 — terminate: truncation at the episode's end, and whether the episode is over
+/// Stage 9 — terminate: truncation at the episode's end, and whether the episode is over
 /// (time up, or no agent left active). Returns `done`.
 pub fn terminate(sh: &Shared, clock: &Clock, terminated: &[bool], truncated: &mut [bool]) -> bool {
     let time_up = clock.step_count >= sh.timing.max_steps;
@@ -745,8 +853,9 @@ mod tests {
         let o = sh.obs_dim();
         let mut obs = vec![0.0; 4 * o];
         let mut cost = vec![0.0; 4];
+        let mut band = vec![true; 4];
         let mut sc = Scratch::new(4, 3);
-        observe(&sh, &st, &mut obs, &mut cost, &mut sc);
+        observe(&sh, &st, &mut obs, &mut cost, &mut band, &mut sc);
         let row = &obs[..o];
         assert_eq!(&row[0..3], &[3.0, 4.0, 0.0], "P_d − x_0");
         let slot = |k: usize| &row[sh.layout.slot_offset(k)..sh.layout.slot_offset(k) + 9];
@@ -761,6 +870,7 @@ mod tests {
         let want = cost::local_cost(&view, &Vector3::zeros(), &sh.cfg.cost, true);
         assert!((cost[0] - want).abs() < 1e-6 * want.max(1.0));
         assert_eq!(cost[3], 0.0, "no cost for a crashed agent");
+        assert_eq!(band, [cost[0] < 0.1, cost[1] < 0.1, cost[2] < 0.1, false]);
     }
 
     #[test]

@@ -100,6 +100,10 @@ pub struct Streams {
     pub disturbance: Vec<Rng>,
     /// One per agent: the planner's (PSO particles).
     pub planner: Vec<Rng>,
+    /// Key of the communication model's counter-based draws (dropout, noise): a draw is a hash
+    /// of (key, step, receiver, sender), so it needs no stream position and no draw depends on
+    /// how many neighbours another agent has.
+    pub comm: u64,
 }
 
 impl Streams {
@@ -114,6 +118,25 @@ impl Streams {
             planner: (0..n)
                 .map(|i| rng::stream(seed, fleet, i, Stream::Planner))
                 .collect(),
+            comm: rng::key(seed, fleet, rng::FLEET, Stream::Comm),
+        }
+    }
+}
+
+/// What an agent broadcasts: its position, velocity and whether it is active (δ).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Broadcast {
+    pub p: Vec<Vector3<f64>>,
+    pub v: Vec<Vector3<f64>>,
+    pub active: Vec<bool>,
+}
+
+impl Broadcast {
+    pub fn of(drones: &Drones) -> Self {
+        Self {
+            p: drones.rigid.iter().map(|r| r.p).collect(),
+            v: drones.rigid.iter().map(|r| r.v).collect(),
+            active: drones.status.iter().map(|s| *s == Status::Active).collect(),
         }
     }
 }
@@ -126,6 +149,9 @@ pub struct FleetState {
     pub cmd: Commands,
     pub world: World,
     pub rng: Streams,
+    /// The last `comm.latency + 1` broadcasts, oldest first (empty without latency): agents
+    /// hear the oldest (SPEC §10).
+    pub heard: std::collections::VecDeque<Broadcast>,
 }
 
 impl FleetState {
@@ -160,6 +186,7 @@ impl FleetState {
                 gusts: vec![Gust::default(); n],
             },
             rng: Streams::new(seed, fleet, n),
+            heard: std::collections::VecDeque::new(),
         }
     }
 

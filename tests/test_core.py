@@ -438,6 +438,6 @@ def test_the_stubs_declare_every_output_of_the_table() -> None:
         assert (name, dtype[dt]) in declared, f"_core.pyi lacks the output {name}: {dt}"
         assert getattr(b._core, name).dtype == np.dtype(dt)
     assert b._core.obs.shape == (2, 4, b.obs_dim)
-    assert b._core.final_info.shape == (2, 5 * 4 + 5)
+    assert b._core.final_info.shape == (2, 5 * 4 + _core.N_METRICS + 1)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         _ = b._core.nope

@@ -36,7 +36,7 @@ def test_member_failure_pso_round_trip(tmp_path: Path) -> None:
         3,
     )
     assert r.positions.shape == (301, 3, 3) and r.attitudes.shape == (301, 3, 4)
-    assert r.targets.shape == (301, 3) and r.metrics.shape == (301, 4)
+    assert r.targets.shape == (301, 3) and r.metrics.shape == (301, uav_env._core.N_METRICS)
     assert r.actions.shape == (300, 3, 2) and r.time[-1] == pytest.approx(30.0)
     # The failed member is in the file: failing at 3 s, then landed on the floor.
     assert r.status[0].tolist() == [0, 0, 0]

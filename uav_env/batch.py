@@ -42,7 +42,9 @@ EXPERTS: tuple[str, ...] = tuple(_core.EXPERTS)
 STATUS_NAMES: tuple[str, ...] = ("active", "failing", "landed", "crashed")
 #: The same table as a dict code → name.
 STATUS: dict[int, str] = dict(enumerate(STATUS_NAMES))
-_METRICS = ("d_t", "d_i", "d_min", "collisions")
+#: Names of the columns of :attr:`FleetBatch.metrics` (and the metric infos).
+METRIC_NAMES: tuple[str, ...] = ("d_t", "d_i", "d_min", "collisions", "e_f")
+_METRICS = METRIC_NAMES
 
 
 def _json_default(o: Any) -> Any:
@@ -435,6 +437,12 @@ class FleetBatch:
         return self._core.cost
 
     @property
+    def dead_band(self) -> NDArray[np.bool_]:
+        """(E, n): Λ_i(0) < Λ_min, agent i is inside the dead-band of the paper's algorithm
+        box: PSO (and APF/MPC with their ``dead_band``) hold its position."""
+        return self._core.dead_band
+
+    @property
     def alive(self) -> NDArray[np.bool_]:
         return self._core.alive
 
@@ -445,7 +453,8 @@ class FleetBatch:
 
     @property
     def metrics(self) -> NDArray[np.float64]:
-        """(E, 4): D_T, D_I, d_min, collisions of the live agents (NaN where undefined)."""
+        """(E, 5): D_T, D_I, d_min, collisions and the formation error E_F (SPEC §10) of the
+        live agents (NaN where undefined; D_I only up to 64 agents)."""
         return self._core.metrics
 
     @property

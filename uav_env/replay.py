@@ -68,7 +68,7 @@ _FRAME_ARRAYS: dict[str, tuple[str, tuple[str | int, ...]]] = {
     "targets": ("float64", (3,)),
     "target_velocities": ("float32", (3,)),
     "status": ("uint8", ("n",)),
-    "metrics": ("float64", (4,)),
+    "metrics": ("float64", (_core.N_METRICS,)),
     "cost": ("float64", ("n",)),
 }
 #: Per-step arrays (one per action).

@@ -67,9 +67,31 @@ fn overlay(base: &mut Value, user: Value) {
 /// Move the flat keys of the configuration before it had sections into their sections
 /// (`sim_dt` → `sim.sim_dt`, see `params::LEGACY_KEYS`), so old keyword arguments keep working.
 fn sectioned(user: Value) -> crate::Result<Value> {
-    let Value::Object(map) = user else {
+    let Value::Object(mut map) = user else {
         return Ok(user);
     };
+    // The cost's l is the communication range (one parameter): `cost.neighbour_range` from
+    // before the `comm` section means `comm.range`.
+    let moved_range = match map.get_mut("cost") {
+        Some(Value::Object(cost)) => cost.remove("neighbour_range"),
+        _ => None,
+    };
+    if let Some(r) = moved_range {
+        let comm = match map.remove("comm") {
+            Some(Value::Object(mut c)) => {
+                if c.contains_key("range") {
+                    return Err(Error::config(
+                        "comm.range is given twice (also as cost.neighbour_range)",
+                    ));
+                }
+                c.insert("range".into(), r);
+                Value::Object(c)
+            }
+            None => serde_json::json!({ "range": r }),
+            Some(other) => other,
+        };
+        map.insert("comm".into(), comm);
+    }
     let mut out = serde_json::Map::new();
     let mut moved: Vec<(&str, &str, Value)> = Vec::new();
     for (k, v) in map {

@@ -7,7 +7,7 @@ pub mod disturbance;
 pub mod target;
 
 use crate::error::{Error, Result};
-use crate::params::{Config, Disturbance, Failure, TargetMotion};
+use crate::params::{self, Config, Disturbance, Failure, TargetMotion};
 
 /// Registered scenario names.
 pub const NAMES: [&str; 5] = [
@@ -68,7 +68,24 @@ pub fn config(name: &str, n_agents: usize) -> Result<Config> {
             })
         }
     }
+    with_swarm_geometry(&mut c);
     Ok(c)
+}
+
+/// The default geometry for the config's n (SPEC §10): the ring radius grows so that ring
+/// neighbours keep the n ≤ 6 spacing, the start square so that n drones fit 1 m apart, and the
+/// arena so that it holds the ring around the target's whole path and the starts, with 10 m
+/// of margin. For n ≤ 6 these are the paper's values (d_p = 1.9 m, ±5 m starts, ±20 m arena).
+pub fn with_swarm_geometry(c: &mut Config) {
+    let n = c.n_agents;
+    let d_p = Config::default().geometry.target_distance;
+    c.geometry.target_distance = params::swarm_radius(d_p, n);
+    c.start.half_width = params::start_half_width(n, c.start.min_separation);
+    let reach = c.target.extent() + c.geometry.target_distance;
+    c.termination.arena_half_width = c
+        .termination
+        .arena_half_width
+        .max(reach.max(c.start.half_width) + 10.0);
 }
 
 /// The `disturbance` scenario's model: kicks of 0.5 m/s about every 10 s per drone, gusts of
@@ -96,6 +113,47 @@ mod tests {
                 config(name, n).unwrap().validate().unwrap();
             }
         }
+    }
+
+    #[test]
+    fn swarm_geometry_grows_with_n() {
+        for name in NAMES {
+            for n in [1, 2, 6, 7, 12, 48, 96, 192, 1024] {
+                let c = config(name, n).unwrap();
+                c.validate()
+                    .unwrap_or_else(|e| panic!("{name}, n = {n}: {e}"));
+                let d = c.desired_pairs();
+                if n >= 2 {
+                    // Ring neighbours at least the n = 6 spacing (d_p), never closer.
+                    assert!(d[1] >= 1.9 - 1e-9, "{name} n = {n}: spacing {}", d[1]);
+                }
+                if n <= 6 {
+                    assert_eq!(c.geometry.target_distance, 1.9);
+                    assert_eq!(c.start.half_width, 5.0);
+                    assert_eq!(c.termination.arena_half_width, 20.0);
+                } else {
+                    assert!((d[1] - 1.9).abs() < 1e-9, "n = {n}: spacing {}", d[1]);
+                }
+            }
+        }
+        let c = config("fixed_target", 12).unwrap();
+        assert!((c.geometry.target_distance - 3.6707).abs() < 1e-3);
+        let c = config("fixed_target", 48).unwrap();
+        assert!((c.geometry.target_distance - 14.5).abs() < 0.05);
+        assert_eq!(c.slots(), 6);
+        assert_eq!(config("fixed_target", 4).unwrap().slots(), 3);
+    }
+
+    #[test]
+    fn impossible_geometry_is_refused() {
+        let mut c = config("fixed_target", 48).unwrap();
+        c.geometry.target_distance = 1.9; // ring neighbours 0.25 m apart
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("within two body radii"), "{e}");
+        let mut c = config("fixed_target", 3).unwrap();
+        c.geometry.target_distance = 25.0;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("leaves the arena"), "{e}");
     }
 
     #[test]

@@ -23,6 +23,7 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
 from uav_env.batch import (
+    METRIC_NAMES,
     FleetBatch,
     PicklesMidEpisode,
     as_float32,
@@ -34,7 +35,7 @@ from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
 
 __all__ = ["UavGymEnv", "UavGymVectorEnv", "UavVectorEnv"]
 
-_METRICS = ("d_t", "d_i", "d_min", "collisions")
+_METRICS = METRIC_NAMES
 
 
 def _flat_actions(actions: ArrayLike, lead: tuple[int, ...], n: int, a: int) -> NDArray[np.float32]:

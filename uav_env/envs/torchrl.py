@@ -24,7 +24,8 @@ key                                   shape        meaning
 ``"done" | "terminated" |             (E, 1)       bool, per fleet: terminated once every
 "truncated"``                                      drone is, truncated at the time limit
 ``("metrics", "d_t" | "d_i" |         (E, 1)       float64: D_T, D_I, d_min (m; NaN where
-"d_min" | "collisions")``                          undefined) and collisions (eq. SPEC §7)
+"d_min" | "collisions" | "e_f")``                  undefined), collisions (SPEC §7) and the
+                                                   formation error E_F (m, SPEC §10)
 ``("uav", "info", ...)``              (E, n, ...)  with ``info=True``: ``position``,
                                                    ``velocity`` (float64), ``status``
                                                    (uint8, :data:`uav_env.STATUS_NAMES`),
@@ -59,7 +60,7 @@ except ImportError as e:  # pragma: no cover - depends on the install
         "(or pip install -e '.[torchrl]' from a checkout)"
     ) from e
 
-from uav_env.batch import FleetBatch, check_config_keywords, check_seed
+from uav_env.batch import METRIC_NAMES, FleetBatch, check_config_keywords, check_seed
 from uav_env.errors import InputTypeError, ShapeError, StateError
 from uav_env.experts import Expert, make_expert
 
@@ -68,7 +69,7 @@ __all__ = ["GROUP", "METRICS", "ExpertPolicy", "FleetEnv"]
 #: Name of the agent group (TorchRL's ``group_map``): every drone of a fleet.
 GROUP = "uav"
 #: Keys under ``"metrics"``, in the column order of :attr:`FleetBatch.metrics`.
-METRICS: tuple[str, ...] = ("d_t", "d_i", "d_min", "collisions")
+METRICS: tuple[str, ...] = METRIC_NAMES
 
 
 def _bool_spec(shape: tuple[int, ...], device: torch.device) -> Categorical:
@@ -294,7 +295,7 @@ class FleetEnv(EnvBase):
                 },
                 batch_size=(e, n),
             )
-        # (4, E, 1): one contiguous copy whose rows are the metrics.
+        # (M, E, 1): one contiguous copy whose rows are the metrics.
         m = torch.from_numpy(np.ascontiguousarray(b.metrics.T)).unsqueeze(-1)
         fleet_term = terminated.all(dim=1)
         done = fleet_done.unsqueeze(-1)

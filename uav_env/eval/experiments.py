@@ -57,6 +57,8 @@ class Trace:
     d_i: NDArray[np.float64]  # (T+1, E)
     d_min: NDArray[np.float64]  # (T+1, E)
     collisions: NDArray[np.float64]  # (T+1, E)
+    e_f: NDArray[np.float64]  # (T+1, E): formation error E_F (SPEC §10)
+    dead_band: NDArray[np.bool_]  # (T+1, E, n): Λ_i(0) inside the agent's dead-band
     desired_d_i: NDArray[np.float64]  # (T+1, E): mean desired distance of the live pairs
     position: NDArray[np.float64]  # (T+1, E, n, 3)
     target: NDArray[np.float64]  # (T+1, E, 3)
@@ -112,6 +114,8 @@ def simulate(
             b.target_position.copy(),
             b.alive.copy(),
             b.cost.copy(),
+            m[:, 4].copy(),
+            b.dead_band.copy(),
         )
 
     rows = [record()]
@@ -153,6 +157,8 @@ def simulate(
         target=np.stack(cols[6]),
         alive=np.stack(cols[7]),
         cost=np.stack(cols[8]),
+        e_f=np.stack(cols[9]),
+        dead_band=np.stack(cols[10]),
         effort=np.stack(effort),
         target_distance=float(cfg["geometry"]["target_distance"]),
         lambda_min=float(cfg["cost"]["lambda_min"]),
@@ -168,6 +174,7 @@ class RunMetrics:
     converged: NDArray[np.bool_]
     final_d_t: NDArray[np.float64]
     final_d_i: NDArray[np.float64]
+    final_e_f: NDArray[np.float64]
     min_d_min: NDArray[np.float64]
     collisions: NDArray[np.float64]  # colliding pair-steps
     overshoot: NDArray[np.float64]  # max(0, d_p − min D_T) after first reaching the ring, m
@@ -175,7 +182,7 @@ class RunMetrics:
     tracking: NDArray[np.float64]  # mean |D_T − d_p| over the second half, m
     path_length: NDArray[np.float64]  # mean per live agent, m
     effort: NDArray[np.float64]  # mean ‖action‖
-    in_dead_band: NDArray[np.float64]  # fraction of live agents with Λ_i < Λ_min at the end
+    in_dead_band: NDArray[np.float64]  # fraction of live agents inside the dead-band at the end
 
 
 def _convergence(t: NDArray, ok: NDArray) -> float:
@@ -192,7 +199,12 @@ def run_metrics(tr: Trace) -> RunMetrics:
     dp = tr.target_distance
     ok_t = np.abs(tr.d_t - dp) <= TOLERANCE
     with np.errstate(invalid="ignore"):
-        ok_i = np.isnan(tr.d_i) | (np.abs(tr.d_i - tr.desired_d_i) <= TOLERANCE)
+        if tr.alive.shape[-1] > 3:
+            # SPEC §10: beyond three agents the mean pairwise distance says little; the ring
+            # neighbours' formation error E_F decides.
+            ok_i = np.isnan(tr.e_f) | (tr.e_f <= TOLERANCE)
+        else:
+            ok_i = np.isnan(tr.d_i) | (np.abs(tr.d_i - tr.desired_d_i) <= TOLERANCE)
     ok = ok_t & ok_i
     t_c = np.full(e, math.nan)
     osc = np.full(e, math.nan)
@@ -217,12 +229,13 @@ def run_metrics(tr: Trace) -> RunMetrics:
     path = (steps * live).sum(0).sum(-1) / np.maximum(tr.alive[0].sum(-1), 1)
     half = len(tr.time) // 2
     alive_end = tr.alive[-1]
-    band = (tr.cost[-1] < tr.lambda_min) & alive_end
+    band = tr.dead_band[-1] & alive_end
     return RunMetrics(
         t_c=t_c,
         converged=~np.isnan(t_c),
         final_d_t=tr.d_t[-1],
         final_d_i=tr.d_i[-1],
+        final_e_f=tr.e_f[-1],
         min_d_min=np.nanmin(tr.d_min, axis=0) if tr.alive.shape[-1] > 1 else np.full(e, np.nan),
         collisions=tr.collisions.sum(0),
         overshoot=over,
