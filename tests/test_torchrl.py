@@ -19,9 +19,9 @@ from torchrl.collectors import SyncDataCollector
 from torchrl.envs import GymEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
-from uav_env.torchrl import GROUP, METRICS, ExpertPolicy, FleetEnv
 
 import uav_env
+from uav_env.torchrl import GROUP, METRICS, ExpertPolicy, FleetEnv
 
 
 @pytest.fixture(autouse=True)

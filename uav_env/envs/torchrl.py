@@ -232,10 +232,9 @@ class FleetEnv(EnvBase):
         elif mask.any():
             b.reset_fleets(mask)
             self._ended &= ~mask
-        e, n = b.num_fleets, b.n_agents
         # Non-reset fleets' rows are discarded by TorchRL (it keeps their current values).
-        no = torch.zeros((e, n, 1), dtype=torch.bool)
-        return self._output(None, no, no, torch.zeros(e, dtype=torch.bool))
+        no = np.zeros((b.num_fleets, b.n_agents), np.bool_)
+        return self._output(None, no, no, np.zeros(b.num_fleets, np.bool_))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._needs_reset:
@@ -259,56 +258,63 @@ class FleetEnv(EnvBase):
         _, rew, term, trunc = b.step(action.detach().cpu().numpy())
         done = b.done
         self._ended |= done
-        rew_t = torch.from_numpy(rew).unsqueeze(-1).clone()
-        term_t = torch.from_numpy(term).unsqueeze(-1).clone()
-        trunc_t = torch.from_numpy(trunc).unsqueeze(-1).clone()
-        out = self._output(rew_t, term_t, trunc_t, torch.from_numpy(done).clone())
-        return out
+        return self._output(rew, term, trunc, done)
 
     def _output(
         self,
-        reward: torch.Tensor | None,
-        terminated: torch.Tensor,
-        truncated: torch.Tensor,
-        fleet_done: torch.Tensor,
+        reward: np.ndarray | None,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        fleet_done: np.ndarray,
     ) -> TensorDictBase:
-        """The step's tensordict from the batch buffers (one copy of each)."""
+        """The step's tensordict from the batch buffers (E, n) / (E,): one copy of each.
+
+        The copies and flag arithmetic run in numpy, and torch only wraps the fresh arrays:
+        torch's intra-op threads would otherwise wake for these small copies and compete with
+        the batch's worker threads for the cores.
+        """
         b = self._batch
         e, n = b.num_fleets, b.n_agents
+        # Built on the CPU, labelled with it: TorchRL moves a tensordict whose device is not
+        # the env's (an extra pass over every leaf).
+        dev = torch.device("cpu")
+        term = terminated[..., None].copy()
+        trunc = truncated[..., None].copy()
         group: dict[str, torch.Tensor | TensorDictBase] = {
-            "observation": torch.from_numpy(b.obs).clone(),
-            "mask": torch.from_numpy(b.alive).clone(),
-            "done": terminated | truncated,
-            "terminated": terminated,
-            "truncated": truncated,
+            "observation": torch.from_numpy(b.obs.copy()),
+            "mask": torch.from_numpy(b.alive.copy()),
+            "done": torch.from_numpy(term | trunc),
+            "terminated": torch.from_numpy(term),
+            "truncated": torch.from_numpy(trunc),
         }
         if reward is not None:
-            group["reward"] = reward
+            group["reward"] = torch.from_numpy(reward[..., None].copy())
         if self._info:
             group["info"] = TensorDict(
                 {
-                    "position": torch.from_numpy(b.position).clone(),
-                    "velocity": torch.from_numpy(b.velocity).clone(),
-                    "status": torch.from_numpy(b.status).clone(),
-                    "cost": torch.from_numpy(b.cost).clone(),
+                    "position": torch.from_numpy(b.position.copy()),
+                    "velocity": torch.from_numpy(b.velocity.copy()),
+                    "status": torch.from_numpy(b.status.copy()),
+                    "cost": torch.from_numpy(b.cost.copy()),
                 },
                 batch_size=(e, n),
+                device=dev,
             )
         # (4, E, 1): one contiguous copy whose rows are the metrics.
-        m = torch.from_numpy(np.ascontiguousarray(b.metrics.T)).unsqueeze(-1)
-        fleet_term = terminated.all(dim=1)
-        done = fleet_done.unsqueeze(-1)
+        m = torch.from_numpy(np.ascontiguousarray(b.metrics.T)[..., None])
+        fleet_term = terminated.all(axis=1)[:, None]
+        done = fleet_done[:, None].copy()
         root: dict[str, torch.Tensor | TensorDictBase] = {
-            GROUP: TensorDict(group, batch_size=(e, n)),
-            "metrics": TensorDict(dict(zip(METRICS, m, strict=True)), batch_size=(e,)),
-            "done": done,
-            "terminated": fleet_term,
-            "truncated": done & ~fleet_term,
+            GROUP: TensorDict(group, batch_size=(e, n), device=dev),
+            "metrics": TensorDict(dict(zip(METRICS, m, strict=True)), batch_size=(e,), device=dev),
+            "done": torch.from_numpy(done),
+            "terminated": torch.from_numpy(fleet_term),
+            "truncated": torch.from_numpy(done & ~fleet_term),
         }
         if self._state:
-            root["state"] = torch.from_numpy(b.global_state())
-        out = TensorDict(root, batch_size=(e,))
-        if self.device is not None and self.device.type != "cpu":
+            root["state"] = torch.from_numpy(np.array(b.global_state(), copy=True))
+        out = TensorDict(root, batch_size=(e,), device=dev)
+        if self.device != dev:
             out = out.to(self.device, non_blocking=True)
         return out
 
