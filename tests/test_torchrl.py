@@ -228,3 +228,32 @@ def test_short_import_path() -> None:
     short = importlib.import_module("uav_env.torchrl")
     assert short is importlib.import_module("uav_env.envs.torchrl") and short.FleetEnv is FleetEnv
     assert uav_env.torchrl is short
+
+
+def test_formation_features_are_the_cost_errors_and_slot_symmetric() -> None:
+    from uav_env.torchrl import FORMATION_FEATURES, FormationObservation, formation_features
+
+    b = uav_env.FleetBatch(5, "fixed_target", 3, seed=2)
+    obs = torch.from_numpy(b.reset(2).copy())
+    f = formation_features(obs)
+    assert f.shape == (5, 3, FORMATION_FEATURES)
+    fields = b.obs_fields
+    r = obs[..., fields["target_offset"]]
+    e_t = r.norm(dim=-1) - obs[..., fields["target_distance"]][..., 0]
+    torch.testing.assert_close(f[..., 3], e_t)  # e_T, after e_T·u_T
+    # The neighbour slots swap order on the ring: the features must not change.
+    own, slot = 20, 9
+    swapped = obs.clone()
+    swapped[..., own : own + slot] = obs[..., own + slot : own + 2 * slot]
+    swapped[..., own + slot : own + 2 * slot] = obs[..., own : own + slot]
+    torch.testing.assert_close(formation_features(swapped), f)
+    assert not torch.equal(swapped, obs)
+    # As a transform of the env.
+    from torchrl.envs import TransformedEnv
+
+    env = TransformedEnv(FleetEnv(4, seed=0), FormationObservation())
+    check_env_specs(env)
+    td = env.rollout(3)
+    torch.testing.assert_close(
+        td["next", GROUP, "formation"], formation_features(td["next", GROUP, "observation"])
+    )

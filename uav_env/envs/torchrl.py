@@ -53,6 +53,7 @@ try:
     from tensordict.nn import TensorDictModuleBase
     from torchrl.data import Bounded, Categorical, Composite, Unbounded
     from torchrl.envs import EnvBase
+    from torchrl.envs.transforms import Transform
 except ImportError as e:  # pragma: no cover - depends on the install
     raise ImportError(
         "uav_env.torchrl needs TorchRL: pip install 'uav_env[torchrl]' "
@@ -63,7 +64,15 @@ from uav_env.batch import FleetBatch, check_config_keywords, check_seed
 from uav_env.errors import InputTypeError, ShapeError, StateError
 from uav_env.experts import Expert, make_expert
 
-__all__ = ["GROUP", "METRICS", "ExpertPolicy", "FleetEnv"]
+__all__ = [
+    "FORMATION_FEATURES",
+    "GROUP",
+    "METRICS",
+    "ExpertPolicy",
+    "FleetEnv",
+    "FormationObservation",
+    "formation_features",
+]
 
 #: Name of the agent group (TorchRL's ``group_map``): every drone of a fleet.
 GROUP = "uav"
@@ -407,3 +416,76 @@ class ExpertPolicy(TensorDictModuleBase):
 
     def __repr__(self) -> str:
         return f"ExpertPolicy({self.expert!r})"
+
+
+# Observation layout (``ObsLayout`` in rust/observe.rs): the own block, then K slots.
+_OWN_DIM = 20
+_SLOT_DIM = 9
+#: Width of :func:`formation_features`' output.
+FORMATION_FEATURES = 23 + 3 + 2 * 12
+
+
+def formation_features(obs: torch.Tensor) -> torch.Tensor:
+    """Parameter-free formation-error features of raw observations (..., O) → (..., 50).
+
+    The planning cost (SPEC §4, eqs. 7–13) is a function of the distance errors
+    e_T = ‖P_d − x_i‖ − d_p and e_j = ‖x_j − x_i‖ − d_ij along their unit directions; a policy
+    that reads raw coordinates has to learn those to the centimetre first (docs/TRAINING.md).
+    From the agent's own observation only:
+
+    - own (23): e_T·u_T, e_T, u_T, v_i, q_i, ω_i, the target's velocity, the last h;
+    - the pull Σ_j e_j·u_j (3) of the neighbours, masked by alive·valid;
+    - per slot (e_j·u_j, u_j, e_j, v_j − v_i, exp(−‖x_j − x_i‖), the mask), pooled by sum
+      and by max over the slots (2 × 12): the nearest-first slot order swaps on the ring, and
+      pooled features do not depend on it.
+    """
+    o = obs
+    r = o[..., 0:3]
+    dist = torch.linalg.vector_norm(r, dim=-1, keepdim=True).clamp_min(1e-6)
+    u = r / dist
+    e = dist - o[..., 16:17]
+    own = torch.cat([e * u, e, u, o[..., 3:16], o[..., 17:20]], dim=-1)
+    k = (o.shape[-1] - _OWN_DIM) // _SLOT_DIM
+    if k == 0:
+        return torch.cat([own, own.new_zeros((*own.shape[:-1], 27))], dim=-1)
+    slots = o[..., _OWN_DIM:].reshape(*o.shape[:-1], k, _SLOT_DIM)
+    rel = slots[..., 0:3]
+    dj = torch.linalg.vector_norm(rel, dim=-1, keepdim=True).clamp_min(1e-6)
+    mask = slots[..., 7:8] * slots[..., 8:9]
+    uj = rel / dj
+    ej = dj - slots[..., 6:7]
+    pull = ej * uj * mask
+    per_slot = torch.cat(
+        [pull, uj * mask, ej * mask, slots[..., 3:6] * mask, torch.exp(-dj) * mask, mask], -1
+    )
+    return torch.cat(
+        [own, pull.sum(dim=-2), per_slot.sum(dim=-2), per_slot.max(dim=-2).values], dim=-1
+    )
+
+
+class FormationObservation(Transform):
+    """Adds ``("uav", "formation")``: :func:`formation_features` of ``("uav", "observation")``.
+
+    A TorchRL transform (``TransformedEnv(FleetEnv(...), FormationObservation())``), so any
+    policy or BenchMARL model can read the formation errors instead of raw coordinates.
+    """
+
+    def __init__(
+        self,
+        in_key: tuple[str, str] = (GROUP, "observation"),
+        out_key: tuple[str, str] = (GROUP, "formation"),
+    ) -> None:
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+
+    def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
+        return formation_features(obs)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> Any:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        src = observation_spec[self.in_keys[0]]
+        observation_spec[self.out_keys[0]] = Unbounded(
+            (*src.shape[:-1], FORMATION_FEATURES), dtype=src.dtype, device=src.device
+        )
+        return observation_spec
