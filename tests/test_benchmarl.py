@@ -1,0 +1,137 @@
+"""BenchMARL: the uav_env task family and a CI-sized run of examples/train_benchmarl.py."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip(
+    "benchmarl", reason="BenchMARL is part of the [torchrl] extra: pip install -e '.[torchrl]'"
+)
+
+import benchmarl.environments
+import torch
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+import uav_env
+from uav_env.envs.benchmarl import (
+    UavTask,
+    UavTaskClass,
+    UavTaskConfig,
+    register,
+    task_yaml,
+)
+from uav_env.torchrl import FORMATION_FEATURES, GROUP, FleetEnv
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+@pytest.fixture(autouse=True)
+def _quiet() -> None:
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+
+def test_one_task_per_scenario_with_yaml_defaults() -> None:
+    assert tuple(t.name.lower() for t in UavTask) == uav_env.SCENARIOS
+    for t in UavTask:
+        assert task_yaml(t.name.lower()).is_file()
+        task = t.get_from_yaml()
+        assert isinstance(task, UavTaskClass) and task.scenario == t.name.lower()
+        assert UavTaskConfig(**task.config).observation == "formation"
+        assert task.config["config"] == {"cost": {"phi": "abs"}, "action_penalty": 0.02}
+
+
+@pytest.mark.parametrize("task", list(UavTask), ids=lambda t: t.name.lower())
+def test_task_builds_a_checked_fleet_env(task: UavTask) -> None:
+    t = task.get_task({"n_agents": 4, "max_steps": 50, "num_threads": 1})
+    base = t.get_env_fun(num_envs=6, continuous_actions=True, seed=3, device="cpu")()
+    assert isinstance(base, FleetEnv) and base.batch_size == (6,) and base.n_agents == 4
+    env = TransformedEnv(base, *t.get_env_transforms(base))
+    check_env_specs(env)
+    assert t.max_steps(env) == 50 and t.group_map(env) == {GROUP: [f"uav_{i}" for i in range(4)]}
+    obs = t.observation_spec(env)
+    assert list(obs.keys(True, True)) == [(GROUP, "formation")]
+    assert obs[GROUP, "formation"].shape == (4, FORMATION_FEATURES)
+    assert t.action_spec(env)[GROUP, "action"].shape == (4, 2)
+    assert t.supports_continuous_actions() and not t.supports_discrete_actions()
+    with pytest.raises(uav_env.ConfigError, match="continuous actions only"):
+        t.get_env_fun(2, continuous_actions=False, seed=0, device="cpu")
+    raw = task.get_task({"observation": "raw"})
+    raw_env = raw.get_env_fun(2, True, 0, "cpu")()
+    assert list(raw.observation_spec(raw_env).keys(True, True)) == [(GROUP, "observation")]
+
+
+def test_log_info_reports_final_metrics() -> None:
+    t = UavTask.FIXED_TARGET.get_task({"max_steps": 5})
+    env = t.get_env_fun(3, True, 0, "cpu")()
+    td = env.rollout(5, break_when_any_done=False)
+    info = t.log_info(td)
+    assert set(info) == {f"uav_env/final_{m}" for m in ("d_t", "d_i", "d_min", "collisions")}
+    assert info["uav_env/final_d_t"] == pytest.approx(
+        float(td["next", "metrics", "d_t"][:, -1].mean())
+    )
+    assert t.log_info(td[:, :2]) == {}  # no episode ended
+
+
+def test_bad_task_configs_name_the_problem(tmp_path: Path) -> None:
+    with pytest.raises(uav_env.ConfigError, match="observation = 'pixels'"):
+        UavTask.FIXED_TARGET.get_task({"observation": "pixels"})
+    with pytest.raises(uav_env.UnknownArgumentError, match="'frameskip'"):
+        UavTask.DISTURBANCE.get_task({"config": {"frameskip": 2}})
+    with pytest.raises(uav_env.ConfigError, match="max_steps = 0"):
+        UavTask.DISTURBANCE.get_task({"max_steps": 0})
+    bad = tmp_path / "t.yaml"
+    bad.write_text("n_agents: 3\nn_agnets: 4\n")
+    with pytest.raises(uav_env.ConfigError, match="the task fields are n_agents"):
+        UavTask.MOVING_TARGET.get_from_yaml(str(bad))
+
+
+def test_register_lists_the_tasks_by_name() -> None:
+    register()
+    registry = benchmarl.environments.task_config_registry
+    assert registry["uav_env/member_failure"] is UavTask.MEMBER_FAILURE
+
+
+@pytest.mark.parametrize("algorithm", ["mappo", "ippo", "masac"])
+def test_train_benchmarl_ci_sized(algorithm: str, tmp_path: Path) -> None:
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        import train_benchmarl
+    finally:
+        sys.path.remove(str(EXAMPLES))
+    torch_threads = torch.get_num_threads()
+    out = tmp_path / algorithm
+    args = [
+        "--algorithm",
+        algorithm,
+        "--frames",
+        "1280",
+        "--num-fleets",
+        "8",
+        "--frames-per-batch",
+        "640",
+        "--minibatch-size",
+        "320",
+        "--off-policy-steps",
+        "2",
+        "--off-policy-batch",
+        "64",
+        "--eval-runs",
+        "2",
+        "--out",
+        str(out),
+    ]
+    try:
+        assert train_benchmarl.main(args) == 0
+    finally:
+        torch.set_num_threads(torch_threads)
+    run = json.loads((out / "run.json").read_text())
+    assert run["frames"] == 1280 and run["algorithm"] == algorithm
+    assert math.isfinite(run["eval"]["policy"]["d_t_err"]) and run["eval"]["pso"]["d_t_err"] < 0.05
+    assert (out / "report.md").read_text().count("| pso") == 1

@@ -1,0 +1,311 @@
+"""BenchMARL: the five scenarios as a task family, the way BenchMARL ships VMAS's.
+
+:class:`UavTask` is the task enum (``UavTask.FIXED_TARGET``, ...), :class:`UavTaskClass`
+builds the batched :class:`~uav_env.torchrl.FleetEnv` for BenchMARL's collectors and
+evaluation, and each task's defaults are a YAML file in ``uav_env/data/benchmarl/`` checked
+against :class:`UavTaskConfig`::
+
+    from benchmarl.algorithms import MappoConfig
+    from benchmarl.experiment import Experiment, ExperimentConfig
+    from benchmarl.models import MlpConfig
+    from uav_env.envs.benchmarl import UavTask
+
+    task = UavTask.FIXED_TARGET.get_from_yaml()          # or .get_task({"n_agents": 5, ...})
+    Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(),
+               model_config=MlpConfig.get_from_yaml(), seed=0,
+               config=ExperimentConfig.get_from_yaml()).run()
+
+:func:`register` also lists the tasks in BenchMARL's registry (``"uav_env/fixed_target"``)
+for code that looks tasks up by name. :func:`policy_from_experiment` turns a trained
+experiment's policy into a batch policy (E, n, O) → (E, n, A) that
+:func:`uav_env.eval.evaluate.evaluate` flies against the experts.
+
+Importing this module imports BenchMARL (the ``[torchrl]`` extra).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Callable
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+try:
+    import benchmarl.environments as _benchmarl_envs
+    import torch
+    import yaml
+    from benchmarl.environments.common import Task, TaskClass
+    from tensordict import TensorDict
+    from torchrl.data import Composite
+    from torchrl.envs import EnvBase, RewardScaling, Transform
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+except ImportError as e:  # pragma: no cover - depends on the install
+    raise ImportError(
+        "uav_env.envs.benchmarl needs BenchMARL: pip install 'uav_env[torchrl]' "
+        "(or pip install -e '.[torchrl]' from a checkout)"
+    ) from e
+
+from uav_env.batch import SCENARIOS, check_config_keywords
+from uav_env.errors import ConfigError
+from uav_env.torchrl import GROUP, METRICS, FleetEnv, FormationObservation, formation_features
+
+__all__ = [
+    "ENV_NAME",
+    "OBSERVATIONS",
+    "BenchMARLPolicy",
+    "UavTask",
+    "UavTaskClass",
+    "UavTaskConfig",
+    "policy_from_experiment",
+    "register",
+    "task_yaml",
+]
+
+#: The environment's name in BenchMARL (tasks are ``"uav_env/<scenario>"``).
+ENV_NAME = "uav_env"
+#: What a policy can read: the formation-error features or the raw observation.
+OBSERVATIONS: dict[str, str] = {"formation": "formation", "raw": "observation"}
+
+
+@dataclasses.dataclass
+class UavTaskConfig:
+    """The configuration of a uav_env BenchMARL task (the fields of its YAML file).
+
+    Attributes:
+        n_agents: drones per fleet n.
+        max_steps: episode length in steps (None: the scenario's ``episode_time``); also
+            BenchMARL's evaluation rollout length.
+        observation: ``"formation"`` (:func:`uav_env.torchrl.formation_features`) or
+            ``"raw"`` (the observation in SI units).
+        config: scenario overrides (:func:`uav_env.resolved_config` field names), e.g. the
+            training reward.
+        reward_multiplier: factor on every reward the learner sees (a TorchRL
+            ``RewardScaling`` transform): BenchMARL's PPO losses do not normalise advantages,
+            and returns of the env's own scale (tens to hundreds over an episode) make the
+            policy's steps too big.
+        num_threads: threads of each batch (None: one per core).
+    """
+
+    n_agents: int = 3
+    max_steps: int | None = None
+    observation: str = "formation"
+    config: dict[str, Any] = dataclasses.field(default_factory=dict)
+    reward_multiplier: float = 1.0
+    num_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.observation not in OBSERVATIONS:
+            raise ConfigError(
+                f"observation = {self.observation!r} is not one of {sorted(OBSERVATIONS)}"
+            )
+        if self.max_steps is not None and (
+            isinstance(self.max_steps, bool) or int(self.max_steps) < 1
+        ):
+            raise ConfigError(f"max_steps = {self.max_steps!r} must be an int >= 1 or null")
+        check_config_keywords(self.config, "UavTaskConfig(config=...)")
+        if not (isinstance(self.reward_multiplier, (int, float)) and self.reward_multiplier > 0):
+            raise ConfigError(
+                f"reward_multiplier = {self.reward_multiplier!r} must be a number > 0"
+            )
+        if self.max_steps is not None and "episode_time" in self.config:
+            raise ConfigError("max_steps and config.episode_time both set the episode length")
+
+
+def task_yaml(scenario: str) -> Path:
+    """Path of a task's default YAML file."""
+    return Path(str(resources.files("uav_env") / "data" / "benchmarl" / f"{scenario}.yaml"))
+
+
+def _env_config(cfg: dict[str, Any], scenario: str) -> dict[str, Any]:
+    """FleetEnv keyword overrides of a task config (max_steps → episode_time)."""
+    out = copy.deepcopy(dict(cfg.get("config") or {}))
+    if cfg.get("max_steps") is not None:
+        from uav_env.batch import resolved_config
+
+        plan_dt = float(resolved_config(scenario, cfg.get("n_agents", 3), **out)["plan_dt"])
+        out["episode_time"] = int(cfg["max_steps"]) * plan_dt
+    return out
+
+
+class UavTaskClass(TaskClass):
+    """Builds FleetEnv for BenchMARL (continuous actions; one agent group, ``"uav"``)."""
+
+    @property
+    def scenario(self) -> str:
+        return self.name.lower()
+
+    def _settings(self) -> UavTaskConfig:
+        return UavTaskConfig(**self.config)
+
+    def get_env_fun(
+        self,
+        num_envs: int,
+        continuous_actions: bool,
+        seed: int | None,
+        device: Any,
+    ) -> Callable[[], EnvBase]:
+        if not continuous_actions:
+            raise ConfigError("uav_env tasks have continuous actions only")
+        s = self._settings()
+        config = _env_config(dataclasses.asdict(s), self.scenario)
+        scenario = self.scenario
+
+        def make() -> EnvBase:
+            return FleetEnv(
+                num_envs,
+                scenario,
+                s.n_agents,
+                device=device,
+                seed=seed,
+                num_threads=s.num_threads,
+                **config,
+            )
+
+        return make
+
+    def supports_continuous_actions(self) -> bool:
+        return True
+
+    def supports_discrete_actions(self) -> bool:
+        return False
+
+    def has_render(self, env: EnvBase) -> bool:
+        return False
+
+    def max_steps(self, env: EnvBase) -> int:
+        return int(_base(env).max_steps)
+
+    def group_map(self, env: EnvBase) -> dict[str, list[str]]:
+        return dict(_base(env).group_map)
+
+    def get_env_transforms(self, env: EnvBase) -> list[Transform]:
+        s = self._settings()
+        out: list[Transform] = []
+        if s.observation == "formation":
+            out.append(FormationObservation())
+        if s.reward_multiplier != 1.0:
+            out.append(RewardScaling(0.0, float(s.reward_multiplier), in_keys=[(GROUP, "reward")]))
+        return out
+
+    def observation_spec(self, env: EnvBase) -> Composite:
+        # Only what the policy reads: BenchMARL's models take every entry of the group.
+        key = OBSERVATIONS[self._settings().observation]
+        spec = env.full_observation_spec_unbatched
+        group = Composite({key: spec[GROUP, key].clone()}, shape=spec[GROUP].shape)
+        return Composite({GROUP: group})
+
+    def info_spec(self, env: EnvBase) -> Composite | None:
+        return None
+
+    def state_spec(self, env: EnvBase) -> Composite | None:
+        return None
+
+    def action_spec(self, env: EnvBase) -> Composite:
+        return env.full_action_spec_unbatched
+
+    def action_mask_spec(self, env: EnvBase) -> Composite | None:
+        return None
+
+    @staticmethod
+    def env_name() -> str:
+        return ENV_NAME
+
+    @staticmethod
+    def log_info(batch: Any) -> dict[str, float]:
+        """The paper's metrics of the fleets whose episode ended in the batch (means)."""
+        done = batch.get(("next", "done"), None)
+        if done is None or not bool(done.any()):
+            return {}
+        out = {}
+        for m in METRICS:
+            v = batch.get(("next", "metrics", m))[done]
+            v = v[torch.isfinite(v)]
+            if v.numel():
+                out[f"uav_env/final_{m}"] = float(v.mean())
+        return out
+
+
+def _base(env: EnvBase) -> FleetEnv:
+    while not isinstance(env, FleetEnv) and hasattr(env, "base_env"):
+        env = env.base_env
+    if not isinstance(env, FleetEnv):
+        raise ConfigError(f"expected a uav_env FleetEnv (or a transform of one), got {env!r}")
+    return env
+
+
+class UavTask(Task):
+    """The uav_env scenarios as BenchMARL tasks (defaults: ``uav_env/data/benchmarl/``)."""
+
+    FIXED_TARGET = None
+    SWITCHING_TARGET = None
+    DISTURBANCE = None
+    MOVING_TARGET = None
+    MEMBER_FAILURE = None
+
+    @staticmethod
+    def associated_class() -> type[UavTaskClass]:
+        return UavTaskClass
+
+    def get_from_yaml(self, path: str | None = None) -> UavTaskClass:
+        """The task with its defaults from ``uav_env/data/benchmarl/<scenario>.yaml`` (or
+        `path`), checked against :class:`UavTaskConfig`."""
+        file = Path(path) if path is not None else task_yaml(self.name.lower())
+        raw = yaml.safe_load(file.read_text()) or {}
+        raw.pop("defaults", None)
+        try:
+            cfg = UavTaskConfig(**raw)
+        except TypeError as e:
+            fields = ", ".join(f.name for f in dataclasses.fields(UavTaskConfig))
+            raise ConfigError(f"{file}: {e}; the task fields are {fields}") from None
+        return self.get_task(config=dataclasses.asdict(cfg))
+
+    def get_task(self, config: dict[str, Any] | None = None) -> UavTaskClass:
+        """The task with `config` (checked against :class:`UavTaskConfig`), or its YAML
+        defaults when None."""
+        if config is None:
+            return self.get_from_yaml()
+        cfg = UavTaskConfig(**config)
+        return UavTaskClass(name=self.name, config=dataclasses.asdict(cfg))
+
+
+assert tuple(t.name.lower() for t in UavTask) == SCENARIOS  # one task per scenario
+
+
+def register() -> None:
+    """List the tasks in BenchMARL's registry as ``"uav_env/<scenario>"`` (idempotent)."""
+    for task in UavTask:
+        _benchmarl_envs.task_config_registry[f"{ENV_NAME}/{task.name.lower()}"] = task
+
+
+class BenchMARLPolicy:
+    """A trained BenchMARL experiment's policy as a batch policy (E, n, O) → (E, n, A) with
+    deterministic actions, for :func:`uav_env.eval.experiments.simulate` and
+    :func:`uav_env.eval.evaluate.evaluate`; it computes the task's observation (the
+    formation features, or the raw one) from the raw observation as the training env did."""
+
+    def __init__(self, experiment: Any, name: str = "benchmarl") -> None:
+        self.policy = experiment.policy
+        self.reads = OBSERVATIONS[UavTaskConfig(**experiment.task.config).observation]
+        self.device = next(self.policy.parameters()).device
+        self.name = name
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        o = torch.as_tensor(np.ascontiguousarray(obs, dtype=np.float32), device=self.device)
+        td = TensorDict({GROUP: {"observation": o}}, batch_size=o.shape[:1], device=self.device)
+        if self.reads == "formation":
+            td[GROUP, "formation"] = formation_features(o)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = self.policy(td)
+        return out[GROUP, "action"].cpu().numpy().astype(np.float32)
+
+    def __repr__(self) -> str:
+        return f"BenchMARLPolicy(name={self.name!r}, reads={self.reads!r})"
+
+
+def policy_from_experiment(experiment: Any, name: str = "benchmarl") -> BenchMARLPolicy:
+    """A trained experiment's policy as a :class:`BenchMARLPolicy`."""
+    return BenchMARLPolicy(experiment, name)
