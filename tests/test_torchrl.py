@@ -15,7 +15,7 @@ pytest.importorskip("torchrl", reason="TorchRL is the [torchrl] extra: pip insta
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
-from torchrl.collectors import SyncDataCollector
+from torchrl.collectors import Collector
 from torchrl.envs import GymEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
@@ -215,7 +215,7 @@ def test_expert_policy_flies_the_formation() -> None:
 
 def test_expert_policy_in_a_collector() -> None:
     env = FleetEnv(8, "member_failure", 3, seed=0, num_threads=1, episode_time=3.0)
-    collector = SyncDataCollector(
+    collector = Collector(
         env, ExpertPolicy(env, "apf"), frames_per_batch=8 * 40, total_frames=8 * 80
     )
     batches = list(collector)
