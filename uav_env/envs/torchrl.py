@@ -24,7 +24,7 @@ key                                   shape        meaning
 ``"done" | "terminated" |             (E, 1)       bool, per fleet: terminated once every
 "truncated"``                                      drone is, truncated at the time limit
 ``("metrics", "d_t" | "d_i" |         (E, 1)       float64: D_T, D_I, d_min (m; NaN where
-"d_min" | "collisions")``                          undefined) and collisions (eq. SPEC §7)
+"d_min" | "collisions")``                          undefined) and collisions (SPEC §7)
 ``("uav", "info", ...)``              (E, n, ...)  with ``info=True``: ``position``,
                                                    ``velocity`` (float64), ``status``
                                                    (uint8, :data:`uav_env.STATUS_NAMES`),
