@@ -9,11 +9,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from uav_env.registration import register_envs
 
 import uav_env
 from uav_env import replay
 from uav_env.experts import PSOExpert
+from uav_env.registration import register_envs
 from uav_env.replay import FORMAT_VERSION, Recorder, Replay
 
 register_envs()

@@ -15,13 +15,13 @@ pytest.importorskip("torchrl", reason="TorchRL is the [torchrl] extra: pip insta
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
-from torchrl.collectors import SyncDataCollector
+from torchrl.collectors import Collector
 from torchrl.envs import GymEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
-from uav_env.torchrl import GROUP, METRICS, ExpertPolicy, FleetEnv
 
 import uav_env
+from uav_env.torchrl import GROUP, METRICS, ExpertPolicy, FleetEnv
 
 
 @pytest.fixture(autouse=True)
@@ -215,7 +215,7 @@ def test_expert_policy_flies_the_formation() -> None:
 
 def test_expert_policy_in_a_collector() -> None:
     env = FleetEnv(8, "member_failure", 3, seed=0, num_threads=1, episode_time=3.0)
-    collector = SyncDataCollector(
+    collector = Collector(
         env, ExpertPolicy(env, "apf"), frames_per_batch=8 * 40, total_frames=8 * 80
     )
     batches = list(collector)
@@ -228,3 +228,32 @@ def test_short_import_path() -> None:
     short = importlib.import_module("uav_env.torchrl")
     assert short is importlib.import_module("uav_env.envs.torchrl") and short.FleetEnv is FleetEnv
     assert uav_env.torchrl is short
+
+
+def test_formation_features_are_the_cost_errors_and_slot_symmetric() -> None:
+    from uav_env.torchrl import FORMATION_FEATURES, FormationObservation, formation_features
+
+    b = uav_env.FleetBatch(5, "fixed_target", 3, seed=2)
+    obs = torch.from_numpy(b.reset(2).copy())
+    f = formation_features(obs)
+    assert f.shape == (5, 3, FORMATION_FEATURES)
+    fields = b.obs_fields
+    r = obs[..., fields["target_offset"]]
+    e_t = r.norm(dim=-1) - obs[..., fields["target_distance"]][..., 0]
+    torch.testing.assert_close(f[..., 3], e_t)  # e_T, after e_T·u_T
+    # The neighbour slots swap order on the ring: the features must not change.
+    own, slot = 20, 9
+    swapped = obs.clone()
+    swapped[..., own : own + slot] = obs[..., own + slot : own + 2 * slot]
+    swapped[..., own + slot : own + 2 * slot] = obs[..., own : own + slot]
+    torch.testing.assert_close(formation_features(swapped), f)
+    assert not torch.equal(swapped, obs)
+    # As a transform of the env.
+    from torchrl.envs import TransformedEnv
+
+    env = TransformedEnv(FleetEnv(4, seed=0), FormationObservation())
+    check_env_specs(env)
+    td = env.rollout(3)
+    torch.testing.assert_close(
+        td["next", GROUP, "formation"], formation_features(td["next", GROUP, "observation"])
+    )
