@@ -322,6 +322,30 @@ fn config_difference(a: &Config, b: &Config) -> String {
     "its configuration differs".into()
 }
 
+/// Work of one agent's plan, in the units of [`CHUNK_WORK`] (roughly cost evaluations).
+fn plan_work(kind: PlannerKind, sh: &Shared) -> usize {
+    let p = &sh.cfg;
+    let slots = sh.layout.slots + 1;
+    match kind {
+        PlannerKind::Pso => p.pso.particles * p.pso.iterations * slots,
+        PlannerKind::Apf => slots,
+        // One interior-point solve per SCP iteration, each some iterations over the horizon.
+        PlannerKind::Mpc => p.mpc.scp_iterations * p.mpc.horizon * slots * 1000,
+    }
+}
+
+/// `b` bytes in short form: 5.8 GB.
+fn human_bytes(b: usize) -> String {
+    // For display only.
+    #[allow(clippy::cast_precision_loss)]
+    let x = b as f64;
+    if x >= 1e9 {
+        format!("{:.1} GB", x / 1e9)
+    } else {
+        format!("{:.1} MB", x / 1e6)
+    }
+}
+
 /// Below this many fleets a step runs on the calling thread: a rayon `install` costs more than
 /// it saves for a handful of fleets (TOOLCHAIN.md).
 const MIN_PARALLEL_FLEETS: usize = 4;
@@ -348,6 +372,25 @@ pub fn thread_pool(num_threads: Option<usize>) -> Result<Option<rayon::ThreadPoo
         .map_err(|e| Error::config(format!("cannot start {threads} threads: {e}")))
 }
 
+/// The most memory a batch may take, bytes (see [`Batch::memory_estimate`]): 64 GiB.
+pub const MAX_BATCH_BYTES: usize = 64 << 30;
+
+/// Bytes per drone besides the outputs: its state (≈ 400), parameters (≈ 460, two 4×4
+/// mixers) and step scratch (≈ 100), rounded up; `tests/test_hardening.py` checks the
+/// estimate against the resident memory of a large batch.
+const BYTES_PER_DRONE: usize = 1024;
+
+/// A long call checks for an interruption (Ctrl-C) between chunks of about this many
+/// drone-substeps (≈ 10–50 ms of work).
+const CHUNK_WORK: usize = 1_000_000;
+
+/// Asked between chunks of a long call; `true` stops the call (`python/` checks for signals).
+pub type Interrupt = fn() -> bool;
+
+fn never() -> bool {
+    false
+}
+
 /// E fleets × n agents.
 pub struct Batch {
     pub shared: Shared,
@@ -356,6 +399,11 @@ pub struct Batch {
     pool: Option<rayon::ThreadPool>,
     planners: [Option<Box<dyn Planner>>; 3],
     pub seed: u64,
+    /// Checked between chunks of fleets of a long step, reset or expert call.
+    pub interrupt: Interrupt,
+    /// Why the fleets are not at one consistent step (a step or reset was interrupted part-way,
+    /// or failed inside); `step` and `expert_actions` refuse until `reset` or `set_state`.
+    poisoned: Option<String>,
 }
 
 impl Batch {
@@ -371,11 +419,14 @@ impl Batch {
                 "num_fleets = {num_fleets} must be in [1, 1048576]"
             )));
         }
-        let pool = thread_pool(num_threads)?;
         let shared = Shared::new(cfg)?;
-        let fleets = (0..num_fleets as u64)
-            .map(|e| Fleet::new(&shared, seed, e))
-            .collect();
+        Self::reserve(num_fleets, &shared)?;
+        let pool = thread_pool(num_threads)?;
+        let mut fleets = Vec::new();
+        fleets
+            .try_reserve_exact(num_fleets)
+            .map_err(|_| Self::too_big(num_fleets, &shared, "the system refused it"))?;
+        fleets.extend((0..num_fleets as u64).map(|e| Fleet::new(&shared, seed, e)));
         Ok(Self {
             shared,
             fleets,
@@ -383,7 +434,75 @@ impl Batch {
             pool,
             planners: [None, None, None],
             seed,
+            interrupt: never,
+            poisoned: None,
         })
+    }
+
+    /// Estimated bytes of a batch of `num_fleets` fleets (the core's fleets and the output
+    /// buffers of the Python binding).
+    pub fn memory_estimate(num_fleets: usize, sh: &Shared) -> usize {
+        let n = sh.n();
+        let out = Dims::new(n, sh.obs_dim()).output_bytes();
+        // The fleet's last results mirror the outputs; then the drones.
+        let per_fleet = std::mem::size_of::<Fleet>()
+            + 2 * out
+            + n * BYTES_PER_DRONE
+            + sh.layout.slots * std::mem::size_of::<crate::planner::Neighbour>();
+        num_fleets.saturating_mul(per_fleet)
+    }
+
+    fn too_big(num_fleets: usize, sh: &Shared, why: &str) -> Error {
+        let est = Self::memory_estimate(num_fleets, sh);
+        Error::Memory(format!(
+            "a batch of {num_fleets} fleets × {} agents (obs {}) needs about {}; {why}",
+            sh.n(),
+            sh.obs_dim(),
+            human_bytes(est)
+        ))
+    }
+
+    /// Refuse a batch above [`MAX_BATCH_BYTES`], or one the system cannot give memory for
+    /// (a trial reservation of the estimate, released at once: it fails under `ulimit -v` or
+    /// beyond RAM and swap, where building would abort the process instead).
+    fn reserve(num_fleets: usize, sh: &Shared) -> Result<()> {
+        let est = Self::memory_estimate(num_fleets, sh);
+        if est > MAX_BATCH_BYTES {
+            return Err(Self::too_big(
+                num_fleets,
+                sh,
+                &format!("the limit is {}", human_bytes(MAX_BATCH_BYTES)),
+            ));
+        }
+        let mut probe: Vec<u8> = Vec::new();
+        probe
+            .try_reserve_exact(est)
+            .map_err(|_| Self::too_big(num_fleets, sh, "the system cannot provide it"))?;
+        Ok(())
+    }
+
+    /// Fleets per chunk of a long call: about [`CHUNK_WORK`] units of `work_per_fleet`.
+    fn chunk(&self, work_per_fleet: usize) -> usize {
+        (CHUNK_WORK / work_per_fleet.max(1)).max(1)
+    }
+
+    fn step_work(&self) -> usize {
+        let n = self.shared.n();
+        n * (self.shared.timing.substeps + n)
+    }
+
+    fn check_usable(&self) -> Result<()> {
+        match &self.poisoned {
+            Some(why) => Err(Error::State(format!(
+                "{why}: the fleets are not at one consistent step; call reset() (or set_state)"
+            ))),
+            None => Ok(()),
+        }
+    }
+
+    /// Mark the batch unusable until the next reset (a call failed part-way).
+    pub fn poison(&mut self, why: impl Into<String>) {
+        self.poisoned = Some(why.into());
     }
 
     pub fn num_fleets(&self) -> usize {
@@ -400,8 +519,10 @@ impl Batch {
         Dims::new(self.shared.n(), self.shared.obs_dim())
     }
 
-    /// Run `f` on every fleet with its output share, in parallel when it pays.
-    fn for_each<G>(&mut self, out: &mut Outputs<'_>, f: G)
+    /// Run `f` on every fleet with its output share, in parallel when it pays, in chunks of
+    /// `chunk` fleets with an interruption check between them. Returns `Err(Interrupted)` when
+    /// stopped (the fleets before the stop have run).
+    fn for_each<G>(&mut self, out: &mut Outputs<'_>, chunk: usize, f: G) -> Result<()>
     where
         G: Fn(&Shared, &mut Fleet, &mut FleetOut<'_>) + Sync,
     {
@@ -409,33 +530,59 @@ impl Batch {
         let d = self.dims();
         let mut outs = out.split(e, d);
         let sh = &self.shared;
-        let fleets = &mut self.fleets;
-        match &self.pool {
-            Some(pool) if e >= MIN_PARALLEL_FLEETS => pool.install(|| {
-                fleets
-                    .par_iter_mut()
-                    .zip(outs.par_iter_mut())
-                    .with_min_len(2)
-                    .for_each(|(fl, o)| f(sh, fl, o));
-            }),
-            _ => {
-                for (fl, o) in fleets.iter_mut().zip(outs.iter_mut()) {
-                    f(sh, fl, o);
+        let interrupt = self.interrupt;
+        let pool = self.pool.as_ref();
+        for (k, (fleets, outs)) in self
+            .fleets
+            .chunks_mut(chunk)
+            .zip(outs.chunks_mut(chunk))
+            .enumerate()
+        {
+            if k > 0 && interrupt() {
+                return Err(Error::Interrupted);
+            }
+            match pool {
+                Some(pool) if fleets.len() >= MIN_PARALLEL_FLEETS => pool.install(|| {
+                    fleets
+                        .par_iter_mut()
+                        .zip(outs.par_iter_mut())
+                        .with_min_len(2)
+                        .for_each(|(fl, o)| f(sh, fl, o));
+                }),
+                _ => {
+                    for (fl, o) in fleets.iter_mut().zip(outs.iter_mut()) {
+                        f(sh, fl, o);
+                    }
                 }
             }
         }
+        Ok(())
+    }
+
+    /// [`Batch::for_each`] over a call that changes the fleets: an interruption part-way
+    /// leaves them at different steps, so the batch refuses to step until it is reset.
+    fn for_each_mut<G>(&mut self, out: &mut Outputs<'_>, what: &str, f: G) -> Result<()>
+    where
+        G: Fn(&Shared, &mut Fleet, &mut FleetOut<'_>) + Sync,
+    {
+        let chunk = self.chunk(self.step_work());
+        let r = self.for_each(out, chunk, f);
+        if r.is_err() {
+            self.poison(format!("the last {what} was interrupted part-way"));
+        }
+        r
     }
 
     /// Reseed every stream from `seed` and start new episodes everywhere.
     pub fn reset(&mut self, seed: u64, out: &mut Outputs<'_>) -> Result<()> {
         out.check(self.fleets.len(), self.dims())?;
         self.seed = seed;
-        self.for_each(out, |sh, fl, o| {
+        self.poisoned = None;
+        self.for_each_mut(out, "reset", |sh, fl, o| {
             fl.reseed(seed);
             fl.reset(sh);
             fl.emit(o, false);
-        });
-        Ok(())
+        })
     }
 
     /// Start new episodes in the fleets where `mask` is true (their streams continue); the
@@ -450,13 +597,15 @@ impl Batch {
             });
         }
         out.check(e, self.dims())?;
+        if mask.iter().all(|m| *m) {
+            self.poisoned = None;
+        }
         for (fl, &m) in self.fleets.iter_mut().zip(mask) {
             if m {
                 fl.reset(&self.shared);
             }
         }
-        self.for_each(out, |_, fl, o| fl.emit(o, false));
-        Ok(())
+        self.for_each(out, usize::MAX, |_, fl, o| fl.emit(o, false))
     }
 
     /// Validate a batch of actions [E, n, A] without touching any state.
@@ -480,22 +629,23 @@ impl Batch {
 
     /// One env step of every fleet.
     pub fn step(&mut self, actions: &[f32], out: &mut Outputs<'_>) -> Result<()> {
+        self.check_usable()?;
         self.check_actions(actions)?;
         out.check(self.fleets.len(), self.dims())?;
         let mode = self.autoreset;
         let per = self.shared.n() * self.shared.act_dim;
         let same = mode == AutoReset::SameStep;
-        self.for_each(out, |sh, fl, o| {
+        self.for_each_mut(out, "step", |sh, fl, o| {
             let e = fl.index as usize;
             fl.step(sh, &actions[e * per..(e + 1) * per], mode);
             fl.emit(o, same && fl.state.clock.done);
-        });
-        Ok(())
+        })
     }
 
     /// The named expert's actions [E, n, A] for the current observations, drawn from each
     /// agent's planner stream.
     pub fn expert_actions(&mut self, kind: PlannerKind, out: &mut [f32]) -> Result<()> {
+        self.check_usable()?;
         let (e, n, a) = (self.fleets.len(), self.shared.n(), self.shared.act_dim);
         if self.shared.cfg.sim.action_mode != ActionMode::Displacement {
             return Err(Error::State(
@@ -517,19 +667,28 @@ impl Batch {
         let p: &dyn Planner = self.planners[slot].as_deref().expect("built above");
         let sh = &self.shared;
         let per = n * a;
+        let chunk = (CHUNK_WORK / (n * plan_work(kind, sh)).max(1)).max(1);
         let run = |(fl, o): (&mut Fleet, &mut [f32])| fl.expert_actions(sh, p, o);
-        match &self.pool {
-            Some(pool) if e >= MIN_PARALLEL_FLEETS => pool.install(|| {
-                self.fleets
-                    .par_iter_mut()
-                    .zip(out.par_chunks_mut(per))
-                    .for_each(run);
-            }),
-            _ => self
-                .fleets
-                .iter_mut()
-                .zip(out.chunks_mut(per))
-                .for_each(run),
+        for (k, (fleets, out)) in self
+            .fleets
+            .chunks_mut(chunk)
+            .zip(out.chunks_mut(chunk * per))
+            .enumerate()
+        {
+            // An interrupted expert call has advanced the planner streams of the fleets
+            // before the stop; the fleets themselves are unchanged.
+            if k > 0 && (self.interrupt)() {
+                return Err(Error::Interrupted);
+            }
+            match &self.pool {
+                Some(pool) if fleets.len() >= MIN_PARALLEL_FLEETS => pool.install(|| {
+                    fleets
+                        .par_iter_mut()
+                        .zip(out.par_chunks_mut(per))
+                        .for_each(run);
+                }),
+                _ => fleets.iter_mut().zip(out.chunks_mut(per)).for_each(run),
+            }
         }
         Ok(())
     }
@@ -711,9 +870,11 @@ impl Batch {
         for (i, (st, r)) in s.fleets.into_iter().enumerate() {
             self.install(i, st, r);
         }
+        self.poisoned = None;
         let same = self.autoreset == AutoReset::SameStep;
-        self.for_each(out, |_, fl, o| fl.emit(o, same && fl.state.clock.done));
-        Ok(())
+        self.for_each(out, usize::MAX, |_, fl, o| {
+            fl.emit(o, same && fl.state.clock.done);
+        })
     }
 
     /// Restore fleet `i` from [`Batch::get_fleet_state`] bytes (of any fleet of a batch with
@@ -725,8 +886,9 @@ impl Batch {
         let (st, r) = s.fleets.into_iter().next().expect("checked: one fleet");
         self.install(i, st, r);
         let same = self.autoreset == AutoReset::SameStep;
-        self.for_each(out, |_, fl, o| fl.emit(o, same && fl.state.clock.done));
-        Ok(())
+        self.for_each(out, usize::MAX, |_, fl, o| {
+            fl.emit(o, same && fl.state.clock.done);
+        })
     }
 }
 

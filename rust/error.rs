@@ -20,6 +20,12 @@ pub enum Error {
     NonFinite { what: String, index: usize },
     /// A call that is not valid in the current state (e.g. stepping before reset).
     State(String),
+    /// A request that needs more memory than allowed or available; carries the estimate.
+    Memory(String),
+    /// A long call stopped between chunks because an interruption (Ctrl-C) was pending.
+    Interrupted,
+    /// A bug: a panic caught at the Python boundary, with its message.
+    Internal(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -50,6 +56,12 @@ impl fmt::Display for Error {
                  expected finite numbers"
             ),
             Self::State(m) => write!(f, "{m}"),
+            Self::Memory(m) => write!(f, "not enough memory: {m}"),
+            Self::Interrupted => write!(f, "interrupted"),
+            Self::Internal(m) => write!(
+                f,
+                "internal error in the uav_env core (please report it): {m}"
+            ),
         }
     }
 }

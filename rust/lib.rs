@@ -17,6 +17,7 @@ pub mod batch;
 pub mod control;
 pub mod dynamics;
 pub mod error;
+pub mod limits;
 pub mod metrics;
 pub mod observe;
 pub mod outputs;

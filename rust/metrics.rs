@@ -12,7 +12,7 @@ pub struct Metrics {
     pub d_i: f64,
     /// Minimum pairwise distance of live agents, m.
     pub d_min: f64,
-    /// Pairs of live agents closer than the sum of their body radii.
+    /// Pairs of drones in the air (active or failing) closer than the sum of their body radii.
     pub collisions: u32,
 }
 
@@ -40,10 +40,13 @@ pub fn dist(v: &Vector3<f64>, planar: bool) -> f64 {
     }
 }
 
-/// Compute the metrics and mark each agent that is part of a colliding pair.
+/// Compute the metrics and mark each agent that is part of a colliding pair. `alive` selects
+/// the agents of D_T, D_I and d_min (the active ones); `body` the physical bodies in the air
+/// that can collide (active and failing: a failing member is still a drone until it lands).
 pub fn compute(
     pos: &[Vector3<f64>],
     alive: &[bool],
+    body: &[bool],
     radius: &[f64],
     target: &Vector3<f64>,
     planar: bool,
@@ -56,25 +59,29 @@ pub fn compute(
     let mut collisions = 0;
     collided.iter_mut().for_each(|c| *c = false);
     for i in 0..n {
-        if !alive[i] {
+        if alive[i] {
+            live += 1;
+            sum_t += dist(&(pos[i] - target), planar);
+        }
+        if !body[i] {
             continue;
         }
-        live += 1;
-        sum_t += dist(&(pos[i] - target), planar);
         for j in (i + 1)..n {
-            if !alive[j] {
+            if !body[j] {
                 continue;
             }
             // Collisions are physical contact: always the 3-D distance.
             let d3 = (pos[i] - pos[j]).norm();
-            let d = dist(&(pos[i] - pos[j]), planar);
-            sum_i += d;
-            pairs += 1;
-            d_min = d_min.min(d);
             if d3 < radius[i] + radius[j] {
                 collisions += 1;
                 collided[i] = true;
                 collided[j] = true;
+            }
+            if alive[i] && alive[j] {
+                let d = dist(&(pos[i] - pos[j]), planar);
+                sum_i += d;
+                pairs += 1;
+                d_min = d_min.min(d);
             }
         }
     }
@@ -111,6 +118,7 @@ mod tests {
         let m = compute(
             &pos,
             &[true; 3],
+            &[true; 3],
             &[0.2; 3],
             &Vector3::new(0.0, 0.0, 1.0),
             true,
@@ -124,6 +132,7 @@ mod tests {
         let m2 = compute(
             &pos,
             &[true, true, false],
+            &[true, true, false],
             &[0.2; 3],
             &Vector3::new(0.0, 0.0, 1.0),
             true,
@@ -132,6 +141,7 @@ mod tests {
         assert!((m2.d_i - 1.9 * 3f64.sqrt()).abs() < 1e-12);
         let one = compute(
             &pos,
+            &[true, false, false],
             &[true, false, false],
             &[0.2; 3],
             &Vector3::zeros(),
@@ -152,6 +162,7 @@ mod tests {
         let m = compute(
             &pos,
             &[true; 3],
+            &[true; 3],
             &[0.2; 3],
             &Vector3::zeros(),
             true,
@@ -159,5 +170,42 @@ mod tests {
         );
         assert_eq!(m.collisions, 1);
         assert_eq!(col, [true, true, false]);
+    }
+
+    #[test]
+    fn a_failing_member_is_a_body_but_not_in_the_means() {
+        // Agent 1 is failing (not alive, still in the air) 0.24 m from agent 0.
+        let pos = vec![
+            Vector3::zeros(),
+            Vector3::new(0.24, 0.0, 0.0),
+            Vector3::new(5.0, 0.0, 0.0),
+        ];
+        let mut col = [false; 3];
+        let m = compute(
+            &pos,
+            &[true, false, true],
+            &[true, true, true],
+            &[0.2; 3],
+            &Vector3::zeros(),
+            true,
+            &mut col,
+        );
+        assert_eq!(m.collisions, 1);
+        assert_eq!(col, [true, true, false]);
+        assert!(
+            (m.d_min - 5.0).abs() < 1e-12,
+            "d_min over the live pair only"
+        );
+        // Landed (not a body): no collision.
+        let m = compute(
+            &pos,
+            &[true, false, true],
+            &[true, false, true],
+            &[0.2; 3],
+            &Vector3::zeros(),
+            true,
+            &mut col,
+        );
+        assert_eq!(m.collisions, 0);
     }
 }

@@ -82,6 +82,20 @@ impl Dims {
     }
 }
 
+macro_rules! define_bytes {
+    ($($name:ident : $t:ty [$($d:tt),*]),* $(,)?) => {
+        impl Dims {
+            /// Bytes of one fleet's share of every output buffer.
+            pub fn output_bytes(&self) -> usize {
+                let d = *self;
+                0 $(+ std::mem::size_of::<$t>() * (1 $(* $crate::output_dim!(d, $d))*))*
+            }
+        }
+    };
+}
+
+crate::for_each_output!(define_bytes);
+
 /// numpy's name for an element type.
 pub trait Elem: Copy + Default {
     const DTYPE: &'static str;

@@ -6,6 +6,7 @@ use nalgebra::{Matrix4, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::limits::{check, check_count, short, MAX_C_OVER_SIGMA, MAX_EPISODE_STEPS, MAX_SUBSTEPS};
 use crate::planner::apf::ApfParams;
 use crate::planner::mpc::MpcParams;
 use crate::planner::pso::PsoParams;
@@ -459,27 +460,44 @@ impl Default for Simulation {
 impl Simulation {
     pub fn validate(&self) -> Result<()> {
         Airframe::by_name(&self.airframe)?.validate()?;
-        positive("sim.sim_dt", self.sim_dt)?;
-        positive("sim.ctrl_dt", self.ctrl_dt)?;
-        positive("sim.plan_dt", self.plan_dt)?;
-        positive("sim.episode_time", self.episode_time)?;
-        if self.sim_dt > 0.02 {
+        check("sim.sim_dt", self.sim_dt)?;
+        check("sim.ctrl_dt", self.ctrl_dt)?;
+        check("sim.plan_dt", self.plan_dt)?;
+        check("sim.episode_time", self.episode_time)?;
+        let t = self.timing()?;
+        if t.substeps > MAX_SUBSTEPS {
             return Err(Error::config(format!(
-                "sim.sim_dt = {} must be <= 0.02 s for a stable attitude loop",
-                self.sim_dt
+                "sim.plan_dt / sim.sim_dt = {} physics substeps per step must be <= \
+                 {MAX_SUBSTEPS} (sim.plan_dt = {}, sim.sim_dt = {}): a step would run for \
+                 minutes",
+                t.substeps,
+                short(self.plan_dt),
+                short(self.sim_dt)
             )));
         }
-        self.timing()?;
-        positive("sim.altitude", self.altitude)?;
-        finite("sim.heading", self.heading)?;
-        positive("sim.max_rate", self.max_rate)?;
-        non_negative("sim.motor_tau", self.motor_tau)?;
+        if t.max_steps > MAX_EPISODE_STEPS {
+            return Err(Error::config(format!(
+                "sim.episode_time / sim.plan_dt = {} steps per episode must be <= \
+                 {MAX_EPISODE_STEPS}",
+                t.max_steps
+            )));
+        }
+        check("sim.altitude", self.altitude)?;
+        check("sim.heading", self.heading)?;
+        check("sim.max_rate", self.max_rate)?;
+        check("sim.motor_tau", self.motor_tau)?;
         Ok(())
     }
 
     pub fn timing(&self) -> Result<Timing> {
+        check("sim.sim_dt", self.sim_dt)?;
+        check("sim.ctrl_dt", self.ctrl_dt)?;
+        check("sim.plan_dt", self.plan_dt)?;
+        check("sim.episode_time", self.episode_time)?;
         let ctrl_every = whole_ratio("sim.ctrl_dt", self.ctrl_dt, "sim.sim_dt", self.sim_dt)?;
         let plan = whole_ratio("sim.plan_dt", self.plan_dt, "sim.ctrl_dt", self.ctrl_dt)?;
+        // Both checked finite and > 0 above; the ratio is at most 1e6 / 1e-5 = 1e11.
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
         let max_steps = (self.episode_time / self.plan_dt).round().max(1.0) as usize;
         Ok(Timing {
             substeps: ctrl_every * plan,
@@ -491,12 +509,12 @@ impl Simulation {
 
 impl Gains {
     pub fn validate(&self) -> Result<()> {
-        positive("gains.pos_bandwidth", self.pos_bandwidth)?;
+        check("gains.pos_bandwidth", self.pos_bandwidth)?;
         for (k, w) in self.att_bandwidth.iter().enumerate() {
-            positive(&format!("gains.att_bandwidth[{k}]"), *w)?;
+            check(&format!("gains.att_bandwidth[{k}]"), *w)?;
         }
-        positive("gains.zeta", self.zeta)?;
-        positive("gains.rate_bandwidth", self.rate_bandwidth)
+        check("gains.zeta", self.zeta)?;
+        check("gains.rate_bandwidth", self.rate_bandwidth)
     }
 }
 
@@ -504,18 +522,27 @@ impl CostParams {
     /// The one check of the cost's parameters, shared by the reward, the metrics and every
     /// planner (they all use this one `cost`).
     pub fn validate(&self) -> Result<()> {
-        positive("cost.rho", self.rho)?;
-        positive("cost.sigma", self.sigma)?;
-        non_negative("cost.c", self.c)?;
-        positive("cost.neighbour_range", self.neighbour_range)?;
-        non_negative("cost.lambda_min", self.lambda_min)?;
-        positive("cost.h_box", self.h_box)?;
-        non_negative("cost.h_min", self.h_min)?;
-        positive("cost.h_max", self.h_max)?;
+        check("cost.rho", self.rho)?;
+        check("cost.sigma", self.sigma)?;
+        check("cost.c", self.c)?;
+        if self.c > MAX_C_OVER_SIGMA * self.sigma {
+            return Err(Error::config(format!(
+                "cost.c / cost.sigma = {} / {} must be <= {MAX_C_OVER_SIGMA}: the repulsion \
+                 weight 1 + exp((c - d)/sigma) of eq. 13 would overflow",
+                short(self.c),
+                short(self.sigma)
+            )));
+        }
+        check("cost.neighbour_range", self.neighbour_range)?;
+        check("cost.lambda_min", self.lambda_min)?;
+        check("cost.h_box", self.h_box)?;
+        check("cost.h_min", self.h_min)?;
+        check("cost.h_max", self.h_max)?;
         if self.h_min > self.h_max {
             return Err(Error::config(format!(
                 "cost.h_min = {} must be <= cost.h_max = {}",
-                self.h_min, self.h_max
+                short(self.h_min),
+                short(self.h_max)
             )));
         }
         Ok(())
@@ -537,7 +564,7 @@ pub struct Geometry {
 
 impl Geometry {
     pub fn validate(&self, n: usize) -> Result<()> {
-        positive("geometry.target_distance", self.target_distance)?;
+        check("geometry.target_distance", self.target_distance)?;
         if !self.pair_distances.is_empty() {
             if self.pair_distances.len() != n * n {
                 return Err(Error::config(format!(
@@ -550,10 +577,9 @@ impl Geometry {
             for i in 0..n {
                 for j in 0..n {
                     let d = self.pair_distances[i * n + j];
-                    if i != j && !(d > 0.0 && d.is_finite()) {
-                        return Err(Error::config(format!(
-                            "geometry.pair_distances[{i}][{j}] = {d} must be a finite number > 0"
-                        )));
+                    // The diagonal is never read.
+                    if i != j {
+                        check(&format!("geometry.pair_distances[{}]", i * n + j), d)?;
                     }
                     if (d - self.pair_distances[j * n + i]).abs() > 1e-9 {
                         return Err(Error::config(format!(
@@ -566,11 +592,7 @@ impl Geometry {
             }
         }
         if let Some(k) = self.neighbour_slots {
-            if k > 64 {
-                return Err(Error::config(format!(
-                    "geometry.neighbour_slots = {k} must be <= 64"
-                )));
-            }
+            check_count("geometry.neighbour_slots", k)?;
         }
         Ok(())
     }
@@ -600,8 +622,8 @@ impl Default for Starts {
 
 impl Starts {
     pub fn validate(&self, n: usize) -> Result<()> {
-        positive("start.half_width", self.half_width)?;
-        non_negative("start.min_separation", self.min_separation)?;
+        check("start.half_width", self.half_width)?;
+        check("start.min_separation", self.min_separation)?;
         // Rejection sampling needs room: n discs of radius sep/2 in the square, generously.
         let side = 2.0 * self.half_width + self.min_separation;
         let needed = n as f64 * self.min_separation.powi(2);
@@ -609,7 +631,8 @@ impl Starts {
             return Err(Error::config(format!(
                 "{n} drones {} m apart do not fit in the start square of half width {} m \
                  (start.min_separation, start.half_width)",
-                self.min_separation, self.half_width
+                short(self.min_separation),
+                short(self.half_width)
             )));
         }
         Ok(())
@@ -619,7 +642,7 @@ impl Starts {
 impl TargetMotion {
     pub fn validate(&self) -> Result<()> {
         match self {
-            Self::Fixed { position } => finite2("target.position", position),
+            Self::Fixed { position } => check2("target.position", position),
             Self::Switching {
                 waypoints,
                 interval,
@@ -627,29 +650,36 @@ impl TargetMotion {
                 if waypoints.is_empty() {
                     return Err(Error::config("target.waypoints must not be empty"));
                 }
+                check_count("target.waypoints", waypoints.len())?;
                 for (k, w) in waypoints.iter().enumerate() {
-                    finite2(&format!("target.waypoints[{k}]"), w)?;
+                    check2(&format!("target.waypoints[{k}]"), w)?;
                 }
-                positive("target.interval", *interval)
+                check("target.interval", *interval)
             }
             Self::Circle {
                 center,
                 radius,
                 angular_speed,
             } => {
-                finite2("target.center", center)?;
-                non_negative("target.radius", *radius)?;
-                finite("target.angular_speed", *angular_speed)
+                check2("target.center", center)?;
+                check("target.radius", *radius)?;
+                check("target.angular_speed", *angular_speed)
             }
             Self::Line { start, end, speed } => {
-                finite2("target.start", start)?;
-                finite2("target.end", end)?;
-                non_negative("target.speed", *speed)
+                check2("target.start", start)?;
+                check2("target.end", end)?;
+                check("target.speed", *speed)
             }
             Self::RandomWalk { speed, tau, radius } => {
-                non_negative("target.speed", *speed)?;
-                positive("target.tau", *tau)?;
-                positive("target.radius", *radius)
+                check("target.speed", *speed)?;
+                check("target.tau", *tau)?;
+                check("target.radius", *radius)?;
+                if *radius <= 0.0 {
+                    return Err(Error::config(
+                        "target.radius = 0 must be > 0 for a random walk",
+                    ));
+                }
+                Ok(())
             }
         }
     }
@@ -658,14 +688,14 @@ impl TargetMotion {
 impl Disturbance {
     pub fn validate(&self) -> Result<()> {
         for (k, w) in self.wind.iter().enumerate() {
-            finite(&format!("disturbance.wind[{k}]"), *w)?;
+            check(&format!("disturbance.wind[{k}]"), *w)?;
         }
-        non_negative("disturbance.wind_std", self.wind_std)?;
-        non_negative("disturbance.impulse_rate", self.impulse_rate)?;
-        non_negative("disturbance.impulse_std", self.impulse_std)?;
-        non_negative("disturbance.gust_rate", self.gust_rate)?;
-        non_negative("disturbance.gust_accel", self.gust_accel)?;
-        non_negative("disturbance.gust_duration", self.gust_duration)
+        check("disturbance.wind_std", self.wind_std)?;
+        check("disturbance.impulse_rate", self.impulse_rate)?;
+        check("disturbance.impulse_std", self.impulse_std)?;
+        check("disturbance.gust_rate", self.gust_rate)?;
+        check("disturbance.gust_accel", self.gust_accel)?;
+        check("disturbance.gust_duration", self.gust_duration)
     }
 }
 
@@ -677,15 +707,15 @@ impl Failure {
                 self.agent
             )));
         }
-        non_negative(&format!("failures[{k}].time"), self.time)
+        check(&format!("failures[{k}].time"), self.time)
     }
 }
 
 impl Randomize {
     pub fn validate(&self) -> Result<()> {
-        in_range("randomize.mass", self.mass, 0.0, 0.5)?;
-        in_range("randomize.inertia", self.inertia, 0.0, 0.5)?;
-        in_range("randomize.thrust", self.thrust, 0.0, 0.4)
+        check("randomize.mass", self.mass)?;
+        check("randomize.inertia", self.inertia)?;
+        check("randomize.thrust", self.thrust)
     }
 }
 
@@ -721,11 +751,11 @@ impl Default for Reward {
 
 impl Reward {
     pub fn validate(&self) -> Result<()> {
-        non_negative("reward.scale", self.scale)?;
-        non_negative("reward.action_penalty", self.action_penalty)?;
-        non_negative("reward.speed_penalty", self.speed_penalty)?;
-        non_negative("reward.collision_penalty", self.collision_penalty)?;
-        non_negative("reward.crash_penalty", self.crash_penalty)
+        check("reward.scale", self.scale)?;
+        check("reward.action_penalty", self.action_penalty)?;
+        check("reward.speed_penalty", self.speed_penalty)?;
+        check("reward.collision_penalty", self.collision_penalty)?;
+        check("reward.crash_penalty", self.crash_penalty)
     }
 }
 
@@ -758,22 +788,18 @@ impl Default for Termination {
 
 impl Termination {
     pub fn validate(&self, altitude: f64) -> Result<()> {
-        in_range(
-            "termination.crash_tilt_deg",
-            self.crash_tilt_deg,
-            10.0,
-            180.0,
-        )?;
-        positive("termination.arena_half_width", self.arena_half_width)?;
-        positive("termination.ceiling", self.ceiling)?;
+        check("termination.crash_tilt_deg", self.crash_tilt_deg)?;
+        check("termination.arena_half_width", self.arena_half_width)?;
+        check("termination.ceiling", self.ceiling)?;
         if self.ceiling <= altitude {
             return Err(Error::config(format!(
-                "termination.ceiling = {} must be above sim.altitude = {altitude}",
-                self.ceiling
+                "termination.ceiling = {} must be above sim.altitude = {}",
+                short(self.ceiling),
+                short(altitude)
             )));
         }
-        positive("termination.landing_speed", self.landing_speed)?;
-        positive(
+        check("termination.landing_speed", self.landing_speed)?;
+        check(
             "termination.failure_descent_speed",
             self.failure_descent_speed,
         )
@@ -872,7 +898,8 @@ fn positive(name: &str, v: f64) -> Result<()> {
         Ok(())
     } else {
         Err(Error::config(format!(
-            "{name} = {v} must be a finite number > 0"
+            "{name} = {} must be a finite number > 0",
+            short(v)
         )))
     }
 }
@@ -882,7 +909,8 @@ fn non_negative(name: &str, v: f64) -> Result<()> {
         Ok(())
     } else {
         Err(Error::config(format!(
-            "{name} = {v} must be a finite number >= 0"
+            "{name} = {} must be a finite number >= 0",
+            short(v)
         )))
     }
 }
@@ -892,7 +920,8 @@ fn in_range(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
         Ok(())
     } else {
         Err(Error::config(format!(
-            "{name} = {v} must be in [{lo}, {hi}]"
+            "{name} = {} must be in [{lo}, {hi}]",
+            short(v)
         )))
     }
 }
@@ -901,11 +930,17 @@ fn in_range(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
 fn whole_ratio(total_name: &str, total: f64, step_name: &str, step: f64) -> Result<usize> {
     let r = total / step;
     let k = r.round();
-    if k < 1.0 || (r - k).abs() > 1e-6 * k {
+    // Bounded before the cast: a ratio beyond usize would wrap (1e-300 s steps once gave
+    // 18446744073709551596 substeps).
+    if !(1.0..=1e9).contains(&k) || (r - k).abs() > 1e-6 * k {
         return Err(Error::config(format!(
-            "{total_name} = {total} must be a whole multiple (>= 1) of {step_name} = {step}"
+            "{total_name} = {} must be a whole multiple (>= 1) of {step_name} = {}",
+            short(total),
+            short(step)
         )));
     }
+    // In 1..=1e9, checked above.
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
     Ok(k as usize)
 }
 
@@ -925,19 +960,16 @@ impl Config {
     /// value and what is allowed.
     pub fn validate(&self) -> Result<()> {
         let n = self.n_agents;
-        if n == 0 {
-            return Err(Error::config("n_agents = 0 must be >= 1"));
-        }
-        if n > 1024 {
-            return Err(Error::config(format!("n_agents = {n} must be <= 1024")));
-        }
+        check_count("n_agents", n)?;
+        check_count("failures", self.failures.len())?;
         self.sim.validate()?;
         self.gains.validate()?;
         self.cost.validate()?;
         if self.cost.h_min > self.cost.h_box * std::f64::consts::SQRT_2 && !self.sim.planning_3d {
             return Err(Error::config(format!(
                 "cost.h_min = {} is unreachable inside the ±{} m box (cost.h_box) in 2-D planning",
-                self.cost.h_min, self.cost.h_box
+                short(self.cost.h_min),
+                short(self.cost.h_box)
             )));
         }
         self.geometry.validate(n)?;
@@ -1063,18 +1095,9 @@ impl Config {
     }
 }
 
-fn finite(name: &str, v: f64) -> Result<()> {
-    if v.is_finite() {
-        Ok(())
-    } else {
-        Err(Error::config(format!("{name} = {v} must be finite")))
+fn check2(name: &str, v: &[f64; 2]) -> Result<()> {
+    for (k, x) in v.iter().enumerate() {
+        check(&format!("{name}[{k}]"), *x)?;
     }
-}
-
-fn finite2(name: &str, v: &[f64; 2]) -> Result<()> {
-    if v.iter().all(|x| x.is_finite()) {
-        Ok(())
-    } else {
-        Err(Error::config(format!("{name} = {v:?} must be finite")))
-    }
+    Ok(())
 }

@@ -71,6 +71,7 @@ pub struct Scratch {
     candidates: Vec<(f64, usize)>,
     pos: Vec<Vector3<f64>>,
     alive: Vec<bool>,
+    body: Vec<bool>,
     radius: Vec<f64>,
     pub was_active: Vec<bool>,
     pub flying: Vec<usize>,
@@ -90,6 +91,7 @@ impl Scratch {
             candidates: Vec::with_capacity(n),
             pos: vec![Vector3::zeros(); n],
             alive: vec![false; n],
+            body: vec![false; n],
             radius: vec![0.0; n],
             was_active: Vec::with_capacity(n),
             flying: Vec::with_capacity(n),
@@ -350,10 +352,55 @@ pub fn integrate(
                     drones.motors[i] = Vector4::zeros();
                 }
                 None => {
-                    drones.rigid[i] = pack.lane(k);
-                    drones.motors[i] = Vector4::from_fn(|m, _| motors[m].as_array_ref()[k]);
+                    let s = pack.lane(k);
+                    let m = Vector4::from_fn(|m, _| motors[m].as_array_ref()[k]);
+                    if finite_state(&s) && m.iter().all(|x| x.is_finite()) {
+                        drones.rigid[i] = s;
+                        drones.motors[i] = m;
+                    } else {
+                        // Quarantine: a state that overflowed (an extreme gust, say) must
+                        // never reach an observation. The drone crashes where it was at the
+                        // start of the step, motors off, and falls from there.
+                        let mut s = states[k];
+                        s.v = Vector3::zeros();
+                        s.w = Vector3::zeros();
+                        drones.rigid[i] = s;
+                        drones.motors[i] = Vector4::zeros();
+                        drones.status[i] = Status::Crashed;
+                    }
                 }
             }
+        }
+    }
+    fall(drones, cfg.sim.plan_dt);
+}
+
+fn finite_state(s: &RigidState) -> bool {
+    s.p.iter()
+        .chain(s.v.iter())
+        .chain(s.w.iter())
+        .all(|x| x.is_finite())
+        && [s.q.w, s.q.i, s.q.j, s.q.k].iter().all(|x| x.is_finite())
+}
+
+/// A drone that crashed in the air (tilt, arena, quarantine) is an unpowered body: it falls
+/// under gravity over the step and then lies on the floor (SPEC §2). Not active, so it is in
+/// nobody's cost; not flying, so it is neither controlled nor disturbed.
+fn fall(drones: &mut Drones, dt: f64) {
+    for (s, st) in drones.rigid.iter_mut().zip(&drones.status) {
+        if *st != Status::Crashed || s.p.z <= 0.0 {
+            continue;
+        }
+        let g = crate::params::G;
+        let z = s.p.z + s.v.z * dt - 0.5 * g * dt * dt;
+        if z <= 0.0 {
+            s.p.z = 0.0;
+            s.v = Vector3::zeros();
+            s.w = Vector3::zeros();
+        } else {
+            s.p += Vector3::new(s.v.x * dt, s.v.y * dt, 0.0);
+            s.p.z = z;
+            s.v.z -= g * dt;
         }
     }
 }
@@ -388,8 +435,10 @@ pub fn events(
             continue;
         }
         let s = &mut drones.rigid[i];
-        let out = s.p.x.abs() > w || s.p.y.abs() > w || s.p.z > term.ceiling;
-        if out || dynamics::cos_tilt(&s.q) < sh.cos_crash {
+        // Written as "not inside" so that NaN counts as outside.
+        let inside = s.p.x.abs() <= w && s.p.y.abs() <= w && s.p.z <= term.ceiling;
+        let upright = dynamics::cos_tilt(&s.q) >= sh.cos_crash;
+        if !inside || !upright {
             drones.status[i] = Status::Crashed;
             s.v = Vector3::zeros();
             s.w = Vector3::zeros();
@@ -459,8 +508,9 @@ pub fn observe(
     }
 }
 
-/// Stage 6 — metrics (SPEC §7): D_T, D_I, d_min, collisions of the live agents; marks each
-/// agent that is part of a colliding pair.
+/// Stage 6 — metrics (SPEC §7): D_T, D_I, d_min of the live agents, collisions of the drones
+/// in the air (a failing member is a body until it lands); marks each agent that is part of a
+/// colliding pair.
 pub fn metrics(
     sh: &Shared,
     drones: &Drones,
@@ -472,11 +522,13 @@ pub fn metrics(
     for i in 0..sh.n() {
         scratch.pos[i] = drones.rigid[i].p;
         scratch.alive[i] = drones.status[i] == Status::Active;
+        scratch.body[i] = drones.status[i].flying();
         scratch.radius[i] = params[i].body_radius;
     }
     metrics::compute(
         &scratch.pos,
         &scratch.alive,
+        &scratch.body,
         &scratch.radius,
         &target.position,
         sh.planar,
@@ -633,7 +685,7 @@ mod tests {
     #[test]
     fn disturb_kicks_flying_drones_and_always_advances_streams() {
         let mut cfg = scenario::config("disturbance", 3).unwrap();
-        cfg.disturbance.impulse_rate = 1e6; // a kick every step
+        cfg.disturbance.impulse_rate = 1e3; // a kick every step (1 − e⁻¹⁰⁰)
         let sh = Shared::new(cfg).unwrap();
         let (mut st, _) = fleet(&sh, 1);
         st.drones.status[2] = Status::Landed;
@@ -829,5 +881,108 @@ mod tests {
             terminate(&sh, &st.clock, &[true; 3], &mut trunc),
             "no agent left"
         );
+    }
+
+    #[test]
+    fn a_live_drone_colliding_with_a_failing_member_counts_and_pays() {
+        let sh = shared("fixed_target", 3);
+        let (mut st, params) = fleet(&sh, 0);
+        let z = sh.cfg.sim.altitude;
+        for (r, x) in st.drones.rigid.iter_mut().zip([0.0, 0.24, 5.0]) {
+            r.p = Vector3::new(x, 0.0, z);
+        }
+        st.drones.status[1] = Status::Failing;
+        let mut collided = vec![false; 3];
+        let mut sc = Scratch::new(3, 2);
+        let m = metrics(
+            &sh,
+            &st.drones,
+            &params,
+            &st.world.target,
+            &mut collided,
+            &mut sc,
+        );
+        assert_eq!(
+            m.collisions, 1,
+            "the failing member is a body until it lands"
+        );
+        assert_eq!(collided, [true, true, false]);
+        let (mut r, mut term) = (vec![0.0; 3], vec![false; 3]);
+        reward(
+            &sh, &st, &[true; 3], &collided, &[0.0; 3], &mut r, &mut term,
+        );
+        assert_eq!(r[0], -sh.cfg.reward.collision_penalty as f32);
+        assert_eq!(r[1], 0.0, "the failing member is out of the reward");
+    }
+
+    #[test]
+    fn a_tilt_crashed_drone_falls_and_lies_on_the_floor() {
+        let sh = shared("fixed_target", 3);
+        let (mut st, params) = fleet(&sh, 0);
+        st.drones.rigid[2].q =
+            *nalgebra::UnitQuaternion::from_euler_angles(1.5, 0.0, 0.0).quaternion();
+        let xy = st.drones.rigid[2].p.xy();
+        let mut flying = Vec::new();
+        let s = &mut st;
+        events(
+            &sh,
+            &mut s.clock,
+            &mut s.drones,
+            &mut s.cmd.reference,
+            &mut s.world.target,
+            &mut s.rng.scenario,
+        );
+        assert_eq!(s.drones.status[2], Status::Crashed);
+        let z0 = s.drones.rigid[2].p.z;
+        assert!(z0 > 0.5);
+        let mut heights = Vec::new();
+        for _ in 0..10 {
+            integrate(&sh, &mut s.drones, &params, &s.cmd, &s.world, &mut flying);
+            heights.push(s.drones.rigid[2].p.z);
+        }
+        // Free fall from 1 m takes 0.45 s: below after the first step, on the floor by the
+        // fifth, and it stays there, where it crashed.
+        assert!(heights[0] < z0 && heights[0] > 0.0, "{heights:?}");
+        assert!(heights[4..].iter().all(|z| *z == 0.0), "{heights:?}");
+        assert_eq!(s.drones.rigid[2].p.xy(), xy);
+        assert_eq!(s.drones.rigid[2].v, Vector3::zeros());
+        assert_eq!(s.drones.status[2], Status::Crashed);
+    }
+
+    #[test]
+    fn a_non_finite_state_is_quarantined_as_a_crash() {
+        let mut cfg = scenario::config("fixed_target", 3).unwrap();
+        cfg.disturbance.gust_accel = 1e3;
+        let sh = Shared::new(cfg).unwrap();
+        let (mut st, params) = fleet(&sh, 0);
+        let p1 = st.drones.rigid[1].p;
+        // An overflowing force on drone 1 (beyond what the limits allow, as from a bug).
+        st.world.gusts[1].accel = Vector3::new(f64::MAX, 0.0, 0.0);
+        st.world.gusts[1].remaining = 1.0;
+        let mut flying = Vec::new();
+        integrate(
+            &sh,
+            &mut st.drones,
+            &params,
+            &st.cmd,
+            &st.world,
+            &mut flying,
+        );
+        assert_eq!(st.drones.status[1], Status::Crashed);
+        assert!(st.drones.rigid.iter().all(super::finite_state));
+        assert_eq!(st.drones.rigid[1].p.xy(), p1.xy(), "crashed where it was");
+        assert_eq!(st.drones.status[0], Status::Active, "the others fly on");
+        // NaN slips past no check: a NaN position is outside the arena.
+        st.drones.rigid[0].p.x = f64::NAN;
+        let s = &mut st;
+        events(
+            &sh,
+            &mut s.clock,
+            &mut s.drones,
+            &mut s.cmd.reference,
+            &mut s.world.target,
+            &mut s.rng.scenario,
+        );
+        assert_eq!(s.drones.status[0], Status::Crashed);
     }
 }

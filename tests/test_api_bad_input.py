@@ -118,11 +118,11 @@ def test_aec_bad_action() -> None:
 
 BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"scenario": "nope"}, UnknownScenarioError, "valid scenarios are"),
-    ({"n_agents": 0}, ConfigError, "must be >= 1"),
+    ({"n_agents": 0}, ConfigError, r"must be in \[1, 1024\]"),
     ({"n_agents": 2.5}, InputTypeError, "must be an int"),
     ({"seed": -3}, ConfigError, "must be in"),
     ({"render_mode": "ascii"}, ConfigError, "expected None or one of"),
-    ({"sim_dt": -1.0}, ConfigError, "must be a finite number > 0"),
+    ({"sim_dt": -1.0}, ConfigError, r"must be a finite number in \[1e-5, 0.02\]"),
     ({"no_such_field": 1}, ConfigError, "unexpected keyword argument 'no_such_field'"),
     ({"gains": {"zeta": "x"}}, ConfigError, "expected f64"),
     ({"gains": {"zetta": 1.0}}, ConfigError, "expected one of"),

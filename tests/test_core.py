@@ -137,7 +137,7 @@ class TestBadInput:
         [
             ({"sim_dtt": 0.01}, "unexpected keyword argument 'sim_dtt'; did you mean 'sim_dt'"),
             ({"gains": {"zetta": 1.0}}, "unknown field `zetta`"),
-            ({"sim_dt": -1.0}, "sim_dt = -1 must be a finite number > 0"),
+            ({"sim_dt": -1.0}, "sim.sim_dt = -1 must be a finite number in [1e-5, 0.02]"),
             ({"plan_dt": 0.1234}, "plan_dt = 0.1234 must be a whole multiple"),
             ({"airframe": "dji"}, "valid airframes are: ardrone2, cf2x"),
             ({"cost": {"rho": "big"}}, "invalid type"),
@@ -158,9 +158,9 @@ class TestBadInput:
     @pytest.mark.parametrize(
         ("kwargs", "exc", "message"),
         [
-            ({"num_fleets": 0}, uav_env.ConfigError, "num_fleets = 0 must be >= 1"),
+            ({"num_fleets": 0}, uav_env.ConfigError, "num_fleets = 0 must be in [1, 1048576]"),
             ({"num_fleets": 2.5}, uav_env.InputTypeError, "num_fleets must be an int"),
-            ({"n_agents": 0}, uav_env.ConfigError, "n_agents = 0 must be >= 1"),
+            ({"n_agents": 0}, uav_env.ConfigError, "n_agents = 0 must be in [1, 1024]"),
             ({"num_threads": 0}, uav_env.ConfigError, "num_threads = 0"),
             ({"seed": -1}, uav_env.ConfigError, "seed = -1 must be in [0, 2**64)"),
             ({"seed": "x"}, uav_env.InputTypeError, "seed must be an int"),

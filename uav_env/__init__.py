@@ -7,7 +7,7 @@ distributed PSO path planner of Liu et al., "A multi-UAV distributed path planni
 
 from __future__ import annotations
 
-from uav_env import _compat
+from uav_env import _compat, experts
 from uav_env._core import __version__
 from uav_env.batch import EXPERTS, SCENARIOS, STATUS, STATUS_NAMES, FleetBatch, resolved_config
 from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv, UavVectorEnv
@@ -16,6 +16,8 @@ from uav_env.envs.registration import GYM_IDS, register_envs
 from uav_env.errors import (
     ConfigError,
     InputTypeError,
+    InternalError,
+    MemoryLimitError,
     NonFiniteError,
     ReplayError,
     ReplayVersionError,
@@ -38,6 +40,8 @@ __all__ = [
     "FleetBatch",
     "FleetRenderer",
     "InputTypeError",
+    "InternalError",
+    "MemoryLimitError",
     "NonFiniteError",
     "ReplayError",
     "ReplayVersionError",
@@ -53,6 +57,7 @@ __all__ = [
     "UnknownScenarioError",
     "__version__",
     "env",
+    "experts",
     "parallel_env",
     "record_episode",
     "register_envs",

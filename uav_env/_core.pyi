@@ -13,10 +13,16 @@ OUTPUTS: list[tuple[str, str, str]]
 #: (old flat keyword, section, field) of the configuration before it had sections.
 LEGACY_KEYS: list[tuple[str, str, str]]
 STATE_VERSION: int
+#: (path, lo, hi, open_lo, integer, why) of every bounded numeric config field.
+LIMITS: list[tuple[str, float, float, bool, bool, str]]
+MAX_SUBSTEPS: int
+MAX_PSO_EVALUATIONS: int
+MAX_BATCH_BYTES: int
 
 def resolved_config(scenario: str, n_agents: int, config: str = "{}") -> str: ...
 def planner_config(config: str, overrides: str = "{}") -> str: ...
 def obs_layout(slots: int) -> list[tuple[str, int, int]]: ...
+def memory_estimate(num_fleets: int, scenario: str, n_agents: int, config: str = "{}") -> int: ...
 
 class FleetBatch:
     def __init__(

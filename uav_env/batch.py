@@ -5,6 +5,7 @@ from __future__ import annotations
 import difflib
 import functools
 import json
+import math
 import secrets
 from collections.abc import Mapping
 from typing import Any
@@ -30,6 +31,8 @@ __all__ = [
     "PicklesByConstructor",
     "PicklesMidEpisode",
     "check_config_keywords",
+    "check_count",
+    "check_threads",
     "config_fields",
     "resolved_config",
 ]
@@ -53,8 +56,66 @@ def _json_default(o: Any) -> Any:
     raise InputTypeError(f"config value {o!r} of type {type(o).__name__} is not JSON-like")
 
 
+def _plain(value: Any, path: str) -> Any:
+    """`value` as plain JSON data, or the uav_env error naming the field path.
+
+    Python's JSON encoder writes NaN and infinity as ``NaN``/``Infinity``, which the core's
+    parser rejects without naming the field; so non-finite numbers are caught here (the core
+    checks every range again).
+    """
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    elif isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise InputTypeError(
+                    f"config keys must be strings, got {k!r} in {path or 'config'}"
+                )
+            out[k] = _plain(v, f"{path}.{k}" if path else k)
+        return out
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, f"{path}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"invalid config: {path} = {value} must be a finite number")
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise InputTypeError(
+        f"config value {path} = {value!r} of type {type(value).__name__} is not JSON-like"
+    )
+
+
 def _config_json(config: Mapping[str, Any]) -> str:
-    return json.dumps(dict(config), default=_json_default)
+    return json.dumps(_plain(dict(config), ""), allow_nan=False)
+
+
+def check_count(value: Any, name: str, lo: int = 1, hi: int | None = None) -> int:
+    """A count argument as an int in [lo, hi], or the uav_env error: a float such as 3.7 is
+    rejected rather than truncated."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise InputTypeError(f"{name} must be an int, got {value!r} ({type(value).__name__})")
+    v = int(value)
+    if v < lo or (hi is not None and v > hi):
+        bound = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ConfigError(f"{name} = {v} must be {bound}")
+    return v
+
+
+def check_threads(num_threads: Any) -> int | None:
+    """None (one thread per core) or a thread count in [1, 256]."""
+    if num_threads is None:
+        return None
+    return check_count(num_threads, "num_threads", 1, 256)
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    # A fresh read-only view: the caller can neither write into nor reshape, resize, retype
+    # or freeze the batch's own buffer through it (those once broke every later step).
+    v = a.view()
+    v.flags.writeable = False
+    return v
 
 
 def _new_seed() -> int:
@@ -63,7 +124,10 @@ def _new_seed() -> int:
 
 def as_float32(x: ArrayLike, what: str) -> NDArray[np.float32]:
     """`x` as a C-contiguous float32 array, or a clear InputTypeError."""
-    a = np.asarray(x)
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError) as e:  # ragged nested lists and the like
+        raise ShapeError(f"{what} must be a rectangular numeric array: {e}") from e
     if a.dtype.kind not in "fiub":
         raise InputTypeError(f"{what} must be numeric, got dtype {a.dtype}")
     return np.ascontiguousarray(a, dtype=np.float32)
@@ -100,7 +164,10 @@ def _fleet_index(i: Any, num_fleets: int) -> int:
 def resolved_config(scenario: str = "fixed_target", n_agents: int = 3, **config: Any) -> dict:
     """The full configuration a scenario resolves to with these overrides (a dict)."""
     check_config_keywords(config, "resolved_config")
-    return json.loads(_core.resolved_config(scenario, int(n_agents), _config_json(config)))
+    n = check_count(n_agents, "n_agents")
+    if not isinstance(scenario, str):
+        raise InputTypeError(f"scenario must be a str, got {type(scenario).__name__}")
+    return json.loads(_core.resolved_config(scenario, n, _config_json(config)))
 
 
 @functools.cache
@@ -145,8 +212,9 @@ class FleetBatch:
             :func:`resolved_config` for the full list), e.g. ``sim_dt=0.01``,
             ``disturbance={"impulse_rate": 0.2}``, ``airframe="cf2x"``.
 
-    Arrays returned by :meth:`reset` and :meth:`step`, and the info properties, are the
-    batch's own preallocated buffers, overwritten by the next call: copy what you keep.
+    Arrays returned by :meth:`reset` and :meth:`step`, and the info properties, are
+    read-only views of the batch's own preallocated buffers, overwritten by the next call:
+    copy what you keep (or pass ``copy=True``). A view cannot break the buffer behind it.
     """
 
     def __init__(
@@ -163,36 +231,27 @@ class FleetBatch:
         seed = check_seed(seed)
         if seed is None:
             seed = _new_seed()
-        for name, v in (("num_fleets", num_fleets), ("n_agents", n_agents)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise InputTypeError(f"{name} must be an int, got {type(v).__name__}")
-            if v < 1:
-                raise ConfigError(f"{name} = {v} must be >= 1")
-        if num_threads is not None and (
-            isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer))
-        ):
-            raise InputTypeError(f"num_threads must be an int or None, got {num_threads!r}")
-        if num_threads is not None and num_threads < 1:
-            raise ConfigError(f"num_threads = {num_threads} must be >= 1 (or None)")
+        num_fleets = check_count(num_fleets, "num_fleets", 1, 1 << 20)
+        n_agents = check_count(n_agents, "n_agents", 1, 1024)
+        num_threads = check_threads(num_threads)
+        for name, v in (("scenario", scenario), ("autoreset", autoreset)):
+            if not isinstance(v, str):
+                raise InputTypeError(f"{name} must be a str, got {type(v).__name__}")
         self._config = dict(config)
         self._core = _core.FleetBatch(
-            int(num_fleets),
-            str(scenario),
-            int(n_agents),
-            seed,
-            None if num_threads is None else int(num_threads),
-            autoreset,
-            _config_json(config),
+            num_fleets, scenario, n_agents, seed, num_threads, autoreset, _config_json(config)
         )
 
     # --- stepping -------------------------------------------------------------------------
 
-    def reset(self, seed: int | None = None) -> NDArray[np.float32]:
+    def reset(self, seed: int | None = None, *, copy: bool = False) -> NDArray[np.float32]:
         """Start new episodes in every fleet; with `seed`, restart every stream from it.
 
-        Returns the observations (E, n, O).
+        Returns the observations (E, n, O): a read-only view overwritten by the next call, or
+        a fresh array with ``copy=True``.
         """
-        return self._core.reset(check_seed(seed))
+        obs = self._core.reset(check_seed(seed))
+        return obs.copy() if copy else _readonly(obs)
 
     def reset_fleets(self, mask: ArrayLike) -> NDArray[np.float32]:
         """Start new episodes in the fleets where `mask` (E,) is true; streams continue."""
@@ -201,31 +260,53 @@ class FleetBatch:
             raise InputTypeError(f"reset mask must be booleans, got dtype {m.dtype}")
         if m.shape != (self.num_fleets,):
             raise ShapeError(f"reset mask has shape {m.shape}, expected ({self.num_fleets},)")
-        return self._core.reset_fleets(np.ascontiguousarray(m))
+        return _readonly(self._core.reset_fleets(np.ascontiguousarray(m)))
 
     def step(
-        self, actions: ArrayLike
+        self, actions: ArrayLike, *, copy: bool = False
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]]:
         """Advance every fleet by one planning period τ.
 
         Args:
             actions: (E, n, A) in [-1, 1] (values outside are clipped; NaN/inf rejected).
+            copy: return fresh arrays instead of read-only views of the batch's buffers
+                (which the next call overwrites).
 
         Returns:
             obs (E, n, O), rewards (E, n), terminated (E, n), truncated (E, n).
         """
         a = as_float32(actions, "actions")
-        return self._core.step(a)
+        out = self._core.step(a)
+        if copy:
+            return tuple(x.copy() for x in out)  # type: ignore[return-value]
+        return tuple(_readonly(x) for x in out)  # type: ignore[return-value]
+
+    def _step_buffers(
+        self, actions: ArrayLike
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]]:
+        # The env facades' step: the batch's own buffers, for callers that copy what they
+        # hand out anyway (a view per output costs ~0.45 µs, docs/BENCHMARKS.md).
+        return self._core.step(as_float32(actions, "actions"))
 
     def expert_actions(self, name: str = "pso") -> NDArray[np.float32]:
         """Actions (E, n, A) of the named expert (``"pso"``, ``"apf"``, ``"mpc"``) for the
         current observations, computed in Rust from each agent's own observation."""
+        if not isinstance(name, str):
+            raise InputTypeError(
+                f"expert name must be a str, one of {', '.join(EXPERTS)}; got {name!r}"
+            )
         return self._core.expert_actions(name)
 
     def set_planner_config(self, **config: Any) -> None:
         """Override the configuration's planner sections ``pso``, ``apf``, ``mpc`` after
         construction, e.g. ``pso={"particles": 40}`` (the same as passing them to the
         constructor). The cost and everything else are fixed when the batch is built."""
+        bad = [k for k, v in config.items() if not isinstance(v, Mapping)]
+        if bad:
+            raise InputTypeError(
+                f"set_planner_config takes mappings per section, e.g. pso={{'particles': 40}}; "
+                f"got {', '.join(f'{k}={config[k]!r}' for k in bad)}"
+            )
         self._core.set_planner_config(_config_json(config))
         for k, v in config.items():
             merged = dict(self._config.get(k) or {})
@@ -397,70 +478,70 @@ class FleetBatch:
         """Named slices of one observation row, e.g. ``obs[..., f["velocity"]]``."""
         return {name: slice(a, b) for name, a, b in self._core.obs_fields}
 
-    # Info buffers (views, overwritten by the next step).
+    # Info buffers (read-only views, overwritten by the next step).
     @property
     def obs(self) -> NDArray[np.float32]:
-        return self._core.obs
+        return _readonly(self._core.obs)
 
     @property
     def reward(self) -> NDArray[np.float32]:
         """Rewards of the last step (E, n)."""
-        return self._core.reward
+        return _readonly(self._core.reward)
 
     @property
     def terminated(self) -> NDArray[np.bool_]:
-        return self._core.terminated
+        return _readonly(self._core.terminated)
 
     @property
     def truncated(self) -> NDArray[np.bool_]:
-        return self._core.truncated
+        return _readonly(self._core.truncated)
 
     @property
     def position(self) -> NDArray[np.float64]:
         """Drone positions (E, n, 3), world frame, m."""
-        return self._core.position
+        return _readonly(self._core.position)
 
     @property
     def velocity(self) -> NDArray[np.float64]:
-        return self._core.velocity
+        return _readonly(self._core.velocity)
 
     @property
     def target_position(self) -> NDArray[np.float64]:
         """Target positions (E, 3), m."""
-        return self._core.target_position
+        return _readonly(self._core.target_position)
 
     @property
     def cost(self) -> NDArray[np.float64]:
         """Local cost Λ_i(0) of each live agent (E, n)."""
-        return self._core.cost
+        return _readonly(self._core.cost)
 
     @property
     def alive(self) -> NDArray[np.bool_]:
-        return self._core.alive
+        return _readonly(self._core.alive)
 
     @property
     def status(self) -> NDArray[np.uint8]:
         """Agent status codes (E, n); see :data:`STATUS`."""
-        return self._core.status
+        return _readonly(self._core.status)
 
     @property
     def metrics(self) -> NDArray[np.float64]:
         """(E, 4): D_T, D_I, d_min, collisions of the live agents (NaN where undefined)."""
-        return self._core.metrics
+        return _readonly(self._core.metrics)
 
     @property
     def time(self) -> NDArray[np.float64]:
-        return self._core.time
+        return _readonly(self._core.time)
 
     @property
     def done(self) -> NDArray[np.bool_]:
         """(E,): the fleet's episode ended on the last step."""
-        return self._core.done
+        return _readonly(self._core.done)
 
     @property
     def final_obs(self) -> NDArray[np.float32]:
         """Last observations of episodes that ended on this step (same-step autoreset)."""
-        return self._core.final_obs
+        return _readonly(self._core.final_obs)
 
     def __repr__(self) -> str:
         return (

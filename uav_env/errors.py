@@ -9,6 +9,8 @@ from __future__ import annotations
 __all__ = [
     "ConfigError",
     "InputTypeError",
+    "InternalError",
+    "MemoryLimitError",
     "NonFiniteError",
     "ReplayError",
     "ReplayVersionError",
@@ -56,6 +58,16 @@ class InputTypeError(UavEnvError, TypeError):
 
 class UnknownAgentError(UavEnvError, ValueError):
     """An action dict names agents that are not in the env, or misses live ones."""
+
+
+class MemoryLimitError(UavEnvError, MemoryError):
+    """A request needs more memory than the limit or the system allows (a batch of too many
+    fleets or agents); the message gives the estimate. Nothing was built."""
+
+
+class InternalError(UavEnvError, RuntimeError):
+    """A bug inside the core (a Rust panic, caught at the boundary instead of aborting or
+    raising ``PanicException``). An env that raised it refuses to step until ``reset()``."""
 
 
 class StateError(UavEnvError, RuntimeError):

@@ -23,7 +23,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from uav_env import _core
-from uav_env.batch import FleetBatch, as_float32, check_config_keywords, check_seed
+from uav_env.batch import (
+    FleetBatch,
+    _config_json,
+    as_float32,
+    check_config_keywords,
+    check_seed,
+    check_threads,
+)
 from uav_env.errors import ConfigError, InputTypeError, ShapeError
 
 __all__ = ["APFExpert", "Expert", "MPCExpert", "PSOExpert", "make_expert"]
@@ -93,8 +100,14 @@ class Expert:
             )
         # The env's own configuration (one cost, its planner sections, its loop gains) with
         # `planner`'s sections overlaid, validated in the core so fields are named on error.
+        if planner is not None and not isinstance(planner, Mapping):
+            raise InputTypeError(
+                f"planner must be a mapping of sections, e.g. {{'pso': {{'particles': 40}}}}, "
+                f"got {type(planner).__name__}"
+            )
+        num_threads = check_threads(num_threads)
         pc = json.loads(
-            _core.planner_config(batch._core.config_json, json.dumps(dict(planner or {})))
+            _core.planner_config(batch._core.config_json, _config_json(dict(planner or {})))
         )
         self.n_agents = batch.n_agents
         self._seed = check_seed(seed) or 0

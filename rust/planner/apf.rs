@@ -35,7 +35,8 @@ use serde::{Deserialize, Serialize};
 
 use super::cost::{cap_displacement, in_dead_band, project};
 use super::{LocalView, Planner, PlannerConfig};
-use crate::error::{Error, Result};
+use crate::error::Result;
+use crate::limits::check;
 use crate::params::CostParams;
 use crate::rng::Rng;
 
@@ -72,25 +73,11 @@ impl Default for ApfParams {
 
 impl ApfParams {
     pub fn validate(&self) -> Result<()> {
-        for (name, v) in [
-            ("apf.k_a", self.k_a),
-            ("apf.k_f", self.k_f),
-            ("apf.k_r", self.k_r),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return Err(Error::config(format!(
-                    "{name} = {v} must be a finite number >= 0"
-                )));
-            }
-        }
-        for (name, v) in [("apf.rho0", self.rho0), ("apf.gain_time", self.gain_time)] {
-            if !(v > 0.0 && v.is_finite()) {
-                return Err(Error::config(format!(
-                    "{name} = {v} must be a finite number > 0"
-                )));
-            }
-        }
-        Ok(())
+        check("apf.k_a", self.k_a)?;
+        check("apf.k_f", self.k_f)?;
+        check("apf.k_r", self.k_r)?;
+        check("apf.rho0", self.rho0)?;
+        check("apf.gain_time", self.gain_time)
     }
 }
 

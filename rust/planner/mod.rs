@@ -140,6 +140,12 @@ pub fn build(kind: PlannerKind, cfg: &PlannerConfig) -> Result<Box<dyn Planner>>
 /// `dim` components (2 in planar planning).
 pub fn action_of(h: &Vector3<f64>, h_box: f64, out: &mut [f32]) {
     for (k, a) in out.iter_mut().enumerate() {
-        *a = (h[k] / h_box).clamp(-1.0, 1.0) as f32;
+        let x = h[k] / h_box;
+        // A planner that diverged (pso.allow_divergent) must not hand NaN to the env: hold.
+        *a = if x.is_finite() {
+            x.clamp(-1.0, 1.0) as f32
+        } else {
+            0.0
+        };
     }
 }

@@ -76,6 +76,7 @@ use serde::{Deserialize, Serialize};
 use super::cost::{cap_displacement, in_dead_band, project};
 use super::{LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
+use crate::limits::{check, check_count};
 use crate::params::CostParams;
 use crate::rng::Rng;
 
@@ -154,46 +155,21 @@ fn default_loop_kv() -> f64 {
 
 impl MpcParams {
     pub fn validate(&self) -> Result<()> {
-        if !(1..=100).contains(&self.horizon) {
-            return Err(Error::config(format!(
-                "mpc.horizon = {} must be in 1..=100",
-                self.horizon
-            )));
-        }
-        for (name, v) in [
-            ("mpc.max_accel", self.max_accel),
-            ("mpc.max_speed", self.max_speed),
-            ("mpc.slack_weight", self.slack_weight),
-        ] {
-            if !(v > 0.0 && v.is_finite()) {
-                return Err(Error::config(format!(
-                    "{name} = {v} must be a finite number > 0"
-                )));
-            }
-        }
-        for (name, v) in [
-            ("mpc.effort_weight", self.effort_weight),
-            ("mpc.trust_weight", self.trust_weight),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return Err(Error::config(format!(
-                    "{name} = {v} must be a finite number >= 0"
-                )));
-            }
-        }
-        if self.scp_iterations == 0 {
-            return Err(Error::config("mpc.scp_iterations = 0 must be >= 1"));
-        }
-        if !(1..=self.horizon).contains(&self.reference_step) {
+        check_count("mpc.horizon", self.horizon)?;
+        check("mpc.max_accel", self.max_accel)?;
+        check("mpc.max_speed", self.max_speed)?;
+        check("mpc.slack_weight", self.slack_weight)?;
+        check("mpc.effort_weight", self.effort_weight)?;
+        check("mpc.trust_weight", self.trust_weight)?;
+        check_count("mpc.scp_iterations", self.scp_iterations)?;
+        check_count("mpc.reference_step", self.reference_step)?;
+        if self.reference_step > self.horizon {
             return Err(Error::config(format!(
                 "mpc.reference_step = {} must be in 1..=mpc.horizon = {}",
                 self.reference_step, self.horizon
             )));
         }
-        if self.solver_max_iter == 0 {
-            return Err(Error::config("mpc.solver_max_iter = 0 must be >= 1"));
-        }
-        Ok(())
+        check_count("mpc.solver_max_iter", self.solver_max_iter as usize)
     }
 }
 

@@ -36,6 +36,7 @@ use serde::{Deserialize, Serialize};
 use super::cost::{clamp_axes, project, CostModel};
 use super::{LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
+use crate::limits::{check, check_count, MAX_PSO_EVALUATIONS};
 use crate::params::CostParams;
 use crate::rng::Rng;
 
@@ -108,17 +109,22 @@ impl PsoParams {
     /// Reject a swarm that cannot run, or (unless `allow_divergent`) one whose particles do not
     /// converge (eq. 18).
     pub fn validate(&self) -> Result<()> {
-        if self.particles == 0 {
-            return Err(Error::config("pso.particles = 0 must be >= 1"));
+        check_count("pso.particles", self.particles)?;
+        check_count("pso.iterations", self.iterations)?;
+        if self.particles * self.iterations > MAX_PSO_EVALUATIONS {
+            return Err(Error::config(format!(
+                "pso.particles · pso.iterations = {} · {} cost evaluations per plan must be <= \
+                 {MAX_PSO_EVALUATIONS} (the paper's 80 · 30 = 2400): one expert call would run \
+                 for minutes",
+                self.particles, self.iterations
+            )));
         }
         for (name, v) in [
             ("pso.inertia", self.inertia),
             ("pso.b1", self.b1),
             ("pso.b2", self.b2),
         ] {
-            if !v.is_finite() {
-                return Err(Error::config(format!("{name} = {v} must be finite")));
-            }
+            check(name, v)?;
         }
         let a = self.inertia;
         let b = 0.5 * (self.b1 + self.b2);

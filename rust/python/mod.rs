@@ -28,6 +28,16 @@ impl From<Error> for PyErr {
             Error::Shape { .. } => "ShapeError",
             Error::NonFinite { .. } => "NonFiniteError",
             Error::State(_) => "StateError",
+            Error::Memory(_) => "MemoryLimitError",
+            Error::Internal(_) => "InternalError",
+            Error::Interrupted => {
+                // The signal handler's own exception (KeyboardInterrupt), kept when the check
+                // ran; this thread is the one that checked.
+                if let Some(err) = PENDING.with(|p| p.borrow_mut().take()) {
+                    return err;
+                }
+                return pyo3::exceptions::PyKeyboardInterrupt::new_err("interrupted");
+            }
         };
         let msg = e.to_string();
         Python::attach(|py| {
@@ -41,6 +51,37 @@ impl From<Error> for PyErr {
             }
         })
     }
+}
+
+thread_local! {
+    /// The exception a signal check raised, until the interrupted call returns it.
+    static PENDING: std::cell::RefCell<Option<PyErr>> = const { std::cell::RefCell::new(None) };
+}
+
+/// The core's interruption check ([`crate::batch::Interrupt`]): run Python's signal handlers
+/// (briefly taking the GIL back) between chunks of a long call, so Ctrl-C stops it.
+fn python_interrupted() -> bool {
+    Python::attach(|py| match py.check_signals() {
+        Ok(()) => false,
+        Err(e) => {
+            PENDING.with(|p| *p.borrow_mut() = Some(e));
+            true
+        }
+    })
+}
+
+/// Run `f` (the core's work, with the GIL released), turning a panic into
+/// [`Error::Internal`]: a panic must never reach Python as `PanicException`, a
+/// `BaseException` that `except Exception` misses.
+fn guarded<R>(f: impl FnOnce() -> R) -> crate::Result<R> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|p| {
+        let msg = p
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic without a message".into());
+        Error::Internal(msg)
+    })
 }
 
 /// Overlay the user's JSON object on the scenario's defaults. Plain sub-objects (gains, cost,
@@ -198,7 +239,7 @@ macro_rules! define_buffers {
                 let mut out = Outputs {
                     $($name: $name.as_slice_mut().map_err(err)?,)*
                 };
-                Ok(py.detach(move || f(&mut out)))
+                Ok(py.detach(move || guarded(|| f(&mut out)))?)
             }
 
             /// The buffer called `name`.
@@ -224,6 +265,20 @@ pub struct PyFleetBatch {
     overrides: String,
 }
 
+impl PyFleetBatch {
+    /// The result of a call that changes the fleets: a panic inside leaves them inconsistent,
+    /// so the batch refuses to step until it is reset.
+    fn settle(&mut self, r: PyResult<crate::Result<()>>) -> PyResult<()> {
+        match r {
+            Ok(r) => Ok(r?),
+            Err(e) => {
+                self.batch.poison("the last call failed inside the core");
+                Err(e)
+            }
+        }
+    }
+}
+
 #[pymethods]
 impl PyFleetBatch {
     #[new]
@@ -242,7 +297,9 @@ impl PyFleetBatch {
     ) -> PyResult<Self> {
         let cfg = resolve_config(scenario, n_agents, config)?;
         let mode = AutoReset::by_name(autoreset)?;
-        let batch = py.detach(|| Batch::new(cfg, num_fleets, seed, num_threads, mode))?;
+        let mut batch =
+            py.detach(|| guarded(|| Batch::new(cfg, num_fleets, seed, num_threads, mode)))??;
+        batch.interrupt = python_interrupted;
         let bufs = Buffers::new(py, num_fleets, batch.dims());
         let mut s = Self {
             batch,
@@ -258,13 +315,14 @@ impl PyFleetBatch {
     #[pyo3(signature = (seed=None))]
     fn reset(&mut self, py: Python<'_>, seed: Option<u64>) -> PyResult<Py<PyArrayDyn<f32>>> {
         let b = &mut self.batch;
-        match seed {
-            Some(s) => self.bufs.with(py, |out| b.reset(s, out))??,
+        let r = match seed {
+            Some(s) => self.bufs.with(py, |out| b.reset(s, out)),
             None => {
                 let mask = vec![true; b.num_fleets()];
-                self.bufs.with(py, |out| b.reset_mask(&mask, out))??;
+                self.bufs.with(py, |out| b.reset_mask(&mask, out))
             }
-        }
+        };
+        self.settle(r)?;
         Ok(self.bufs.obs.clone_ref(py))
     }
 
@@ -279,7 +337,8 @@ impl PyFleetBatch {
             .map_err(|e| PyRuntimeError::new_err(e.to_string()))?
             .to_vec();
         let b = &mut self.batch;
-        self.bufs.with(py, |out| b.reset_mask(&m, out))??;
+        let r = self.bufs.with(py, |out| b.reset_mask(&m, out));
+        self.settle(r)?;
         Ok(self.bufs.obs.clone_ref(py))
     }
 
@@ -313,7 +372,8 @@ impl PyFleetBatch {
             .as_slice()
             .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
         let b = &mut self.batch;
-        self.bufs.with(py, |out| b.step(acts, out))??;
+        let r = self.bufs.with(py, |out| b.step(acts, out));
+        self.settle(r)?;
         Ok((
             self.bufs.obs.clone_ref(py),
             self.bufs.reward.clone_ref(py),
@@ -341,7 +401,7 @@ impl PyFleetBatch {
                 .as_slice_mut()
                 .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
             let b = &mut self.batch;
-            py.detach(|| b.expert_actions(kind, s))?;
+            py.detach(|| guarded(|| b.expert_actions(kind, s)))??;
         }
         Ok(arr)
     }
@@ -537,6 +597,8 @@ impl PyExpert {
         let config: PlannerConfig = serde_json::from_str(planner_config)
             .map_err(|e| Error::config(format!("planner config: {e}")))?;
         let planner = crate::planner::build(kind, &config)?;
+        crate::limits::check_count("geometry.neighbour_slots", slots)?;
+        crate::limits::check_count("n_agents", n_agents)?;
         if !(2..=3).contains(&act_dim) {
             return Err(Error::config(format!(
                 "experts output displacement actions of dimension 2 or 3, not {act_dim}"
@@ -605,22 +667,43 @@ impl PyExpert {
                 let h = planner.plan(&view, rng);
                 crate::planner::action_of(&h, h_box, act);
             };
+            let pool = self.pool.as_ref();
+            // Rows per chunk between interruption checks: ~10⁶ cost evaluations.
+            let per_row = match self.kind {
+                PlannerKind::Pso => self.config.pso.particles * self.config.pso.iterations,
+                PlannerKind::Apf => 1,
+                PlannerKind::Mpc => self.config.mpc.scp_iterations * self.config.mpc.horizon * 1000,
+            } * (layout.slots + 1);
+            let chunk = (1_000_000 / per_row.max(1)).max(1);
             py.detach(|| {
-                use rayon::prelude::*;
-                match &self.pool {
-                    Some(pool) if rows >= 8 => pool.install(|| {
-                        x.par_chunks(o)
-                            .zip(dst.par_chunks_mut(a))
-                            .zip(rngs.par_iter_mut())
-                            .for_each(run);
-                    }),
-                    _ => x
-                        .chunks(o)
-                        .zip(dst.chunks_mut(a))
-                        .zip(rngs.iter_mut())
-                        .for_each(run),
-                }
-            });
+                guarded(|| {
+                    use rayon::prelude::*;
+                    for (k, ((x, dst), rngs)) in x
+                        .chunks(chunk * o)
+                        .zip(dst.chunks_mut(chunk * a))
+                        .zip(rngs.chunks_mut(chunk))
+                        .enumerate()
+                    {
+                        if k > 0 && python_interrupted() {
+                            return Err(Error::Interrupted);
+                        }
+                        match pool {
+                            Some(pool) if rngs.len() >= 8 => pool.install(|| {
+                                x.par_chunks(o)
+                                    .zip(dst.par_chunks_mut(a))
+                                    .zip(rngs.par_iter_mut())
+                                    .for_each(run);
+                            }),
+                            _ => x
+                                .chunks(o)
+                                .zip(dst.chunks_mut(a))
+                                .zip(rngs.iter_mut())
+                                .for_each(run),
+                        }
+                    }
+                    Ok(())
+                })
+            })??;
         }
         Ok(out)
     }
@@ -670,6 +753,21 @@ fn resolved_config(scenario: &str, n_agents: usize, config: &str) -> PyResult<St
     serde_json::to_string(&cfg).map_err(|e| PyRuntimeError::new_err(e.to_string()))
 }
 
+/// The estimated memory (bytes) of a batch of `num_fleets` fleets of this configuration: what
+/// the limit of `batch::MAX_BATCH_BYTES` is applied to.
+#[pyfunction]
+#[pyo3(signature = (num_fleets, scenario, n_agents, config="{}"))]
+fn memory_estimate(
+    num_fleets: usize,
+    scenario: &str,
+    n_agents: usize,
+    config: &str,
+) -> PyResult<usize> {
+    let cfg = resolve_config(scenario, n_agents, config)?;
+    let sh = crate::stages::Shared::new(cfg)?;
+    Ok(Batch::memory_estimate(num_fleets, &sh))
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyFleetBatch>()?;
@@ -677,6 +775,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(resolved_config, m)?)?;
     m.add_function(wrap_pyfunction!(planner_config, m)?)?;
     m.add_function(wrap_pyfunction!(obs_layout, m)?)?;
+    m.add_function(wrap_pyfunction!(memory_estimate, m)?)?;
     m.add("OUTPUTS", OUTPUTS.to_vec())?;
     m.add("LEGACY_KEYS", crate::params::LEGACY_KEYS.to_vec())?;
     m.add("STATE_VERSION", crate::batch::STATE_VERSION)?;
@@ -684,6 +783,28 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("EXPERTS", PlannerKind::NAMES.to_vec())?;
     m.add("AIRFRAMES", crate::params::Airframe::NAMES.to_vec())?;
     m.add("N_METRICS", N_METRICS)?;
+    m.add(
+        "LIMITS",
+        crate::limits::LIMITS
+            .iter()
+            .map(|l| (l.path, l.lo, l.hi, l.open_lo, l.integer, l.why))
+            .collect::<Vec<_>>(),
+    )?;
+    m.add("MAX_SUBSTEPS", crate::limits::MAX_SUBSTEPS)?;
+    m.add("MAX_PSO_EVALUATIONS", crate::limits::MAX_PSO_EVALUATIONS)?;
+    m.add("MAX_BATCH_BYTES", crate::batch::MAX_BATCH_BYTES)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panic_becomes_an_internal_error() {
+        let r: crate::Result<()> = guarded(|| panic!("boom {}", 1));
+        assert_eq!(r, Err(Error::Internal("boom 1".into())));
+        assert_eq!(guarded(|| 5), Ok(5));
+    }
 }
