@@ -147,8 +147,12 @@ class FleetRenderer:
 
         img = Image.new("RGB", (self.width, self.height), _BACKGROUND)
         d = ImageDraw.Draw(img)
-        # Grid every 1 m (5 m when zoomed out), aligned to world coordinates.
+        # Grid every 1 m (5 m when zoomed out, then the 1-2-5 step that keeps it under ~50
+        # lines: a drone blown 10⁴ m away must not cost 10⁴ lines), aligned to world
+        # coordinates.
         step = 1.0 if hw <= 12 else 5.0
+        while 2.0 * hw / step > 50.0:
+            step *= 2.0 if str(step)[0] in "15" else 2.5
         gx = math.floor((cx - hw) / step) * step
         while gx <= cx + hw:
             x = px(gx, 0.0)[0]

@@ -144,7 +144,7 @@ class UavGymEnv(
         b = self._batch
         a = _flat_actions(action, (), b.n_agents, b.action_dim)
         _check_finite(a)
-        obs, rew, term, trunc = b.step(a[None])
+        obs, rew, term, trunc = b._step_buffers(a[None])
         terminated = bool(term[0].all())
         truncated = bool(b.done[0]) and not terminated
         if terminated or truncated:
@@ -340,7 +340,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
                 f"envs {np.flatnonzero(self._ended).tolist()} ended and autoreset is disabled; "
                 "reset them with reset(options={'reset_mask': mask}) before stepping"
             )
-        obs, rew, term, _ = b.step(a)
+        obs, rew, term, _ = b._step_buffers(a)
         done = b.done
         terminated = term.all(axis=1)
         truncated = done & ~terminated

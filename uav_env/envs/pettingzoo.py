@@ -22,7 +22,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 from pettingzoo import AECEnv, ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from uav_env.batch import (
     FleetBatch,
@@ -41,7 +42,7 @@ from uav_env.errors import (
 )
 from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
 
-__all__ = ["UavParallelEnv", "env", "parallel_env"]
+__all__ = ["UavAECEnv", "UavParallelEnv", "env", "parallel_env"]
 
 AgentID = str
 ObsType = NDArray[np.float32]
@@ -218,7 +219,7 @@ class UavParallelEnv(
         idx = [self.agent_name_mapping[a] for a in live]
         act = np.zeros((1, self._n, self._a_dim), np.float32)
         act[0, idx] = self._check_actions(actions, live)
-        obs_b, rew_b, term_b, trunc_b = b.step(act)
+        obs_b, rew_b, term_b, trunc_b = b._step_buffers(act)
         obs = obs_b[0].copy()
         rew = rew_b[0].tolist()
         term = term_b[0].tolist()
@@ -346,6 +347,19 @@ def env(
 ) -> AECEnv:
     """The AEC version of :func:`parallel_env` (PettingZoo's ``parallel_to_aec``)."""
     check_config_keywords(config, "env")
-    return parallel_to_aec(
-        UavParallelEnv(scenario, n_agents, seed, render_mode, max_cycles, **config)
-    )
+    par = UavParallelEnv(scenario, n_agents, seed, render_mode, max_cycles, **config)
+    return OrderEnforcingWrapper(UavAECEnv(par))
+
+
+class UavAECEnv(parallel_to_aec_wrapper):
+    """PettingZoo's ``parallel_to_aec`` over :class:`UavParallelEnv`, checking each action
+    when it is given: a bad action raises for the agent that gave it and is not stored, so
+    the cycle stays intact (the agent can act again). PettingZoo's own wrapper only checks
+    when the cycle completes, blames the agent acting last and keeps the bad action, which
+    made every later ``step`` raise until ``reset()``."""
+
+    def step(self, action: ActionType | None) -> None:
+        agent = self.agent_selection
+        if not (self.terminations[agent] or self.truncations[agent]):
+            action = check_agent_action(action, agent, self.env._a_dim)
+        super().step(action)

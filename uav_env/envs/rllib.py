@@ -48,9 +48,9 @@ except ImportError as e:  # pragma: no cover - depends on the install
         "(or pip install -e '.[rllib]' from a checkout)"
     ) from e
 
-from uav_env.batch import FleetBatch, as_float32
+from uav_env.batch import FleetBatch, as_float32, check_count
 from uav_env.envs.pettingzoo import fleet_spaces, parallel_env
-from uav_env.errors import ConfigError, ShapeError, UnknownAgentError
+from uav_env.errors import ConfigError, InputTypeError, ShapeError, UnknownAgentError
 
 __all__ = [
     "BACKENDS",
@@ -122,9 +122,9 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         super().__init__()
         own, overrides = _split_env_config(config)
         self._batch = FleetBatch(
-            int(own.get("num_fleets", 8)),
+            check_count(own.get("num_fleets", 8), "num_fleets", 1, 1 << 20),
             own.get("scenario", "fixed_target"),
-            int(own.get("n_agents", 3)),
+            check_count(own.get("n_agents", 3), "n_agents", 1, 1024),
             seed=own.get("seed"),
             num_threads=own.get("num_threads", 1),
             autoreset="disabled",
@@ -155,6 +155,10 @@ class FleetMultiAgentEnv(MultiAgentEnv):
 
     def step(self, action_dict: Mapping[str, ArrayLike]) -> tuple[dict, dict, dict, dict, dict]:
         ids, live = self.agents, self._live
+        if not isinstance(action_dict, Mapping):
+            raise InputTypeError(
+                f"actions must be a dict {{agent: action}}, got {type(action_dict).__name__}"
+            )
         try:
             rows = [action_dict[a] for a in ids]
         except KeyError as err:
@@ -165,7 +169,9 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         if a.shape != (len(ids), self._a_dim):
             raise ShapeError(f"actions have shape {a.shape}, expected ({len(ids)}, {self._a_dim})")
         act[live] = a
-        obs, rew, term, trunc = self._batch.step(act.reshape(self._e, self._n, self._a_dim))
+        obs, rew, term, trunc = self._batch._step_buffers(
+            act.reshape(self._e, self._n, self._a_dim)
+        )
         o = obs.reshape(-1, self._o_dim)[live]  # fancy indexing copies: safe to hand out
         t = term.reshape(-1)[live]
         u = trunc.reshape(-1)[live]

@@ -24,10 +24,34 @@ from uav_env.batch import (
     check_config_keywords,
     check_seed,
 )
-from uav_env.errors import ConfigError, NonFiniteError, ShapeError, StateError
+from uav_env.errors import (
+    ConfigError,
+    InputTypeError,
+    NonFiniteError,
+    ShapeError,
+    StateError,
+)
 from uav_env.render import FleetRenderMixin, check_render_mode
 
 __all__ = ["MixedVecEnv", "ReadOnlyInfo", "UavSB3VecEnv", "UavVecEnv", "mixed_vec_env", "vec_env"]
+
+
+def slot_indices(indices: VecEnvIndices, num_envs: int) -> list[int]:
+    """SB3's ``indices`` argument (None, an int or ints) as a list of slots, each checked to
+    be in [0, num_envs)."""
+    if indices is None:
+        return list(range(num_envs))
+    items = [indices] if isinstance(indices, (int, np.integer)) else indices
+    if isinstance(items, (str, bytes)) or not isinstance(items, Iterable):
+        raise InputTypeError(f"indices must be None, an int or ints, got {type(indices).__name__}")
+    out = []
+    for i in items:
+        if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
+            raise InputTypeError(f"indices must be ints, got {i!r}")
+        if not 0 <= int(i) < num_envs:
+            raise ShapeError(f"slot index {int(i)} is out of range [0, {num_envs})")
+        out.append(int(i))
+    return out
 
 
 class ReadOnlyInfo(dict):
@@ -182,7 +206,7 @@ class UavSB3VecEnv(PicklesMidEpisode, FleetRenderMixin, VecEnv):
         if self._actions is None:
             raise StateError("step_wait() without step_async(actions); call step(actions)")
         b = self._batch
-        obs_b, rew_b, term_b, trunc_b = b.step(self._actions)
+        obs_b, rew_b, term_b, trunc_b = b._step_buffers(self._actions)
         self._actions = None
         n_slots = self.num_envs
         obs_now = obs_b.reshape(n_slots, -1)
@@ -227,13 +251,7 @@ class UavSB3VecEnv(PicklesMidEpisode, FleetRenderMixin, VecEnv):
     # --- slot views -----------------------------------------------------------------------
 
     def _indices(self, indices: VecEnvIndices) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, (int, np.integer)):
-            return [int(indices)]
-        if isinstance(indices, Iterable):
-            return [int(i) for i in indices]
-        raise ShapeError(f"indices must be None, an int or ints, got {type(indices).__name__}")
+        return slot_indices(indices, self.num_envs)
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """``getattr(self, attr_name)`` once per requested slot (slots share this object)."""
@@ -400,11 +418,8 @@ class MixedVecEnv(VecEnv):
             p.close()
 
     def _by_part(self, indices: VecEnvIndices) -> list[tuple[UavSB3VecEnv, list[int]]]:
-        idx = self.parts[0]._indices(indices) if indices is not None else range(self.num_envs)
         out: list[tuple[UavSB3VecEnv, list[int]]] = []
-        for i in idx:
-            if not 0 <= i < self.num_envs:
-                raise ShapeError(f"slot index {i} out of range [0, {self.num_envs})")
+        for i in slot_indices(indices, self.num_envs):
             k = int(np.searchsorted(self._bounds, i, side="right")) - 1
             local = i - int(self._bounds[k])
             if out and out[-1][0] is self.parts[k]:

@@ -256,8 +256,8 @@ class FleetEnv(EnvBase):
         expected = (b.num_fleets, b.n_agents, b.action_dim)
         if tuple(action.shape) != expected:
             raise ShapeError(f"actions have shape {tuple(action.shape)}, expected {expected}")
-        _, rew, term, trunc = b.step(action.detach().cpu().numpy())
-        done = b.done
+        _, rew, term, trunc = b._step_buffers(action.detach().cpu().numpy())
+        done = b._core.done
         self._ended |= done
         rew_t = torch.from_numpy(rew).unsqueeze(-1).clone()
         term_t = torch.from_numpy(term).unsqueeze(-1).clone()
@@ -276,8 +276,8 @@ class FleetEnv(EnvBase):
         b = self._batch
         e, n = b.num_fleets, b.n_agents
         group: dict[str, torch.Tensor | TensorDictBase] = {
-            "observation": torch.from_numpy(b.obs).clone(),
-            "mask": torch.from_numpy(b.alive).clone(),
+            "observation": torch.from_numpy(b._core.obs).clone(),
+            "mask": torch.from_numpy(b._core.alive).clone(),
             "done": terminated | truncated,
             "terminated": terminated,
             "truncated": truncated,
@@ -287,10 +287,10 @@ class FleetEnv(EnvBase):
         if self._info:
             group["info"] = TensorDict(
                 {
-                    "position": torch.from_numpy(b.position).clone(),
-                    "velocity": torch.from_numpy(b.velocity).clone(),
-                    "status": torch.from_numpy(b.status).clone(),
-                    "cost": torch.from_numpy(b.cost).clone(),
+                    "position": torch.from_numpy(b._core.position).clone(),
+                    "velocity": torch.from_numpy(b._core.velocity).clone(),
+                    "status": torch.from_numpy(b._core.status).clone(),
+                    "cost": torch.from_numpy(b._core.cost).clone(),
                 },
                 batch_size=(e, n),
             )

@@ -1,0 +1,431 @@
+"""Hostile inputs: every call either raises a :class:`uav_env.UavEnvError` within a second or
+works correctly; none aborts, hangs or wedges the env.
+
+Each reproduction runs in its own interpreter (:func:`run`): an abort (SIGABRT) or a hang
+there fails the test instead of taking pytest down or stalling it.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import resource
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import uav_env
+from uav_env import FleetBatch, UavEnvError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Run inside each subprocess: `raises(fn, Error, "text")` checks that fn raises Error (a
+# UavEnvError) mentioning `text` within a second.
+PRELUDE = """
+import time
+import numpy as np
+import uav_env
+import uav_env.experts
+from uav_env import FleetBatch
+
+def raises(fn, exc, text="", limit=1.0):
+    t0 = time.perf_counter()
+    try:
+        fn()
+    except exc as e:
+        took = time.perf_counter() - t0
+        assert isinstance(e, uav_env.UavEnvError), type(e).__mro__
+        assert text in str(e), f"{text!r} not in {e}"
+        assert took < limit, f"took {took:.2f} s"
+        return str(e)
+    raise AssertionError(f"{fn} did not raise {exc.__name__}")
+"""
+
+
+def run(code: str, timeout: float = 60.0, limit_as: int | None = None) -> str:
+    """Run `code` after :data:`PRELUDE` in a fresh interpreter; fail on a crash or a hang."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def limits() -> None:
+        if limit_as is not None:
+            resource.setrlimit(resource.RLIMIT_AS, (limit_as, limit_as))
+
+    try:
+        p = subprocess.run(
+            [sys.executable, "-c", PRELUDE + textwrap.dedent(code) + "\nprint('DONE')"],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            env=env,
+            preexec_fn=limits,
+        )
+    except subprocess.TimeoutExpired as e:
+        pytest.fail(f"hung for {timeout} s: {e.stdout}{e.stderr}")
+    assert p.returncode == 0, f"exit {p.returncode}\n{p.stdout}\n{p.stderr}"
+    assert p.stdout.rstrip().endswith("DONE"), p.stdout
+    return p.stdout
+
+
+# --- process aborts ---------------------------------------------------------------------
+
+
+def test_huge_planner_sizes_are_config_errors_not_aborts_or_panics() -> None:
+    run("""
+        b = FleetBatch(1, seed=0)
+        for p in (2**40, 2**62):
+            raises(lambda: b.set_planner_config(pso={"particles": p}), uav_env.ConfigError,
+                   f"pso.particles = {p} must be a whole number in [1, 10000]")
+            # The batch is unchanged and its experts still work.
+            assert np.isfinite(b.expert_actions("pso")).all()
+        env = uav_env.parallel_env(seed=0)
+        raises(lambda: uav_env.experts.PSOExpert(env, planner={"pso": {"particles": 2**40}}),
+               uav_env.ConfigError, "pso.particles")
+        raises(lambda: b.set_planner_config(pso={"particles": 1000, "iterations": 1001}),
+               uav_env.ConfigError, "pso.particles · pso.iterations = 1000 · 1001")
+    """)
+
+
+def test_a_batch_beyond_the_memory_limit_is_refused_with_its_estimate() -> None:
+    out = run("""
+        msg = raises(lambda: FleetBatch(2**20, n_agents=64, start_min_separation=0.5,
+                                        start_half_width=20), uav_env.MemoryLimitError, "GB")
+        assert isinstance(uav_env.MemoryLimitError("x"), MemoryError)
+        print(msg)
+    """)
+    assert "1048576 fleets × 64 agents" in out and "the limit is" in out
+
+
+def test_a_batch_the_system_cannot_hold_is_refused_under_ulimit() -> None:
+    # `ulimit -v 4000000` (KiB): FleetBatch(2**20) needs ~7 GB and used to abort.
+    out = run(
+        """
+        print(raises(lambda: FleetBatch(2**20), uav_env.MemoryLimitError,
+                     "the system cannot provide it"))
+        """,
+        limit_as=4_000_000 * 1024,
+    )
+    assert "1048576 fleets × 3 agents" in out
+
+
+def test_the_memory_estimate_matches_the_resident_memory() -> None:
+    # The estimate the limit is applied to is within a factor of two of what a large batch
+    # really takes.
+    out = run("""
+        def rss():
+            return int(open("/proc/self/statm").read().split()[1]) * 4096
+        before = rss()
+        b = FleetBatch(2**15, seed=0, num_threads=1)
+        print("USED", rss() - before)
+        print("EST", uav_env._core.memory_estimate(2**15, "fixed_target", 3, "{}"))
+    """)
+    used = int(out.split("USED")[1].split()[0])
+    est = int(out.split("EST")[1].split()[0])
+    assert 0.5 * est <= used <= 2.0 * est, (used, est)
+
+
+# --- hangs ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("config", "field"),
+    [
+        ({"sim_dt": 1e-300}, "sim.sim_dt = 1e-300"),
+        ({"plan_dt": 1e300}, "sim.plan_dt = 1e300"),
+        ({"sim_dt": 1e-12}, "sim.sim_dt = 1e-12"),
+        ({"plan_dt": 1e6}, "sim.plan_dt = 1000000"),
+        ({"sim_dt": 1e-5 * 1.5, "ctrl_dt": 1e-5 * 1.5, "plan_dt": 0.3}, "substeps per step"),
+        ({"start_min_separation": 1e155}, "start.min_separation = 1e155"),
+        ({"pso": {"iterations": 10**12}}, "pso.iterations = 1000000000000"),
+        ({"mpc": {"scp_iterations": 10**9}}, "mpc.scp_iterations = 1000000000"),
+        ({"disturbance": {"impulse_std": 1e10}}, "disturbance.impulse_std = 1e10"),
+        ({"episode_time": 1e300}, "sim.episode_time = 1e300"),
+    ],
+)
+def test_configs_that_used_to_hang_are_rejected(config: dict, field: str) -> None:
+    run(f"raises(lambda: FleetBatch(1, **{config!r}), uav_env.ConfigError, {field!r})")
+
+
+def test_expert_thread_counts_follow_the_batch_policy() -> None:
+    run("""
+        b = FleetBatch(1, seed=0)
+        for t in (100_000, 0, -1):
+            raises(lambda: uav_env.experts.PSOExpert(b, num_threads=t), uav_env.ConfigError,
+                   f"num_threads = {t} must be in [1, 256]")
+        raises(lambda: uav_env.experts.PSOExpert(b, num_threads=2.5), uav_env.InputTypeError)
+        assert uav_env.experts.PSOExpert(b, num_threads=2).act(b.obs[0]).shape == (3, 2)
+    """)
+
+
+def test_render_of_a_drone_far_away_is_quick() -> None:
+    run("""
+        from uav_env.render import FleetRenderer
+        r = FleetRenderer(target_distance=1.9)
+        b = FleetBatch(1, seed=0)
+        state = b.global_state()[0].copy()
+        state[0] = 9_999.0  # drone 0 at the arena's edge
+        t0 = time.perf_counter()
+        frame = r.draw(state, b.status[0], 0.0)
+        assert time.perf_counter() - t0 < 1.0 and frame.shape == (480, 480, 3)
+    """)
+
+
+def test_a_long_step_and_expert_call_stop_on_ctrl_c() -> None:
+    out = run("""
+        import os, signal, threading
+        # ~1.5·10⁷ drone-substeps per step, several seconds on a busy machine.
+        b = FleetBatch(1024, seed=0, num_threads=1, sim_dt=1e-5, ctrl_dt=1e-5, plan_dt=0.05)
+        a = np.zeros((1024, 3, 2), np.float32)
+
+        def interrupted(fn):
+            threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
+            t0 = time.perf_counter()
+            try:
+                fn()
+            except KeyboardInterrupt:
+                return time.perf_counter() - t0
+            raise AssertionError("not interrupted")
+
+        took = interrupted(lambda: b.step(a))
+        assert took < 1.5, took
+        # Part of the fleets stepped: the batch says so instead of stepping on.
+        raises(lambda: b.step(a), uav_env.StateError, "interrupted part-way")
+        b.reset(seed=0)
+        e = FleetBatch(64, seed=0, num_threads=1, pso={"particles": 1000, "iterations": 1000})
+        took = interrupted(lambda: e.expert_actions("pso"))
+        assert took < 1.5, took
+        assert np.isfinite(e.expert_actions("apf")).all()
+        print("OK")
+    """)
+    assert "OK" in out
+
+
+# --- wedged or corrupted state ----------------------------------------------------------
+
+
+def test_an_aec_action_is_checked_when_given_and_the_cycle_survives() -> None:
+    e = uav_env.env(seed=0)
+    e.reset(seed=0)
+    with pytest.raises(uav_env.NonFiniteError, match="'uav_0'"):
+        e.step(np.array([np.nan, 0], np.float32))
+    assert e.agent_selection == "uav_0"
+    with pytest.raises(uav_env.ShapeError, match=r"'uav_0' has shape \(3,\)"):
+        e.step(np.zeros(3, np.float32))
+    ref = uav_env.env(seed=0)
+    ref.reset(seed=0)
+    for _ in range(9):  # three full cycles, identical to an env that never saw a bad action
+        for env in (e, ref):
+            env.step(np.full(2, 0.5, np.float32))
+    np.testing.assert_array_equal(e.observe("uav_1"), ref.observe("uav_1"))
+    # A deep copy continues exactly as the original.
+    c = copy.deepcopy(e)
+    for _ in range(6):
+        for env in (e, c):
+            env.step(np.full(2, -0.25, np.float32))
+    for a in e.agents:
+        np.testing.assert_array_equal(e.observe(a), c.observe(a))
+
+
+def test_returned_arrays_cannot_break_the_batch() -> None:
+    b = FleetBatch(2, seed=0)
+    ref = FleetBatch(2, seed=0)
+    a = np.zeros((2, 3, 2), np.float32)
+    o = b.reset(seed=0)
+    ref.reset(seed=0)
+    assert not o.flags.writeable
+    with pytest.raises(ValueError):
+        o[0, 0, 0] = 1.0
+    o.flags.writeable = False
+    with pytest.raises(ValueError):
+        b.obs.resize((1,))
+    v = b.obs
+    v.dtype = np.int32  # retypes the caller's view only
+    b.step(a)
+    obs, rew, term, trunc = b.step(a)
+    r_obs, r_rew, *_ = ref.step(a)
+    r_obs, r_rew, *_ = ref.step(a)
+    assert obs.dtype == np.float32
+    np.testing.assert_array_equal(obs, r_obs)
+    np.testing.assert_array_equal(rew, r_rew)
+    # copy=True: fresh arrays, kept across steps.
+    kept, *_ = b.step(a, copy=True)
+    assert kept.flags.writeable and kept.flags.owndata
+    before = kept.copy()
+    b.step(np.ones((2, 3, 2), np.float32))
+    np.testing.assert_array_equal(kept, before)
+
+
+# --- silent wrong results ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("config", "field"),
+    [
+        ({"target": {"kind": "fixed", "position": [1e39, 0.0]}}, "target.position[0]"),
+        (
+            {"target": {"kind": "circle", "center": [0, 0], "radius": 1e300, "angular_speed": 1}},
+            "target.radius",
+        ),
+        (
+            {"target": {"kind": "circle", "center": [0, 0], "radius": 1, "angular_speed": 1e300}},
+            "target.angular_speed",
+        ),
+        ({"target_distance": 1e300}, "geometry.target_distance"),
+        ({"start_half_width": 1e300}, "start.half_width"),
+        ({"pair_distances": [0, 1e300, 1e300, 0]}, "geometry.pair_distances[1]"),
+        ({"disturbance": {"wind": [1e300, 0, 0]}}, "disturbance.wind[0]"),
+        ({"cost": {"rho": 1e300}}, "cost.rho"),
+        ({"cost": {"c": 1e300}}, "cost.c"),
+        ({"cost": {"c": 50.0, "sigma": 0.5}}, "cost.c / cost.sigma"),
+        ({"reward_scale": 1e300}, "reward.scale"),
+        ({"collision_penalty": 1e300}, "reward.collision_penalty"),
+        ({"disturbance": {"gust_accel": 1e308}}, "disturbance.gust_accel"),
+    ],
+)
+def test_configs_with_non_finite_outputs_are_rejected(config: dict, field: str) -> None:
+    n = 2 if "pair_distances" in config else 3
+    with pytest.raises(uav_env.ConfigError, match=f"{_re(field)} = "):
+        FleetBatch(1, n_agents=n, **config)
+
+
+def _re(s: str) -> str:
+    import re
+
+    return re.escape(s)
+
+
+def test_the_strongest_disturbances_allowed_give_finite_outputs() -> None:
+    b = FleetBatch(
+        4,
+        seed=1,
+        autoreset="same_step",
+        disturbance={
+            "gust_accel": 1e3,
+            "gust_rate": 1e3,
+            "gust_duration": 1.0,
+            "impulse_rate": 1e3,
+            "impulse_std": 100.0,
+            "wind": [100.0, -100.0, 100.0],
+            "wind_std": 50.0,
+        },
+    )
+    for _ in range(50):
+        obs, rew, _, _ = b.step(b.expert_actions("pso"))
+        assert np.isfinite(obs).all() and np.isfinite(rew).all()
+        assert np.isfinite(b.position).all() and np.isfinite(b.global_state()).all()
+    assert (b.status == 3).any()  # they crashed, cleanly
+
+
+# --- unclear errors ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("config", "path"),
+    [
+        ({"sim_dt": float("nan")}, "sim_dt = nan"),
+        ({"sim": {"plan_dt": float("inf")}}, "sim.plan_dt = inf"),
+        ({"disturbance": {"wind": [0.0, float("-inf"), 0.0]}}, "disturbance.wind[1] = -inf"),
+        ({"pair_distances": np.array([0.0, np.nan, np.nan, 0.0])}, "pair_distances[1] = nan"),
+        ({"failures": [{"agent": 0, "time": np.float64("nan")}]}, "failures[0].time = nan"),
+    ],
+)
+def test_a_non_finite_config_value_is_named_by_its_path(config: dict, path: str) -> None:
+    with pytest.raises(uav_env.ConfigError, match=_re(path)) as info:
+        FleetBatch(1, n_agents=2, **config)
+    assert "JSON" not in str(info.value)
+    with pytest.raises(uav_env.ConfigError, match=_re(path)):
+        uav_env.resolved_config(n_agents=2, **config)
+
+
+def test_numbers_in_messages_are_short_and_inputs_are_checked() -> None:
+    with pytest.raises(uav_env.ConfigError) as info:
+        FleetBatch(1, arena_half_width=1e300)
+    assert "termination.arena_half_width = 1e300 must be" in str(info.value)
+    assert len(str(info.value)) < 300
+    b = FleetBatch(2, seed=0)
+    with pytest.raises(uav_env.ShapeError, match="rectangular"):
+        b.step([[[0, 0], [0]], [[0, 0]]])
+    with pytest.raises(uav_env.InputTypeError, match="expert name must be a str"):
+        b.expert_actions(None)  # type: ignore[arg-type]
+    with pytest.raises(uav_env.ConfigError, match="n_agents = -1"):
+        uav_env.resolved_config(n_agents=-1)
+    for bad in (3.7, 3.0, "3", True):
+        with pytest.raises(uav_env.InputTypeError, match="n_agents must be an int"):
+            FleetBatch(1, n_agents=bad)  # type: ignore[arg-type]
+    with pytest.raises(uav_env.InputTypeError, match="mappings per section"):
+        b.set_planner_config(pso=5)
+
+
+def test_sb3_seed_survives_copies_and_indices_are_checked() -> None:
+    pytest.importorskip("stable_baselines3")
+    v = uav_env.vec_env(2, seed=0)
+    v.seed(123)
+    c = copy.deepcopy(v)
+    np.testing.assert_array_equal(c.reset(), v.reset())
+    assert v.batch.seed == c.batch.seed == 123
+    with pytest.raises(uav_env.ShapeError, match="slot index 99 is out of range"):
+        v.get_attr("render_mode", indices=99)
+    with pytest.raises(uav_env.ShapeError, match="out of range"):
+        v.env_method("expert_actions", indices=[0, -1])
+    with pytest.raises(uav_env.InputTypeError):
+        v.get_attr("render_mode", indices="0")
+    assert v.get_attr("render_mode", indices=[0, 5]) == [None, None]
+
+
+def test_every_error_class_is_a_uav_env_error() -> None:
+    for name in uav_env.errors.__all__:
+        assert issubclass(getattr(uav_env.errors, name), UavEnvError)
+    assert issubclass(uav_env.InternalError, RuntimeError)
+
+
+# --- the README -------------------------------------------------------------------------
+
+
+def _readme_blocks() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    blocks, inside, cur = [], False, []
+    for line in text.splitlines():
+        if line.strip().startswith("```"):
+            if inside:
+                blocks.append("\n".join(cur))
+                inside, cur = False, []
+            elif line.strip() == "```python":
+                inside = True
+            continue
+        if inside:
+            cur.append(line)
+    return blocks
+
+
+@pytest.mark.parametrize("k", range(len(_readme_blocks())))
+def test_the_readme_python_blocks_run(k: int, tmp_path: Path) -> None:
+    block = _readme_blocks()[k]
+    if "stable_baselines3" in block or "PPO" in block:
+        pytest.importorskip("stable_baselines3")
+    if "torchrl" in block:
+        pytest.importorskip("torchrl")
+    if "ray" in block.split():
+        pytest.importorskip("ray")
+    # Each block alone, in a fresh interpreter, in a scratch directory (they write files).
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
+    p = subprocess.run(
+        [sys.executable, "-c", block],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert p.returncode == 0, f"README block {k} failed:\n{block}\n{p.stderr[-3000:]}"
+
+
+def test_every_limit_is_documented() -> None:
+    text = (ROOT / "docs" / "LIMITS.md").read_text()
+    for path, _lo, _hi, open_lo, _integer, why in uav_env._core.LIMITS:
+        row = next((line for line in text.splitlines() if line.startswith(f"| `{path}` |")), None)
+        assert row is not None, f"docs/LIMITS.md lacks {path}"
+        assert why in row, f"docs/LIMITS.md: the reason for {path} differs from rust/limits.rs"
+        assert row.split("|")[2].strip()[0] == ("(" if open_lo else "["), path
