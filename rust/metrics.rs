@@ -19,7 +19,7 @@ pub struct Metrics {
     pub d_i: f64,
     /// Minimum pairwise distance of live agents, m.
     pub d_min: f64,
-    /// Pairs of live agents closer than the sum of their body radii.
+    /// Pairs of drones in the air (active or failing) closer than the sum of their body radii.
     pub collisions: u32,
     /// Formation error E_F (SPEC §10): mean |‖x_i − x_j‖ − d_ij| over the live ring-neighbour
     /// pairs (i, i + 1 mod n), m.
@@ -63,7 +63,11 @@ pub const ALL_PAIRS_MAX: usize = 64;
 
 /// Everything [`compute`] reads besides positions.
 pub struct Fleet<'a> {
+    /// The agents of D_T, D_I, d_min and E_F (the active ones).
     pub alive: &'a [bool],
+    /// The physical bodies in the air that can collide (active and failing: a failing member
+    /// is still a drone until it lands).
+    pub body: &'a [bool],
     pub radius: &'a [f64],
     /// d_{i,i+1} of each ring-neighbour pair (i, i + 1 mod n); empty below 2 agents.
     pub ring: &'a [f64],
@@ -81,22 +85,27 @@ pub fn compute(
     collided: &mut [bool],
 ) -> Metrics {
     let n = pos.len();
-    let (alive, radius, planar) = (f.alive, f.radius, f.planar);
+    let (alive, body, radius, planar) = (f.alive, f.body, f.radius, f.planar);
     let (mut sum_t, mut live) = (0.0, 0usize);
     let (mut sum_i, mut pairs) = (0.0, 0usize);
     let mut d_min = f64::INFINITY;
     let mut collisions = 0;
     collided.iter_mut().for_each(|c| *c = false);
+    // One pair of bodies: contact (always the 3-D distance), and for two live agents the
+    // distance of D_I and d_min.
     let mut pair = |i: usize, j: usize, d_min: &mut f64, collisions: &mut u32| {
-        let d = dist(&(pos[i] - pos[j]), planar);
-        *d_min = d_min.min(d);
-        // Collisions are physical contact: always the 3-D distance.
         if (pos[i] - pos[j]).norm() < radius[i] + radius[j] {
             *collisions += 1;
             collided[i] = true;
             collided[j] = true;
         }
-        d
+        if alive[i] && alive[j] {
+            let d = dist(&(pos[i] - pos[j]), planar);
+            *d_min = d_min.min(d);
+            Some(d)
+        } else {
+            None
+        }
     };
     for i in 0..n {
         if alive[i] {
@@ -105,23 +114,25 @@ pub fn compute(
         }
     }
     if n <= ALL_PAIRS_MAX {
-        for i in (0..n).filter(|&i| alive[i]) {
-            for j in ((i + 1)..n).filter(|&j| alive[j]) {
-                sum_i += pair(i, j, &mut d_min, &mut collisions);
-                pairs += 1;
+        for i in (0..n).filter(|&i| body[i]) {
+            for j in ((i + 1)..n).filter(|&j| body[j]) {
+                if let Some(d) = pair(i, j, &mut d_min, &mut collisions) {
+                    sum_i += d;
+                    pairs += 1;
+                }
             }
         }
     } else {
         grid.build(pos, f.range);
-        for i in (0..n).filter(|&i| alive[i]) {
+        for i in (0..n).filter(|&i| body[i]) {
             grid.for_each_near(&pos[i], |j| {
-                if j > i && alive[j] && dist(&(pos[i] - pos[j]), planar) <= f.range {
+                if j > i && body[j] && dist(&(pos[i] - pos[j]), planar) <= f.range {
                     pair(i, j, &mut d_min, &mut collisions);
                 }
             });
         }
         if d_min.is_infinite() && live >= 2 {
-            // No pair within l: the nearest pair is farther; find it the long way (rare).
+            // No live pair within l: the nearest pair is farther; find it the long way (rare).
             for i in (0..n).filter(|&i| alive[i]) {
                 for j in ((i + 1)..n).filter(|&j| alive[j]) {
                     d_min = d_min.min(dist(&(pos[i] - pos[j]), planar));
@@ -157,10 +168,21 @@ mod tests {
     use rand::{RngExt, SeedableRng};
 
     fn run(pos: &[Vector3<f64>], alive: &[bool], ring: &[f64], col: &mut [bool]) -> Metrics {
+        run_bodies(pos, alive, alive, ring, col)
+    }
+
+    fn run_bodies(
+        pos: &[Vector3<f64>],
+        alive: &[bool],
+        body: &[bool],
+        ring: &[f64],
+        col: &mut [bool],
+    ) -> Metrics {
         let radius = vec![0.2; pos.len()];
         let target = Vector3::new(0.0, 0.0, 1.0);
         let f = Fleet {
             alive,
+            body,
             radius: &radius,
             ring,
             target: &target,
@@ -206,6 +228,33 @@ mod tests {
         let m = run(&pos, &[true; 3], &[1.0; 3], &mut col);
         assert_eq!(m.collisions, 1);
         assert_eq!(col, [true, true, false]);
+    }
+
+    #[test]
+    fn a_failing_member_is_a_body_but_not_in_the_means() {
+        // Agent 1 is failing (not alive, still in the air) 0.24 m from agent 0.
+        let pos = vec![
+            Vector3::zeros(),
+            Vector3::new(0.24, 0.0, 0.0),
+            Vector3::new(5.0, 0.0, 0.0),
+        ];
+        let mut col = [false; 3];
+        let m = run_bodies(&pos, &[true, false, true], &[true; 3], &[1.0; 3], &mut col);
+        assert_eq!(m.collisions, 1);
+        assert_eq!(col, [true, true, false]);
+        assert!(
+            (m.d_min - 5.0).abs() < 1e-12,
+            "d_min over the live pair only"
+        );
+        // Landed (not a body): no collision.
+        let m = run_bodies(
+            &pos,
+            &[true, false, true],
+            &[true, false, true],
+            &[1.0; 3],
+            &mut col,
+        );
+        assert_eq!(m.collisions, 0);
     }
 
     #[test]

@@ -49,7 +49,9 @@ def test_one_observation_size_for_any_fleet_beyond_seven() -> None:
     dims = {n: FleetBatch(1, n_agents=n, num_threads=1).obs_dim for n in (7, 8, 24, 100)}
     assert set(dims.values()) == {20 + 9 * 6}
     assert FleetBatch(1, n_agents=4, num_threads=1).neighbour_slots == 3
-    with pytest.raises(ConfigError, match="neighbour_slots = 65 must be <= 64"):
+    with pytest.raises(
+        ConfigError, match="neighbour_slots = 65 must be a whole number in \[0, 64\]"
+    ):
         FleetBatch(1, n_agents=80, geometry={"neighbour_slots": 65})
 
 

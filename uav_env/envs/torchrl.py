@@ -265,8 +265,8 @@ class FleetEnv(EnvBase):
         expected = (b.num_fleets, b.n_agents, b.action_dim)
         if tuple(action.shape) != expected:
             raise ShapeError(f"actions have shape {tuple(action.shape)}, expected {expected}")
-        _, rew, term, trunc = b.step(action.detach().cpu().numpy())
-        done = b.done
+        _, rew, term, trunc = b._step_buffers(action.detach().cpu().numpy())
+        done = b._core.done
         self._ended |= done
         return self._output(rew, term, trunc, done)
 
