@@ -1,5 +1,6 @@
 //! Pure-Rust throughput of `Batch::step` (no Python): agent-steps/s and drone-substeps/s.
-//! `cargo bench --bench core_step -- [fleets] [threads] [steps]`. The Python benchmark
+//! `cargo bench --bench core_step -- [fleets] [threads] [steps] [n_agents]` (n = 3 by default,
+//! the scenario's geometry for n). The Python benchmark
 //! `benches/bench_core.py` measures the user-facing path; this one isolates the core.
 
 use std::time::Instant;
@@ -15,7 +16,8 @@ fn main() {
     let fleets = args.first().copied().unwrap_or(1024);
     let threads = args.get(1).copied().unwrap_or(1);
     let steps = args.get(2).copied().unwrap_or(100);
-    let cfg = Config::default();
+    let n_agents = args.get(3).copied().unwrap_or(3);
+    let cfg: Config = _core::scenario::config("fixed_target", n_agents).unwrap();
     let mut b = Batch::new(cfg, fleets, 1, Some(threads), AutoReset::NextStep).unwrap();
     let mut out = OwnedOutputs::new(b.num_fleets(), b.dims());
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0);

@@ -451,11 +451,20 @@ impl Batch {
         let n = sh.n();
         let out = Dims::new(n, sh.obs_dim()).output_bytes();
         // The fleet's last results mirror the outputs; then the drones.
+        // With latency k the state keeps k + 1 broadcasts (p, v, δ per drone).
+        let heard = match sh.cfg.comm.latency {
+            0 => 0,
+            k => (k + 1) * n * (2 * std::mem::size_of::<nalgebra::Vector3<f64>>() + 1),
+        };
         let per_fleet = std::mem::size_of::<Fleet>()
             + 2 * out
             + n * BYTES_PER_DRONE
+            + heard
             + sh.layout.slots * std::mem::size_of::<crate::planner::Neighbour>();
-        num_fleets.saturating_mul(per_fleet)
+        // The desired distances d_ij (n × n) are shared by every fleet.
+        num_fleets
+            .saturating_mul(per_fleet)
+            .saturating_add(n * n * std::mem::size_of::<f64>())
     }
 
     fn too_big(num_fleets: usize, sh: &Shared, why: &str) -> Error {

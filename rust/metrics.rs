@@ -93,14 +93,16 @@ pub fn compute(
     collided.iter_mut().for_each(|c| *c = false);
     // One pair of bodies: contact (always the 3-D distance), and for two live agents the
     // distance of D_I and d_min.
-    let mut pair = |i: usize, j: usize, d_min: &mut f64, collisions: &mut u32| {
-        if (pos[i] - pos[j]).norm() < radius[i] + radius[j] {
+    // `d` is their distance in the metrics' norm (horizontal in 2-D planning), never more than
+    // the 3-D one: only a pair that close needs the 3-D test.
+    let mut pair = |i: usize, j: usize, d: f64, d_min: &mut f64, collisions: &mut u32| {
+        let touch = radius[i] + radius[j];
+        if d < touch && (pos[i] - pos[j]).norm() < touch {
             *collisions += 1;
             collided[i] = true;
             collided[j] = true;
         }
         if alive[i] && alive[j] {
-            let d = dist(&(pos[i] - pos[j]), planar);
             *d_min = d_min.min(d);
             Some(d)
         } else {
@@ -116,7 +118,8 @@ pub fn compute(
     if n <= ALL_PAIRS_MAX {
         for i in (0..n).filter(|&i| body[i]) {
             for j in ((i + 1)..n).filter(|&j| body[j]) {
-                if let Some(d) = pair(i, j, &mut d_min, &mut collisions) {
+                let d = dist(&(pos[i] - pos[j]), planar);
+                if let Some(d) = pair(i, j, d, &mut d_min, &mut collisions) {
                     sum_i += d;
                     pairs += 1;
                 }
@@ -126,8 +129,11 @@ pub fn compute(
         grid.build(pos, f.range);
         for i in (0..n).filter(|&i| body[i]) {
             grid.for_each_near(&pos[i], |j| {
-                if j > i && body[j] && dist(&(pos[i] - pos[j]), planar) <= f.range {
-                    pair(i, j, &mut d_min, &mut collisions);
+                if j > i && body[j] {
+                    let d = dist(&(pos[i] - pos[j]), planar);
+                    if d <= f.range {
+                        pair(i, j, d, &mut d_min, &mut collisions);
+                    }
                 }
             });
         }

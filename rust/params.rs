@@ -613,10 +613,11 @@ pub fn swarm_radius(d_p: f64, n: usize) -> f64 {
     }
 }
 
-/// The default start half width for `n` drones `sep` apart (SPEC §10): 5 m, or about √n m when
-/// that is too small, so rejection sampling stays well below the packing limit.
+/// The default start half width for `n` drones `sep` apart (SPEC §10): 5 m, or √n·sep m when
+/// that is too small (one drone per 4 sep² at most, far below the packing limit of rejection
+/// sampling).
 pub fn start_half_width(n: usize, sep: f64) -> f64 {
-    5f64.max(0.75 * (n as f64).sqrt() * sep)
+    5f64.max((n as f64).sqrt() * sep)
 }
 
 /// Default neighbour slots K: min(n − 1, 6), so one policy flies any fleet size (SPEC §10).
@@ -1179,14 +1180,19 @@ impl Config {
         if !self.geometry.pair_distances.is_empty() {
             return self.geometry.pair_distances.clone();
         }
+        // One chord per index gap k (the same expression as before, evaluated n times instead
+        // of n² times: a fleet of 1024 would otherwise spend 10⁶ sines on construction).
+        let chord: Vec<f64> = (0..n)
+            .map(|k| {
+                2.0 * self.geometry.target_distance
+                    * (std::f64::consts::PI * k as f64 / n as f64).sin()
+            })
+            .collect();
         let mut d = vec![0.0; n * n];
         for i in 0..n {
             for j in 0..n {
                 if i != j {
-                    let k = i.abs_diff(j).min(n - i.abs_diff(j)) as f64;
-                    d[i * n + j] = 2.0
-                        * self.geometry.target_distance
-                        * (std::f64::consts::PI * k / n as f64).sin();
+                    d[i * n + j] = chord[i.abs_diff(j).min(n - i.abs_diff(j))];
                 }
             }
         }

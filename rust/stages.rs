@@ -544,8 +544,17 @@ fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch) {
         }
     });
     // Nearest first; ties broken by index so the order is deterministic (and independent of
-    // the grid's visiting order).
-    cand.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    // the grid's visiting order). Only the K nearest are kept: select them in O(m) first, so a
+    // dense swarm does not pay a full sort of everyone in range.
+    let nearest = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+    let k = sh.layout.slots;
+    if cand.len() > k {
+        if k > 0 {
+            cand.select_nth_unstable_by(k - 1, nearest);
+        }
+        cand.truncate(k);
+    }
+    cand.sort_unstable_by(nearest);
     let v = &mut scratch.view;
     let target = &st.world.target;
     v.to_target = target.position - pi;

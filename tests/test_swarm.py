@@ -50,7 +50,7 @@ def test_one_observation_size_for_any_fleet_beyond_seven() -> None:
     assert set(dims.values()) == {20 + 9 * 6}
     assert FleetBatch(1, n_agents=4, num_threads=1).neighbour_slots == 3
     with pytest.raises(
-        ConfigError, match="neighbour_slots = 65 must be a whole number in \[0, 64\]"
+        ConfigError, match=r"neighbour_slots = 65 must be a whole number in \[0, 64\]"
     ):
         FleetBatch(1, n_agents=80, geometry={"neighbour_slots": 65})
 

@@ -1,0 +1,89 @@
+"""Swarm scaling (SPEC §10): cost per agent as the fleet grows, at a fixed total of drones.
+
+For n = 3 … 192 (E = total / n fleets) and one fleet of 1024: `FleetBatch.step` agent-steps/s
+(random actions, default physics) and PSO agent-plans/s (`expert_actions("pso")` on the
+current observations, which are mid-flight after a warm-up). Median of `--runs` timed runs
+after a warm-up, on `--threads` threads. With linear total cost the per-agent rates stay flat.
+
+    python benches/bench_scale.py [--total 3072] [--threads 2] [--runs 5] [--plot docs/img/scale.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import numpy as np
+
+import uav_env
+
+
+def rates(n: int, fleets: int, threads: int, runs: int) -> tuple[float, float]:
+    b = uav_env.FleetBatch(fleets, n_agents=n, seed=0, num_threads=threads)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (fleets, n, b.action_dim)).astype(np.float32)
+    agents = fleets * n
+    steps = max(5, int(150_000 / agents))
+    for _ in range(30):  # leave the start square: neighbours as in flight
+        b.step(b.expert_actions("pso"))
+    step_rates, plan_rates = [], []
+    for _ in range(runs):
+        t = time.perf_counter()
+        for _ in range(steps):
+            b.step(acts)
+        step_rates.append(agents * steps / (time.perf_counter() - t))
+        plans = max(2, steps // 10)
+        t = time.perf_counter()
+        for _ in range(plans):
+            b.expert_actions("pso")
+        plan_rates.append(agents * plans / (time.perf_counter() - t))
+    return statistics.median(step_rates), statistics.median(plan_rates)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--total", type=int, default=3072)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[3, 6, 12, 24, 48, 96, 192])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--plot", default=None, help="write a log-log plot (PNG) here")
+    args = ap.parse_args()
+    print(
+        f"# uav_env {uav_env.__version__}, {platform.processor() or platform.machine()}, "
+        f"{time.strftime('%Y-%m-%d')}, {args.total} drones, {args.threads} threads"
+    )
+    print("| n | fleets | agent-steps/s | PSO agent-plans/s | K (slots) |")
+    print("|---:|---:|---:|---:|---:|")
+    rows = []
+    for n, e in [(n, args.total // n) for n in args.sizes] + [(1024, 1)]:
+        s, p = rates(n, e, args.threads, args.runs)
+        k = uav_env.FleetBatch(1, n_agents=n, num_threads=1).neighbour_slots
+        rows.append((n, e, s, p))
+        print(f"| {n} | {e} | {s:,.0f} | {p:,.0f} | {k} |", flush=True)
+    base = next(r for r in rows if r[0] == 12)
+    for n, _, s, p in rows:
+        print(f"n = {n}: step cost per agent {base[2] / s:.2f}x n = 12's, plan {base[3] / p:.2f}x")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        ns = [r[0] for r in rows]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.loglog(ns, [1e6 / r[2] for r in rows], "o-", label="step (µs per agent)")
+        ax.loglog(ns, [1e6 / r[3] for r in rows], "s-", label="PSO plan (µs per agent)")
+        ax.set_xlabel("agents per fleet n")
+        ax.set_ylabel("µs per agent")
+        ax.set_title(f"cost per agent at {args.total} drones (n = 1024: one fleet)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=110)
+        print(f"wrote {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
