@@ -5,7 +5,7 @@ For n = 3 … 192 (E = total / n fleets) and one fleet of 1024: `FleetBatch.step
 current observations, which are mid-flight after a warm-up). Median of `--runs` timed runs
 after a warm-up, on `--threads` threads. With linear total cost the per-agent rates stay flat.
 
-    python benches/bench_scale.py [--total 3072] [--threads 2] [--runs 5] [--plot docs/img/scale.png]
+    python benches/bench_scale.py [--total 3072] [--threads 2] [--runs 5] [--plot FILE.png]
 """
 
 from __future__ import annotations
