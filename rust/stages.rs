@@ -857,6 +857,45 @@ mod tests {
     }
 
     #[test]
+    fn broadcast_keeps_the_last_latency_plus_one_states() {
+        let mut cfg = scenario::config("fixed_target", 3).unwrap();
+        cfg.comm.latency = 2;
+        let sh = Shared::new(cfg).unwrap();
+        let (mut st, _) = fleet(&sh, 0);
+        assert_eq!(st.heard.len(), 3, "filled with the initial state");
+        let p0 = st.drones.rigid[0].p;
+        assert!(st.heard.iter().all(|b| b.p[0] == p0));
+        for k in 1..=4 {
+            st.drones.rigid[0].p.x = p0.x + k as f64;
+            st.drones.status[2] = if k >= 3 {
+                Status::Crashed
+            } else {
+                Status::Active
+            };
+            broadcast(&st.drones, &mut st.heard);
+            assert_eq!(st.heard.len(), 3);
+            // The oldest entry, which agents hear, is from two periods ago.
+            let want = p0.x + (k as f64 - 2.0).max(0.0);
+            assert_eq!(
+                st.heard.front().unwrap().p[0].x,
+                want,
+                "after {k} broadcasts"
+            );
+        }
+        assert!(st.heard.back().unwrap().active[..2].iter().all(|a| *a));
+        assert!(!st.heard.back().unwrap().active[2]);
+        assert!(
+            st.heard.front().unwrap().active[2],
+            "the crash is heard two periods late"
+        );
+        // Without latency nothing is kept (agents hear the current state).
+        let sh0 = shared("fixed_target", 3);
+        let (mut s0, _) = fleet(&sh0, 0);
+        broadcast(&s0.drones, &mut s0.heard);
+        assert!(s0.heard.is_empty());
+    }
+
+    #[test]
     fn events_advance_the_clock_fire_failures_and_crash_drones() {
         let mut cfg = scenario::config("fixed_target", 3).unwrap();
         cfg.failures = vec![Failure {
