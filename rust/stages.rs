@@ -736,6 +736,18 @@ mod tests {
     use crate::params::Failure;
     use crate::scenario;
 
+    /// The events stage on a whole state.
+    fn run_events(sh: &Shared, s: &mut FleetState) {
+        events(
+            sh,
+            &mut s.clock,
+            &mut s.drones,
+            &mut s.cmd.reference,
+            &mut s.world.target,
+            &mut s.rng.scenario,
+        );
+    }
+
     fn shared(name: &str, n: usize) -> Shared {
         Shared::new(scenario::config(name, n).unwrap()).unwrap()
     }
@@ -908,27 +920,13 @@ mod tests {
         st.drones.rigid[2].q =
             *nalgebra::UnitQuaternion::from_euler_angles(1.5, 0.0, 0.0).quaternion();
         let s = &mut st;
-        events(
-            &sh,
-            &mut s.clock,
-            &mut s.drones,
-            &mut s.cmd.reference,
-            &mut s.world.target,
-            &mut s.rng.scenario,
-        );
+        run_events(&sh, s);
         assert_eq!((s.clock.step_count, s.clock.time), (1, 0.1));
         assert_eq!(
             s.drones.status,
             [Status::Active, Status::Crashed, Status::Crashed]
         );
-        events(
-            &sh,
-            &mut s.clock,
-            &mut s.drones,
-            &mut s.cmd.reference,
-            &mut s.world.target,
-            &mut s.rng.scenario,
-        );
+        run_events(&sh, s);
         assert_eq!(
             s.drones.status[0],
             Status::Failing,
@@ -1082,14 +1080,7 @@ mod tests {
         let xy = st.drones.rigid[2].p.xy();
         let mut flying = Vec::new();
         let s = &mut st;
-        events(
-            &sh,
-            &mut s.clock,
-            &mut s.drones,
-            &mut s.cmd.reference,
-            &mut s.world.target,
-            &mut s.rng.scenario,
-        );
+        run_events(&sh, s);
         assert_eq!(s.drones.status[2], Status::Crashed);
         let z0 = s.drones.rigid[2].p.z;
         assert!(z0 > 0.5);
@@ -1133,14 +1124,7 @@ mod tests {
         // NaN slips past no check: a NaN position is outside the arena.
         st.drones.rigid[0].p.x = f64::NAN;
         let s = &mut st;
-        events(
-            &sh,
-            &mut s.clock,
-            &mut s.drones,
-            &mut s.cmd.reference,
-            &mut s.world.target,
-            &mut s.rng.scenario,
-        );
+        run_events(&sh, s);
         assert_eq!(s.drones.status[0], Status::Crashed);
     }
 }
