@@ -8,7 +8,10 @@ same-run ratios compare):
 * ``FleetBatch.step`` — numpy actions drawn each step, Rust's next-step autoreset;
 * ``FleetEnv`` step loop — ``rand_action`` + ``step_and_maybe_reset``, the loop TorchRL's
   collectors run;
-* ``FleetEnv.rollout`` — the same through ``EnvBase.rollout`` (stacks the trajectory);
+* ``FleetEnv.rollout`` — the same through ``EnvBase.rollout`` (stacks the trajectory into
+  one contiguous tensordict at the end: a second copy of every step);
+* ``FleetEnv.rollout(return_contiguous=False)`` — TorchRL's lazy stack of the steps, no
+  second copy;
 * VMAS ``simple_spread`` through TorchRL's ``VmasEnv`` (same E and n, CPU, continuous actions),
   if ``vmas`` is installed: a 2-D point-mass world integrated once a step, so a reference for
   the TorchRL overhead rather than the same work.
@@ -62,10 +65,12 @@ def torchrl_loop(env: torch.nn.Module, steps: int) -> Callable[[], float]:
     return run
 
 
-def torchrl_rollout(env: torch.nn.Module, steps: int) -> Callable[[], float]:
+def torchrl_rollout(
+    env: torch.nn.Module, steps: int, contiguous: bool = True
+) -> Callable[[], float]:
     def run() -> float:
         t = time.perf_counter()
-        env.rollout(steps, break_when_any_done=False)
+        env.rollout(steps, break_when_any_done=False, return_contiguous=contiguous)
         return time.perf_counter() - t
 
     return run
@@ -88,6 +93,9 @@ def main() -> None:
         ),
         "FleetEnv.rollout": torchrl_rollout(
             FleetEnv(e, n_agents=n, seed=0, num_threads=args.threads), steps
+        ),
+        "FleetEnv.rollout(return_contiguous=False)": torchrl_rollout(
+            FleetEnv(e, n_agents=n, seed=0, num_threads=args.threads), steps, contiguous=False
         ),
     }
     if importlib.util.find_spec("vmas") is not None:
