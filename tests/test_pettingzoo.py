@@ -211,7 +211,7 @@ def test_infos_spaces_state_metadata() -> None:
     s = e.state()
     assert s.shape == e.state_space.shape == (4 * 14 + 6,) and e.state_space.contains(s)
     m = e.fleet_metrics()
-    assert set(m) == {"d_t", "d_i", "d_min", "collisions"}
+    assert set(m) == {"d_t", "d_i", "d_min", "collisions", "e_f"}
     # Returned observations are copies, not views of the batch buffers.
     o0 = obs["uav_0"].copy()
     e.step({a: np.ones(2, np.float32) for a in e.agents})

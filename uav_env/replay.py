@@ -41,7 +41,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uav_env import _core
-from uav_env.batch import EXPERTS, STATUS, FleetBatch, _config_json, _new_seed, as_float32
+from uav_env.batch import (
+    EXPERTS,
+    METRIC_NAMES,
+    STATUS,
+    FleetBatch,
+    _config_json,
+    _new_seed,
+    as_float32,
+)
 from uav_env.batch import check_seed as _check_seed
 from uav_env.errors import ConfigError, InputTypeError, ReplayError, ReplayVersionError, ShapeError
 
@@ -198,7 +206,7 @@ class Recorder:
             "policy": str(policy),
             "source": type(getattr(env, "unwrapped", env)).__name__,
             "status_codes": {str(k): v for k, v in STATUS.items()},
-            "metric_names": ["d_t", "d_i", "d_min", "collisions"],
+            "metric_names": list(METRIC_NAMES),
             "initial_state": "seed" if self.initial_state is None else "snapshot",
         }
         self._frames = [_capture(batch, self.fleet)]
@@ -583,7 +591,8 @@ class Replay:
 
     @property
     def metrics(self) -> NDArray[np.float64]:
-        """(steps + 1, 4) D_T, D_I, d_min (m; NaN where undefined) and collisions."""
+        """(steps + 1, 5) D_T, D_I, d_min (m; NaN where undefined), collisions and the
+        formation error E_F (m): the columns of :attr:`FleetBatch.metrics`."""
         return self.arrays["metrics"]
 
     @property

@@ -26,6 +26,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from uav_env.batch import (
+    METRIC_NAMES,
     FleetBatch,
     PicklesMidEpisode,
     check_config_keywords,
@@ -283,14 +284,10 @@ class UavParallelEnv(
         return self._batch.global_state()[0]
 
     def fleet_metrics(self) -> dict[str, float]:
-        """The fleet's current D_T, D_I, d_min (m; NaN where undefined) and collision count."""
+        """The fleet's current D_T, D_I, d_min (m; NaN where undefined), collision count and
+        formation error E_F (m)."""
         m = self._batch.metrics[0]
-        return {
-            "d_t": float(m[0]),
-            "d_i": float(m[1]),
-            "d_min": float(m[2]),
-            "collisions": float(m[3]),
-        }
+        return {name: float(m[k]) for k, name in enumerate(METRIC_NAMES)}
 
     def expert_actions(self, name: str = "pso") -> dict[AgentID, ActionType]:
         """Actions of the named expert (``"pso"``, ``"apf"``, ``"mpc"``) for the live agents."""
