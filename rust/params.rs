@@ -593,11 +593,6 @@ impl Comm {
         check_count("comm.latency", self.latency)?;
         check("comm.range_noise", self.range_noise)
     }
-
-    /// Anything but perfect, instantaneous communication.
-    pub fn is_perfect(&self) -> bool {
-        self.dropout == 0.0 && self.latency == 0 && self.range_noise == 0.0
-    }
 }
 
 /// The default ring radius for `n` agents (SPEC §10): d_p(n) = max(d_p, s/(2·sin(π/n))) with

@@ -736,6 +736,21 @@ mod tests {
     use crate::params::Failure;
     use crate::scenario;
 
+    /// The metrics stage on a whole state of three drones, with the collision marks.
+    fn run_metrics(sh: &Shared, st: &FleetState, params: &[DroneParams]) -> (Metrics, Vec<bool>) {
+        let mut collided = vec![false; 3];
+        let mut sc = Scratch::new(3, 2);
+        let m = metrics(
+            sh,
+            &st.drones,
+            params,
+            &st.world.target,
+            &mut collided,
+            &mut sc,
+        );
+        (m, collided)
+    }
+
     /// The events stage on a whole state.
     fn run_events(sh: &Shared, s: &mut FleetState) {
         events(
@@ -985,16 +1000,7 @@ mod tests {
             r.p = Vector3::new(x, y, z);
         }
         st.world.target.position = Vector3::new(0.0, 0.0, z);
-        let mut collided = vec![false; 3];
-        let mut sc = Scratch::new(3, 2);
-        let m = metrics(
-            &sh,
-            &st.drones,
-            &params,
-            &st.world.target,
-            &mut collided,
-            &mut sc,
-        );
+        let (m, collided) = run_metrics(&sh, &st, &params);
         // A = (3, 0), B = (0, 4), C = (0.3, 4) around the origin; B and C 0.3 m apart, closer
         // than two body radii (0.4 m).
         let d_t = (3.0 + 4.0 + 0.3f64.hypot(4.0)) / 3.0;
@@ -1048,16 +1054,7 @@ mod tests {
             r.p = Vector3::new(x, 0.0, z);
         }
         st.drones.status[1] = Status::Failing;
-        let mut collided = vec![false; 3];
-        let mut sc = Scratch::new(3, 2);
-        let m = metrics(
-            &sh,
-            &st.drones,
-            &params,
-            &st.world.target,
-            &mut collided,
-            &mut sc,
-        );
+        let (m, collided) = run_metrics(&sh, &st, &params);
         assert_eq!(
             m.collisions, 1,
             "the failing member is a body until it lands"

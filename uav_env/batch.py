@@ -47,7 +47,6 @@ STATUS_NAMES: tuple[str, ...] = ("active", "failing", "landed", "crashed")
 STATUS: dict[int, str] = dict(enumerate(STATUS_NAMES))
 #: Names of the columns of :attr:`FleetBatch.metrics` (and the metric infos).
 METRIC_NAMES: tuple[str, ...] = ("d_t", "d_i", "d_min", "collisions", "e_f")
-_METRICS = METRIC_NAMES
 
 
 def _json_default(o: Any) -> Any:
@@ -375,7 +374,7 @@ class FleetBatch:
             "status": self._core.status.copy(),
             "time": self._core.time.copy(),
         }
-        for k, name in enumerate(_METRICS):
+        for k, name in enumerate(METRIC_NAMES):
             out[name] = m[:, k].copy()
         return out
 
@@ -392,9 +391,9 @@ class FleetBatch:
             "cost": f[:, 3 * n : 4 * n].copy(),
             "status": status,
             "alive": status == 0,
-            "time": f[:, 5 * n + len(_METRICS)].copy(),
+            "time": f[:, 5 * n + len(METRIC_NAMES)].copy(),
         }
-        for k, name in enumerate(_METRICS):
+        for k, name in enumerate(METRIC_NAMES):
             out[name] = f[:, 5 * n + k].copy()
         return out
 

@@ -35,8 +35,6 @@ from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
 
 __all__ = ["UavGymEnv", "UavGymVectorEnv", "UavVectorEnv"]
 
-_METRICS = METRIC_NAMES
-
 
 def _flat_actions(actions: ArrayLike, lead: tuple[int, ...], n: int, a: int) -> NDArray[np.float32]:
     """Actions shaped lead + (n·A,) or lead + (n, A) as float32 lead + (n, A); checked."""
@@ -73,7 +71,7 @@ def _infos(b: FleetBatch, rewards: NDArray[np.float32], terminated: NDArray[np.b
         "agent_reward": rewards.copy(),
         "agent_terminated": terminated.copy(),
     }
-    for k, name in enumerate(_METRICS):
+    for k, name in enumerate(METRIC_NAMES):
         out[name] = m[:, k].copy()
     return out
 
