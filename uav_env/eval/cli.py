@@ -84,15 +84,17 @@ def _paper(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     planners = list(args.planners)
-    # The shipped PPO policy (uav_env/data, fixed_target n = 3) flies as a fourth planner.
+    # The shipped PPO policy (uav_env/data: every scenario, any n) flies as a fourth planner.
     policies: dict = {}
     if "ppo" in planners:
         try:
             from uav_env.learn.policies import load_shipped_policy
 
-            policies["ppo"] = load_shipped_policy("ppo")
-            if policies["ppo"].observation_dim != FleetBatch(1, n_agents=args.n_agents).obs_dim:
-                raise uav_env.ConfigError(f"it was trained for 3 agents, not {args.n_agents}")
+            policies["ppo"] = (
+                load_shipped_policy(args.policy) if args.policy else load_shipped_policy()
+            )
+            # Raises if the policy cannot read this fleet size's observation.
+            policies["ppo"].adapt(FleetBatch(1, n_agents=args.n_agents, num_threads=1).obs)
         except (ImportError, uav_env.UavEnvError) as e:
             print(f"uav-env paper: skipping the shipped PPO policy: {e}", file=sys.stderr)
             planners.remove("ppo")
@@ -194,6 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=[*EXPERTS, "ppo"],
         default=[*EXPERTS, "ppo"],
         help="ppo: the pretrained policy shipped in uav_env/data (needs stable-baselines3)",
+    )
+    r.add_argument(
+        "--policy",
+        default=None,
+        help="which shipped policy flies as ppo (uav_env.learn.policies.SHIPPED_POLICIES; "
+        "default: DEFAULT_SHIPPED)",
     )
     r.add_argument("--no-figures", action="store_true")
     r.add_argument(

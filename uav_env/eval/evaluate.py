@@ -44,7 +44,9 @@ __all__ = [
     "available_experts",
     "comparison_callback",
     "evaluate",
+    "evaluate_grid",
     "final_errors",
+    "grid_row",
     "main",
     "run_cli",
     "summary_row",
@@ -165,6 +167,159 @@ def evaluate(
         (outdir / "report.md").write_text(text + "\n")
         files.append(outdir / "report.md")
     return Evaluation(traces, rows, text, files, wall)
+
+
+#: Fleet sizes of the grid evaluation: the paper's 3, and 6 and 10 (10 above the n = 2 … 8 the
+#: general policy is trained on).
+GRID_N = (3, 6, 10)
+
+
+def grid_row(tr: Trace, n_agents: int) -> dict[str, str]:
+    """One row of the grid table: the metrics a planner is judged on across fleet sizes."""
+    m = run_metrics(tr)
+    err = final_errors(tr)
+    return {
+        "n": str(n_agents),
+        "planner": tr.planner,
+        "converged": f"{int(m.converged.sum())}/{len(m.converged)}",
+        "t_c (s)": _ms_or_dash(m.t_c, 1),
+        "err D_T (m)": f"{err['d_t_err']:.4f}",
+        "final E_F (m)": _ms_or_dash(m.final_e_f, 3),
+        "osc. std (m)": _ms_or_dash(m.oscillation, 3),
+        "collisions": f"{int(m.collisions.sum())}",
+        "min d_min (m)": f"{np.nanmin(m.min_d_min):.2f}" if np.isfinite(m.min_d_min).any() else "—",
+        "dead-band": f"{100 * m.in_dead_band.mean():.0f} %",
+    }
+
+
+def _ms_or_dash(x: Any, digits: int) -> str:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return "—" if len(x) == 0 else f"{x.mean():.{digits}f} ± {x.std():.{digits}f}"
+
+
+@dataclass
+class GridEvaluation:
+    """Result of :func:`evaluate_grid`: traces[(scenario, n)] in policy order, and the report."""
+
+    traces: dict[tuple[str, int], list[Trace]]
+    rows: dict[tuple[str, int], list[dict[str, str]]]
+    markdown: str
+    files: list[Path] = field(default_factory=list)
+    wall_time: float = 0.0
+
+
+def evaluate_grid(
+    policies: Mapping[str, str | Policy],
+    scenarios: Sequence[str] = SCENARIOS,
+    n_values: Sequence[int] = GRID_N,
+    runs: int = 20,
+    seed: int = 0,
+    out: str | Path | None = None,
+    figures: bool = True,
+    num_threads: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    **config: Any,
+) -> GridEvaluation:
+    """Fly every policy on every (scenario, n) with the default configuration for that n
+    (geometry and neighbour slots by SPEC §10); the same `runs` seeded initial conditions
+    for every policy. A learned policy must accept every n's observation width
+    (:meth:`uav_env.learn.policies.SB3Policy.adapt` pads or cuts neighbour slots).
+
+    Writes ``grid.md`` and, with `figures`, ``grid.png`` (converged runs, t_c and final
+    formation error against n, one panel per scenario) to `out`."""
+    t0 = time.perf_counter()
+    traces: dict[tuple[str, int], list[Trace]] = {}
+    rows: dict[tuple[str, int], list[dict[str, str]]] = {}
+    report = [
+        "# Planners across scenarios and fleet sizes",
+        "",
+        f"{runs} seeded runs per cell (seed {seed}; the same initial conditions for every "
+        "planner), default configuration for each n; deterministic actions for learned "
+        "policies. Converged: |D_T − d_p(n)| ≤ 0.1 m and the formation error (D_I for n = 3, "
+        "E_F above) ≤ 0.1 m hold to the end; t_c over the converged runs; err D_T = mean "
+        "|D_T − d_p| at the end; osc. std = std of D_T after t_c; collisions in colliding "
+        "pair-steps summed over runs.",
+    ]
+    for s in scenarios:
+        report += ["", f"## {s}", ""]
+        table: list[dict[str, str]] = []
+        for n in n_values:
+            traces[(s, n)] = [
+                simulate(
+                    p,
+                    s,
+                    runs=runs,
+                    seed=seed,
+                    n_agents=n,
+                    name=label,
+                    num_threads=num_threads,
+                    progress=progress,
+                    **config,
+                )
+                for label, p in policies.items()
+            ]
+            rows[(s, n)] = [grid_row(tr, n) for tr in traces[(s, n)]]
+            table += rows[(s, n)]
+        report.append(markdown_table(table))
+    files: list[Path] = []
+    outdir = Path(out) if out is not None else None
+    if outdir is not None:
+        outdir.mkdir(parents=True, exist_ok=True)
+        if figures:
+            files.append(plot_grid(traces, list(policies), scenarios, n_values, outdir))
+            report += ["", f"![grid]({files[-1].name})"]
+    wall = time.perf_counter() - t0
+    report += ["", f"Wall time: {wall:.1f} s."]
+    text = "\n".join(report)
+    if outdir is not None:
+        (outdir / "grid.md").write_text(text + "\n")
+        files.append(outdir / "grid.md")
+    return GridEvaluation(traces, rows, text, files, wall)
+
+
+def plot_grid(
+    traces: Mapping[tuple[str, int], Sequence[Trace]],
+    labels: Sequence[str],
+    scenarios: Sequence[str],
+    n_values: Sequence[int],
+    out: Path,
+) -> Path:
+    """Converged runs, mean t_c and mean final E_F against n: one column per scenario."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = ("converged runs", "t_c (s)", "final err D_T (m)")
+    fig, axes = plt.subplots(
+        len(metrics), len(scenarios), figsize=(3.2 * len(scenarios), 7.5), squeeze=False
+    )
+    for c, s in enumerate(scenarios):
+        for k, label in enumerate(labels):
+            vals: list[list[float]] = [[], [], []]
+            for n in n_values:
+                tr = traces[(s, n)][k]
+                m = run_metrics(tr)
+                vals[0].append(float(m.converged.sum()))
+                vals[1].append(float(np.nanmean(m.t_c)) if m.converged.any() else math.nan)
+                vals[2].append(final_errors(tr)["d_t_err"])
+            for r in range(len(metrics)):
+                axes[r][c].plot(n_values, vals[r], "o-", label=label, color=f"C{k % 10}")
+        axes[0][c].set_title(s)
+        for r, name in enumerate(metrics):
+            axes[r][c].set_xticks(list(n_values))
+            axes[r][c].grid(alpha=0.3)
+            if c == 0:
+                axes[r][c].set_ylabel(name)
+        axes[-1][c].set_xlabel("n (agents)")
+        axes[-1][c].set_yscale("log")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    f = out / "grid.png"
+    fig.savefig(f, dpi=100)
+    plt.close(fig)
+    return f
 
 
 def comparison_callback(
@@ -290,13 +445,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--shipped",
         action="store_true",
-        help="include the pretrained PPO policy shipped in uav_env/data",
+        help="include the pretrained PPO policy shipped in uav_env/data (the general one)",
     )
     p.add_argument("--experts", nargs="*", choices=EXPERTS, default=list(EXPERTS))
     p.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-agents", type=int, default=3)
+    p.add_argument(
+        "--grid",
+        type=int,
+        nargs="*",
+        default=None,
+        metavar="N",
+        help="evaluate over fleet sizes instead of --n-agents (no N: 3 6 10); writes grid.md "
+        "and grid.png",
+    )
     p.add_argument("--out", default="eval_results")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--torch-threads", type=int, default=1)
@@ -324,7 +488,7 @@ def policies_from_args(args: argparse.Namespace) -> dict[str, str | Policy]:
 
         torch.set_num_threads(args.torch_threads)
         if args.shipped:
-            pols["ppo"] = load_shipped_policy("ppo")
+            pols["ppo"] = load_shipped_policy()
         for spec in args.model:
             label, sep, rest = spec.partition("=")
             if not sep:
@@ -346,6 +510,27 @@ def run_cli(args: argparse.Namespace) -> int:
     from uav_env.batch import FleetBatch
 
     pols = policies_from_args(args)
+    if args.grid is not None:
+        n_values = args.grid or list(GRID_N)
+        steps = sum(
+            FleetBatch(1, s, n, 0, num_threads=1).max_steps
+            for s in args.scenarios
+            for n in n_values
+        )
+        with tqdm(total=steps * len(pols), unit="step", desc="grid", disable=args.quiet) as bar:
+            grid = evaluate_grid(
+                pols,
+                args.scenarios,
+                n_values,
+                args.runs,
+                args.seed,
+                args.out,
+                figures=not args.no_figures,
+                progress=bar.update,
+            )
+        print(grid.markdown)
+        print(f"\nwrote {Path(args.out) / 'grid.md'}")
+        return 0
     steps = sum(FleetBatch(1, s, args.n_agents, 0, num_threads=1).max_steps for s in args.scenarios)
     with tqdm(total=steps * len(pols), unit="step", desc="eval", disable=args.quiet) as bar:
         ev = evaluate(

@@ -8,7 +8,7 @@ name::
 
     from uav_env.learn.policies import load_shipped_policy
     from uav_env.eval.experiments import simulate, summarise
-    ppo = load_shipped_policy()              # PPO, fixed_target, n = 3 (uav_env/data/)
+    ppo = load_shipped_policy()              # PPO, every scenario, any n (uav_env/data/)
     print(summarise(simulate(ppo, "fixed_target", runs=20, seed=0, name="ppo")))
 
 ``predict`` follows SB3's signature (on raw observations), so ``evaluate_policy`` works too.
@@ -31,6 +31,8 @@ from uav_env.batch import as_float32
 from uav_env.errors import ConfigError, ShapeError
 
 __all__ = [
+    "DEFAULT_SHIPPED",
+    "SHIPPED_POLICIES",
     "SHIPPED_POLICY",
     "SB3Policy",
     "load_policy",
@@ -40,9 +42,16 @@ __all__ = [
     "shipped_policy_path",
 ]
 
-#: Base name of the pretrained policy in ``uav_env/data/``: ``<name>.zip`` (the SB3 model),
-#: ``<name>_vecnormalize.pkl`` (its observation statistics), ``<name>.json`` (how it was made).
-SHIPPED_POLICY = "ppo_fixed_target_n3"
+#: The pretrained policies in ``uav_env/data/``, by name → base file name: ``<base>.zip`` (the
+#: SB3 model), ``<base>_vecnormalize.pkl`` (its normalisation statistics), ``<base>.json`` (how
+#: it was made: command, seed, training time, metrics).
+SHIPPED_POLICIES: dict[str, str] = {
+    "fixed_target_n3": "ppo_fixed_target_n3",
+}
+#: The policy :func:`load_shipped_policy` loads by default.
+DEFAULT_SHIPPED = "fixed_target_n3"
+#: Base file name of the default shipped policy.
+SHIPPED_POLICY = SHIPPED_POLICIES[DEFAULT_SHIPPED]
 
 _ALGOS = ("PPO", "A2C", "SAC", "TD3", "DDPG")
 
@@ -57,6 +66,14 @@ def require_sb3() -> Any:
             "pip install 'uav_env[sb3]' (or pip install -e '.[sb3]' from a checkout)"
         ) from e
     return stable_baselines3
+
+
+def _pools_slots(policy: Any) -> bool:
+    """Whether every feature extractor of an SB3 policy is slot-symmetric
+    (:class:`uav_env.learn.features.FormationFeatures`)."""
+    names = ("features_extractor", "pi_features_extractor", "vf_features_extractor")
+    found = [getattr(policy, k) for k in names if getattr(policy, k, None) is not None]
+    return bool(found) and all(type(f).__name__ == "FormationFeatures" for f in found)
 
 
 def _infer_algo(path: Path) -> str:
@@ -98,6 +115,10 @@ class SB3Policy:
         self.policy = getattr(model, "policy", model)
         self.observation_dim = int(self.policy.observation_space.shape[0])
         self.action_dim = int(self.policy.action_space.shape[0])
+        # A policy that pools its neighbour slots symmetrically under the valid mask
+        # (FormationFeatures) reads any number of slots the same way, so observations with
+        # another slot count can be padded with invalid slots or cut to the nearest ones.
+        self.slot_invariant = _pools_slots(self.policy)
         self.name = name
         self.deterministic = deterministic
         self.clip_obs = float(clip_obs)
@@ -134,13 +155,49 @@ class SB3Policy:
             **kwargs,
         )
 
-    def normalize(self, obs: ArrayLike) -> NDArray[np.float32]:
-        """Observations (..., O) as the model sees them."""
+    def adapt(self, obs: ArrayLike) -> NDArray[np.float32]:
+        """Observations (..., O') with any neighbour slot count as (..., O) for the model.
+
+        For a slot-invariant policy (:attr:`slot_invariant`), missing slots are appended as
+        invalid (all zero, exactly what the core writes for a slot without a neighbour) and
+        extra slots are dropped from the far end (slots are nearest first). Other policies
+        need the width they were trained on."""
         x = as_float32(obs, "observations")
-        if x.shape[-1:] != (self.observation_dim,):
-            raise ShapeError(
-                f"observations have shape {x.shape}, expected (..., {self.observation_dim})"
+        width = x.shape[-1] if x.ndim else 0
+        if width == self.observation_dim:
+            return x
+        if self.slot_invariant and x.ndim:
+            from uav_env.learn.features import slot_count
+
+            try:
+                slot_count(width)
+            except ValueError as e:
+                raise ShapeError(f"observations have shape {x.shape}: {e}") from None
+            if width > self.observation_dim:
+                return np.ascontiguousarray(x[..., : self.observation_dim])
+            pad = np.zeros((*x.shape[:-1], self.observation_dim - width), np.float32)
+            return np.concatenate([x, pad], axis=-1)
+        raise ShapeError(
+            f"observations have shape {x.shape}, expected (..., {self.observation_dim})"
+            + (
+                ""
+                if self.slot_invariant
+                else " (this policy reads a fixed neighbour slot count; build the env with "
+                f"geometry={{'neighbour_slots': {self._slots()}}})"
             )
+        )
+
+    def _slots(self) -> int | str:
+        from uav_env.learn.features import slot_count
+
+        try:
+            return slot_count(self.observation_dim)
+        except ValueError:
+            return "?"
+
+    def normalize(self, obs: ArrayLike) -> NDArray[np.float32]:
+        """Observations (..., O') as the model sees them: :meth:`adapt`, then normalised."""
+        x = self.adapt(obs)
         if self.obs_mean is None or self.obs_std is None:
             return x
         z = np.clip((x - self.obs_mean) / self.obs_std, -self.clip_obs, self.clip_obs)
@@ -221,20 +278,37 @@ def load_policy(
     return SB3Policy.from_vec_normalize(model, vn, name=label)
 
 
-def shipped_policy_path() -> Path:
-    """Path of the shipped pretrained PPO model (``uav_env/data/<SHIPPED_POLICY>.zip``)."""
-    return Path(str(resources.files("uav_env") / "data" / f"{SHIPPED_POLICY}.zip"))
+def _shipped_base(which: str) -> str:
+    if which == "ppo":  # the label older code passed: the default policy
+        which = DEFAULT_SHIPPED
+    if which not in SHIPPED_POLICIES:
+        raise ConfigError(
+            f"no shipped policy {which!r}; expected one of {', '.join(map(repr, SHIPPED_POLICIES))}"
+        )
+    return SHIPPED_POLICIES[which]
 
 
-def shipped_policy_info() -> dict[str, Any]:
-    """How the shipped policy was produced: command, seed, wall time, metrics (a dict)."""
-    p = shipped_policy_path().with_suffix(".json")
+def shipped_policy_path(which: str = DEFAULT_SHIPPED) -> Path:
+    """Path of a shipped pretrained PPO model (``uav_env/data/<base name>.zip``)."""
+    return Path(str(resources.files("uav_env") / "data" / f"{_shipped_base(which)}.zip"))
+
+
+def shipped_policy_info(which: str = DEFAULT_SHIPPED) -> dict[str, Any]:
+    """How a shipped policy was produced: command, seed, wall time, metrics (a dict)."""
+    p = shipped_policy_path(which).with_suffix(".json")
     return json.loads(p.read_text())
 
 
-def load_shipped_policy(name: str = "ppo") -> SB3Policy:
-    """The pretrained PPO policy for ``fixed_target`` with n = 3 shipped in the package."""
-    p = shipped_policy_path()
+def load_shipped_policy(which: str = DEFAULT_SHIPPED, *, name: str = "ppo") -> SB3Policy:
+    """A pretrained PPO policy shipped in the package, as a batch policy labelled `name`.
+
+    ``"general"`` (the default) is one policy for every scenario and fleet size, trained on
+    all five scenarios with n = 2 … 8 (``examples/train_general.py``); it flies envs built
+    with the default configuration for any n (its input pads or cuts the neighbour slots).
+    ``"fixed_target_n3"`` is the earlier policy trained on ``fixed_target`` with three
+    agents only. ``"ppo"`` (the label older code passed) means the default."""
+    p = shipped_policy_path(which)
     if not p.is_file():
         raise ConfigError(f"the shipped policy is missing from this install ({p})")
-    return load_policy(p, p.with_name(f"{SHIPPED_POLICY}_vecnormalize.pkl"), "PPO", name)
+    base = _shipped_base(which)
+    return load_policy(p, p.with_name(f"{base}_vecnormalize.pkl"), "PPO", name)

@@ -1,0 +1,230 @@
+"""One PPO policy for every scenario and any fleet size (parameter sharing, fixed slots).
+
+The training env is a :class:`uav_env.envs.sb3.MixedVecEnv` of one part per (scenario, n)
+pair — by default all five scenarios × n = 2 … 8 — every part with the same number of
+neighbour slots (``--slots``, default 6, the default K of large fleets), so every agent of
+every fleet is a slot of one VecEnv with one observation space. Unused slots are zero with
+valid = 0, exactly as a fleet with fewer neighbours in range reports them, and
+:class:`uav_env.learn.features.FormationFeatures` pools the slots symmetrically under the
+alive·valid mask, so the network does not depend on n or K. At evaluation,
+:class:`uav_env.learn.policies.SB3Policy` pads (or truncates, nearest first) the
+observation of an env built with the default slot count min(n − 1, 6) to the trained K.
+
+    python examples/train_general.py --seed 0 --out runs/general_s0
+
+Each part gets about ``--slots-per-part`` agents (fleets = round(slots / n), at least one),
+times the part's weight (``--n-weight N=W``: n = 3 counts double by default, the paper's
+fleet). The PPO settings are ``train_ppo.py``'s (:data:`train_ppo.TUNED`), the training
+reward the same φ = |e| + effort form; the periodic PSO comparison runs on ``--scenario``
+(fixed_target) at ``--n-agents`` (3). Outputs are those of ``train_ppo.py`` plus
+``parts.json`` (the mixture). Evaluate the result over the grid with
+``python examples/evaluate.py --grid --model OUT/final_model.zip``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+from train_ppo import (
+    EnvTimer,
+    add_common_args,
+    add_ppo_args,
+    hyperparameters,
+    make_ppo,
+    parse_config,
+    train,
+    train_config,
+)
+
+import uav_env
+from uav_env.envs.sb3 import MixedVecEnv, _part_seed, vec_env
+
+#: Default fleet sizes of the mixture: 2 … 8 (n = 10 stays unseen, for evaluation).
+N_AGENTS = (2, 3, 4, 5, 6, 7, 8)
+
+
+def parse_weights(items: list[str]) -> dict[int, float]:
+    """``N=W`` items → {n: weight}."""
+    out: dict[int, float] = {}
+    for item in items:
+        n, sep, w = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--n-weight takes N=W items, got {item!r}")
+        out[int(n)] = float(w)
+    return out
+
+
+def mixture(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The parts of the training mixture: scenario, n, fleets, seed."""
+    weights = parse_weights(args.n_weight)
+    parts = []
+    for s in args.scenarios:
+        for n in args.n_list:
+            fleets = max(1, round(args.slots_per_part * weights.get(n, 1.0) / n))
+            parts.append({"scenario": s, "n_agents": n, "fleets": fleets})
+    for k, p in enumerate(parts):
+        p["seed"] = _part_seed(args.seed, k)
+    return parts
+
+
+def reward_weight(n_agents: int, slots: int, per_term: bool) -> float:
+    """Weight of a part's cost in the reward: with `per_term`, 3 / (terms of Λ_i), the
+    terms being the target and the min(n − 1, K) neighbours, so an agent's reward has the same
+    scale at every n as at the paper's n = 3 (PPO normalises advantages over the whole
+    mixture, and the sum over eight agents' neighbours would drown the three-agent signal)."""
+    if not per_term:
+        return 1.0
+    return 3.0 / (1 + min(n_agents - 1, slots))
+
+
+def build_general_env(
+    args: argparse.Namespace, hp: dict[str, Any]
+) -> tuple[VecNormalize, EnvTimer, MixedVecEnv, list[dict[str, Any]]]:
+    """The mixture as one VecEnv → EnvTimer → VecMonitor → VecNormalize (rewards only: the
+    formation features read raw SI units)."""
+    parts = mixture(args)
+    config = train_config(args)
+    geometry = {**config.pop("geometry", {}), "neighbour_slots": args.slots}
+    reward = dict(config.pop("reward", {}))
+    # The flat reward keywords (train_ppo's TRAIN_REWARD uses them) into the section.
+    for key in ("action_penalty", "speed_penalty", "collision_penalty", "crash_penalty"):
+        if key in config:
+            reward[key] = config.pop(key)
+    if "reward_scale" in config:
+        reward["scale"] = config.pop("reward_scale")
+    base_scale = float(reward.get("scale", uav_env.resolved_config()["reward"]["scale"]))
+    envs = []
+    for p in parts:
+        scale = base_scale * reward_weight(p["n_agents"], args.slots, args.per_term_reward)
+        p["reward_scale"] = scale
+        envs.append(
+            vec_env(
+                p["fleets"],
+                p["scenario"],
+                p["n_agents"],
+                p["seed"],
+                args.env_threads,
+                geometry=geometry,
+                reward={**reward, "scale": scale},
+                **config,
+            )
+        )
+    raw = MixedVecEnv(envs)
+    timer = EnvTimer(raw)
+    norm_obs = hp["extractor"] != "formation"
+    env = VecNormalize(VecMonitor(timer), norm_obs=norm_obs, norm_reward=True, gamma=hp["gamma"])
+    return env, timer, raw, parts
+
+
+def warm_up(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> dict[str, Any]:
+    """Curriculum stage 1: PPO on ``--scenario`` with ``--n-agents`` alone (``num_fleets``
+    fleets, the mixture's slot count K), for ``--warmup-timesteps`` agent samples."""
+    config = train_config(args)
+    geometry = {**config.pop("geometry", {}), "neighbour_slots": args.slots}
+    raw = vec_env(
+        hp["num_fleets"],
+        args.scenario,
+        args.n_agents,
+        _part_seed(args.seed, 1_000_003),
+        args.env_threads,
+        geometry=geometry,
+        **config,
+    )
+    env = VecNormalize(VecMonitor(raw), norm_obs=False, norm_reward=True, gamma=hp["gamma"])
+    model = make_ppo(env, args.seed, hp, str(out / "tb"))
+    t0 = time.perf_counter()
+    model.learn(args.warmup_timesteps, tb_log_name="warmup", progress_bar=False)
+    wall = time.perf_counter() - t0
+    print(f"warm-up: {model.num_timesteps} samples in {wall:.0f} s", flush=True)
+    return {"model": model, "env": env, "timesteps": model.num_timesteps, "wall_seconds": wall}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_common_args(p, timesteps=20_000_000)
+    add_ppo_args(p)
+    p.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=uav_env.SCENARIOS,
+        default=list(uav_env.SCENARIOS),
+        help="scenarios of the mixture",
+    )
+    p.add_argument(
+        "--n-list", type=int, nargs="+", default=list(N_AGENTS), help="fleet sizes of the mixture"
+    )
+    p.add_argument("--slots", type=int, default=6, help="neighbour slots K of every part")
+    p.add_argument("--slots-per-part", type=int, default=24, help="agents per (scenario, n) part")
+    p.add_argument(
+        "--n-weight",
+        nargs="*",
+        default=["3=2"],
+        metavar="N=W",
+        help="relative weight of fleet size N in the mixture (default 3=2)",
+    )
+    p.add_argument(
+        "--per-term-reward",
+        action="store_true",
+        help="scale each part's cost by 3 / (1 + min(n − 1, K)): the same reward scale at every n",
+    )
+    p.add_argument(
+        "--warmup-timesteps",
+        type=int,
+        default=0,
+        help="curriculum: first train on --scenario with --n-agents alone for this many samples",
+    )
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.torch_threads)
+    hp = hyperparameters(args)
+    out = args.out or Path("runs") / f"general_s{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    env, timer, raw, parts = build_general_env(args, hp)
+    (out / "parts.json").write_text(json.dumps(parts, indent=1) + "\n")
+    print(
+        f"{len(parts)} parts, {raw.num_envs} agent slots "
+        f"({hp['n_steps'] * raw.num_envs} samples per update)",
+        flush=True,
+    )
+    model = make_ppo(env, args.seed, hp, str(out / "tb"))
+    warm = None
+    if args.warmup_timesteps > 0:
+        warm = warm_up(args, hp, out)
+        # The mixture's slot count differs from the warm-up's: load the warm-up's weights
+        # into a model on the mixture (same spaces); its reward statistics carry over too.
+        model.policy.load_state_dict(warm["model"].policy.state_dict())
+        env.ret_rms = warm["env"].ret_rms.copy()
+        warm["env"].close()
+    extra = {
+        "hyperparameters": hp,
+        "mixture": {
+            "scenarios": list(args.scenarios),
+            "n_agents": list(args.n_list),
+            "slots": args.slots,
+            "slots_per_part": args.slots_per_part,
+            "n_weight": parse_weights(args.n_weight),
+            "agent_slots": raw.num_envs,
+            "per_term_reward": args.per_term_reward,
+        },
+        "config": parse_config(args.config),
+        "warmup": None
+        if warm is None
+        else {
+            "scenario": args.scenario,
+            "n_agents": args.n_agents,
+            "timesteps": warm["timesteps"],
+            "wall_seconds": warm["wall_seconds"],
+        },
+    }
+    train(model, env, timer, args, out, "ppo", extra)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

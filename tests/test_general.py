@@ -1,0 +1,212 @@
+"""One policy for every fleet size: the slot adapter, the shipped policies, the grid evaluation
+and the general training script."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import torch
+
+import uav_env
+from uav_env.errors import ConfigError, ShapeError
+from uav_env.eval.evaluate import evaluate_grid
+from uav_env.learn.features import OWN_DIM, SLOT_DIM
+from uav_env.learn.policies import (
+    DEFAULT_SHIPPED,
+    SHIPPED_POLICIES,
+    SB3Policy,
+    load_policy,
+    load_shipped_policy,
+    shipped_policy_info,
+    shipped_policy_path,
+)
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+@pytest.fixture(autouse=True)
+def _quiet() -> None:
+    warnings.filterwarnings("ignore", message=".*infinity.*")
+    torch.set_num_threads(1)
+
+
+def _script(name: str):
+    sys.path.insert(0, str(EXAMPLES))
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("which", list(SHIPPED_POLICIES))
+def test_padding_slots_is_the_same_as_an_env_with_more_slots(which: str) -> None:
+    pol = load_shipped_policy(which)
+    assert pol.slot_invariant
+    # A fleet of 4 with the default 3 slots, and the same fleet observed through 6 slots:
+    # the extra slots are invalid (all zero), so padding must give the same actions.
+    few = uav_env.FleetBatch(3, n_agents=4, seed=5, num_threads=1)
+    many = uav_env.FleetBatch(3, n_agents=4, seed=5, num_threads=1, geometry={"neighbour_slots": 6})
+    assert few.neighbour_slots == 3 and many.neighbour_slots == 6
+    np.testing.assert_array_equal(few.obs, many.obs[..., : few.obs_dim])
+    assert not many.obs[..., few.obs_dim :].any()
+    np.testing.assert_array_equal(pol(few.obs), pol(many.obs))
+    wide = pol.adapt(many.obs)
+    assert wide.shape[-1] == pol.observation_dim
+
+
+def test_cutting_slots_keeps_the_nearest() -> None:
+    pol = load_shipped_policy("fixed_target_n3")  # trained with K = 2
+    b = uav_env.FleetBatch(2, n_agents=6, seed=1, num_threads=1)
+    k = (pol.observation_dim - OWN_DIM) // SLOT_DIM
+    assert b.neighbour_slots > k
+    cut = pol.adapt(b.obs)
+    np.testing.assert_array_equal(cut, b.obs[..., : pol.observation_dim])
+    assert np.isfinite(pol(b.obs)).all()
+
+
+def test_a_fixed_width_policy_refuses_other_widths() -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(uav_env.vec_env(2, n_agents=3, seed=0, num_threads=1))
+    model = PPO("MlpPolicy", env, n_steps=8, batch_size=16, seed=0, device="cpu")
+    pol = SB3Policy.from_vec_normalize(model, env)
+    assert not pol.slot_invariant
+    obs = uav_env.FleetBatch(1, n_agents=5, seed=0, num_threads=1).obs
+    with pytest.raises(ShapeError, match=r"neighbour_slots': 2"):
+        pol(obs)
+    with pytest.raises(ShapeError, match=r"expected \(\.\.\., 38\)"):
+        pol(np.zeros((4, 37), np.float32))
+
+
+def test_not_an_observation_width() -> None:
+    pol = load_shipped_policy()
+    with pytest.raises(ShapeError, match="not a uav_env per-agent observation"):
+        pol(np.zeros((2, OWN_DIM + 4), np.float32))
+
+
+def test_shipped_policies_by_name() -> None:
+    assert DEFAULT_SHIPPED in SHIPPED_POLICIES and "fixed_target_n3" in SHIPPED_POLICIES
+    for which in SHIPPED_POLICIES:
+        assert shipped_policy_path(which).is_file()
+        assert shipped_policy_path(which).stat().st_size < 1_000_000
+        info = shipped_policy_info(which)
+        assert {"command", "seed", "wall_seconds"} <= set(info)
+    assert shipped_policy_path() == shipped_policy_path(DEFAULT_SHIPPED)
+    # "ppo", the label older code passed positionally, still means the default policy.
+    assert load_shipped_policy("ppo").observation_dim == load_shipped_policy().observation_dim
+    assert load_shipped_policy(name="mine").name == "mine"
+    with pytest.raises(ConfigError, match="no shipped policy 'nope'"):
+        load_shipped_policy("nope")
+
+
+@pytest.mark.parametrize("n", [2, 6, 10])
+def test_general_policy_flies_default_envs_of_any_size(n: int) -> None:
+    pol = load_shipped_policy()
+    b = uav_env.FleetBatch(4, n_agents=n, seed=3, num_threads=1)
+    a = pol(b.obs)
+    assert a.shape == (4, n, 2) and np.isfinite(a).all() and np.abs(a).max() <= 1
+    env = uav_env.parallel_env(n_agents=n, seed=3)
+    obs, _ = env.reset(seed=3)
+    act = pol(np.stack([obs[k] for k in env.agents]))
+    assert act.shape == (n, 2)
+
+
+def test_grid_evaluation_writes_a_table_and_a_figure(tmp_path: Path) -> None:
+    pol = load_shipped_policy()
+    ev = evaluate_grid(
+        {"pso": "pso", "ppo": pol},
+        ["fixed_target"],
+        (3, 4),
+        runs=2,
+        seed=0,
+        out=tmp_path,
+        num_threads=1,
+    )
+    assert set(ev.rows) == {("fixed_target", 3), ("fixed_target", 4)}
+    assert [r["planner"] for r in ev.rows[("fixed_target", 4)]] == ["pso", "ppo"]
+    assert ev.traces[("fixed_target", 4)][1].position.shape[2] == 4
+    text = (tmp_path / "grid.md").read_text()
+    assert text.count("| 4 | ppo |") == 1 and "| 3 | pso |" in text
+    assert (tmp_path / "grid.png").stat().st_size > 10_000
+
+
+def test_eval_cli_grid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from uav_env.eval.cli import main
+
+    args = ["--scenarios", "member_failure", "--runs", "2", "--no-figures", "--quiet"]
+    assert main(["eval", "--experts", "pso", "--grid", "4", "--out", str(tmp_path), *args]) == 0
+    assert "| 4 | pso |" in (tmp_path / "grid.md").read_text()
+
+
+def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
+    mod = _script("train_general")
+    out = tmp_path / "gen"
+    args = [
+        "--scenarios",
+        "fixed_target",
+        "member_failure",
+        "--n-list",
+        "2",
+        "5",
+        "--slots-per-part",
+        "10",
+        "--n-steps",
+        "16",
+        "--batch-size",
+        "256",
+        "--n-epochs",
+        "1",
+        "--timesteps",
+        "1000",
+        "--eval-freq",
+        "0",
+        "--checkpoint-freq",
+        "0",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
+    assert mod.main(args) == 0
+    parts = json.loads((out / "parts.json").read_text())
+    # 10 slots per part, n = 3 weighted double (not in this list): fleets 5 (n = 2), 2 (n = 5).
+    assert [(p["scenario"], p["n_agents"], p["fleets"]) for p in parts] == [
+        ("fixed_target", 2, 5),
+        ("fixed_target", 5, 2),
+        ("member_failure", 2, 5),
+        ("member_failure", 5, 2),
+    ]
+    assert len({p["seed"] for p in parts}) == 4
+    run = json.loads((out / "run.json").read_text())
+    assert run["mixture"]["agent_slots"] == 2 * (10 + 10)
+    assert run["timesteps"] >= 1000
+    pol = load_policy(out / "final_model.zip")
+    assert pol.slot_invariant
+    assert pol(uav_env.FleetBatch(1, n_agents=9, num_threads=1).obs).shape == (1, 9, 2)
+
+
+def test_paper_flies_the_shipped_policy_at_any_n(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from uav_env.eval.cli import main
+
+    args = ["--scenarios", "fixed_target", "--runs", "2", "--no-figures", "--quiet"]
+    out = str(tmp_path / "p")
+    assert main(["paper", "--n-agents", "5", "--planners", "pso", "ppo", "--out", out, *args]) == 0
+    text = (tmp_path / "p" / "report.md").read_text()
+    assert "5 agents" in text and "| ppo |" in text
+    capsys.readouterr()
+    assert main(["paper", "--planners", "pso", "ppo", "--policy", "nope", "--out", out, *args]) == 0
+    assert "no shipped policy 'nope'" in capsys.readouterr().err
+    assert "| ppo |" not in (tmp_path / "p" / "report.md").read_text()
