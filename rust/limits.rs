@@ -323,6 +323,12 @@ pub const LIMITS: &[Limit] = &[
         10.0,
         "eq. 18 also bounds it unless pso.allow_divergent",
     ),
+    real(
+        "pso.settle",
+        0.0,
+        1.0,
+        "fraction of cost.lambda_min; at 1 an agent holds as soon as it is in the dead-band",
+    ),
     // apf
     real("apf.k_a", 0.0, 1e3, "gain"),
     real("apf.k_f", 0.0, 1e3, "gain"),

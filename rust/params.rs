@@ -608,6 +608,23 @@ pub fn swarm_radius(d_p: f64, n: usize) -> f64 {
     }
 }
 
+/// The default settling tolerance `pso.settle` for n > 3 (SPEC §10 [choice], docs/SCALING.md):
+/// inside the dead-band a swarm agent keeps descending Λ_i until the best displacement gains
+/// less than 3 % of Λ_min. Measured at n = 24 (seeds 0 and 1, 10 runs each): 0.01 settles the
+/// ring in 26.8 s on average (E_F 0.035 m, one run of 20 not by 30 s), 0.03 in 20.6 s (E_F
+/// 0.053 m), 0.05 in 19.1 s (E_F 0.060 m).
+pub const SWARM_SETTLE: f64 = 0.03;
+
+/// `pso.settle` for a fleet of `n`: off for the paper's n ≤ 3 (agents stop on entering the
+/// dead-band, SPEC §9), [`SWARM_SETTLE`] for n > 3.
+pub fn swarm_settle(n: usize) -> f64 {
+    if n > 3 {
+        SWARM_SETTLE
+    } else {
+        0.0
+    }
+}
+
 /// The default start half width for `n` drones `sep` apart (SPEC §10): 5 m, or √n·sep m when
 /// that is too small (one drone per 4 sep² at most, far below the packing limit of rejection
 /// sampling).

@@ -179,14 +179,44 @@ def test_comm_model_is_identical_for_any_thread_count_and_survives_a_snapshot() 
     assert h2.hexdigest() == h3.hexdigest()
 
 
-@pytest.mark.parametrize(("n", "runs_in_band"), [(6, 8), (12, 7)])
-def test_pso_flies_larger_formations(n: int, runs_in_band: int) -> None:
+def _settled(tr) -> np.ndarray:
+    """Per run: at the end every live agent is inside the dead-band and every agent holds
+    (the last step's actions are all zero)."""
+    return (tr.dead_band[-1] | ~tr.alive[-1]).all(-1) & (tr.effort[-1] == 0.0)
+
+
+def test_swarms_settle_and_the_paper_trio_stops_at_once() -> None:
+    """SPEC §10 [choice]: settling inside the dead-band is on for n > 3 only."""
+    for n, settle in [(1, 0.0), (3, 0.0), (4, 0.03), (24, 0.03)]:
+        assert FleetBatch(1, n_agents=n, num_threads=1).config["pso"]["settle"] == settle
+    b = FleetBatch(1, n_agents=3, num_threads=1, pso={"settle": 0.05})
+    assert b.config["pso"]["settle"] == 0.05
+    with pytest.raises(ConfigError, match=r"pso.settle = 2 must be a finite number in \[0, 1\]"):
+        FleetBatch(1, n_agents=6, pso={"settle": 2.0})
+
+
+@pytest.mark.parametrize("n", [6, 12, 24])
+def test_pso_swarm_settles_inside_the_dead_band(n: int) -> None:
+    """The Swarms bar: 10 seeded runs of the default geometry and episode, every agent inside
+    the dead-band and holding at the end, no collision (benches/swarm_convergence.py checks
+    more seeds). Measured: settled by 14 s (n = 6, 12) and 25 s (n = 24); E_F ≤ 0.057 m."""
     tr = simulate("pso", "fixed_target", runs=10, seed=0, n_agents=n)
     m = run_metrics(tr)
     assert m.collisions.sum() == 0 and (tr.d_min > 0.5).all()
-    assert tr.dead_band[-1].all(-1).sum() >= runs_in_band
-    assert (np.abs(m.final_d_t - tr.target_distance) < 0.05).all()
-    assert (m.final_e_f < 0.2).all()
+    assert _settled(tr).all(), m.in_dead_band
+    assert (np.abs(m.final_d_t - tr.target_distance) < 0.01).all()
+    # Without settling the rings froze with E_F up to 0.12 (n = 6) and 0.09 m (n = 24).
+    assert (m.final_e_f < 0.07).all(), m.final_e_f
+    assert m.converged.all()
+
+
+def test_without_settling_a_24_ring_keeps_hopping() -> None:
+    """The paper's immediate stop at n = 24 (pso.settle = 0): the ring freezes with
+    Λ_i ≈ Λ_min everywhere and some agents never get inside the dead-band."""
+    tr = simulate("pso", "fixed_target", runs=4, seed=0, n_agents=24, pso={"settle": 0.0})
+    assert not _settled(tr).any()
+    assert (tr.dead_band[-1].mean(-1) < 0.95).all()
+    assert run_metrics(tr).collisions.sum() == 0
 
 
 def test_pso_with_lossy_late_messages_still_forms_the_ring() -> None:

@@ -519,7 +519,9 @@ class FleetBatch:
     @property
     def dead_band(self) -> NDArray[np.bool_]:
         """(E, n): Λ_i(0) < Λ_min, agent i is inside the dead-band of the paper's algorithm
-        box: PSO (and APF/MPC with their ``dead_band``) hold its position."""
+        box: PSO (and APF/MPC with their ``dead_band``) hold its position. With
+        ``pso.settle`` > 0 (the default for n > 3) the PSO holds once it has also settled
+        there (no step gains ``settle``·Λ_min)."""
         return self._core.dead_band
 
     @property

@@ -24,12 +24,27 @@
 //! the last step or heading straight for the ring. All randomness comes from the agent's own
 //! planner stream, so a plan is reproducible from the seed.
 //!
+//! Settling inside the dead-band [SPEC §10 choice, `settle` > 0; the default for n > 3, off for
+//! the paper's n ≤ 3]: an agent with Λ_i(0) < Λ_min does not stop at once. It runs the same
+//! search with the h_min floor waived (‖h‖ ∈ (0, h_max] inside the box) and holds (h* = 0) only
+//! once the best displacement found lowers Λ_i by less than `settle`·Λ_min; outside the
+//! dead-band the paper's rule is unchanged. Λ_i is an exact potential game (agent i's gradient of
+//! ρΣ_i φ_target + Σ_pairs a_ij φ is its own ∂Λ_i), so settling is a descent of one potential by
+//! all agents together. With more than two neighbours per agent a ring carries spacing errors
+//! that only a collective motion removes (at n = 24: half the ring compressed, half stretched,
+//! ±6 % gaps): stopping every agent as soon as Λ_i(0) < Λ_min froze that stress in with
+//! Λ_i ≈ Λ_min everywhere, so the last agents could not get below Λ_min by their own move and
+//! hopped around their optimum for the rest of the episode (docs/SCALING.md). A settling agent
+//! runs a search every plan; once it holds, it re-checks with a local quadratic model of Λ_i
+//! (a few evaluations, [`Pso::still_settled`]) and searches again only when that model finds a
+//! step within 5 cm gaining at least the tolerance.
+//!
 //! The swarm lives in a thread-local scratch buffer: after the first plan on a thread, planning
 //! does not allocate.
 
 use std::cell::RefCell;
 
-use nalgebra::Vector3;
+use nalgebra::{SMatrix, SVector, Vector3};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
@@ -58,6 +73,12 @@ pub struct PsoParams {
     pub deterministic: bool,
     /// Accept (a, b) outside the convergence region of eq. 18.
     pub allow_divergent: bool,
+    /// Settling inside the dead-band [SPEC §10 choice]: 0 stops an agent as soon as
+    /// Λ_i(0) < Λ_min (the paper); s > 0 lets it keep searching there without the h_min floor
+    /// until the best displacement gains less than s·Λ_min. Scenario default: 0 for n ≤ 3,
+    /// [`crate::params::SWARM_SETTLE`] for n > 3.
+    #[serde(default)]
+    pub settle: f64,
 }
 
 impl Default for PsoParams {
@@ -70,6 +91,7 @@ impl Default for PsoParams {
             b2: 1.494,
             deterministic: false,
             allow_divergent: false,
+            settle: 0.0,
         }
     }
 }
@@ -123,6 +145,7 @@ impl PsoParams {
             ("pso.inertia", self.inertia),
             ("pso.b1", self.b1),
             ("pso.b2", self.b2),
+            ("pso.settle", self.settle),
         ] {
             check(name, v)?;
         }
@@ -148,6 +171,8 @@ impl PsoParams {
 #[derive(Debug, Clone)]
 pub struct Pso {
     cost: CostParams,
+    /// The bounds of a settling search: `cost` with the h_min floor waived.
+    settle_cost: CostParams,
     planar: bool,
     params: PsoParams,
 }
@@ -194,25 +219,70 @@ impl Pso {
         cfg.pso.validate()?;
         Ok(Self {
             cost: cfg.cost.clone(),
+            settle_cost: CostParams {
+                h_min: 0.0,
+                ..cfg.cost.clone()
+            },
             planar: cfg.planar,
             params: cfg.pso.clone(),
         })
     }
 
-    fn random_particle<const D: usize>(&self, rng: &mut Rng) -> [f64; D] {
-        let hb = self.cost.h_box;
+    fn random_particle<const D: usize>(rng: &mut Rng, bounds: &CostParams) -> [f64; D] {
+        let hb = bounds.h_box;
         let h: [f64; D] = std::array::from_fn(|_| hb * (2.0 * rng.random::<f64>() - 1.0));
-        clamp_axes(&h, &self.cost)
+        clamp_axes(&h, bounds)
     }
 
-    /// The swarm search on the planned axes (D = 2 planar, 3 otherwise).
+    /// Whether a settled agent can keep holding: the quadratic model of Λ_i around h = 0 (central
+    /// differences with a 1 cm step, 2D + D(D−1)/2 evaluations) is convex there and its
+    /// minimum lies within 5 cm and gains less than the settling tolerance. Anything else (a
+    /// neighbour moved, the model is not convex) sends the agent back to the full search.
+    fn still_settled<const D: usize>(&self, model: &CostModel, here: f64) -> bool {
+        const STEP: f64 = 0.01;
+        const REACH: f64 = 0.05;
+        let at = |k: usize, sk: f64, l: usize, sl: f64| {
+            let mut h = [0.0; D];
+            h[k] += sk;
+            h[l] += sl;
+            model.eval_axes(&h)
+        };
+        let mut g = SVector::<f64, D>::zeros();
+        let mut hess = SMatrix::<f64, D, D>::zeros();
+        let mut plus = [0.0; D];
+        for k in 0..D {
+            let (p, m) = (at(k, STEP, k, 0.0), at(k, -STEP, k, 0.0));
+            plus[k] = p;
+            g[k] = (p - m) / (2.0 * STEP);
+            hess[(k, k)] = (p - 2.0 * here + m) / (STEP * STEP);
+        }
+        for k in 0..D {
+            for l in k + 1..D {
+                let c = (at(k, STEP, l, STEP) - plus[k] - plus[l] + here) / (STEP * STEP);
+                hess[(k, l)] = c;
+                hess[(l, k)] = c;
+            }
+        }
+        let Some(chol) = hess.cholesky() else {
+            return false;
+        };
+        let newton = chol.solve(&(-g));
+        let gain = -0.5 * g.dot(&newton);
+        gain.is_finite()
+            && gain < self.params.settle * self.cost.lambda_min
+            && newton.norm() <= REACH
+    }
+
+    /// The swarm search on the planned axes (D = 2 planar, 3 otherwise) within the eq. 11
+    /// region of `bounds`: the best h found and its Λ_i.
     fn search<const D: usize>(
         &self,
         model: &CostModel,
+        bounds: &CostParams,
         view: &LocalView,
         rng: &mut Rng,
         s: &mut Swarm<D>,
-    ) -> Vector3<f64> {
+    ) -> (Vector3<f64>, f64) {
         let n = self.params.particles;
         let (a, b1, b2) = (self.params.inertia, self.params.b1, self.params.b2);
         s.x.resize(n, [0.0; D]);
@@ -224,15 +294,15 @@ impl Pso {
         let mut g = [0.0; D];
         let mut g_cost = f64::INFINITY;
         let seeds = [
-            clamp_axes(&axes(&view.last_h), &self.cost),
-            clamp_axes(&axes(&ring_step(view, self.planar)), &self.cost),
+            clamp_axes(&axes(&view.last_h), bounds),
+            clamp_axes(&axes(&ring_step(view, self.planar)), bounds),
         ];
         for k in 0..n {
             // h = 0 is the dead-band's answer only: a zero seed would let the swarm stop an
             // agent outside the dead-band, so it is replaced by a random particle.
             let x = match seeds.get(k) {
                 Some(h) if *h != [0.0; D] => *h,
-                _ => self.random_particle(rng),
+                _ => Self::random_particle(rng, bounds),
             };
             let c = model.eval_axes(&x);
             s.x[k] = x;
@@ -262,7 +332,7 @@ impl Pso {
                     moved[d] += vel[d];
                 }
                 // Back into the eq. 11 region; the velocity becomes the move actually made.
-                let moved = clamp_axes(&moved, &self.cost);
+                let moved = clamp_axes(&moved, bounds);
                 for d in 0..D {
                     vel[d] = moved[d] - x[d];
                 }
@@ -294,7 +364,7 @@ impl Pso {
         for d in 0..D {
             h[d] = g[d];
         }
-        h
+        (h, g_cost)
     }
 }
 
@@ -304,14 +374,40 @@ impl Planner for Pso {
         let here = model.eval(&Vector3::zeros());
         // Dead-band (algorithm box); a non-finite view carries no usable information, so the
         // agent holds its position rather than acting on it.
-        if !here.is_finite() || here < self.cost.lambda_min {
+        if !here.is_finite() {
             return Vector3::zeros();
         }
-        if self.planar {
-            SWARM2.with_borrow_mut(|s| self.search::<2>(&model, view, rng, s))
-        } else {
-            SWARM3.with_borrow_mut(|s| self.search::<3>(&model, view, rng, s))
+        let in_band = here < self.cost.lambda_min;
+        if in_band && self.params.settle == 0.0 {
+            return Vector3::zeros();
         }
+        // An agent that held last period keeps holding while a local model finds no step worth
+        // taking, without a new search (module docs).
+        if in_band && view.last_h == Vector3::zeros() {
+            let still = if self.planar {
+                self.still_settled::<2>(&model, here)
+            } else {
+                self.still_settled::<3>(&model, here)
+            };
+            if still {
+                return Vector3::zeros();
+            }
+        }
+        // Settling (module docs): inside the dead-band the search runs without the h_min floor.
+        let bounds = if in_band {
+            &self.settle_cost
+        } else {
+            &self.cost
+        };
+        let (h, best) = if self.planar {
+            SWARM2.with_borrow_mut(|s| self.search::<2>(&model, bounds, view, rng, s))
+        } else {
+            SWARM3.with_borrow_mut(|s| self.search::<3>(&model, bounds, view, rng, s))
+        };
+        if in_band && here - best < self.params.settle * self.cost.lambda_min {
+            return Vector3::zeros();
+        }
+        h
     }
 }
 
@@ -484,6 +580,87 @@ mod tests {
     fn non_finite_view_holds_position() {
         let w = view(v(f64::NAN, 0.0), vec![]);
         assert_eq!(pso(&config()).plan(&w, &mut rng(1)), Vector3::zeros());
+    }
+
+    fn settling(settle: f64) -> PlannerConfig {
+        let mut cfg = config();
+        cfg.pso.settle = settle;
+        cfg
+    }
+
+    #[test]
+    fn settling_steps_below_h_min_inside_the_dead_band_then_holds() {
+        // 0.1 m outside the ring, no neighbours: Λ(0) = 5·0.1² = 0.05 < Λ_min. The paper holds.
+        let near = view(v(2.0, 0.0), vec![]);
+        assert_eq!(pso(&config()).plan(&near, &mut rng(1)), Vector3::zeros());
+        // Settling: the best step is h = (0.1, 0), shorter than h_min = 0.2 (the floor is
+        // waived), and it gains 0.05 > 0.03·Λ_min, so the agent takes it.
+        let h = pso(&settling(0.03)).plan(&near, &mut rng(1));
+        assert!((h - v(0.1, 0.0)).norm() < 1e-3, "{h}");
+        // 1 cm off while still moving (last h ≠ 0): the search's best step gains
+        // 5·0.01² = 5e-4 < 0.003, so the agent holds.
+        let mut close = view(v(1.91, 0.0), vec![]);
+        close.last_h = v(0.05, 0.0);
+        assert_eq!(
+            pso(&settling(0.03)).plan(&close, &mut rng(1)),
+            Vector3::zeros()
+        );
+        close.last_h = Vector3::zeros();
+        // ...unless the tolerance is tighter than the gain (1e-3·Λ_min = 1e-4 < 5e-4).
+        let h = pso(&settling(1e-3)).plan(&close, &mut rng(1));
+        assert!((h - v(0.01, 0.0)).norm() < 1e-3, "{h}");
+        // At settle = 1 no gain inside the dead-band can reach Λ_min: it holds as the paper does.
+        assert_eq!(
+            pso(&settling(1.0)).plan(&near, &mut rng(1)),
+            Vector3::zeros()
+        );
+    }
+
+    #[test]
+    fn a_held_agent_rechecks_with_a_local_model() {
+        let p = pso(&settling(0.03));
+        let model = |w: &LocalView| CostModel::new(w, &config().cost, true);
+        let check =
+            |w: &LocalView| p.still_settled::<2>(&model(w), model(w).eval(&Vector3::zeros()));
+        // 1 cm off the ring (gain 5e-4) and 1 cm off a neighbour's chord: still settled.
+        let ok = view(v(1.91, 0.0), vec![neighbour(v(0.0, 3.0), 3.01, true)]);
+        assert!(check(&ok));
+        // The neighbour moved 0.1 m: the model's step gains more than 0.003 — search again,
+        // and the search moves the agent by less than h_min.
+        let moved = view(v(1.91, 0.0), vec![neighbour(v(0.0, 3.0), 3.1, true)]);
+        assert!(!check(&moved));
+        let h = p.plan(&moved, &mut rng(2));
+        assert!(h != Vector3::zeros() && h.norm() < 0.2, "{h}");
+        // 0.1 m off the ring: a 0.1 m step gaining 0.05, beyond both the tolerance and the reach.
+        assert!(!check(&view(v(2.0, 0.0), vec![])));
+        // The model agrees with the search on the unit cases above.
+        assert!(check(&view(v(1.91, 0.0), vec![])));
+    }
+
+    #[test]
+    fn settling_leaves_plans_outside_the_dead_band_unchanged() {
+        let w = pulled_view();
+        assert!(CostModel::new(&w, &config().cost, true).eval(&Vector3::zeros()) > 0.1);
+        for seed in 0..5 {
+            let paper = pso(&config()).plan(&w, &mut rng(seed));
+            assert_eq!(pso(&settling(0.03)).plan(&w, &mut rng(seed)), paper);
+            assert!(paper.norm() >= 0.2 - 1e-12);
+        }
+    }
+
+    #[test]
+    fn settle_is_validated() {
+        for bad in [-0.1, 1.5, f64::NAN] {
+            let msg = Pso::new(&settling(bad)).unwrap_err().to_string();
+            assert!(msg.contains("pso.settle"), "{msg}");
+        }
+        // Configs written before the field existed read as the paper's rule.
+        let mut json = serde_json::to_value(PsoParams::default()).unwrap();
+        json.as_object_mut().unwrap().remove("settle");
+        assert_eq!(
+            serde_json::from_value::<PsoParams>(json).unwrap().settle,
+            0.0
+        );
     }
 
     /// Ten seeded random starts, 300 plans (30 s). The fleet-level criterion is SPEC §7's

@@ -76,8 +76,10 @@ pub fn config(name: &str, n_agents: usize) -> Result<Config> {
 /// neighbours keep the n ≤ 6 spacing, the start square so that n drones fit 1 m apart, and the
 /// arena so that it holds the ring around the target's whole path and the starts, with 10 m
 /// of margin. For n ≤ 6 these are the paper's values (d_p = 1.9 m, ±5 m starts, ±20 m arena).
+/// With it goes the PSO's settling rule for n > 3 (`pso.settle`, [`params::swarm_settle`]).
 pub fn with_swarm_geometry(c: &mut Config) {
     let n = c.n_agents;
+    c.pso.settle = params::swarm_settle(n);
     let d_p = Config::default().geometry.target_distance;
     c.geometry.target_distance = params::swarm_radius(d_p, n);
     c.start.half_width = params::start_half_width(n, c.start.min_separation);
@@ -127,6 +129,9 @@ mod tests {
                     // Ring neighbours at least the n = 6 spacing (d_p), never closer.
                     assert!(d[1] >= 1.9 - 1e-9, "{name} n = {n}: spacing {}", d[1]);
                 }
+                // The paper's dead-band for its three agents, settling beyond (SPEC §10).
+                let settle = if n <= 3 { 0.0 } else { params::SWARM_SETTLE };
+                assert_eq!(c.pso.settle, settle, "{name} n = {n}");
                 if n <= 6 {
                     assert_eq!(c.geometry.target_distance, 1.9);
                     assert_eq!(c.start.half_width, 5.0);
