@@ -30,8 +30,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
-from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNormalize
 from train_ppo import (
     EnvTimer,
     add_common_args,
@@ -45,33 +46,83 @@ from train_ppo import (
 
 import uav_env
 from uav_env.envs.sb3 import MixedVecEnv, _part_seed, vec_env
+from uav_env.learn.features import _OWN, _SLOT, OWN_DIM, SLOT_DIM
+
+#: The general policy's training reward overrides: the |e| form of the cost only.
+GENERAL_REWARD = ('cost={"phi": "abs"}',)
 
 #: Default fleet sizes of the mixture: 2 … 8 (n = 10 stays unseen, for evaluation).
 N_AGENTS = (2, 3, 4, 5, 6, 7, 8)
 
 
-def parse_weights(items: list[str]) -> dict[int, float]:
-    """``N=W`` items → {n: weight}."""
-    out: dict[int, float] = {}
+def parse_weights(items: list[str], key: Any = int) -> dict[Any, float]:
+    """``K=W`` items → {key(K): weight}."""
+    out: dict[Any, float] = {}
     for item in items:
-        n, sep, w = item.partition("=")
+        k, sep, w = item.partition("=")
         if not sep:
-            raise SystemExit(f"--n-weight takes N=W items, got {item!r}")
-        out[int(n)] = float(w)
+            raise SystemExit(f"weights are K=W items, got {item!r}")
+        out[key(k)] = float(w)
     return out
 
 
 def mixture(args: argparse.Namespace) -> list[dict[str, Any]]:
     """The parts of the training mixture: scenario, n, fleets, seed."""
     weights = parse_weights(args.n_weight)
+    by_scenario = parse_weights(args.scenario_weight, str)
     parts = []
     for s in args.scenarios:
         for n in args.n_list:
-            fleets = max(1, round(args.slots_per_part * weights.get(n, 1.0) / n))
+            w = weights.get(n, 1.0) * by_scenario.get(s, 1.0)
+            fleets = max(1, round(args.slots_per_part * w / n))
             parts.append({"scenario": s, "n_agents": n, "fleets": fleets})
     for k, p in enumerate(parts):
         p["seed"] = _part_seed(args.seed, k)
     return parts
+
+
+def in_band(obs: np.ndarray, tol: float = 0.1) -> np.ndarray:
+    """Per row of observations (N, O): whether the agent's own errors are all within `tol` —
+    |‖P_d − x_i‖ − d_p| and |‖x_j − x_i‖ − d_ij| for every valid, live neighbour slot (the
+    per-agent form of the convergence band of SPEC §7)."""
+    dist = np.linalg.norm(obs[:, _OWN["target_offset"]], axis=1)
+    e_t = dist - obs[:, _OWN["target_distance"]][:, 0]
+    ok = np.abs(e_t) <= tol
+    k = (obs.shape[1] - OWN_DIM) // SLOT_DIM
+    if k:
+        s = obs[:, OWN_DIM:].reshape(len(obs), k, SLOT_DIM)
+        mask = (s[..., _SLOT["alive"]] * s[..., _SLOT["valid"]])[..., 0] > 0
+        e_j = np.linalg.norm(s[..., _SLOT["rel_pos"]], axis=2) - s[..., _SLOT["desired"]][..., 0]
+        ok &= ~(mask & (np.abs(e_j) > tol)).any(axis=1)
+    return ok
+
+
+class BandBonus(VecEnvWrapper):
+    """Adds `bonus` to the reward of every agent whose errors are all inside the convergence
+    band after the step (:func:`in_band`; for a slot whose episode just ended, judged on its
+    terminal observation). The paper's t_c counts from the moment the whole fleet is inside
+    and stays; −Λ alone pays little for the last few centimetres, this pays for being there."""
+
+    def __init__(self, venv: Any, bonus: float, tol: float = 0.1) -> None:
+        super().__init__(venv)
+        self.bonus = float(bonus)
+        self.tol = float(tol)
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_wait(self) -> Any:
+        obs, rew, done, infos = self.venv.step_wait()
+        judged = obs
+        if done.any():
+            judged = obs.copy()
+            for i in np.flatnonzero(done):
+                term = infos[i].get("terminal_observation")
+                if term is not None:
+                    judged[i] = term
+        active = np.fromiter((i.get("active", True) for i in infos), bool, len(infos))
+        rew = rew + self.bonus * (in_band(judged, self.tol) & active)
+        return obs, rew.astype(np.float32), done, infos
 
 
 def reward_weight(n_agents: int, slots: int, per_term: bool) -> float:
@@ -119,7 +170,8 @@ def build_general_env(
     raw = MixedVecEnv(envs)
     timer = EnvTimer(raw)
     norm_obs = hp["extractor"] != "formation"
-    env = VecNormalize(VecMonitor(timer), norm_obs=norm_obs, norm_reward=True, gamma=hp["gamma"])
+    shaped: Any = BandBonus(timer, args.band_bonus) if args.band_bonus else timer
+    env = VecNormalize(VecMonitor(shaped), norm_obs=norm_obs, norm_reward=True, gamma=hp["gamma"])
     return env, timer, raw, parts
 
 
@@ -148,7 +200,7 @@ def warm_up(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> dict[str
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_common_args(p, timesteps=20_000_000)
+    add_common_args(p, timesteps=6_000_000)
     add_ppo_args(p)
     p.add_argument(
         "--scenarios",
@@ -161,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         "--n-list", type=int, nargs="+", default=list(N_AGENTS), help="fleet sizes of the mixture"
     )
     p.add_argument("--slots", type=int, default=6, help="neighbour slots K of every part")
-    p.add_argument("--slots-per-part", type=int, default=24, help="agents per (scenario, n) part")
+    p.add_argument("--slots-per-part", type=int, default=12, help="agents per (scenario, n) part")
     p.add_argument(
         "--n-weight",
         nargs="*",
@@ -170,9 +222,23 @@ def main(argv: list[str] | None = None) -> int:
         help="relative weight of fleet size N in the mixture (default 3=2)",
     )
     p.add_argument(
+        "--scenario-weight",
+        nargs="*",
+        default=[],
+        metavar="SCENARIO=W",
+        help="relative weight of a scenario in the mixture (default 1 each)",
+    )
+    p.add_argument(
         "--per-term-reward",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="scale each part's cost by 3 / (1 + min(n − 1, K)): the same reward scale at every n",
+    )
+    p.add_argument(
+        "--band-bonus",
+        type=float,
+        default=0.05,
+        help="reward per step for an agent whose errors are all within 0.1 m (0: off)",
     )
     p.add_argument(
         "--warmup-timesteps",
@@ -180,6 +246,10 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="curriculum: first train on --scenario with --n-agents alone for this many samples",
     )
+    # The general recipe (docs/TRAINING.md, "One policy for every scenario and any n"): the
+    # learning rate decays to 0, and the training reward is φ = |e| without the effort term
+    # (it slowed the approach at every n; t_c is one of the bars).
+    p.set_defaults(lr_schedule="linear", reward_config=list(GENERAL_REWARD))
     args = p.parse_args(argv)
     torch.set_num_threads(args.torch_threads)
     hp = hyperparameters(args)
@@ -209,8 +279,10 @@ def main(argv: list[str] | None = None) -> int:
             "slots": args.slots,
             "slots_per_part": args.slots_per_part,
             "n_weight": parse_weights(args.n_weight),
+            "scenario_weight": parse_weights(args.scenario_weight, str),
             "agent_slots": raw.num_envs,
             "per_term_reward": args.per_term_reward,
+            "band_bonus": args.band_bonus,
         },
         "config": parse_config(args.config),
         "warmup": None

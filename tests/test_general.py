@@ -18,7 +18,8 @@ import torch
 
 import uav_env
 from uav_env.errors import ConfigError, ShapeError
-from uav_env.eval.evaluate import evaluate_grid
+from uav_env.eval.evaluate import evaluate_grid, final_errors
+from uav_env.eval.experiments import simulate
 from uav_env.learn.features import OWN_DIM, SLOT_DIM
 from uav_env.learn.policies import (
     DEFAULT_SHIPPED,
@@ -97,7 +98,8 @@ def test_not_an_observation_width() -> None:
 
 
 def test_shipped_policies_by_name() -> None:
-    assert DEFAULT_SHIPPED in SHIPPED_POLICIES and "fixed_target_n3" in SHIPPED_POLICIES
+    assert set(SHIPPED_POLICIES) == {"general", "fixed_target_n3"}
+    assert DEFAULT_SHIPPED == "general"
     for which in SHIPPED_POLICIES:
         assert shipped_policy_path(which).is_file()
         assert shipped_policy_path(which).stat().st_size < 1_000_000
@@ -121,6 +123,17 @@ def test_general_policy_flies_default_envs_of_any_size(n: int) -> None:
     obs, _ = env.reset(seed=3)
     act = pol(np.stack([obs[k] for k in env.agents]))
     assert act.shape == (n, 2)
+
+
+def test_general_policy_forms_the_ring_at_sizes_it_never_saw() -> None:
+    pol = load_shipped_policy()
+    # n = 10 is above the n = 2 … 8 of training; 6 runs, loose bounds (the grid evaluation
+    # in docs/TRAINING.md is the real measure).
+    tr = simulate(pol, "fixed_target", runs=6, seed=0, n_agents=10, name="ppo")
+    err = final_errors(tr)
+    assert err["collisions"] == 0
+    assert err["d_t_err"] < 0.1
+    assert np.nanmax(tr.e_f[-1]) < 0.2
 
 
 def test_grid_evaluation_writes_a_table_and_a_figure(tmp_path: Path) -> None:

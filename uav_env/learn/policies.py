@@ -46,10 +46,11 @@ __all__ = [
 #: SB3 model), ``<base>_vecnormalize.pkl`` (its normalisation statistics), ``<base>.json`` (how
 #: it was made: command, seed, training time, metrics).
 SHIPPED_POLICIES: dict[str, str] = {
+    "general": "ppo_general",
     "fixed_target_n3": "ppo_fixed_target_n3",
 }
 #: The policy :func:`load_shipped_policy` loads by default.
-DEFAULT_SHIPPED = "fixed_target_n3"
+DEFAULT_SHIPPED = "general"
 #: Base file name of the default shipped policy.
 SHIPPED_POLICY = SHIPPED_POLICIES[DEFAULT_SHIPPED]
 
