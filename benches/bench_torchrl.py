@@ -8,10 +8,11 @@ same-run ratios compare):
 * ``FleetBatch.step`` — numpy actions drawn each step, Rust's next-step autoreset;
 * ``FleetEnv`` step loop — ``rand_action`` + ``step_and_maybe_reset``, the loop TorchRL's
   collectors run;
-* ``FleetEnv.rollout`` — the same through ``EnvBase.rollout`` (stacks the trajectory into
-  one contiguous tensordict at the end: a second copy of every step);
-* ``FleetEnv.rollout(return_contiguous=False)`` — TorchRL's lazy stack of the steps, no
-  second copy;
+* ``FleetEnv.rollout`` — ``env.rollout(steps, break_when_any_done=False)``: FleetEnv's fast
+  path, which writes each step straight into preallocated (E, T) arrays;
+* ``EnvBase.rollout`` — the same call through TorchRL's generic loop
+  (``EnvBase.rollout(env, ...)``: a tensordict per step, stacked at the end), what the fast
+  path returns the same data as;
 * VMAS ``simple_spread`` through TorchRL's ``VmasEnv`` (same E and n, CPU, continuous actions),
   if ``vmas`` is installed: a 2-D point-mass world integrated once a step, so a reference for
   the TorchRL overhead rather than the same work.
@@ -22,6 +23,7 @@ same-run ratios compare):
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import platform
 import statistics
@@ -30,6 +32,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from torchrl.envs import EnvBase
 
 import uav_env
 from uav_env.torchrl import FleetEnv
@@ -65,12 +68,12 @@ def torchrl_loop(env: torch.nn.Module, steps: int) -> Callable[[], float]:
     return run
 
 
-def torchrl_rollout(
-    env: torch.nn.Module, steps: int, contiguous: bool = True
-) -> Callable[[], float]:
+def torchrl_rollout(env: FleetEnv, steps: int, generic: bool = False) -> Callable[[], float]:
+    rollout = functools.partial(EnvBase.rollout, env) if generic else env.rollout
+
     def run() -> float:
         t = time.perf_counter()
-        env.rollout(steps, break_when_any_done=False, return_contiguous=contiguous)
+        rollout(steps, break_when_any_done=False)
         return time.perf_counter() - t
 
     return run
@@ -94,8 +97,8 @@ def main() -> None:
         "FleetEnv.rollout": torchrl_rollout(
             FleetEnv(e, n_agents=n, seed=0, num_threads=args.threads), steps
         ),
-        "FleetEnv.rollout(return_contiguous=False)": torchrl_rollout(
-            FleetEnv(e, n_agents=n, seed=0, num_threads=args.threads), steps, contiguous=False
+        "EnvBase.rollout (TorchRL's generic loop)": torchrl_rollout(
+            FleetEnv(e, n_agents=n, seed=0, num_threads=args.threads), steps, generic=True
         ),
     }
     if importlib.util.find_spec("vmas") is not None:

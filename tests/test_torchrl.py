@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib
 import pickle
 import warnings
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,10 +14,10 @@ import pytest
 pytest.importorskip("torchrl", reason="TorchRL is the [torchrl] extra: pip install -e '.[torchrl]'")
 
 import torch
-from tensordict import TensorDict
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.collectors import Collector
-from torchrl.envs import GymEnv
+from torchrl.envs import EnvBase, GymEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
@@ -193,6 +194,188 @@ def test_pickles_by_constructor() -> None:
     torch.testing.assert_close(
         clone.reset()[GROUP, "observation"], env.reset()[GROUP, "observation"]
     )
+
+
+# --- FleetEnv.rollout's fast path against TorchRL's own loop ---------------------------------
+
+# Tilt crashes end the fleets' episodes at different steps (partial resets), the time limit
+# ends them all at once (full resets), within a 150-step rollout.
+_CRASHY = {
+    "episode_time": 6.0,
+    "start": {"half_width": 1.5, "min_separation": 0.5},
+    "termination": {"crash_tilt_deg": 10.0},
+}
+
+
+def _assert_same_td(a: TensorDictBase, b: TensorDictBase, path: tuple = ()) -> None:
+    """Same structure (key order, batch sizes, names), dtypes, layout and values (NaN too)."""
+    assert type(a) is type(b), path
+    assert a.batch_size == b.batch_size and a.names == b.names and a.device == b.device, path
+    assert list(a.keys()) == list(b.keys()), path
+    for k in a.keys():
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, TensorDictBase):
+            _assert_same_td(x, y, (*path, k))
+            continue
+        where = (*path, k)
+        assert (x.dtype, x.shape, x.is_contiguous(), x.requires_grad) == (
+            y.dtype,
+            y.shape,
+            y.is_contiguous(),
+            y.requires_grad,
+        ), where
+        torch.testing.assert_close(x, y, rtol=0, atol=0, equal_nan=True, msg=str(where))
+
+
+def _random_action(td: TensorDictBase) -> torch.Tensor:
+    return torch.rand(*td.batch_size, 3, 2) * 2 - 1
+
+
+def _prev_action_policy(td: TensorDictBase) -> TensorDictBase:
+    # Reads the carried action (absent at step 0, zero-padded after a partial reset).
+    a = _random_action(td)
+    prev = td.get((GROUP, "action"), None)
+    td[GROUP, "action"] = a if prev is None else (a + 0.5 * prev).clamp(-1, 1)
+    return td
+
+
+def _mlp_policy(env: FleetEnv, grad: bool = False) -> TensorDictModule:
+    # High gains: bang-bang actions that tilt the drones over.
+    torch.manual_seed(5)
+    net = torch.nn.Sequential(torch.nn.Linear(env.batch.obs_dim, 2), torch.nn.Tanh())
+    with torch.no_grad():
+        net[0].weight.mul_(50.0)
+    net.requires_grad_(grad)
+    return TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action")])
+
+
+def _in_place_policy(td: TensorDictBase) -> TensorDictBase:
+    # TorchRL hands the last step's "next" tensors on to the next root: edits show in both.
+    td[GROUP, "observation"].mul_(0.5)
+    td[GROUP, "action"] = _random_action(td)
+    return td
+
+
+def _extra_key_policy(from_step: int) -> Any:
+    calls = [0]
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        td[GROUP, "action"] = _random_action(td)
+        if calls[0] >= from_step:
+            td[GROUP, "loc"] = td[GROUP, "action"] * 0.5
+        calls[0] += 1
+        return td
+
+    return policy
+
+
+_POLICIES = {
+    "random": lambda env: None,
+    "apf": lambda env: ExpertPolicy(env, "apf"),
+    "mlp": _mlp_policy,
+    "prev_action": lambda env: _prev_action_policy,
+    "in_place": lambda env: _in_place_policy,
+}
+
+
+def _both_rollouts(
+    make_policy: Any, steps: int, n_fleets: int = 16, config: Any = None, **kwargs: Any
+) -> tuple[Any, Any]:
+    """FleetEnv.rollout and EnvBase.rollout on twin envs, from the same torch seed: each
+    result, the env's batch state and torch's generator state after."""
+    out = []
+    for rollout in (FleetEnv.rollout, EnvBase.rollout):
+        env = FleetEnv(n_fleets, "fixed_target", 3, seed=0, num_threads=1, **(config or _CRASHY))
+        policy = make_policy(env)
+        torch.manual_seed(0)
+        td = rollout(env, steps, policy, **kwargs)
+        out.append((td, env.batch.get_state(), env._ended.copy(), torch.get_rng_state()))
+    return out[0], out[1]
+
+
+def _assert_same_rollout(fast: Any, generic: Any) -> None:
+    _assert_same_td(fast[0], generic[0])
+    assert fast[1] == generic[1]  # the batch ended in the same state
+    np.testing.assert_array_equal(fast[2], generic[2])  # the same fleets await a reset
+    assert torch.equal(fast[3], generic[3])  # the same draws from torch's generator
+
+
+@pytest.mark.parametrize("policy", sorted(_POLICIES))
+@pytest.mark.parametrize("break_when_any_done", [False, True])
+def test_fast_rollout_equals_torchrl_rollout(
+    policy: str, break_when_any_done: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fast, generic = _both_rollouts(_POLICIES[policy], 150, break_when_any_done=break_when_any_done)
+    _assert_same_rollout(fast, generic)
+    td = fast[0]
+    ends = _ends(td)
+    if break_when_any_done:
+        assert ends[:, -1].any() and not ends[:, :-1].any() and td.batch_size[1] < 150
+    else:
+        # Partial resets (some fleets at a step) and full ones were both exercised.
+        per_step = ends.sum(dim=0)
+        assert ((per_step > 0) & (per_step < 16)).any() and td.batch_size == (16, 150)
+    # The fast path ran: TorchRL's per-step loop was not called.
+    env = FleetEnv(4, "fixed_target", 3, seed=0, num_threads=1, **_CRASHY)
+
+    def boom(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("TorchRL's loop ran")
+
+    monkeypatch.setattr(EnvBase, "_rollout_nonstop", boom)
+    monkeypatch.setattr(EnvBase, "_rollout_stop_early", boom)
+    env.rollout(20, _POLICIES[policy](env), break_when_any_done=break_when_any_done)
+
+
+def test_fast_rollout_info_state_and_both_stackings() -> None:
+    config = {**_CRASHY, "info": True, "state": True}
+    for contiguous in (True, False, None):
+        fast, generic = _both_rollouts(
+            _POLICIES["random"],
+            150,
+            config=config,
+            break_when_any_done=False,
+            return_contiguous=contiguous,
+        )
+        _assert_same_rollout(fast, generic)
+    assert fast[0]["next", GROUP, "info", "status"].dtype == torch.uint8
+    assert fast[0]["state"].shape == (16, 150, 3 * 14 + 6)
+    # Past the time limit with break_when_any_done: the arrays grow past their first guess.
+    fast, generic = _both_rollouts(
+        _POLICIES["random"], 200, config={"episode_time": 6.0}, break_when_any_done=True
+    )
+    _assert_same_rollout(fast, generic)
+    assert fast[0].batch_size == (16, 60)
+
+
+def test_fast_rollout_hands_over_to_torchrl() -> None:
+    # A policy writing other keys (from the first step or a later one), an action with a
+    # gradient, and arguments without a fast path: TorchRL's loop, with the same result.
+    for from_step in (0, 5):
+        fast, generic = _both_rollouts(
+            lambda env, s=from_step: _extra_key_policy(s), 150, break_when_any_done=False
+        )
+        _assert_same_rollout(fast, generic)
+        if from_step == 0:
+            assert fast[0][GROUP, "loc"].shape == (16, 150, 3, 2)
+    with pytest.raises(RuntimeError, match="exclusive"):
+        _both_rollouts(lambda env: _extra_key_policy(5), 20, return_contiguous=True)
+    fast, generic = _both_rollouts(
+        lambda env: _mlp_policy(env, grad=True), 60, break_when_any_done=False
+    )
+    _assert_same_rollout(fast, generic)
+    assert fast[0][GROUP, "action"].requires_grad
+    fast, generic = _both_rollouts(_POLICIES["random"], 40, set_truncated=True)
+    _assert_same_rollout(fast, generic)
+    assert fast[0]["next", "truncated"][:, -1].all()
+    seen = []
+    fast, generic = _both_rollouts(
+        _POLICIES["random"],
+        30,
+        callback=lambda env, td: seen.append(td["done"].clone()),
+        break_when_any_done=False,
+    )
+    _assert_same_rollout(fast, generic)
+    assert len(seen) == 2 * 29
 
 
 # --- the experts as policies -----------------------------------------------------------------

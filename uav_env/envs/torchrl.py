@@ -38,23 +38,31 @@ streams continue); a reset without one restarts every fleet. Dead drones of a fl
 on are not reset (they keep ``done`` until their fleet resets), so only the fleet-level
 ``"done"`` drives TorchRL's autoreset.
 
+:meth:`FleetEnv.rollout` returns what ``EnvBase.rollout`` returns (keys, shapes, dtypes, names,
+values, and the same draws from torch's generator for random actions), but writes each step
+straight into the trajectory's (E, T) arrays instead of building a tensordict per step and
+stacking them; arguments it has no fast path for run TorchRL's own loop.
+
 Importing this module imports torch, tensordict and torchrl (the ``[torchrl]`` extra).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import inspect
+import math
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 try:
     import torch
-    from tensordict import TensorDict, TensorDictBase
+    from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
     from tensordict.nn import TensorDictModuleBase
     from torchrl.data import Bounded, Categorical, Composite, Unbounded
     from torchrl.envs import EnvBase
     from torchrl.envs.transforms import Transform
+    from torchrl.envs.utils import _make_compatible_policy
 except ImportError as e:  # pragma: no cover - depends on the install
     raise ImportError(
         "uav_env.torchrl needs TorchRL: pip install 'uav_env[torchrl]' "
@@ -81,6 +89,34 @@ GROUP = "uav"
 METRICS: tuple[str, ...] = METRIC_NAMES
 
 
+#: A leaf's key as a tuple (a root leaf: one element).
+_Key = tuple[str, ...]
+_ACTION: _Key = (GROUP, "action")
+_REWARD: _Key = (GROUP, "reward")
+_CPU = torch.device("cpu")
+# The block of every metric: (M, E, ..., 1), one leaf a row.
+_METRICS: _Key = ("metrics",)
+# Rows of at least this many bytes are written into a trajectory in place (_Trajectory).
+_WIDE_ROW = 256
+_TORCH_DTYPES = {
+    np.float32: torch.float32,
+    np.float64: torch.float64,
+    np.bool_: torch.bool,
+    np.uint8: torch.uint8,
+}
+# EnvBase.rollout's parameters; the fast path takes these, and the others at their defaults.
+_ROLLOUT_PARAMS = dict(inspect.signature(EnvBase.rollout).parameters)
+_FAST_KWARGS = frozenset(
+    (
+        "break_when_any_done",
+        "break_when_all_done",
+        "return_contiguous",
+        "trust_policy",
+        "storing_device",
+    )
+)
+
+
 def _bool_spec(shape: tuple[int, ...], device: torch.device) -> Categorical:
     return Categorical(n=2, shape=torch.Size(shape), dtype=torch.bool, device=device)
 
@@ -105,7 +141,8 @@ class FleetEnv(EnvBase):
 
     Each step copies the batch's output buffers once into fresh tensors (the batch reuses its
     buffers, and rollouts keep every step); actions are read without a copy when they are a
-    float32 CPU tensor. Stepping a fleet whose episode ended before it was reset raises
+    float32 CPU tensor; :meth:`rollout` copies them once into the whole trajectory's arrays.
+    Stepping a fleet whose episode ended before it was reset raises
     :class:`~uav_env.StateError` (TorchRL's rollouts and collectors reset it first).
     """
 
@@ -156,6 +193,7 @@ class FleetEnv(EnvBase):
         # Fleets whose episode ended and that were not reset since.
         self._ended = np.zeros(batch.num_fleets, np.bool_)
         self._make_specs()
+        self._make_layouts()
 
     # --- specs ----------------------------------------------------------------------------
 
@@ -234,6 +272,14 @@ class FleetEnv(EnvBase):
         mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is not None:
             mask = mask.reshape(b.num_fleets).cpu().numpy()
+        self._reset_fleets(mask)
+        # Non-reset fleets' rows are discarded by TorchRL (it keeps their current values).
+        no = np.zeros((b.num_fleets, b.n_agents), np.bool_)
+        return self._output(None, no, no, np.zeros(b.num_fleets, np.bool_))
+
+    def _reset_fleets(self, mask: np.ndarray | None) -> None:
+        """Reset the fleets of `mask` (E,) (None: all); a full reset applies the next seed."""
+        b = self._batch
         if self._needs_reset or mask is None or mask.all():
             b.reset(self._next_seed)
             self._next_seed = None
@@ -242,9 +288,6 @@ class FleetEnv(EnvBase):
         elif mask.any():
             b.reset_fleets(mask)
             self._ended &= ~mask
-        # Non-reset fleets' rows are discarded by TorchRL (it keeps their current values).
-        no = np.zeros((b.num_fleets, b.n_agents), np.bool_)
-        return self._output(None, no, no, np.zeros(b.num_fleets, np.bool_))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._needs_reset:
@@ -254,13 +297,11 @@ class FleetEnv(EnvBase):
                 f"fleets {np.flatnonzero(self._ended).tolist()} ended and were not reset; reset "
                 "them (a '_reset' mask) before stepping, as TorchRL's rollouts and collectors do"
             )
-        action = tensordict.get((GROUP, "action"), None)
+        action = tensordict.get(_ACTION, None)
         if action is None:
-            raise InputTypeError(f"the tensordict has no {(GROUP, 'action')!r} entry")
+            raise InputTypeError(f"the tensordict has no {_ACTION!r} entry")
         if not isinstance(action, torch.Tensor):
-            raise InputTypeError(
-                f"{(GROUP, 'action')!r} must be a tensor, got {type(action).__name__}"
-            )
+            raise InputTypeError(f"{_ACTION!r} must be a tensor, got {type(action).__name__}")
         b = self._batch
         expected = (b.num_fleets, b.n_agents, b.action_dim)
         if tuple(action.shape) != expected:
@@ -270,6 +311,75 @@ class FleetEnv(EnvBase):
         self._ended |= done
         return self._output(rew, term, trunc, done)
 
+    # --- outputs --------------------------------------------------------------------------
+
+    def _make_layouts(self) -> None:
+        """Key → (shape, dtype) of a reset's and of a step's leaves, in the order the
+        tensordicts hold them; and the extra batch dims of each nested tensordict."""
+        b = self._batch
+        e, n = b.num_fleets, b.n_agents
+        flags = ("done", "terminated", "truncated")
+        group: dict[_Key, tuple[tuple[int, ...], type]] = {
+            (GROUP, "observation"): ((e, n, b.obs_dim), np.float32),
+            (GROUP, "mask"): ((e, n), np.bool_),
+            **{(GROUP, f): ((e, n, 1), np.bool_) for f in flags},
+        }
+        rest: dict[_Key, tuple[tuple[int, ...], type]] = {}
+        if self._info:
+            rest[(GROUP, "info", "position")] = ((e, n, 3), np.float64)
+            rest[(GROUP, "info", "velocity")] = ((e, n, 3), np.float64)
+            rest[(GROUP, "info", "status")] = ((e, n), np.uint8)
+            rest[(GROUP, "info", "cost")] = ((e, n), np.float64)
+        rest.update({("metrics", m): ((e, 1), np.float64) for m in METRICS})
+        rest.update({(f,): ((e, 1), np.bool_) for f in flags})
+        if self._state:
+            rest[("state",)] = ((e, b.state_dim), np.float32)
+        self._reset_layout = {**group, **rest}
+        self._step_layout = {**group, _REWARD: ((e, n, 1), np.float32), **rest}
+        # Batch dims of a nested tensordict beyond the leading ones: a group's are (n,).
+        groups = ((GROUP,), (GROUP, "info"))
+        self._sub_dims: dict[_Key, tuple[int, ...]] = {
+            **{g: (n,) for g in groups},
+            **{("next", *g): (n,) for g in groups},
+        }
+
+    def _fill(
+        self,
+        dst: Mapping[_Key, np.ndarray],
+        reward: np.ndarray | None,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        fleet_done: np.ndarray,
+    ) -> None:
+        """Write the batch's current outputs into the arrays `dst` (leading dim E, any
+        strides): what a step (with `reward`) or a reset returns, one copy of each buffer.
+        The metrics go in one copy to ``dst[_METRICS]`` (M, E), whose rows are their leaves.
+
+        The copies and flag arithmetic run in numpy: torch's intra-op threads would otherwise
+        wake for these copies and compete with the batch's worker threads for the cores.
+        """
+        core = self._batch._core
+        np.copyto(dst[(GROUP, "observation")], core.obs)
+        np.copyto(dst[(GROUP, "mask")], core.alive)
+        np.copyto(dst[(GROUP, "terminated")][..., 0], terminated)
+        np.copyto(dst[(GROUP, "truncated")][..., 0], truncated)
+        np.logical_or(terminated, truncated, out=dst[(GROUP, "done")][..., 0])
+        if reward is not None:
+            np.copyto(dst[_REWARD][..., 0], reward)
+        if self._info:
+            np.copyto(dst[(GROUP, "info", "position")], core.position)
+            np.copyto(dst[(GROUP, "info", "velocity")], core.velocity)
+            np.copyto(dst[(GROUP, "info", "status")], core.status)
+            np.copyto(dst[(GROUP, "info", "cost")], core.cost)
+        np.copyto(dst[_METRICS], core.metrics.T)
+        np.copyto(dst[("done",)][:, 0], fleet_done)
+        fleet_term = dst[("terminated",)][:, 0]
+        np.all(terminated, axis=1, out=fleet_term)
+        # truncated = done & ~terminated
+        np.greater(fleet_done, fleet_term, out=dst[("truncated",)][:, 0])
+        if self._state:
+            np.copyto(dst[("state",)], core.global_state())
+
     def _output(
         self,
         reward: np.ndarray | None,
@@ -277,56 +387,127 @@ class FleetEnv(EnvBase):
         truncated: np.ndarray,
         fleet_done: np.ndarray,
     ) -> TensorDictBase:
-        """The step's tensordict from the batch buffers (E, n) / (E,): one copy of each.
-
-        The copies and flag arithmetic run in numpy, and torch only wraps the fresh arrays:
-        torch's intra-op threads would otherwise wake for these small copies and compete with
-        the batch's worker threads for the cores.
-        """
-        b = self._batch
-        e, n = b.num_fleets, b.n_agents
-        # Built on the CPU, labelled with it: TorchRL moves a tensordict whose device is not
-        # the env's (an extra pass over every leaf).
-        dev = torch.device("cpu")
-        term = terminated[..., None].copy()
-        trunc = truncated[..., None].copy()
-        group: dict[str, torch.Tensor | TensorDictBase] = {
-            "observation": torch.from_numpy(b.obs.copy()),
-            "mask": torch.from_numpy(b.alive.copy()),
-            "done": torch.from_numpy(term | trunc),
-            "terminated": torch.from_numpy(term),
-            "truncated": torch.from_numpy(trunc),
-        }
-        if reward is not None:
-            group["reward"] = torch.from_numpy(reward[..., None].copy())
-        if self._info:
-            group["info"] = TensorDict(
-                {
-                    "position": torch.from_numpy(b.position.copy()),
-                    "velocity": torch.from_numpy(b.velocity.copy()),
-                    "status": torch.from_numpy(b.status.copy()),
-                    "cost": torch.from_numpy(b.cost.copy()),
-                },
-                batch_size=(e, n),
-                device=dev,
-            )
-        # (M, E, 1): one contiguous copy whose rows are the metrics.
-        m = torch.from_numpy(np.ascontiguousarray(b.metrics.T)[..., None])
-        fleet_term = terminated.all(axis=1)[:, None]
-        done = fleet_done[:, None].copy()
-        root: dict[str, torch.Tensor | TensorDictBase] = {
-            GROUP: TensorDict(group, batch_size=(e, n), device=dev),
-            "metrics": TensorDict(dict(zip(METRICS, m, strict=True)), batch_size=(e,), device=dev),
-            "done": torch.from_numpy(done),
-            "terminated": torch.from_numpy(fleet_term),
-            "truncated": torch.from_numpy(done & ~fleet_term),
-        }
-        if self._state:
-            root["state"] = torch.from_numpy(np.array(b.global_state(), copy=True))
-        out = TensorDict(root, batch_size=(e,), device=dev)
-        if self.device != dev:
+        """The step's (or reset's) tensordict, in fresh arrays (rollouts keep every step)."""
+        layout = self._reset_layout if reward is None else self._step_layout
+        arrays = self._new_arrays(layout)
+        self._fill(arrays, reward, terminated, truncated, fleet_done)
+        out = self._nest({k: torch.from_numpy(arrays[k]) for k in layout}, (self.num_fleets,))
+        if self.device != _CPU:
             out = out.to(self.device, non_blocking=True)
         return out
+
+    def _new_arrays(self, layout: Mapping[_Key, tuple]) -> dict[_Key, np.ndarray]:
+        """Fresh arrays for one step of `layout`'s leaves; the metrics are the rows of one
+        block, also under :data:`_METRICS` (M, E), as :meth:`_fill` writes them."""
+        arrays = {k: np.empty(shape, dtype) for k, (shape, dtype) in layout.items()}
+        metrics = np.empty((len(METRICS), self.num_fleets, 1), np.float64)
+        rows = dict(zip(METRICS, metrics, strict=True))
+        arrays.update({k: rows[k[1]] for k in layout if k[0] == "metrics"})
+        arrays[_METRICS] = metrics[..., 0]
+        return arrays
+
+    def _nest(self, leaves: Mapping[_Key, torch.Tensor], lead: tuple[int, ...]) -> TensorDict:
+        """Nested tensordicts of `leaves` (tuple keys) with batch dims `lead` (+ a group's n).
+
+        Built without per-key validation (the layout is fixed): labelled with the CPU, where
+        the arrays are (TorchRL moves a tensordict whose device is not the env's).
+        """
+        tree: dict[str, Any] = {}
+        for key, value in leaves.items():
+            node = tree
+            for part in key[:-1]:
+                node = node.setdefault(part, {})
+            node[key[-1]] = value
+
+        def build(node: dict[str, Any], prefix: _Key) -> TensorDict:
+            source = {
+                k: build(v, (*prefix, k)) if isinstance(v, dict) else v for k, v in node.items()
+            }
+            batch = torch.Size((*lead, *self._sub_dims.get(prefix, ())))
+            return TensorDict._new_unsafe(source, batch_size=batch, device=_CPU)
+
+        return build(tree, ())
+
+    # --- rollouts -------------------------------------------------------------------------
+
+    def rollout(
+        self,
+        max_steps: int,
+        policy: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        callback: Callable[..., Any] | None = None,
+        **kwargs: Any,
+    ) -> TensorDictBase:
+        """:meth:`torchrl.envs.EnvBase.rollout`, with a fast path that returns the same data.
+
+        With the defaults of every other argument (except ``break_when_any_done``,
+        ``return_contiguous``, ``trust_policy`` and a CPU ``storing_device``), no ``callback``
+        and an env on the CPU, the trajectory is written straight into preallocated (E, T)
+        arrays: no tensordict per step, no stacking at the end, random actions drawn from
+        torch's global generator as ``rand_action`` draws them, a policy called on the root
+        tensordict TorchRL would give it. Anything else runs TorchRL's own loop, and so does a
+        policy from the step where it writes keys other than the action or returns an action
+        that is not a float32 CPU tensor without gradient. The result is the same either way:
+        keys, shapes, dtypes, names and values, the env's state and torch's generator after.
+        """
+        args = self._fast_rollout_args(max_steps, callback, kwargs)
+        if args is None:
+            return super().rollout(max_steps, policy, callback, **kwargs)
+        return _FastRollout(self, max_steps, policy, *args).run()
+
+    def _fast_rollout_args(
+        self, max_steps: Any, callback: Any, kwargs: Mapping[str, Any]
+    ) -> tuple[bool, bool, bool] | None:
+        """(break_when_any_done, return_contiguous, trust_policy) if the fast path applies."""
+        if callback is not None or self.device != _CPU or self.run_type_checks:
+            return None
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            return None
+        for name, value in kwargs.items():
+            param = _ROLLOUT_PARAMS.get(name)
+            if param is None or param.kind is not inspect.Parameter.KEYWORD_ONLY:
+                return None  # TorchRL raises its own error
+            if name not in _FAST_KWARGS and not _is_default(value, param.default):
+                return None
+        merged = {k: p.default for k, p in _ROLLOUT_PARAMS.items() if k in _FAST_KWARGS}
+        merged.update(kwargs)
+        if merged["break_when_all_done"]:
+            return None
+        device = merged["storing_device"]
+        if device is not None:
+            try:
+                if torch.device(device) != _CPU:
+                    return None
+            except (TypeError, RuntimeError):
+                return None
+        # Subclasses and TorchRL features (compiled steps, hooks) that change a step.
+        cls = type(self)
+        methods = (
+            (cls._step, FleetEnv._step),
+            (cls._reset, FleetEnv._reset),
+            (cls._output, FleetEnv._output),
+            (cls.step, EnvBase.step),
+            (cls.reset, EnvBase.reset),
+            (cls.rand_action, EnvBase.rand_action),
+            (cls.step_and_maybe_reset, EnvBase.step_and_maybe_reset),
+            (cls.maybe_reset, EnvBase.maybe_reset),
+        )
+        if any(a is not b for a, b in methods):
+            return None
+        if (
+            self.__dict__.get("_compiled_step_and_maybe_reset") is not None
+            or self.__dict__.get("_torchrl_native_autoreset", False)
+            or getattr(self, "_post_step_mdp_hooks", None) is not None
+        ):
+            return None
+        any_done = merged["break_when_any_done"]
+        contiguous = merged["return_contiguous"]
+        if contiguous is None:
+            contiguous = True  # the specs are static
+        return (
+            True if any_done is None else bool(any_done),
+            bool(contiguous),
+            bool(merged["trust_policy"]),
+        )
 
     # --- introspection --------------------------------------------------------------------
 
@@ -365,6 +546,351 @@ class FleetEnv(EnvBase):
 
 def _rebuild(kwargs: Mapping[str, Any]) -> FleetEnv:
     return FleetEnv(**kwargs)
+
+
+class _Replay:
+    """A policy whose first call returns the tensordict as it is (the wrapped policy already
+    ran on it): TorchRL's loop continues a fast rollout from the step it stopped at."""
+
+    def __init__(self, policy: Callable[[TensorDictBase], TensorDictBase]) -> None:
+        self._policy = policy
+        self._first = True
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._first:
+            self._first = False
+            return tensordict
+        return self._policy(tensordict)
+
+
+class _Trajectory:
+    """T steps of one layout's leaves, in blocks (the metrics in one, :data:`_METRICS`).
+
+    A block with wide rows (the observations) is the trajectory's (E, T, ...) array, written
+    in place each step; one with narrow rows (flags, rewards, metrics, actions) is time-major,
+    (T, E, ...), and transposed at the end: written in place, each of its steps would touch a
+    cache line per fleet for a few bytes.
+    """
+
+    def __init__(self, layout: Mapping[_Key, tuple[tuple[int, ...], type]]) -> None:
+        self.layout = dict(layout)
+        self.e = next(iter(self.layout.values()))[0][0]
+        # The blocks and the (E, ...) shape and dtype of one step of each.
+        self.kinds: dict[_Key, tuple[tuple[int, ...], type]] = {}
+        for k, (shape, dtype) in self.layout.items():
+            if k[0] != "metrics":
+                self.kinds[k] = (shape, dtype)
+        self.kinds[_METRICS] = ((len(METRICS), self.e, 1), np.float64)
+        self.staged = {
+            k: k == _METRICS or np.dtype(dtype).itemsize * math.prod(shape[1:]) < _WIDE_ROW
+            for k, (shape, dtype) in self.kinds.items()
+        }
+        self.cap = 0
+        self.blocks: dict[_Key, np.ndarray] = {}
+
+    def alloc(self, cap: int) -> None:
+        """(Re)allocate for `cap` steps, keeping the steps written so far."""
+        blocks = {}
+        for k, (shape, dtype) in self.kinds.items():
+            lead = 2 if k == _METRICS else 1  # the metrics block is (M, E, ...)
+            if self.staged[k]:
+                new = np.empty((cap, *shape), dtype)
+                if self.cap:
+                    new[: self.cap] = self.blocks[k]
+            else:
+                new = np.empty((*shape[:lead], cap, *shape[lead:]), dtype)
+                if self.cap:
+                    new[(slice(None),) * lead + (slice(0, self.cap),)] = self.blocks[k]
+            blocks[k] = new
+        self.blocks, self.cap = blocks, cap
+
+    def at(self, t: int) -> dict[_Key, np.ndarray]:
+        """Step t of every block, as :meth:`FleetEnv._fill` writes it (the metrics (M, E))."""
+        out = {}
+        for k, v in self.blocks.items():
+            if self.staged[k]:
+                out[k] = v[t]
+            elif k == _METRICS:
+                out[k] = v[:, :, t]
+            else:
+                out[k] = v[:, t]
+        out[_METRICS] = out[_METRICS][..., 0]
+        return out
+
+    def leaves_at(self, t: int) -> dict[_Key, np.ndarray]:
+        """Step t of every leaf (E, ...), in the layout's order."""
+        blocks = self.at(t)
+        rows = dict(zip(METRICS, blocks[_METRICS][..., None], strict=True))
+        return {k: rows[k[1]] if k[0] == "metrics" else blocks[k] for k in self.layout}
+
+    def finish(self, steps: int) -> dict[_Key, np.ndarray]:
+        """The first `steps` steps of every leaf, (E, steps, ...) C-contiguous."""
+        out: dict[_Key, np.ndarray] = {}
+        for k, v in self.blocks.items():
+            if self.staged[k]:
+                src = v[:steps]
+                if k == _METRICS:
+                    for i, m in enumerate(METRICS):
+                        out[("metrics", m)] = _transposed(src[:, i])
+                else:
+                    out[k] = _transposed(src)
+            elif k == _METRICS:
+                for i, m in enumerate(METRICS):
+                    out[("metrics", m)] = np.ascontiguousarray(v[i, :, :steps])
+            else:
+                out[k] = v if steps == self.cap else np.ascontiguousarray(v[:, :steps])
+        return {k: out[k] for k in self.layout}
+
+
+def _transposed(a: np.ndarray) -> np.ndarray:
+    """(T, E, ...) C-contiguous → a fresh C-contiguous (E, T, ...)."""
+    t, e, row = a.shape[0], a.shape[1], a.shape[2:]
+    if math.prod(row) > 1:  # each row as one element: numpy copies it whole
+        rows = a.reshape(t, e, -1).view(np.dtype((np.void, a.itemsize * math.prod(row))))
+        out = np.empty((e, t), rows.dtype)
+        np.copyto(out, rows[..., 0].T)
+        return out.view(a.dtype).reshape(e, t, *row)
+    out = np.empty((e, t, *row), a.dtype)
+    np.copyto(out, a.swapaxes(0, 1))
+    return out
+
+
+class _FastRollout:
+    """One :meth:`FleetEnv.rollout` on the fast path: the loop of ``EnvBase.rollout``, with the
+    batch's outputs copied once a step into the trajectory's arrays.
+
+    What TorchRL's loop does, step by step, and how it is mirrored here:
+
+    * the policy (``rand_action`` without one) writes the action into the step's root
+      tensordict: the same draw from torch's global generator (``Bounded.rand``), or the policy
+      called on the same root tensordict (the reset's at step 0, then views of the last
+      step's ``"next"`` arrays, or the reset's merged with them after a reset);
+    * ``step`` writes ``"next"``: :meth:`FleetEnv._fill` writes the batch's outputs into the
+      ``"next"`` arrays at step t;
+    * ``step_mdp`` makes the next root from ``"next"`` (every key but the reward; the same
+      tensors, plus the action): the roots are the ``"next"`` arrays shifted by a step, copied
+      once at the end, one contiguous run per fleet;
+    * ``maybe_reset`` resets the fleets whose ``"done"`` is set and replaces their rows of
+      the next root by the reset's outputs (kept aside and written over the shifted copy; a
+      partial reset pads the carried action with zeros);
+    * ``break_when_any_done`` stops after the first step where a fleet's ``"done"`` is set
+      (the root flags prevail over the group's); the stack at the end is the arrays.
+    """
+
+    def __init__(
+        self,
+        env: FleetEnv,
+        max_steps: int,
+        policy: Callable[[TensorDictBase], TensorDictBase] | None,
+        break_any: bool,
+        contiguous: bool,
+        trust_policy: bool,
+    ) -> None:
+        if policy is not None:
+            policy = _make_compatible_policy(
+                policy, env.observation_spec, env=env, fast_wrap=True, trust_policy=trust_policy
+            )
+        self.env, self.policy = env, policy
+        self.max_steps, self.break_any, self.contiguous = max_steps, break_any, contiguous
+        b = env.batch
+        self.e, self.n, self.a = b.num_fleets, b.n_agents, b.action_dim
+        self.next = _Trajectory(env._step_layout)
+        self.actions = _Trajectory({_ACTION: ((self.e, self.n, self.a), np.float32)})
+        # The root's leaves at step 0, and what replaced the shifted "next" leaves of later
+        # roots: (step, the fleets' rows (None: all), leaves).
+        self.first: dict[_Key, np.ndarray] = {}
+        self.patches: list[tuple[int, np.ndarray | None, dict[_Key, np.ndarray]]] = []
+
+    # --- the loop ---
+
+    def run(self) -> TensorDictBase:
+        env, b = self.env, self.env.batch
+        core = b._core
+        td = env.reset()  # the root at step 0
+        self.first = _numpy_leaves(td, env._reset_layout)
+        cap = self.max_steps
+        if self.break_any:  # it stops at the time limit at the latest
+            cap = min(cap, max(env.max_steps, 1))
+        self.next.alloc(cap)
+        self.actions.alloc(cap)
+        if self.policy is None:
+            spec = env.full_action_spec[_ACTION]
+            self.low, self.high = spec.space.low, spec.space.high
+            self.scale = self.high - self.low
+        zeros = np.zeros(self.e, np.bool_)
+        no = np.zeros((self.e, self.n), np.bool_)
+        reset: tuple[np.ndarray, TensorDictBase] | None = None
+        t = 0
+        while True:
+            if self.policy is None:
+                action = self.rand_action(t)
+            else:
+                action = self.policy_action(t, td, reset)
+                if action is None:
+                    return self.hand_over(t)
+            _, rew, term, trunc = b._step_buffers(action)
+            done = core.done
+            env._ended |= done
+            env._fill(self.next.at(t), rew, term, trunc, done)
+            t += 1
+            if t == self.max_steps or (self.break_any and done.any()):
+                break
+            if t == self.next.cap:
+                cap = min(self.max_steps, 2 * self.next.cap)
+                self.next.alloc(cap)
+                self.actions.alloc(cap)
+            reset = None
+            if not self.break_any and done.any():
+                mask = done.copy()
+                env._reset_fleets(mask)
+                reset = (mask, env._output(None, no, no, zeros))
+                if self.policy is None:
+                    rows = None if mask.all() else mask
+                    self.patches.append((t, rows, _numpy_leaves(reset[1], env._reset_layout)))
+        return self.result(t)
+
+    def rand_action(self, t: int) -> np.ndarray:
+        # Bounded.rand: zeros(shape).uniform_() * (high - low) + low, kept within the bounds;
+        # drawn straight into the trajectory's (contiguous) row.
+        out = self.actions.at(t)[_ACTION]
+        a = torch.from_numpy(out)
+        a.uniform_()
+        a.mul_(self.scale).add_(self.low)
+        a.clamp_(self.low, self.high)
+        return out
+
+    def policy_action(
+        self, t: int, td: TensorDictBase, reset: tuple[np.ndarray, TensorDictBase] | None
+    ) -> np.ndarray | None:
+        """Run the policy on the root at step t (`td` at step 0); its action, or None where
+        TorchRL's loop has to take over (from the root the policy wrote to, `self.td`).
+
+        The root is built as TorchRL builds it, down to the tensors' layout (a policy's
+        arithmetic can depend on it): fresh contiguous tensors like a step's, the last
+        action tensor itself, and ``torch.where`` where a partial reset merges rows.
+        """
+        env = self.env
+        layout = env._reset_layout
+        shared: dict[_Key, torch.Tensor] = {}
+        if t > 0:
+            last = self.next.at(t - 1)
+            if reset is None:
+                # step_mdp's root holds the last step's "next" tensors themselves.
+                arrays = env._new_arrays(layout)
+                for k in (*(k for k in layout if k[0] != "metrics"), _METRICS):
+                    np.copyto(arrays[k], last[k])
+                shared = {k: torch.from_numpy(arrays[k]) for k in layout}
+                td = env._nest(shared, (self.e,))
+                versions = {k: v._version for k, v in shared.items()}
+            else:
+                mask, td = reset
+                if not mask.all():  # the last step's rows where not reset
+                    keep = torch.from_numpy(~mask)
+                    nxt = self.next.leaves_at(t - 1)
+                    for k in layout:
+                        ours = torch.from_numpy(np.ascontiguousarray(nxt[k]))
+                        cond = keep.reshape(-1, *([1] * (ours.ndim - 1))).expand_as(ours)
+                        td.set(k, torch.where(cond, ours, td.get(k)))
+            prev = self.last_action
+            if reset is not None and not reset[0].all():
+                # A partial reset pads the carried action of the reset fleets with 0.
+                keep = torch.from_numpy(~reset[0]).reshape(-1, 1, 1).expand_as(prev)
+                prev = torch.where(keep, prev, torch.tensor(0, dtype=prev.dtype))
+            td.set(_ACTION, prev)
+        expected = {*td.keys(True, True), _ACTION}
+        self.td = td
+        td.update(self.policy(td))
+        if set(td.keys(True, True)) != expected:
+            return None
+        action = td.get(_ACTION)
+        if not _plain(action, (self.e, self.n, self.a), torch.float32):
+            return None
+        # The root's leaves now; a shared tensor edited in place is the last "next"'s too.
+        leaves = {}
+        for k, (shape, dtype) in layout.items():
+            value = td.get(k)
+            if shared:
+                if shared[k]._version != versions[k]:
+                    np.copyto(self.next.leaves_at(t - 1)[k], shared[k].numpy())
+                if value is shared[k]:
+                    continue
+            if not _plain(value, shape, _TORCH_DTYPES[dtype]):
+                return None
+            leaves[k] = value.numpy()
+        if t == 0:
+            self.first = leaves
+        elif leaves:
+            self.patches.append((t, None, leaves))
+        self.last_action = action
+        out = self.actions.at(t)[_ACTION]
+        np.copyto(out, action.numpy())
+        return out
+
+    def result(self, steps: int) -> TensorDictBase:
+        """The first `steps` steps as TorchRL stacks them: the roots, and ``"next"``."""
+        nxt = self.next.finish(steps)
+        leaves: dict[_Key, Any] = {}
+        for k, (shape, dtype) in self.env._reset_layout.items():
+            root = np.empty((self.e, steps, *shape[1:]), dtype)
+            root[:, 0] = self.first[k]
+            root[:, 1:] = nxt[k][:, : steps - 1]
+            leaves[k] = root
+        for t, rows, patch in self.patches:
+            if t >= steps:
+                continue
+            for k, v in patch.items():
+                if rows is None:
+                    leaves[k][:, t] = v
+                else:
+                    leaves[k][:, t][rows] = v[rows]
+        leaves[_ACTION] = self.actions.finish(steps)[_ACTION]
+        leaves.update({("next", *k): v for k, v in nxt.items()})
+        out = self.env._nest({k: torch.from_numpy(v) for k, v in leaves.items()}, (self.e, steps))
+        out.refine_names(..., "time")
+        return out
+
+    def hand_over(self, t: int) -> TensorDictBase:
+        """TorchRL's own loop from step t on (the policy already ran on the root, `self.td`)."""
+        rest = EnvBase.rollout(
+            self.env,
+            self.max_steps - t,
+            _Replay(self.policy),
+            auto_reset=False,
+            tensordict=self.td,
+            break_when_any_done=self.break_any,
+            return_contiguous=self.contiguous,
+            trust_policy=True,
+        )
+        if t == 0:
+            return rest
+        tds = [*self.result(t).unbind(1), *rest.unbind(1)]
+        if self.contiguous:
+            out = torch.stack(tds, 1)
+        else:
+            out = LazyStackedTensorDict.maybe_dense_stack(tds, 1)
+        out.refine_names(..., "time")
+        return out
+
+
+def _numpy_leaves(td: TensorDictBase, layout: Mapping[_Key, Any]) -> dict[_Key, np.ndarray]:
+    return {k: td.get(k).numpy() for k in layout}
+
+
+def _plain(value: Any, shape: Sequence[int], dtype: torch.dtype) -> bool:
+    """`value` is a CPU tensor of `shape` and `dtype` without gradient (the arrays hold it)."""
+    return (
+        type(value) is torch.Tensor
+        and value.dtype == dtype
+        and tuple(value.shape) == tuple(shape)
+        and value.device == _CPU
+        and not value.requires_grad
+    )
+
+
+def _is_default(value: Any, default: Any) -> bool:
+    if value is default:
+        return True
+    return type(value) is bool and type(default) is bool and value == default
 
 
 class ExpertPolicy(TensorDictModuleBase):
