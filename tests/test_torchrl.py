@@ -279,13 +279,20 @@ _POLICIES = {
 
 
 def _both_rollouts(
-    make_policy: Any, steps: int, n_fleets: int = 16, config: Any = None, **kwargs: Any
+    make_policy: Any,
+    steps: int,
+    n_fleets: int = 16,
+    config: Any = None,
+    threads: int = 1,
+    **kwargs: Any,
 ) -> tuple[Any, Any]:
     """FleetEnv.rollout and EnvBase.rollout on twin envs, from the same torch seed: each
     result, the env's batch state and torch's generator state after."""
     out = []
     for rollout in (FleetEnv.rollout, EnvBase.rollout):
-        env = FleetEnv(n_fleets, "fixed_target", 3, seed=0, num_threads=1, **(config or _CRASHY))
+        env = FleetEnv(
+            n_fleets, "fixed_target", 3, seed=0, num_threads=threads, **(config or _CRASHY)
+        )
         policy = make_policy(env)
         torch.manual_seed(0)
         td = rollout(env, steps, policy, **kwargs)
@@ -326,20 +333,36 @@ def test_fast_rollout_equals_torchrl_rollout(
     env.rollout(20, _POLICIES[policy](env), break_when_any_done=break_when_any_done)
 
 
-def test_fast_rollout_info_state_and_both_stackings() -> None:
+def test_fast_rollout_info_state_and_both_stackings(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Two threads: the trajectory's final copies are split between two threads.
     config = {**_CRASHY, "info": True, "state": True}
-    for contiguous in (True, False, None):
+    for contiguous, threads in ((True, 1), (False, 2), (None, 2)):
         fast, generic = _both_rollouts(
             _POLICIES["random"],
             150,
+            n_fleets=17,
             config=config,
+            threads=threads,
             break_when_any_done=False,
             return_contiguous=contiguous,
         )
         _assert_same_rollout(fast, generic)
     assert fast[0]["next", GROUP, "info", "status"].dtype == torch.uint8
-    assert fast[0]["state"].shape == (16, 150, 3 * 14 + 6)
-    # Past the time limit with break_when_any_done: the arrays grow past their first guess.
+    assert fast[0]["state"].shape == (17, 150, 3 * 14 + 6)
+    # One step, and one fleet.
+    for steps, fleets in ((1, 16), (40, 1)):
+        fast, generic = _both_rollouts(
+            _POLICIES["apf"], steps, n_fleets=fleets, break_when_any_done=False
+        )
+        _assert_same_rollout(fast, generic)
+        assert fast[0].batch_size == (fleets, steps)
+    # break_when_any_done: the arrays are sized for the time limit, and grow past it if need be.
+    fast, generic = _both_rollouts(
+        _POLICIES["random"], 200, config={"episode_time": 6.0}, break_when_any_done=True
+    )
+    _assert_same_rollout(fast, generic)
+    assert fast[0].batch_size == (16, 60)
+    monkeypatch.setattr(FleetEnv, "max_steps", property(lambda self: 7))
     fast, generic = _both_rollouts(
         _POLICIES["random"], 200, config={"episode_time": 6.0}, break_when_any_done=True
     )

@@ -48,6 +48,8 @@ Importing this module imports torch, tensordict and torchrl (the ``[torchrl]`` e
 
 from __future__ import annotations
 
+import concurrent.futures
+import functools
 import inspect
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -458,7 +460,7 @@ class FleetEnv(EnvBase):
         self, max_steps: Any, callback: Any, kwargs: Mapping[str, Any]
     ) -> tuple[bool, bool, bool] | None:
         """(break_when_any_done, return_contiguous, trust_policy) if the fast path applies."""
-        if callback is not None or self.device != _CPU or self.run_type_checks:
+        if callback is not None or self.device != _CPU or getattr(self, "run_type_checks", False):
             return None
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             return None
@@ -623,36 +625,77 @@ class _Trajectory:
         rows = dict(zip(METRICS, blocks[_METRICS][..., None], strict=True))
         return {k: rows[k[1]] if k[0] == "metrics" else blocks[k] for k in self.layout}
 
-    def finish(self, steps: int) -> dict[_Key, np.ndarray]:
-        """The first `steps` steps of every leaf, (E, steps, ...) C-contiguous."""
+    def views(self, steps: int) -> dict[_Key, np.ndarray]:
+        """The first `steps` steps of every leaf as (E, steps, ...) views, in the layout's
+        order (a staged block's are transposed, not contiguous)."""
         out: dict[_Key, np.ndarray] = {}
         for k, v in self.blocks.items():
-            if self.staged[k]:
-                src = v[:steps]
-                if k == _METRICS:
-                    for i, m in enumerate(METRICS):
-                        out[("metrics", m)] = _transposed(src[:, i])
-                else:
-                    out[k] = _transposed(src)
-            elif k == _METRICS:
-                for i, m in enumerate(METRICS):
-                    out[("metrics", m)] = np.ascontiguousarray(v[i, :, :steps])
+            if k == _METRICS:
+                # (M, E, steps, 1) either way
+                rows = v[:steps].transpose(1, 2, 0, 3) if self.staged[k] else v[:, :, :steps]
+                out.update({("metrics", m): rows[i] for i, m in enumerate(METRICS)})
+            elif self.staged[k]:
+                out[k] = v[:steps].swapaxes(0, 1)
             else:
-                out[k] = v if steps == self.cap else np.ascontiguousarray(v[:, :steps])
+                out[k] = v[:, :steps]
         return {k: out[k] for k in self.layout}
 
 
-def _transposed(a: np.ndarray) -> np.ndarray:
-    """(T, E, ...) C-contiguous → a fresh C-contiguous (E, T, ...)."""
-    t, e, row = a.shape[0], a.shape[1], a.shape[2:]
-    if math.prod(row) > 1:  # each row as one element: numpy copies it whole
-        rows = a.reshape(t, e, -1).view(np.dtype((np.void, a.itemsize * math.prod(row))))
-        out = np.empty((e, t), rows.dtype)
-        np.copyto(out, rows[..., 0].T)
-        return out.view(a.dtype).reshape(e, t, *row)
-    out = np.empty((e, t, *row), a.dtype)
-    np.copyto(out, a.swapaxes(0, 1))
-    return out
+def _copy(dst: np.ndarray, src: np.ndarray) -> None:
+    """``dst[...] = src`` for (E, S, ...) arrays whose rows (the trailing dims) are each
+    C-contiguous: a row at a time when it has several values (numpy then copies whole rows
+    rather than one value at a time along a strided axis)."""
+    k = math.prod(src.shape[2:])
+    if k > 1:
+        row = np.dtype((np.void, src.itemsize * k))
+        dst = dst.reshape(*dst.shape[:2], k).view(row)
+        src = src.reshape(*src.shape[:2], k).view(row)
+    np.copyto(dst, src)
+
+
+class _Copies:
+    """Copies between arrays, run on this thread and, with `threads` > 1, on a helper thread
+    too (numpy copies without the GIL), the largest first to the less loaded thread."""
+
+    def __init__(self, threads: int) -> None:
+        self.threads = threads
+        self.jobs: list[tuple[int, Callable[[], None]]] = []
+
+    def add(self, dst: np.ndarray, src: np.ndarray, split: bool = False) -> None:
+        """Copy `src` into `dst` (E, S, ...); `split`: in two halves by fleet."""
+        if split and self.threads > 1 and dst.shape[0] > 1:
+            h = dst.shape[0] // 2
+            self.add(dst[:h], src[:h])
+            self.add(dst[h:], src[h:])
+            return
+        self.jobs.append((dst.nbytes, functools.partial(_copy, dst, src)))
+
+    def run(self) -> None:
+        jobs = sorted(self.jobs, key=lambda j: -j[0])
+        if self.threads < 2 or len(jobs) < 2:
+            for _, job in jobs:
+                job()
+            return
+        sides: tuple[list[Callable[[], None]], list[Callable[[], None]]] = ([], [])
+        load = [0, 0]
+        for size, job in jobs:
+            side = 0 if load[0] <= load[1] else 1
+            sides[side].append(job)
+            load[side] += size
+        done = _helper().submit(lambda: [job() for job in sides[1]])
+        for job in sides[0]:
+            job()
+        done.result()
+
+
+_HELPER: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _helper() -> concurrent.futures.ThreadPoolExecutor:
+    global _HELPER
+    if _HELPER is None:
+        _HELPER = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="uav_env-copy")
+    return _HELPER
 
 
 class _FastRollout:
@@ -663,8 +706,8 @@ class _FastRollout:
 
     * the policy (``rand_action`` without one) writes the action into the step's root
       tensordict: the same draw from torch's global generator (``Bounded.rand``), or the policy
-      called on the same root tensordict (the reset's at step 0, then views of the last
-      step's ``"next"`` arrays, or the reset's merged with them after a reset);
+      called on the root tensordict TorchRL would give it (the reset's at step 0, then the
+      last step's ``"next"`` leaves, or the reset's merged with them after a reset);
     * ``step`` writes ``"next"``: :meth:`FleetEnv._fill` writes the batch's outputs into the
       ``"next"`` arrays at step t;
     * ``step_mdp`` makes the next root from ``"next"`` (every key but the reward; the same
@@ -772,6 +815,7 @@ class _FastRollout:
         env = self.env
         layout = env._reset_layout
         shared: dict[_Key, torch.Tensor] = {}
+        versions: dict[_Key, int] = {}
         if t > 0:
             last = self.next.at(t - 1)
             if reset is None:
@@ -800,20 +844,21 @@ class _FastRollout:
         expected = {*td.keys(True, True), _ACTION}
         self.td = td
         td.update(self.policy(td))
+        # TorchRL's root shares the last "next" tensors: what the policy edits in place there
+        # is in both.
+        for k, v in shared.items():
+            if v._version != versions[k]:
+                np.copyto(self.next.leaves_at(t - 1)[k], v.numpy())
         if set(td.keys(True, True)) != expected:
             return None
         action = td.get(_ACTION)
         if not _plain(action, (self.e, self.n, self.a), torch.float32):
             return None
-        # The root's leaves now; a shared tensor edited in place is the last "next"'s too.
-        leaves = {}
+        leaves = {}  # the root's leaves where the policy replaced them (all at step 0)
         for k, (shape, dtype) in layout.items():
             value = td.get(k)
-            if shared:
-                if shared[k]._version != versions[k]:
-                    np.copyto(self.next.leaves_at(t - 1)[k], shared[k].numpy())
-                if value is shared[k]:
-                    continue
+            if shared and value is shared[k]:
+                continue
             if not _plain(value, shape, _TORCH_DTYPES[dtype]):
                 return None
             leaves[k] = value.numpy()
@@ -827,14 +872,30 @@ class _FastRollout:
         return out
 
     def result(self, steps: int) -> TensorDictBase:
-        """The first `steps` steps as TorchRL stacks them: the roots, and ``"next"``."""
-        nxt = self.next.finish(steps)
-        leaves: dict[_Key, Any] = {}
+        """The first `steps` steps as TorchRL stacks them: the roots, and ``"next"``.
+
+        The roots are the ``"next"`` leaves a step later (one run per fleet), the reset's at
+        step 0, and what a reset or the policy put in their place.
+        """
+        e = self.e
+        copies = _Copies(self.env.batch.num_threads)
+        nxt = self.next.views(steps)
+        leaves: dict[_Key, np.ndarray] = {}
         for k, (shape, dtype) in self.env._reset_layout.items():
-            root = np.empty((self.e, steps, *shape[1:]), dtype)
+            root = np.empty((e, steps, *shape[1:]), dtype)
             root[:, 0] = self.first[k]
-            root[:, 1:] = nxt[k][:, : steps - 1]
+            copies.add(root[:, 1:], nxt[k][:, : steps - 1], split=True)
             leaves[k] = root
+        act = np.empty((e, steps, self.n, self.a), np.float32)
+        copies.add(act, self.actions.views(steps)[_ACTION])
+        leaves[_ACTION] = act
+        for k, v in nxt.items():
+            if not v.flags.c_contiguous:  # else the trajectory's own array
+                out = np.empty(v.shape, v.dtype)
+                copies.add(out, v, split=True)
+                v = out
+            leaves[("next", *k)] = v
+        copies.run()
         for t, rows, patch in self.patches:
             if t >= steps:
                 continue
@@ -843,9 +904,7 @@ class _FastRollout:
                     leaves[k][:, t] = v
                 else:
                     leaves[k][:, t][rows] = v[rows]
-        leaves[_ACTION] = self.actions.finish(steps)[_ACTION]
-        leaves.update({("next", *k): v for k, v in nxt.items()})
-        out = self.env._nest({k: torch.from_numpy(v) for k, v in leaves.items()}, (self.e, steps))
+        out = self.env._nest({k: torch.from_numpy(v) for k, v in leaves.items()}, (e, steps))
         out.refine_names(..., "time")
         return out
 
