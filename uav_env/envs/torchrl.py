@@ -289,7 +289,7 @@ class FleetEnv(EnvBase):
             self._ended[:] = False
         elif mask.any():
             b.reset_fleets(mask)
-            self._ended &= ~mask
+            np.logical_and(self._ended, ~mask, out=self._ended)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._needs_reset:
@@ -310,7 +310,8 @@ class FleetEnv(EnvBase):
             raise ShapeError(f"actions have shape {tuple(action.shape)}, expected {expected}")
         _, rew, term, trunc = b._step_buffers(action.detach().cpu().numpy())
         done = b._core.done
-        self._ended |= done
+        # In place: assigning an attribute of an nn.Module costs ~20 µs.
+        np.logical_or(self._ended, done, out=self._ended)
         return self._output(rew, term, trunc, done)
 
     # --- outputs --------------------------------------------------------------------------
@@ -773,7 +774,7 @@ class _FastRollout:
                     return self.hand_over(t)
             _, rew, term, trunc = b._step_buffers(action)
             done = core.done
-            env._ended |= done
+            np.logical_or(env._ended, done, out=env._ended)
             env._fill(self.next.at(t), rew, term, trunc, done)
             t += 1
             if t == self.max_steps or (self.break_any and done.any()):
@@ -891,7 +892,7 @@ class _FastRollout:
         leaves[_ACTION] = act
         for k, v in nxt.items():
             if not v.flags.c_contiguous:  # else the trajectory's own array
-                out = np.empty(v.shape, v.dtype)
+                out = np.empty(v.shape, v.dtype.type)
                 copies.add(out, v, split=True)
                 v = out
             leaves[("next", *k)] = v
