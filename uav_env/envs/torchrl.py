@@ -597,11 +597,11 @@ class _Trajectory:
         for k, (shape, dtype) in self.kinds.items():
             lead = 2 if k == _METRICS else 1  # the metrics block is (M, E, ...)
             if self.staged[k]:
-                new = np.empty((cap, *shape), dtype)
+                new = _empty((cap, *shape), dtype)
                 if self.cap:
                     new[: self.cap] = self.blocks[k]
             else:
-                new = np.empty((*shape[:lead], cap, *shape[lead:]), dtype)
+                new = _empty((*shape[:lead], cap, *shape[lead:]), dtype)
                 if self.cap:
                     new[(slice(None),) * lead + (slice(0, self.cap),)] = self.blocks[k]
             blocks[k] = new
@@ -640,6 +640,13 @@ class _Trajectory:
             else:
                 out[k] = v[:, :steps]
         return {k: out[k] for k in self.layout}
+
+
+def _empty(shape: Sequence[int], dtype: type) -> np.ndarray:
+    """A trajectory's array, from torch's allocator (4 KiB pages): numpy asks the kernel for
+    huge pages for arrays of 4 MiB and more, and their first touch (2 MiB zeroed at once,
+    out of cache by the time the rows arrive) made rollouts ~10 % slower here."""
+    return torch.empty(tuple(shape), dtype=_TORCH_DTYPES[dtype]).numpy()
 
 
 def _copy(dst: np.ndarray, src: np.ndarray) -> None:
@@ -883,16 +890,16 @@ class _FastRollout:
         nxt = self.next.views(steps)
         leaves: dict[_Key, np.ndarray] = {}
         for k, (shape, dtype) in self.env._reset_layout.items():
-            root = np.empty((e, steps, *shape[1:]), dtype)
+            root = _empty((e, steps, *shape[1:]), dtype)
             root[:, 0] = self.first[k]
             copies.add(root[:, 1:], nxt[k][:, : steps - 1], split=True)
             leaves[k] = root
-        act = np.empty((e, steps, self.n, self.a), np.float32)
+        act = _empty((e, steps, self.n, self.a), np.float32)
         copies.add(act, self.actions.views(steps)[_ACTION])
         leaves[_ACTION] = act
         for k, v in nxt.items():
             if not v.flags.c_contiguous:  # else the trajectory's own array
-                out = np.empty(v.shape, v.dtype.type)
+                out = _empty(v.shape, v.dtype.type)
                 copies.add(out, v, split=True)
                 v = out
             leaves[("next", *k)] = v
