@@ -3,7 +3,8 @@
 Random actions, E fleets × n drones, autoresets on. Every contender runs in the same process,
 alternated run by run, and the table gives the median of `--runs` timed runs after a warm-up
 with each one's ratio to raw ``FleetBatch`` in the same run (the machine is shared: only
-same-run ratios compare):
+same-run ratios compare), by wall time and by the process's CPU time (all its threads: less
+sensitive to other processes taking the cores, but blind to a core left idle):
 
 * ``FleetBatch.step`` — numpy actions drawn each step, Rust's next-step autoreset;
 * ``FleetEnv`` step loop — ``rand_action`` + ``step_and_maybe_reset``, the loop TorchRL's
@@ -112,11 +113,14 @@ def main() -> None:
             vmas_env, steps
         )
     times: dict[str, list[float]] = {k: [] for k in contenders}
+    cpu: dict[str, list[float]] = {k: [] for k in contenders}
     for run in contenders.values():  # warm-up
         run()
     for _ in range(args.runs):
         for name, run in contenders.items():
+            c = time.process_time()
             times[name].append(run())
+            cpu[name].append(time.process_time() - c)
     import tensordict
     import torchrl
 
@@ -126,12 +130,15 @@ def main() -> None:
         f"{platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}; "
         f"E = {e}, n = {n}, {args.threads} threads, {steps} steps a run, median of {args.runs}"
     )
-    print("| contender | agent-steps/s | ratio to raw FleetBatch (same run) |")
-    print("|---|---:|---:|")
-    base = statistics.median(times["FleetBatch.step (raw)"])
+    print("| contender | agent-steps/s | ratio to raw FleetBatch (same run) | ratio by CPU time |")
+    print("|---|---:|---:|---:|")
+    raw = "FleetBatch.step (raw)"
+    base, base_cpu = statistics.median(times[raw]), statistics.median(cpu[raw])
     for name, ts in times.items():
-        med = statistics.median(ts)
-        print(f"| {name} | {e * n * steps / med:,.0f} | {base / med:.2f} |")
+        med, med_cpu = statistics.median(ts), statistics.median(cpu[name])
+        print(
+            f"| {name} | {e * n * steps / med:,.0f} | {base / med:.2f} | {base_cpu / med_cpu:.2f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -94,6 +94,7 @@ METRICS: tuple[str, ...] = METRIC_NAMES
 #: A leaf's key as a tuple (a root leaf: one element).
 _Key = tuple[str, ...]
 _ACTION: _Key = (GROUP, "action")
+_OBS: _Key = (GROUP, "observation")
 _REWARD: _Key = (GROUP, "reward")
 _CPU = torch.device("cpu")
 # The block of every metric: (M, E, ..., 1), one leaf a row.
@@ -362,7 +363,8 @@ class FleetEnv(EnvBase):
         wake for these copies and compete with the batch's worker threads for the cores.
         """
         core = self._batch._core
-        np.copyto(dst[(GROUP, "observation")], core.obs)
+        if _OBS in dst:  # (a rollout may copy them itself)
+            np.copyto(dst[_OBS], core.obs)
         np.copyto(dst[(GROUP, "mask")], core.alive)
         np.copyto(dst[(GROUP, "terminated")][..., 0], terminated)
         np.copyto(dst[(GROUP, "truncated")][..., 0], truncated)
@@ -771,6 +773,9 @@ class _FastRollout:
         zeros = np.zeros(self.e, np.bool_)
         no = np.zeros((self.e, self.n), np.bool_)
         reset: tuple[np.ndarray, TensorDictBase] | None = None
+        # With two or more threads the batch's workers idle while Python copies a step.
+        split = b.num_threads > 1 and self.e > 1
+        helper, h = (_helper(), self.e // 2) if split else (None, 0)
         t = 0
         while True:
             if self.policy is None:
@@ -782,7 +787,15 @@ class _FastRollout:
             _, rew, term, trunc = b._step_buffers(action)
             done = core.done
             np.logical_or(env._ended, done, out=env._ended)
-            env._fill(self.next.at(t), rew, term, trunc, done)
+            step = self.next.at(t)
+            if split:  # the observations in halves, one on the helper thread
+                obs = step.pop(_OBS)
+                half = helper.submit(np.copyto, obs[h:], core.obs[h:])
+                np.copyto(obs[:h], core.obs[:h])
+                env._fill(step, rew, term, trunc, done)
+                half.result()
+            else:
+                env._fill(step, rew, term, trunc, done)
             t += 1
             if t == self.max_steps or (self.break_any and done.any()):
                 break
