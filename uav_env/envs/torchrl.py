@@ -52,6 +52,7 @@ import concurrent.futures
 import functools
 import inspect
 import math
+import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -698,14 +699,16 @@ class _Copies:
         done.result()
 
 
-_HELPER: concurrent.futures.ThreadPoolExecutor | None = None
+_HELPER: tuple[int, concurrent.futures.ThreadPoolExecutor] | None = None
 
 
 def _helper() -> concurrent.futures.ThreadPoolExecutor:
+    """The copies' helper thread (one per process: a forked child gets its own)."""
     global _HELPER
-    if _HELPER is None:
-        _HELPER = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="uav_env-copy")
-    return _HELPER
+    if _HELPER is None or _HELPER[0] != os.getpid():
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="uav_env-copy")
+        _HELPER = (os.getpid(), pool)
+    return _HELPER[1]
 
 
 class _FastRollout:
