@@ -3,15 +3,17 @@
 Random actions, E fleets × n drones, autoresets on. Every contender runs in the same process,
 alternated run by run, and the table gives the median of `--runs` timed runs after a warm-up
 with each one's ratio to raw ``FleetBatch`` in the same run (the machine is shared: only
-same-run ratios compare):
+same-run ratios compare), by wall time and by the process's CPU time (all its threads: less
+sensitive to other processes taking the cores, but blind to a core left idle):
 
 * ``FleetBatch.step`` — numpy actions drawn each step, Rust's next-step autoreset;
 * ``FleetEnv`` step loop — ``rand_action`` + ``step_and_maybe_reset``, the loop TorchRL's
   collectors run;
-* ``FleetEnv.rollout`` — the same through ``EnvBase.rollout`` (stacks the trajectory into
-  one contiguous tensordict at the end: a second copy of every step);
-* ``FleetEnv.rollout(return_contiguous=False)`` — TorchRL's lazy stack of the steps, no
-  second copy;
+* ``FleetEnv.rollout`` — ``env.rollout(steps, break_when_any_done=False)``: FleetEnv's fast
+  path, which writes each step straight into preallocated (E, T) arrays;
+* ``EnvBase.rollout`` — the same call through TorchRL's generic loop
+  (``EnvBase.rollout(env, ...)``: a tensordict per step, stacked at the end), what the fast
+  path returns the same data as;
 * VMAS ``simple_spread`` through TorchRL's ``VmasEnv`` (same E and n, CPU, continuous actions),
   if ``vmas`` is installed: a 2-D point-mass world integrated once a step, so a reference for
   the TorchRL overhead rather than the same work.
@@ -22,6 +24,7 @@ same-run ratios compare):
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import platform
 import statistics
@@ -30,6 +33,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from torchrl.envs import EnvBase
 
 import uav_env
 from uav_env.torchrl import FleetEnv
@@ -65,12 +69,12 @@ def torchrl_loop(env: torch.nn.Module, steps: int) -> Callable[[], float]:
     return run
 
 
-def torchrl_rollout(
-    env: torch.nn.Module, steps: int, contiguous: bool = True
-) -> Callable[[], float]:
+def torchrl_rollout(env: FleetEnv, steps: int, generic: bool = False) -> Callable[[], float]:
+    rollout = functools.partial(EnvBase.rollout, env) if generic else env.rollout
+
     def run() -> float:
         t = time.perf_counter()
-        env.rollout(steps, break_when_any_done=False, return_contiguous=contiguous)
+        rollout(steps, break_when_any_done=False)
         return time.perf_counter() - t
 
     return run
@@ -94,8 +98,8 @@ def main() -> None:
         "FleetEnv.rollout": torchrl_rollout(
             FleetEnv(e, n_agents=n, seed=0, num_threads=args.threads), steps
         ),
-        "FleetEnv.rollout(return_contiguous=False)": torchrl_rollout(
-            FleetEnv(e, n_agents=n, seed=0, num_threads=args.threads), steps, contiguous=False
+        "EnvBase.rollout (TorchRL's generic loop)": torchrl_rollout(
+            FleetEnv(e, n_agents=n, seed=0, num_threads=args.threads), steps, generic=True
         ),
     }
     if importlib.util.find_spec("vmas") is not None:
@@ -109,11 +113,14 @@ def main() -> None:
             vmas_env, steps
         )
     times: dict[str, list[float]] = {k: [] for k in contenders}
+    cpu: dict[str, list[float]] = {k: [] for k in contenders}
     for run in contenders.values():  # warm-up
         run()
     for _ in range(args.runs):
         for name, run in contenders.items():
+            c = time.process_time()
             times[name].append(run())
+            cpu[name].append(time.process_time() - c)
     import tensordict
     import torchrl
 
@@ -123,12 +130,15 @@ def main() -> None:
         f"{platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}; "
         f"E = {e}, n = {n}, {args.threads} threads, {steps} steps a run, median of {args.runs}"
     )
-    print("| contender | agent-steps/s | ratio to raw FleetBatch (same run) |")
-    print("|---|---:|---:|")
-    base = statistics.median(times["FleetBatch.step (raw)"])
+    print("| contender | agent-steps/s | ratio to raw FleetBatch (same run) | ratio by CPU time |")
+    print("|---|---:|---:|---:|")
+    raw = "FleetBatch.step (raw)"
+    base, base_cpu = statistics.median(times[raw]), statistics.median(cpu[raw])
     for name, ts in times.items():
-        med = statistics.median(ts)
-        print(f"| {name} | {e * n * steps / med:,.0f} | {base / med:.2f} |")
+        med, med_cpu = statistics.median(ts), statistics.median(cpu[name])
+        print(
+            f"| {name} | {e * n * steps / med:,.0f} | {base / med:.2f} | {base_cpu / med_cpu:.2f} |"
+        )
 
 
 if __name__ == "__main__":
