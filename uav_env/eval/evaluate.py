@@ -31,6 +31,7 @@ from uav_env.eval.experiments import (
     PAPER_FIGURES,
     Policy,
     Trace,
+    _ms,
     markdown_table,
     plot_scenario,
     run_metrics,
@@ -182,20 +183,14 @@ def grid_row(tr: Trace, n_agents: int) -> dict[str, str]:
         "n": str(n_agents),
         "planner": tr.planner,
         "converged": f"{int(m.converged.sum())}/{len(m.converged)}",
-        "t_c (s)": _ms_or_dash(m.t_c, 1),
+        "t_c (s)": _ms(m.t_c, 1),
         "err D_T (m)": f"{err['d_t_err']:.4f}",
-        "final E_F (m)": _ms_or_dash(m.final_e_f, 3),
-        "osc. std (m)": _ms_or_dash(m.oscillation, 3),
+        "final E_F (m)": _ms(m.final_e_f, 3),
+        "osc. std (m)": _ms(m.oscillation, 3),
         "collisions": f"{int(m.collisions.sum())}",
         "min d_min (m)": f"{np.nanmin(m.min_d_min):.2f}" if np.isfinite(m.min_d_min).any() else "—",
         "dead-band": f"{100 * m.in_dead_band.mean():.0f} %",
     }
-
-
-def _ms_or_dash(x: Any, digits: int) -> str:
-    x = np.asarray(x, float)
-    x = x[np.isfinite(x)]
-    return "—" if len(x) == 0 else f"{x.mean():.{digits}f} ± {x.std():.{digits}f}"
 
 
 @dataclass
