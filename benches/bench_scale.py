@@ -3,7 +3,8 @@
 For n = 3 … 192 (E = total / n fleets) and one fleet of 1024: `FleetBatch.step` agent-steps/s
 (random actions, default physics) and PSO agent-plans/s (`expert_actions("pso")` on the
 current observations, which are mid-flight after a warm-up). Median of `--runs` timed runs
-after a warm-up, on `--threads` threads. With linear total cost the per-agent rates stay flat.
+after a warm-up, on `--threads` threads, the sizes taking turns in each round. With linear
+total cost the per-agent rates stay flat.
 
     python benches/bench_scale.py [--total 3072] [--threads 2] [--runs 5] [--plot FILE.png]
 """
@@ -20,26 +21,31 @@ import numpy as np
 import uav_env
 
 
-def rates(n: int, fleets: int, threads: int, runs: int) -> tuple[float, float]:
-    b = uav_env.FleetBatch(fleets, n_agents=n, seed=0, num_threads=threads)
-    rng = np.random.default_rng(0)
-    acts = rng.uniform(-1, 1, (fleets, n, b.action_dim)).astype(np.float32)
-    agents = fleets * n
-    steps = max(5, int(150_000 / agents))
-    for _ in range(30):  # leave the start square: neighbours as in flight
-        b.step(b.expert_actions("pso"))
-    step_rates, plan_rates = [], []
-    for _ in range(runs):
+class Row:
+    """One fleet size: its batch, warmed up, and the rates measured so far."""
+
+    def __init__(self, n: int, fleets: int, threads: int) -> None:
+        self.n, self.fleets = n, fleets
+        self.b = uav_env.FleetBatch(fleets, n_agents=n, seed=0, num_threads=threads)
+        rng = np.random.default_rng(0)
+        self.acts = rng.uniform(-1, 1, (fleets, n, self.b.action_dim)).astype(np.float32)
+        self.agents = fleets * n
+        self.steps = max(5, int(150_000 / self.agents))
+        for _ in range(30):  # leave the start square: neighbours as in flight
+            self.b.step(self.b.expert_actions("pso"))
+        self.step_rates: list[float] = []
+        self.plan_rates: list[float] = []
+
+    def run(self) -> None:
         t = time.perf_counter()
-        for _ in range(steps):
-            b.step(acts)
-        step_rates.append(agents * steps / (time.perf_counter() - t))
-        plans = max(2, steps // 10)
+        for _ in range(self.steps):
+            self.b.step(self.acts)
+        self.step_rates.append(self.agents * self.steps / (time.perf_counter() - t))
+        plans = max(2, self.steps // 10)
         t = time.perf_counter()
         for _ in range(plans):
-            b.expert_actions("pso")
-        plan_rates.append(agents * plans / (time.perf_counter() - t))
-    return statistics.median(step_rates), statistics.median(plan_rates)
+            self.b.expert_actions("pso")
+        self.plan_rates.append(self.agents * plans / (time.perf_counter() - t))
 
 
 def main() -> None:
@@ -56,12 +62,19 @@ def main() -> None:
     )
     print("| n | fleets | agent-steps/s | PSO agent-plans/s | K (slots) |")
     print("|---:|---:|---:|---:|---:|")
+    # Every size runs once per round, the rounds one after the other: a slow spell of the
+    # machine then hits all sizes alike, and the medians compare across rows.
+    sizes = [(n, args.total // n) for n in args.sizes] + [(1024, 1)]
+    table = [Row(n, e, args.threads) for n, e in sizes]
+    for _ in range(args.runs):
+        for row in table:
+            row.run()
     rows = []
-    for n, e in [(n, args.total // n) for n in args.sizes] + [(1024, 1)]:
-        s, p = rates(n, e, args.threads, args.runs)
-        k = uav_env.FleetBatch(1, n_agents=n, num_threads=1).neighbour_slots
-        rows.append((n, e, s, p))
-        print(f"| {n} | {e} | {s:,.0f} | {p:,.0f} | {k} |", flush=True)
+    for row in table:
+        s, p = statistics.median(row.step_rates), statistics.median(row.plan_rates)
+        k = row.b.neighbour_slots
+        rows.append((row.n, row.fleets, s, p))
+        print(f"| {row.n} | {row.fleets} | {s:,.0f} | {p:,.0f} | {k} |", flush=True)
     base = next(r for r in rows if r[0] == 12)
     for n, _, s, p in rows:
         print(f"n = {n}: step cost per agent {base[2] / s:.2f}x n = 12's, plan {base[3] / p:.2f}x")
