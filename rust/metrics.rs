@@ -126,16 +126,16 @@ pub fn compute(
             }
         }
     } else {
+        // Every pair within l once (a no-op rebuild when observe indexed these positions).
         grid.build(pos, f.range);
-        for i in (0..n).filter(|&i| body[i]) {
-            grid.for_each_near(&pos[i], |j| {
-                if j > i && body[j] {
-                    let d = dist(&(pos[i] - pos[j]), planar);
-                    if d <= f.range {
-                        pair(i, j, d, &mut d_min, &mut collisions);
-                    }
+        for &(i, j) in grid.pairs(f.range) {
+            let (i, j) = (i as usize, j as usize);
+            if body[i] && body[j] {
+                let d = dist(&(pos[i] - pos[j]), planar);
+                if d <= f.range {
+                    pair(i, j, d, &mut d_min, &mut collisions);
                 }
-            });
+            }
         }
         if d_min.is_infinite() && live >= 2 {
             // No live pair within l: the nearest pair is farther; find it the long way (rare).

@@ -16,7 +16,7 @@ use crate::control::{self, PackCtrl};
 use crate::dynamics::{self, lanes_of, Pack, PackParams, RigidState, F, LANES};
 use crate::error::Result;
 use crate::metrics::{self, Metrics};
-use crate::neighbours::Grid;
+use crate::neighbours::{Grid, GRID_MIN, SCAN};
 use crate::observe::ObsLayout;
 use crate::params::{ActionMode, Airframe, Config, DroneParams, Timing};
 use crate::planner::{cost, LocalView, Neighbour, PlannerConfig};
@@ -85,6 +85,10 @@ pub struct Scratch {
     view: LocalView,
     candidates: Vec<(f64, usize)>,
     grid: Grid,
+    /// Per agent, how far its first neighbour search reaches (a hint, never a result).
+    reach: Vec<f64>,
+    /// The K nearest so far of the agent being observed (see [`nearest_heard`]).
+    best: [u128; SORTED_SLOTS_MAX],
     /// What the agents hear this step: the broadcast of `comm.latency` periods ago.
     heard_p: Vec<Vector3<f64>>,
     heard_v: Vec<Vector3<f64>>,
@@ -110,6 +114,8 @@ impl Scratch {
             },
             candidates: Vec::with_capacity(n),
             grid: Grid::default(),
+            reach: vec![f64::INFINITY; n],
+            best: [0; SORTED_SLOTS_MAX],
             heard_p: vec![Vector3::zeros(); n],
             heard_v: vec![Vector3::zeros(); n],
             heard_active: vec![false; n],
@@ -510,11 +516,124 @@ pub fn events(
     target.set_time(&cfg.target, clock.time, cfg.sim.plan_dt, rng);
 }
 
+/// Up to this many neighbour slots an agent keeps its K nearest in a sorted buffer as it meets
+/// them (one comparison rejects a candidate farther than the K-th so far); above it, it
+/// collects everyone in range and selects.
+const SORTED_SLOTS_MAX: usize = 8;
+
+/// An agent's first neighbour search reaches this much farther than its K-th nearest was a
+/// step earlier (neighbours move less than that in one period, as a rule).
+const REACH_SLACK: f64 = 1.25;
+
+/// A neighbour candidate (distance d, index j) as one integer that orders as (d, j) does:
+/// nearer first, ties by index. d passed `d ≤ l`, so it is finite and never −0 (a square root
+/// of a sum of squares), where its bits order exactly as `total_cmp` orders the values.
+#[inline]
+fn nearness(d: f64, j: usize) -> u128 {
+    (u128::from(d.to_bits()) << 64) | j as u128
+}
+
+fn from_nearness(c: u128) -> (f64, usize) {
+    (f64::from_bits((c >> 64) as u64), c as u64 as usize)
+}
+
 /// A standard normal draw from the comm model's counters (Box–Muller on two hashed uniforms).
 fn comm_gauss(key: u64, step: u64, link: u64, axis: u64) -> f64 {
     let u1 = rng::unit(key ^ 0x006e_6f69_7365, step, link, 2 * axis);
     let u2 = rng::unit(key ^ 0x006e_6f69_7365, step, link, 2 * axis + 1);
     (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// Who may be within `radius` of `p`: everyone in a small fleet (which [`observe`] does not
+/// index), else the grid's answer.
+#[inline(always)]
+fn candidates<'g>(grid: &'g mut Grid, n: usize, p: &Vector3<f64>, radius: f64) -> &'g [u32] {
+    if n < GRID_MIN {
+        &SCAN[..n]
+    } else {
+        grid.within(p, radius)
+    }
+}
+
+/// The K nearest neighbours agent i hears (SPEC §10: within range l of its position `pi`, not
+/// dropped this period), nearest first with ties broken by index, as (distance, index) into
+/// the scratch's `candidates`. The result depends neither on the grid's visiting order nor on
+/// the search radius tried first.
+fn nearest_heard(sh: &Shared, st: &FleetState, i: usize, pi: &Vector3<f64>, sc: &mut Scratch) {
+    let comm = &sh.cfg.comm;
+    let range = comm.range;
+    let step = st.clock.step_count as u64;
+    let k = sh.layout.slots;
+    let (hp, cand) = (&sc.heard_p, &mut sc.candidates);
+    // Whether j is heard within `radius`, at distance d. Written as "not within" so that a
+    // NaN distance is out of range; a lost message (per link, per period) hides the
+    // neighbour this period.
+    let heard = |j: usize, radius: f64| {
+        let d = metrics::dist(&(hp[j] - pi), sh.planar);
+        let lost = |j: usize| {
+            comm.dropout > 0.0 && rng::unit(st.rng.comm, step, i as u64, j as u64) < comm.dropout
+        };
+        (j != i && d <= radius && !lost(j)).then_some(d)
+    };
+    cand.clear();
+    if k > SORTED_SLOTS_MAX {
+        // Many slots: everyone in range, the K nearest selected in O(m), then sorted.
+        let nearest = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        for &j in candidates(&mut sc.grid, sh.n(), pi, range) {
+            if let Some(d) = heard(j as usize, range) {
+                cand.push((d, j as usize));
+            }
+        }
+        if cand.len() > k {
+            cand.select_nth_unstable_by(k - 1, nearest);
+            cand.truncate(k);
+        }
+        cand.sort_unstable_by(nearest);
+        return;
+    }
+    // Few slots (the default K ≤ 6). In a fleet large enough for the grid, search first within
+    // the reach that held the K nearest last step (a little more): if K neighbours are found
+    // there, nobody farther can be among the K nearest; if not, search the whole range l.
+    let hinted = sh.n() >= GRID_MIN;
+    let mut radius = if hinted {
+        sc.reach[i].min(range)
+    } else {
+        range
+    };
+    // The K nearest so far, in order: `best[..kept]`.
+    let best = &mut sc.best;
+    let mut kept;
+    loop {
+        kept = 0;
+        for &j in candidates(&mut sc.grid, sh.n(), pi, radius) {
+            let Some(d) = heard(j as usize, radius) else {
+                continue;
+            };
+            let c = nearness(d, j as usize);
+            if kept == k && (k == 0 || c >= best[k - 1]) {
+                continue;
+            }
+            // One step of an insertion sort; when full, the worst falls off the end.
+            let mut at = kept.min(k - 1);
+            while at > 0 && c < best[at - 1] {
+                best[at] = best[at - 1];
+                at -= 1;
+            }
+            best[at] = c;
+            kept += usize::from(kept < k);
+        }
+        if kept == k || radius >= range {
+            break;
+        }
+        radius = range;
+    }
+    if hinted {
+        sc.reach[i] = match best[..kept].last() {
+            Some(&c) if kept == k => REACH_SLACK * from_nearness(c).0,
+            _ => range,
+        };
+    }
+    cand.extend(best[..kept].iter().map(|&c| from_nearness(c)));
 }
 
 /// Agent i's local view into the scratch view: its own state relative to the target, and the
@@ -527,34 +646,8 @@ fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch) {
     let rigid = &st.drones.rigid;
     let pi = rigid[i].p;
     let vi = rigid[i].v;
-    let range = comm.range;
     let step = st.clock.step_count as u64;
-    let (hp, cand) = (&scratch.heard_p, &mut scratch.candidates);
-    cand.clear();
-    scratch.grid.for_each_near(&pi, |j| {
-        if j == i {
-            return;
-        }
-        let d = metrics::dist(&(hp[j] - pi), sh.planar);
-        // A lost message (per link, per period) hides the neighbour this period.
-        let lost =
-            comm.dropout > 0.0 && rng::unit(st.rng.comm, step, i as u64, j as u64) < comm.dropout;
-        if d <= range && !lost {
-            cand.push((d, j));
-        }
-    });
-    // Nearest first; ties broken by index so the order is deterministic (and independent of
-    // the grid's visiting order). Only the K nearest are kept: select them in O(m) first, so a
-    // dense swarm does not pay a full sort of everyone in range.
-    let nearest = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-    let k = sh.layout.slots;
-    if cand.len() > k {
-        if k > 0 {
-            cand.select_nth_unstable_by(k - 1, nearest);
-        }
-        cand.truncate(k);
-    }
-    cand.sort_unstable_by(nearest);
+    nearest_heard(sh, st, i, &pi, scratch);
     let v = &mut scratch.view;
     let target = &st.world.target;
     v.to_target = target.position - pi;
@@ -563,7 +656,7 @@ fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch) {
     v.target_distance = sh.cfg.geometry.target_distance;
     v.last_h = st.cmd.last_h[i];
     v.neighbours.clear();
-    for &(_, j) in cand.iter().take(sh.layout.slots) {
+    for &(_, j) in &scratch.candidates {
         let mut rel_pos = scratch.heard_p[j] - pi;
         if comm.range_noise > 0.0 {
             let link = (i * n + j) as u64;
@@ -605,7 +698,9 @@ pub fn observe(
             }
         }
     }
-    scratch.grid.build(&scratch.heard_p, sh.cfg.comm.range);
+    if sh.n() >= GRID_MIN {
+        scratch.grid.build(&scratch.heard_p, sh.cfg.comm.range);
+    }
     for i in 0..sh.n() {
         build_view(sh, st, i, scratch);
         let row = &mut obs[i * o_dim..(i + 1) * o_dim];
@@ -948,6 +1043,63 @@ mod tests {
             "fails in the step holding t = 0.2"
         );
         assert_eq!(s.cmd.reference[0], s.drones.rigid[0].p);
+    }
+
+    /// Each agent's neighbour slots, as (x_j − x_i) rounded to f32 like the observation.
+    fn slots_of(sh: &Shared, obs: &[f32], i: usize) -> Vec<[f32; 3]> {
+        let row = &obs[i * sh.obs_dim()..(i + 1) * sh.obs_dim()];
+        (0..sh.layout.slots)
+            .map(|k| &row[sh.layout.slot_offset(k)..])
+            .take_while(|slot| slot[ObsLayout::SLOT_VALID] == 1.0)
+            .map(|slot| [slot[0], slot[1], slot[2]])
+            .collect()
+    }
+
+    #[test]
+    fn observe_keeps_the_k_nearest_by_distance_then_index_whatever_the_scratch_holds() {
+        // 48 agents on a 1 m lattice (distances tie exactly: 1, √2, 2, …), then the lattice
+        // stretched 2.5×, so that the reach remembered from the first step holds fewer than K:
+        // the stretched step must match a fresh scratch and a brute-force search.
+        for slots in [0, 3, 6, 12] {
+            let mut cfg = scenario::config("fixed_target", 48).unwrap();
+            cfg.geometry.neighbour_slots = Some(slots);
+            let sh = Shared::new(cfg).unwrap();
+            let (mut st, _) = fleet(&sh, 0);
+            let (n, z, o) = (sh.n(), sh.cfg.sim.altitude, sh.obs_dim());
+            let mut warm = Scratch::new(n, slots);
+            let (mut obs, mut cost, mut band) = (vec![0.0; n * o], vec![0.0; n], vec![false; n]);
+            for spacing in [1.0, 2.5] {
+                for (k, r) in st.drones.rigid.iter_mut().enumerate() {
+                    // Indices not in lattice order, so ties are not broken by visiting order.
+                    let cell = (k * 7) % n;
+                    r.p = Vector3::new((cell % 8) as f64, (cell / 8) as f64, 0.0) * spacing;
+                    r.p.z = z;
+                }
+                observe(&sh, &st, &mut obs, &mut cost, &mut band, &mut warm);
+                let mut fresh_obs = vec![0.0; n * o];
+                let mut fresh = Scratch::new(n, slots);
+                observe(&sh, &st, &mut fresh_obs, &mut cost, &mut band, &mut fresh);
+                assert_eq!(obs, fresh_obs, "K = {slots}, spacing {spacing}");
+                let p: Vec<_> = st.drones.rigid.iter().map(|r| r.p).collect();
+                for i in 0..n {
+                    let mut want: Vec<(f64, usize)> = (0..n)
+                        .filter(|&j| j != i)
+                        .map(|j| ((p[j] - p[i]).xy().norm(), j))
+                        .filter(|(d, _)| *d <= sh.cfg.comm.range)
+                        .collect();
+                    want.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    let want: Vec<[f32; 3]> = want
+                        .iter()
+                        .take(slots)
+                        .map(|&(_, j)| {
+                            let r = p[j] - p[i];
+                            [r.x as f32, r.y as f32, r.z as f32]
+                        })
+                        .collect();
+                    assert_eq!(slots_of(&sh, &obs, i), want, "K = {slots}, agent {i}");
+                }
+            }
+        }
     }
 
     #[test]
