@@ -3,10 +3,7 @@ and the general training script."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +11,9 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-import torch
+
+# The training tests' helpers: quiet warnings and one torch thread, and importing a script.
+from test_training import _quiet, _script  # noqa: F401
 
 import uav_env
 from uav_env.errors import ConfigError, ShapeError
@@ -30,24 +29,6 @@ from uav_env.learn.policies import (
     shipped_policy_info,
     shipped_policy_path,
 )
-
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-
-
-@pytest.fixture(autouse=True)
-def _quiet() -> None:
-    warnings.filterwarnings("ignore", message=".*infinity.*")
-    torch.set_num_threads(1)
-
-
-def _script(name: str):
-    sys.path.insert(0, str(EXAMPLES))
-    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.mark.parametrize("which", list(SHIPPED_POLICIES))

@@ -35,6 +35,9 @@ def _quiet() -> None:
 
 
 def _script(name: str):
+    """Import examples/<name>.py (scripts import each other, e.g. train_ppo)."""
+    if str(EXAMPLES) not in sys.path:
+        sys.path.insert(0, str(EXAMPLES))
     spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
