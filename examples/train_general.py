@@ -81,32 +81,60 @@ def mixture(args: argparse.Namespace) -> list[dict[str, Any]]:
     return parts
 
 
+def own_errors(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per row of observations (N, O): the target error |‖P_d − x_i‖ − d_p| (N,), the
+    neighbour errors |‖x_j − x_i‖ − d_ij| (N, K), the neighbour distances (N, K) and the
+    alive·valid mask of the slots (N, K)."""
+    r_t = np.linalg.norm(obs[:, _OWN["target_offset"]], axis=1)
+    e_t = np.abs(r_t - obs[:, _OWN["target_distance"]][:, 0])
+    k = (obs.shape[1] - OWN_DIM) // SLOT_DIM
+    s = obs[:, OWN_DIM:].reshape(len(obs), k, SLOT_DIM)
+    mask = (s[..., _SLOT["alive"]] * s[..., _SLOT["valid"]])[..., 0] > 0
+    dist = np.linalg.norm(s[..., _SLOT["rel_pos"]], axis=2)
+    e_j = np.abs(dist - s[..., _SLOT["desired"]][..., 0])
+    return e_t, e_j, dist, mask
+
+
 def in_band(obs: np.ndarray, tol: float = 0.1) -> np.ndarray:
     """Per row of observations (N, O): whether the agent's own errors are all within `tol` —
     |‖P_d − x_i‖ − d_p| and |‖x_j − x_i‖ − d_ij| for every valid, live neighbour slot (the
     per-agent form of the convergence band of SPEC §7)."""
-    dist = np.linalg.norm(obs[:, _OWN["target_offset"]], axis=1)
-    e_t = dist - obs[:, _OWN["target_distance"]][:, 0]
-    ok = np.abs(e_t) <= tol
-    k = (obs.shape[1] - OWN_DIM) // SLOT_DIM
-    if k:
-        s = obs[:, OWN_DIM:].reshape(len(obs), k, SLOT_DIM)
-        mask = (s[..., _SLOT["alive"]] * s[..., _SLOT["valid"]])[..., 0] > 0
-        e_j = np.linalg.norm(s[..., _SLOT["rel_pos"]], axis=2) - s[..., _SLOT["desired"]][..., 0]
-        ok &= ~(mask & (np.abs(e_j) > tol)).any(axis=1)
-    return ok
+    e_t, e_j, _, mask = own_errors(obs)
+    return (e_t <= tol) & ~(mask & (e_j > tol)).any(axis=1)
 
 
 class BandBonus(VecEnvWrapper):
-    """Adds `bonus` to the reward of every agent whose errors are all inside the convergence
-    band after the step (:func:`in_band`; for a slot whose episode just ended, judged on its
-    terminal observation). The paper's t_c counts from the moment the whole fleet is inside
-    and stays; −Λ alone pays little for the last few centimetres, this pays for being there."""
+    """Reward shaping on the agent's own observation after the step (for a slot whose episode
+    just ended, judged on its terminal observation):
 
-    def __init__(self, venv: Any, bonus: float, tol: float = 0.1) -> None:
+    - ``bonus`` for every agent whose errors are all inside the convergence band (0.1 m,
+      :func:`in_band`). The paper's t_c counts from the moment the whole fleet is inside and
+      stays; −Λ alone pays little for the last few centimetres, this pays for being there.
+    - ``precise_bonus`` more inside ``precise_tol``: the oscillation metric is the std of D_T
+      after t_c, mostly the tail of the approach inside the band, so it pays for getting
+      from the band's edge to the ring quickly.
+    - ``proximity`` · Σ_j max(0, 1 − d_j / ``margin``) over live, valid neighbours: a
+      gradient before the collision penalty's cliff (drones crossing on the way to the ring).
+    """
+
+    def __init__(
+        self,
+        venv: Any,
+        bonus: float,
+        tol: float = 0.1,
+        *,
+        precise_bonus: float = 0.0,
+        precise_tol: float = 0.02,
+        proximity: float = 0.0,
+        margin: float = 0.8,
+    ) -> None:
         super().__init__(venv)
         self.bonus = float(bonus)
         self.tol = float(tol)
+        self.precise_bonus = float(precise_bonus)
+        self.precise_tol = float(precise_tol)
+        self.proximity = float(proximity)
+        self.margin = float(margin)
 
     def reset(self) -> Any:
         return self.venv.reset()
@@ -121,7 +149,17 @@ class BandBonus(VecEnvWrapper):
                 if term is not None:
                     judged[i] = term
         active = np.fromiter((i.get("active", True) for i in infos), bool, len(infos))
-        rew = rew + self.bonus * (in_band(judged, self.tol) & active)
+        e_t, e_j, dist, mask = own_errors(judged)
+        shaped = np.zeros(len(rew))
+        if self.bonus:
+            shaped += self.bonus * ((e_t <= self.tol) & ~(mask & (e_j > self.tol)).any(axis=1))
+        if self.precise_bonus:
+            tight = (e_t <= self.precise_tol) & ~(mask & (e_j > self.precise_tol)).any(axis=1)
+            shaped += self.precise_bonus * tight
+        if self.proximity:
+            near = np.clip(1.0 - dist / self.margin, 0.0, None) * mask
+            shaped -= self.proximity * near.sum(axis=1)
+        rew = rew + shaped * active
         return obs, rew.astype(np.float32), done, infos
 
 
@@ -170,7 +208,19 @@ def build_general_env(
     raw = MixedVecEnv(envs)
     timer = EnvTimer(raw)
     norm_obs = hp["extractor"] != "formation"
-    shaped: Any = BandBonus(timer, args.band_bonus) if args.band_bonus else timer
+    shaping = args.band_bonus or args.precise_bonus or args.proximity_penalty
+    shaped: Any = (
+        BandBonus(
+            timer,
+            args.band_bonus,
+            precise_bonus=args.precise_bonus,
+            precise_tol=args.precise_tol,
+            proximity=args.proximity_penalty,
+            margin=args.proximity_margin,
+        )
+        if shaping
+        else timer
+    )
     env = VecNormalize(VecMonitor(shaped), norm_obs=norm_obs, norm_reward=True, gamma=hp["gamma"])
     return env, timer, raw, parts
 
@@ -241,6 +291,24 @@ def main(argv: list[str] | None = None) -> int:
         help="reward per step for an agent whose errors are all within 0.1 m (0: off)",
     )
     p.add_argument(
+        "--precise-bonus",
+        type=float,
+        default=0.0,
+        help="further reward per step for an agent whose errors are all within --precise-tol",
+    )
+    p.add_argument(
+        "--precise-tol", type=float, default=0.02, help="tolerance of --precise-bonus, m"
+    )
+    p.add_argument(
+        "--proximity-penalty",
+        type=float,
+        default=0.0,
+        help="per step, times Σ max(0, 1 − d_j / --proximity-margin) over the neighbours",
+    )
+    p.add_argument(
+        "--proximity-margin", type=float, default=0.8, help="distance where it starts, m"
+    )
+    p.add_argument(
         "--warmup-timesteps",
         type=int,
         default=0,
@@ -283,6 +351,10 @@ def main(argv: list[str] | None = None) -> int:
             "agent_slots": raw.num_envs,
             "per_term_reward": args.per_term_reward,
             "band_bonus": args.band_bonus,
+            "precise_bonus": args.precise_bonus,
+            "precise_tol": args.precise_tol,
+            "proximity_penalty": args.proximity_penalty,
+            "proximity_margin": args.proximity_margin,
         },
         "config": parse_config(args.config),
         "warmup": None

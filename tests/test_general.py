@@ -204,3 +204,53 @@ def test_paper_flies_the_shipped_policy_at_any_n(
     assert main(["paper", "--planners", "pso", "ppo", "--policy", "nope", "--out", out, *args]) == 0
     assert "no shipped policy 'nope'" in capsys.readouterr().err
     assert "| ppo |" not in (tmp_path / "p" / "report.md").read_text()
+
+
+def _train_tiny(out: Path, seed: int) -> dict[str, np.ndarray]:
+    """Two PPO updates of the general recipe on a small mixture, every shaping term on."""
+    mod = _script("train_general")
+    args = [
+        "--seed",
+        str(seed),
+        "--scenarios",
+        "fixed_target",
+        "member_failure",
+        "--n-list",
+        "2",
+        "4",
+        "--slots-per-part",
+        "8",
+        "--n-steps",
+        "16",
+        "--batch-size",
+        "128",
+        "--n-epochs",
+        "2",
+        "--timesteps",
+        "600",
+        "--precise-bonus",
+        "0.05",
+        "--proximity-penalty",
+        "0.5",
+        "--eval-freq",
+        "0",
+        "--checkpoint-freq",
+        "0",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
+    assert mod.main(args) == 0
+    pol = load_policy(out / "final_model.zip")
+    return {k: v.detach().clone().numpy() for k, v in pol.policy.state_dict().items()}
+
+
+def test_train_general_is_repeatable_bit_for_bit(tmp_path: Path) -> None:
+    # The shipped policy's metadata records its command: the same command must give the same
+    # weights (seeded env streams, seeded torch, one torch thread).
+    a = _train_tiny(tmp_path / "a", seed=3)
+    b = _train_tiny(tmp_path / "b", seed=3)
+    c = _train_tiny(tmp_path / "c", seed=4)
+    assert a.keys() == b.keys()
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert any(not np.array_equal(a[k], c[k]) for k in a)
