@@ -115,6 +115,9 @@ class BandBonus(VecEnvWrapper):
       from the band's edge to the ring quickly.
     - ``proximity`` · Σ_j max(0, 1 − d_j / ``margin``) over live, valid neighbours: a
       gradient before the collision penalty's cliff (drones crossing on the way to the ring).
+    - ``band_speed`` · ‖v_i‖ (m/s) for an agent inside the band: arriving fast overshoots
+      the ring (the policy commands several times the remaining error to beat the
+      controller's lag), and the overshoot inside the band is the oscillation after t_c.
     """
 
     def __init__(
@@ -127,6 +130,7 @@ class BandBonus(VecEnvWrapper):
         precise_tol: float = 0.02,
         proximity: float = 0.0,
         margin: float = 0.8,
+        band_speed: float = 0.0,
     ) -> None:
         super().__init__(venv)
         self.bonus = float(bonus)
@@ -135,6 +139,7 @@ class BandBonus(VecEnvWrapper):
         self.precise_tol = float(precise_tol)
         self.proximity = float(proximity)
         self.margin = float(margin)
+        self.band_speed = float(band_speed)
 
     def reset(self) -> Any:
         return self.venv.reset()
@@ -151,8 +156,12 @@ class BandBonus(VecEnvWrapper):
         active = np.fromiter((i.get("active", True) for i in infos), bool, len(infos))
         e_t, e_j, dist, mask = own_errors(judged)
         shaped = np.zeros(len(rew))
+        band = (e_t <= self.tol) & ~(mask & (e_j > self.tol)).any(axis=1)
         if self.bonus:
-            shaped += self.bonus * ((e_t <= self.tol) & ~(mask & (e_j > self.tol)).any(axis=1))
+            shaped += self.bonus * band
+        if self.band_speed:
+            speed = np.linalg.norm(judged[:, _OWN["velocity"]], axis=1)
+            shaped -= self.band_speed * speed * band
         if self.precise_bonus:
             tight = (e_t <= self.precise_tol) & ~(mask & (e_j > self.precise_tol)).any(axis=1)
             shaped += self.precise_bonus * tight
@@ -208,7 +217,9 @@ def build_general_env(
     raw = MixedVecEnv(envs)
     timer = EnvTimer(raw)
     norm_obs = hp["extractor"] != "formation"
-    shaping = args.band_bonus or args.precise_bonus or args.proximity_penalty
+    shaping = (
+        args.band_bonus or args.precise_bonus or args.proximity_penalty or args.band_speed_penalty
+    )
     shaped: Any = (
         BandBonus(
             timer,
@@ -217,6 +228,7 @@ def build_general_env(
             precise_tol=args.precise_tol,
             proximity=args.proximity_penalty,
             margin=args.proximity_margin,
+            band_speed=args.band_speed_penalty,
         )
         if shaping
         else timer
@@ -309,6 +321,12 @@ def main(argv: list[str] | None = None) -> int:
         "--proximity-margin", type=float, default=0.8, help="distance where it starts, m"
     )
     p.add_argument(
+        "--band-speed-penalty",
+        type=float,
+        default=0.0,
+        help="per step and m/s of speed, for an agent whose errors are all within 0.1 m",
+    )
+    p.add_argument(
         "--warmup-timesteps",
         type=int,
         default=0,
@@ -355,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
             "precise_tol": args.precise_tol,
             "proximity_penalty": args.proximity_penalty,
             "proximity_margin": args.proximity_margin,
+            "band_speed_penalty": args.band_speed_penalty,
         },
         "config": parse_config(args.config),
         "warmup": None
