@@ -1,9 +1,16 @@
 """Throughput of FleetBatch.step from Python: agent-steps/s and drone-substeps/s.
 
 Default physics (sim_dt = 5 ms, 20 substeps per 0.1 s step), random actions, observations and
-rewards computed. Median of 5 timed runs after a warm-up.
+rewards computed. Median of 5 timed runs after a warm-up. The header names the SIMD kernel that
+ran (`UAV_ENV_SIMD=baseline|avx2|avx512` forces one).
 
     python benches/bench_core.py [--fleets 1 64 1024 4096] [--threads 1 2] [--runs 5]
+    python benches/bench_core.py --vmas   # FleetBatch 1024 x 3 against VMAS simple_spread
+
+`--vmas` times `FleetBatch` (1024 fleets x 3, 2 threads) and VMAS `simple_spread` on the CPU
+(4096 envs x 3 agents, torch on 2 threads) in the same process, alternating one run of each
+`--runs` times, and reports the medians and their ratio (the machine is shared: only same-run
+ratios compare).
 """
 
 from __future__ import annotations
@@ -37,6 +44,68 @@ def measure(fleets: int, threads: int, n_agents: int, runs: int, scenario: str) 
     return statistics.median(rates)
 
 
+class Timed:
+    """One side of a comparison: `run()` returns agent-steps/s of one timed run."""
+
+    def __init__(self, step: object, agents_per_step: int, steps: int) -> None:
+        self.step, self.agents, self.steps = step, agents_per_step, steps
+        for _ in range(max(3, steps // 5)):
+            step()
+
+    def run(self) -> float:
+        t = time.perf_counter()
+        for _ in range(self.steps):
+            self.step()
+        return self.agents * self.steps / (time.perf_counter() - t)
+
+
+def uav_side(fleets: int, threads: int, n_agents: int) -> Timed:
+    b = uav_env.FleetBatch(fleets, "fixed_target", n_agents=n_agents, seed=0, num_threads=threads)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (fleets, n_agents, b.action_dim)).astype(np.float32)
+    return Timed(
+        lambda: b.step(acts), fleets * n_agents, max(10, int(1_500_000 / (fleets * n_agents)))
+    )
+
+
+def vmas_side(num_envs: int, n_agents: int, threads: int) -> tuple[Timed, str]:
+    import torch
+    import vmas
+
+    torch.set_num_threads(threads)
+    env = vmas.make_env(
+        "simple_spread",
+        num_envs=num_envs,
+        device="cpu",
+        continuous_actions=True,
+        n_agents=n_agents,
+        seed=0,
+    )
+    env.reset()
+    g = torch.Generator().manual_seed(0)
+    acts = [torch.rand(num_envs, 2, generator=g) * 2 - 1 for _ in range(n_agents)]
+    side = Timed(
+        lambda: env.step(acts), num_envs * n_agents, max(10, 1_500_000 // (num_envs * n_agents))
+    )
+    return side, f"vmas {vmas.__version__}, torch {torch.__version__}"
+
+
+def compare_vmas(runs: int) -> None:
+    ours = uav_side(1024, 2, 3)
+    theirs, versions = vmas_side(4096, 3, 2)
+    a, b = [], []
+    for _ in range(runs):  # alternate, so drifts in machine load hit both sides alike
+        a.append(ours.run())
+        b.append(theirs.run())
+    ma, mb = statistics.median(a), statistics.median(b)
+    print(f"# {versions}; medians of {runs} alternating runs")
+    print("| what | agent-steps/s | ratio to VMAS |")
+    print("|---|---:|---:|")
+    print(f"| FleetBatch 1024 x 3, 2 threads, fixed_target | {ma:,.0f} | **{ma / mb:.2f}x** |")
+    print(f"| VMAS simple_spread 4096 x 3, CPU, torch 2 threads | {mb:,.0f} | 1x |")
+    print(f"# runs: ours {[round(x) for x in a]}, vmas {[round(x) for x in b]}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fleets", type=int, nargs="+", default=[1, 64, 1024, 4096])
@@ -44,13 +113,17 @@ def main() -> None:
     ap.add_argument("--n-agents", type=int, default=3)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--scenario", default="fixed_target")
+    ap.add_argument("--vmas", action="store_true", help="1024 x 3 on 2 threads against VMAS")
     args = ap.parse_args()
     sub = uav_env.FleetBatch(1).substeps
     print(
         f"# uav_env {uav_env.__version__}, {platform.processor() or platform.machine()}, "
-        f"{time.strftime('%Y-%m-%d')}, scenario={args.scenario}, n={args.n_agents}, "
-        f"{sub} substeps/step"
+        f"simd={uav_env.simd_level()}, {time.strftime('%Y-%m-%d')}, scenario={args.scenario}, "
+        f"n={args.n_agents}, {sub} substeps/step"
     )
+    if args.vmas:
+        compare_vmas(args.runs)
+        return
     print("| fleets | threads | agent-steps/s | drone-substeps/s |")
     print("|---:|---:|---:|---:|")
     for e in args.fleets:

@@ -18,7 +18,7 @@ use crate::metrics::Metrics;
 use crate::outputs::{final_info_dim, Dims, FleetOut, Outputs, N_METRICS};
 use crate::params::{ActionMode, Config, DroneParams};
 use crate::planner::{self, LocalView, Planner, PlannerKind};
-use crate::stages::{self, Scratch, Shared};
+use crate::stages::{self, Flight, Scratch, Shared};
 use crate::state::FleetState;
 
 pub use crate::state::Status;
@@ -153,9 +153,15 @@ impl Fleet {
 
     /// One env step of this fleet (actions already validated), with autoreset.
     pub fn step(&mut self, sh: &Shared, actions: &[f32], mode: AutoReset) {
+        step_group(sh, std::slice::from_mut(self), &[actions], mode);
+    }
+
+    /// The stages before integrate (act, disturb); `false` when the fleet starts a new episode
+    /// instead of stepping (its episode ended and autoreset is `NextStep`).
+    fn step_begin(&mut self, sh: &Shared, actions: &[f32], mode: AutoReset) -> bool {
         if self.state.clock.done && mode == AutoReset::NextStep {
             self.reset(sh);
-            return;
+            return false;
         }
         let st = &mut self.state;
         let sc = &mut self.scratch;
@@ -170,14 +176,24 @@ impl Fleet {
             &mut st.world.gusts,
             &mut st.rng.disturbance,
         );
-        stages::integrate(
-            sh,
-            &mut st.drones,
-            &self.params,
-            &st.cmd,
-            &st.world,
-            &mut sc.flying,
-        );
+        true
+    }
+
+    /// What the integrate stage reads and writes of this fleet.
+    fn flight(&mut self) -> Flight<'_> {
+        let st = &mut self.state;
+        Flight {
+            drones: &mut st.drones,
+            params: &self.params,
+            cmd: &st.cmd,
+            world: &st.world,
+        }
+    }
+
+    /// The stages after integrate: events → broadcast → observe → metrics → reward →
+    /// terminate, and a same-step reset.
+    fn step_end(&mut self, sh: &Shared, mode: AutoReset) {
+        let st = &mut self.state;
         stages::events(
             sh,
             &mut st.clock,
@@ -378,6 +394,44 @@ pub fn thread_pool(num_threads: Option<usize>) -> Result<Option<rayon::ThreadPoo
         .map_err(|e| Error::config(format!("cannot start {threads} threads: {e}")))
 }
 
+/// Fleets stepped together: their flying drones share SIMD packs in the integrate stage.
+/// `8 / gcd(n, 8)` fleets hold a whole number of 8-lane packs (24 drones at n = 3); the
+/// grouping changes no result (lanes never mix, see `stages::integrate`).
+pub fn group_size(n: usize) -> usize {
+    let (mut a, mut b) = (n.max(1), GROUP_MAX);
+    while b != 0 {
+        (a, b) = (b, a % b);
+    }
+    GROUP_MAX / a
+}
+
+/// The most fleets in a group.
+const GROUP_MAX: usize = 8;
+
+/// One env step of up to [`GROUP_MAX`] fleets, `actions[k]` for `fleets[k]`: each fleet's
+/// stages up to integrate, one integrate for all of them, then each fleet's remaining stages.
+pub fn step_group(sh: &Shared, fleets: &mut [Fleet], actions: &[&[f32]], mode: AutoReset) {
+    assert!(fleets.len() <= GROUP_MAX && actions.len() == fleets.len());
+    let mut go = [false; GROUP_MAX];
+    for (k, fl) in fleets.iter_mut().enumerate() {
+        go[k] = fl.step_begin(sh, actions[k], mode);
+    }
+    {
+        let len = fleets.len();
+        let mut it = fleets.iter_mut().enumerate();
+        let mut flights: [Option<Flight<'_>>; GROUP_MAX] = std::array::from_fn(|_| {
+            let (k, fl) = it.next()?;
+            go[k].then(|| fl.flight())
+        });
+        stages::integrate(sh, &mut flights[..len]);
+    }
+    for (k, fl) in fleets.iter_mut().enumerate() {
+        if go[k] {
+            fl.step_end(sh, mode);
+        }
+    }
+}
+
 /// The most memory a batch may take, bytes (see [`Batch::memory_estimate`]): 64 GiB.
 pub const MAX_BATCH_BYTES: usize = 64 << 30;
 
@@ -541,12 +595,32 @@ impl Batch {
     where
         G: Fn(&Shared, &mut Fleet, &mut FleetOut<'_>) + Sync,
     {
+        self.for_groups(out, chunk, 1, |sh, fleets, outs| {
+            for (fl, o) in fleets.iter_mut().zip(outs.iter_mut()) {
+                f(sh, fl, o);
+            }
+        })
+    }
+
+    /// [`Batch::for_each`] on groups of `group` consecutive fleets (the last may be shorter).
+    fn for_groups<G>(
+        &mut self,
+        out: &mut Outputs<'_>,
+        chunk: usize,
+        group: usize,
+        f: G,
+    ) -> Result<()>
+    where
+        G: Fn(&Shared, &mut [Fleet], &mut [FleetOut<'_>]) + Sync,
+    {
         let e = self.fleets.len();
         let d = self.dims();
         let mut outs = out.split(e, d);
         let sh = &self.shared;
         let interrupt = self.interrupt;
         let pool = self.pool.as_ref();
+        // Whole groups per chunk, so a group is never split by an interruption check.
+        let chunk = chunk.max(group).div_ceil(group).saturating_mul(group);
         for (k, (fleets, outs)) in self
             .fleets
             .chunks_mut(chunk)
@@ -559,13 +633,13 @@ impl Batch {
             match pool {
                 Some(pool) if fleets.len() >= MIN_PARALLEL_FLEETS => pool.install(|| {
                     fleets
-                        .par_iter_mut()
-                        .zip(outs.par_iter_mut())
-                        .with_min_len(2)
+                        .par_chunks_mut(group)
+                        .zip(outs.par_chunks_mut(group))
+                        .with_min_len(2usize.div_ceil(group))
                         .for_each(|(fl, o)| f(sh, fl, o));
                 }),
                 _ => {
-                    for (fl, o) in fleets.iter_mut().zip(outs.iter_mut()) {
+                    for (fl, o) in fleets.chunks_mut(group).zip(outs.chunks_mut(group)) {
                         f(sh, fl, o);
                     }
                 }
@@ -650,11 +724,23 @@ impl Batch {
         let mode = self.autoreset;
         let per = self.shared.n() * self.shared.act_dim;
         let same = mode == AutoReset::SameStep;
-        self.for_each_mut(out, "step", |sh, fl, o| {
-            let e = fl.index as usize;
-            fl.step(sh, &actions[e * per..(e + 1) * per], mode);
-            fl.emit(o, same && fl.state.clock.done);
-        })
+        let chunk = self.chunk(self.step_work());
+        let group = group_size(self.shared.n());
+        let r = self.for_groups(out, chunk, group, |sh, fleets, outs| {
+            let mut acts: [&[f32]; GROUP_MAX] = [&[]; GROUP_MAX];
+            for (a, fl) in acts.iter_mut().zip(fleets.iter()) {
+                let e = fl.index as usize;
+                *a = &actions[e * per..(e + 1) * per];
+            }
+            step_group(sh, fleets, &acts[..fleets.len()], mode);
+            for (fl, o) in fleets.iter_mut().zip(outs.iter_mut()) {
+                fl.emit(o, same && fl.state.clock.done);
+            }
+        });
+        if r.is_err() {
+            self.poison("the last step was interrupted part-way");
+        }
+        r
     }
 
     /// The named expert's actions [E, n, A] for the current observations, drawn from each

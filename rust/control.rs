@@ -6,32 +6,33 @@
 //! saturations, the quaternion sign flip) are lane-wise selects.
 
 use nalgebra::{Quaternion, Vector3, Vector4};
-use wide::{CmpGt, CmpLt};
 
-use crate::dynamics::{lanes_of, Pack, PackWrench, RigidState, Wrench, F};
+use crate::dynamics::{lanes_of, Pack, PackWrench, RigidState, Wrench};
 use crate::params::{DroneParams, Gains, G};
+use crate::simd::{array, Lanes, X2};
 
 /// The per-drone constants of the controller and mixer, packed.
 #[derive(Debug, Clone, Copy)]
-pub struct PackCtrl {
-    pub mass: F,
-    pub thrust_max: F,
-    pub tan_tilt: F,
-    pub motor_max: F,
-    pub k_att: [F; 3],
-    pub k_rate: [F; 3],
-    pub inertia: [F; 3],
+pub struct PackCtrl<V> {
+    pub mass: V,
+    pub thrust_max: V,
+    pub tan_tilt: V,
+    pub motor_max: V,
+    pub k_att: [V; 3],
+    pub k_rate: [V; 3],
+    pub inertia: [V; 3],
     /// Motor lever arm/√2, m, and its mixer inverse 1/(4·arm/√2).
-    pub arm: F,
-    pub unmix_arm: F,
+    pub arm: V,
+    pub unmix_arm: V,
     /// Yaw torque per newton km/kf, m, and 1/(4·km/kf).
-    pub yaw: F,
-    pub unmix_yaw: F,
+    pub yaw: V,
+    pub unmix_yaw: V,
     /// cos and sin of half the desired heading ψ/2 (SPEC §3: q_d = q_tilt ⊗ q_z(ψ)).
-    pub heading: [F; 2],
+    pub heading: [V; 2],
 }
 
-impl PackCtrl {
+impl<V: Lanes> PackCtrl<V> {
+    #[inline(always)]
     pub fn gather(dp: &[&DroneParams]) -> Self {
         let l = |f: &dyn Fn(&DroneParams) -> f64| lanes_of(dp, |d| f(d));
         Self {
@@ -56,28 +57,34 @@ impl PackCtrl {
 }
 
 /// Position loop (eq. 20) and thrust direction (eq. 21) on a pack: the desired force
-/// F = m(a_c − g) with a_c = −K_p(p − p_d) − K_v v (v_d = 0, SPEC §3), its vertical part at least
+/// V = m(a_c − g) with a_c = −K_p(p − p_d) − K_v v (v_d = 0, SPEC §3), its vertical part at least
 /// 5 % of the weight (a quadrotor cannot push down, and the direction must stay defined), its
 /// horizontal part saturated at the tilt limit (the vertical component has priority), its norm
 /// within T_max.
-#[inline]
-pub fn desired_force_pack(x: &[F; 13], p_d: &[F; 3], kp: F, kv: F, c: &PackCtrl) -> [F; 3] {
-    let mut f: [F; 3] = std::array::from_fn(|k| (-(x[k] - p_d[k]) * kp - x[3 + k] * kv) * c.mass);
-    let weight = c.mass * F::splat(G);
-    f[2] = (f[2] + weight).max(F::splat(0.05) * weight);
+#[inline(always)]
+pub fn desired_force_pack<V: Lanes>(
+    x: &[V; 13],
+    p_d: &[V; 3],
+    kp: V,
+    kv: V,
+    c: &PackCtrl<V>,
+) -> [V; 3] {
+    let mut f: [V; 3] = array(|k| (-(x[k] - p_d[k]) * kp - x[3 + k] * kv) * c.mass);
+    let weight = c.mass * V::splat(G);
+    f[2] = (f[2] + weight).max(V::splat(0.05) * weight);
     // Compared squared so the unsaturated case needs no square root.
     let fxy2 = f[0] * f[0] + f[1] * f[1];
     let fxy_max = f[2] * c.tan_tilt;
-    let tilted = fxy2.cmp_gt(fxy_max * fxy_max);
-    if tilted.any() {
-        let k = tilted.blend(fxy_max / fxy2.sqrt(), F::ONE);
+    let tilted = fxy2.gt(fxy_max * fxy_max);
+    if V::any(tilted) {
+        let k = V::blend(tilted, fxy_max / fxy2.sqrt(), V::ONE);
         f[0] *= k;
         f[1] *= k;
     }
     let n2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2];
-    let over = n2.cmp_gt(c.thrust_max * c.thrust_max);
-    if over.any() {
-        let k = over.blend(c.thrust_max / n2.sqrt(), F::ONE);
+    let over = n2.gt(c.thrust_max * c.thrust_max);
+    if V::any(over) {
+        let k = V::blend(over, c.thrust_max / n2.sqrt(), V::ONE);
         for fk in &mut f {
             *fk *= k;
         }
@@ -86,21 +93,21 @@ pub fn desired_force_pack(x: &[F; 13], p_d: &[F; 3], kp: F, kv: F, c: &PackCtrl)
 }
 
 /// Desired tilt (eq. 21) before the heading: the shortest rotation taking b = (0, 0, 1) onto
-/// F/‖F‖. q' = (1 + b·f̂, b × f̂) with b × f̂ = (−f̂_y, f̂_x, 0) is, up to the factor 1/‖F‖ that
+/// V/‖V‖. q' = (1 + b·f̂, b × f̂) with b × f̂ = (−f̂_y, f̂_x, 0) is, up to the factor 1/‖V‖ that
 /// normalisation removes, (n + F_z, −F_y, F_x, 0), whose norm is √(2n(n + F_z)); F_z > 0, so this
 /// never divides by zero. Returns (w, x, y) (z = 0).
-#[inline]
-fn tilt_attitude_pack(f: &[F; 3], n: F) -> [F; 3] {
+#[inline(always)]
+fn tilt_attitude_pack<V: Lanes>(f: &[V; 3], n: V) -> [V; 3] {
     let w = n + f[2];
-    let k = F::ONE / (F::splat(2.0) * n * w).sqrt();
+    let k = V::ONE / (V::splat(2.0) * n * w).sqrt();
     [w * k, -f[1] * k, f[0] * k]
 }
 
 /// Attitude loop (eq. 22) on a pack, for q_d = (dw, dx, dy, dz): PD on the rotation-vector
 /// error q_e = q_d* ⊗ q (sign flipped to the short way), τ = −K_q·2·vec(q_e) − K_ω·ω. The error
 /// is in the body frame, so the roll/pitch torques act on the right axes at any yaw.
-#[inline]
-fn attitude_torque_pack(x: &[F; 13], qd: &[F; 4], c: &PackCtrl) -> [F; 3] {
+#[inline(always)]
+fn attitude_torque_pack<V: Lanes>(x: &[V; 13], qd: &[V; 4], c: &PackCtrl<V>) -> [V; 3] {
     // q_d* = (a, b, cc, d)
     let (a, b, cc, d) = (qd[0], -qd[1], -qd[2], -qd[3]);
     let (w, qx, qy, qz) = (x[6], x[7], x[8], x[9]);
@@ -110,15 +117,15 @@ fn attitude_torque_pack(x: &[F; 13], qd: &[F; 4], c: &PackCtrl) -> [F; 3] {
     let ey = a * qy + cc * w + d * qx - b * qz;
     let ez = a * qz + d * w + b * qy - cc * qx;
     // Sign flip to the short way round: the error's sign follows ew.
-    let s = ew.cmp_lt(F::ZERO).blend(F::splat(-2.0), F::splat(2.0));
+    let s = V::blend(ew.lt(V::ZERO), V::splat(-2.0), V::splat(2.0));
     let e = [ex * s, ey * s, ez * s];
-    std::array::from_fn(|k| -c.k_att[k] * e[k] - c.k_rate[k] * x[10 + k])
+    array(|k| -c.k_att[k] * e[k] - c.k_rate[k] * x[10 + k])
 }
 
 /// The desired attitude q_d = q_tilt ⊗ q_z(ψ) (eq. 21) from the tilt (w, x, y, 0) and the
 /// heading's half-angle (cos, sin): the body z axis stays on the thrust direction.
-#[inline]
-fn with_heading_pack(t: &[F; 3], h: &[F; 2]) -> [F; 4] {
+#[inline(always)]
+fn with_heading_pack<V: Lanes>(t: &[V; 3], h: &[V; 2]) -> [V; 4] {
     let (ch, sh) = (h[0], h[1]);
     [
         t[0] * ch,
@@ -129,9 +136,15 @@ fn with_heading_pack(t: &[F; 3], h: &[F; 2]) -> [F; 4] {
 }
 
 /// The full position controller (eqs. 20–22) on a pack: reference positions to the desired
-/// wrench, before the mixer. F_th = ‖F‖ (eq. 21).
-#[inline]
-pub fn position_control_pack(x: &[F; 13], p_d: &[F; 3], kp: F, kv: F, c: &PackCtrl) -> PackWrench {
+/// wrench, before the mixer. F_th = ‖V‖ (eq. 21).
+#[inline(always)]
+pub fn position_control_pack<V: Lanes>(
+    x: &[V; 13],
+    p_d: &[V; 3],
+    kp: V,
+    kv: V,
+    c: &PackCtrl<V>,
+) -> PackWrench<V> {
     let f = desired_force_pack(x, p_d, kp, kv, c);
     let n = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
     let qd = with_heading_pack(&tilt_attitude_pack(&f, n), &c.heading);
@@ -143,39 +156,39 @@ pub fn position_control_pack(x: &[F; 13], p_d: &[F; 3], kp: F, kv: F, c: &PackCt
 
 /// Body-rate loop of the `thrust_rates` action mode on a pack: τ = J·k·(ω_d − ω) + ω × Jω, a
 /// first-order rate response of bandwidth k with the gyroscopic term cancelled.
-#[inline]
-pub fn rate_torque_pack(x: &[F; 13], w_d: &[F; 3], k: F, c: &PackCtrl) -> [F; 3] {
+#[inline(always)]
+pub fn rate_torque_pack<V: Lanes>(x: &[V; 13], w_d: &[V; 3], k: V, c: &PackCtrl<V>) -> [V; 3] {
     let w = [x[10], x[11], x[12]];
-    let jw: [F; 3] = std::array::from_fn(|i| c.inertia[i] * w[i]);
+    let jw: [V; 3] = array(|i| c.inertia[i] * w[i]);
     let cross = [
         w[1] * jw[2] - w[2] * jw[1],
         w[2] * jw[0] - w[0] * jw[2],
         w[0] * jw[1] - w[1] * jw[0],
     ];
-    std::array::from_fn(|i| c.inertia[i] * (w_d[i] - w[i]) * k + cross[i])
+    array(|i| c.inertia[i] * (w_d[i] - w[i]) * k + cross[i])
 }
 
 /// Mixer on a pack: the desired wrench to four motor thrusts, each clipped to [0, T_max/4]
 /// (the X mixer's inverse written out: motor k at (±, ±)·arm/√2 with drag-torque sign ±, order
 /// as in `DroneParams::new`).
-#[inline]
-pub fn motor_commands_pack(u: &PackWrench, c: &PackCtrl) -> [F; 4] {
-    let t0 = F::splat(0.25) * u.thrust;
+#[inline(always)]
+pub fn motor_commands_pack<V: Lanes>(u: &PackWrench<V>, c: &PackCtrl<V>) -> [V; 4] {
+    let t0 = V::splat(0.25) * u.thrust;
     let tx = u.torque[0] * c.unmix_arm;
     let ty = u.torque[1] * c.unmix_arm;
     let tz = u.torque[2] * c.unmix_yaw;
+    let clip = |f: V| f.max(V::ZERO).min(c.motor_max);
     [
-        t0 - tx - ty + tz,
-        t0 + tx + ty + tz,
-        t0 + tx - ty - tz,
-        t0 - tx + ty - tz,
+        clip(t0 - tx - ty + tz),
+        clip(t0 + tx + ty + tz),
+        clip(t0 + tx - ty - tz),
+        clip(t0 - tx + ty - tz),
     ]
-    .map(|f| f.max(F::ZERO).min(c.motor_max))
 }
 
 /// The wrench that four motor thrusts produce (the X mixer written out).
-#[inline]
-pub fn applied_wrench_pack(m: &[F; 4], c: &PackCtrl) -> PackWrench {
+#[inline(always)]
+pub fn applied_wrench_pack<V: Lanes>(m: &[V; 4], c: &PackCtrl<V>) -> PackWrench<V> {
     PackWrench {
         thrust: m[0] + m[1] + m[2] + m[3],
         torque: [
@@ -187,14 +200,16 @@ pub fn applied_wrench_pack(m: &[F; 4], c: &PackCtrl) -> PackWrench {
 }
 
 /// First-order motor lag over one step with gain k = 1 − e^{−dt/τ} (exact for a held command).
-#[inline]
-pub fn motor_lag_pack(actual: &[F; 4], cmd: &[F; 4], k: F) -> [F; 4] {
-    std::array::from_fn(|i| actual[i] + (cmd[i] - actual[i]) * k)
+#[inline(always)]
+pub fn motor_lag_pack<V: Lanes>(actual: &[V; 4], cmd: &[V; 4], k: V) -> [V; 4] {
+    array(|i| actual[i] + (cmd[i] - actual[i]) * k)
 }
 
 // --- single-drone forms: the pack code on one lane ------------------------------------------
 
-fn one(s: &RigidState) -> Pack {
+type F = X2;
+
+fn one(s: &RigidState) -> Pack<F> {
     Pack::gather(std::slice::from_ref(s))
 }
 
@@ -203,7 +218,7 @@ fn splat3(v: &Vector3<f64>) -> [F; 3] {
 }
 
 fn lane0(v: F) -> f64 {
-    v.as_array_ref()[0]
+    v.lane(0)
 }
 
 /// Desired force of eqs. 20–21 for one drone (v_d = 0).
@@ -219,7 +234,7 @@ pub fn desired_force(
         &splat3(p_d),
         F::splat(kp),
         F::splat(kv),
-        &PackCtrl::gather(&[dp]),
+        &PackCtrl::<F>::gather(&[dp]),
     );
     Vector3::new(lane0(f[0]), lane0(f[1]), lane0(f[2]))
 }
@@ -245,7 +260,7 @@ pub fn position_control(
         &splat3(p_d),
         F::splat(gains.kp()),
         F::splat(gains.kv()),
-        &PackCtrl::gather(&[dp]),
+        &PackCtrl::<F>::gather(&[dp]),
     );
     Wrench {
         thrust: lane0(u.thrust),
@@ -256,7 +271,7 @@ pub fn position_control(
 /// Mixer round trip of one drone: the (clipped) motor thrusts for a desired wrench, and the
 /// wrench they produce.
 pub fn mix_wrench(thrust: f64, torque: &Vector3<f64>, dp: &DroneParams) -> (Vector4<f64>, Wrench) {
-    let c = PackCtrl::gather(&[dp]);
+    let c = PackCtrl::<F>::gather(&[dp]);
     let m = motor_commands_pack(
         &PackWrench {
             thrust: F::splat(thrust),

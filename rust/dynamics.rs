@@ -8,19 +8,15 @@
 //! ω̇ = J⁻¹ (τ − ω × Jω)
 //! ```
 //!
-//! The integrator works on packs of [`LANES`] drones at once, one drone per SIMD lane (the
-//! batch's hot path); the single-drone [`rk4_step`] runs the same code on a pack holding one
-//! drone, so there is one implementation of the equations.
+//! The integrator works on packs of drones, one per SIMD lane of a [`Lanes`] vector (the
+//! batch's hot path, compiled for each SIMD level, `crate::simd`); the single-drone
+//! [`rk4_step`] runs the same code on a baseline pack holding one drone, so there is one
+//! implementation of the equations.
 
 use nalgebra::{Quaternion, Vector3};
-use wide::f64x4;
 
 use crate::params::{DroneParams, G};
-
-/// Drones per pack.
-pub const LANES: usize = 4;
-/// One f64 per lane.
-pub type F = f64x4;
+use crate::simd::{array, Lanes, X2};
 
 /// One drone's rigid-body state. `q` is a Hamilton unit quaternion (w, x, y, z) rotating body
 /// vectors into the world frame; `w` is the body-frame angular velocity.
@@ -77,30 +73,37 @@ pub fn cos_tilt(q: &Quaternion<f64>) -> f64 {
 
 /// The states of a pack of drones, flat as (p, v, q = (w, x, y, z), ω), one drone per lane.
 #[derive(Debug, Clone, Copy)]
-pub struct Pack {
-    pub x: [F; 13],
+pub struct Pack<V> {
+    pub x: [V; 13],
 }
 
-impl Pack {
-    /// Pack up to [`LANES`] states; missing lanes repeat the first state, so every lane holds
+impl RigidState {
+    /// The state flat as (p, v, q = (w, x, y, z), ω): a [`Pack`]'s layout.
+    #[inline(always)]
+    pub fn flat(&self) -> [f64; 13] {
+        let s = self;
+        [
+            s.p.x, s.p.y, s.p.z, s.v.x, s.v.y, s.v.z, s.q.w, s.q.i, s.q.j, s.q.k, s.w.x, s.w.y,
+            s.w.z,
+        ]
+    }
+}
+
+impl<V: Lanes> Pack<V> {
+    /// Pack up to `V::N` states; missing lanes repeat the first state, so every lane holds
     /// finite, well-conditioned numbers.
+    #[inline(always)]
     pub fn gather(states: &[RigidState]) -> Self {
         let lane = |k: usize| states.get(k).unwrap_or(&states[0]);
-        let flat: [[f64; 13]; LANES] = std::array::from_fn(|k| {
-            let s = lane(k);
-            [
-                s.p.x, s.p.y, s.p.z, s.v.x, s.v.y, s.v.z, s.q.w, s.q.i, s.q.j, s.q.k, s.w.x, s.w.y,
-                s.w.z,
-            ]
-        });
         Self {
-            x: std::array::from_fn(|i| F::new(std::array::from_fn(|k| flat[k][i]))),
+            x: array(|i| V::from_fn(|k| lane(k).flat()[i])),
         }
     }
 
     /// The state in lane `k`.
+    #[inline(always)]
     pub fn lane(&self, k: usize) -> RigidState {
-        let v = |i: usize| self.x[i].as_array_ref()[k];
+        let v = |i: usize| self.x[i].lane(k);
         RigidState {
             p: Vector3::new(v(0), v(1), v(2)),
             v: Vector3::new(v(3), v(4), v(5)),
@@ -110,33 +113,32 @@ impl Pack {
     }
 }
 
-/// Gather one f64 field of up to [`LANES`] items into a lane vector (missing lanes repeat the
+/// Gather one f64 field of up to `V::N` items into a lane vector (missing lanes repeat the
 /// first item).
-#[inline]
-pub fn lanes_of<T>(items: &[T], f: impl Fn(&T) -> f64) -> F {
-    F::new(std::array::from_fn(|k| {
-        f(items.get(k).unwrap_or(&items[0]))
-    }))
+#[inline(always)]
+pub fn lanes_of<V: Lanes, T>(items: &[T], f: impl Fn(&T) -> f64) -> V {
+    V::from_fn(|k| f(items.get(k).unwrap_or(&items[0])))
 }
 
 /// A pack's wrench (one per lane).
 #[derive(Debug, Clone, Copy)]
-pub struct PackWrench {
-    pub thrust: F,
-    pub torque: [F; 3],
+pub struct PackWrench<V> {
+    pub thrust: V,
+    pub torque: [V; 3],
 }
 
 /// The per-drone constants eq. 19 needs, packed.
 #[derive(Debug, Clone, Copy)]
-pub struct PackParams {
-    pub inv_mass: F,
-    pub drag: [F; 3],
-    pub inv_inertia: [F; 3],
+pub struct PackParams<V> {
+    pub inv_mass: V,
+    pub drag: [V; 3],
+    pub inv_inertia: [V; 3],
     /// Euler's coefficients for diagonal J: ω̇_x = τ_x/J_x + ω_y ω_z (J_y − J_z)/J_x, etc.
-    pub euler: [F; 3],
+    pub euler: [V; 3],
 }
 
-impl PackParams {
+impl<V: Lanes> PackParams<V> {
+    #[inline(always)]
     pub fn gather(dp: &[&DroneParams]) -> Self {
         let l = |f: &dyn Fn(&DroneParams) -> f64| lanes_of(dp, |d| f(d));
         Self {
@@ -157,27 +159,27 @@ impl PackParams {
 }
 
 /// Everything in eq. 19 that is constant over one step, folded once per step.
-struct StepConsts {
+struct StepConsts<V> {
     /// F_th / m, m/s².
-    thrust_accel: F,
+    thrust_accel: V,
     /// Drag coefficient / m per axis, 1/s.
-    drag_rate: [F; 3],
+    drag_rate: [V; 3],
     /// g + (f_ext + c_d ⊙ wind)/m: the velocity-independent acceleration, m/s².
-    accel: [F; 3],
+    accel: [V; 3],
     /// τ ⊘ J, rad/s².
-    torque_accel: [F; 3],
-    euler: [F; 3],
+    torque_accel: [V; 3],
+    euler: [V; 3],
 }
 
-impl StepConsts {
-    #[inline]
-    fn new(u: &PackWrench, f_ext: &[F; 3], wind: &[F; 3], p: &PackParams) -> Self {
+impl<V: Lanes> StepConsts<V> {
+    #[inline(always)]
+    fn new(u: &PackWrench<V>, f_ext: &[V; 3], wind: &[V; 3], p: &PackParams<V>) -> Self {
         let im = p.inv_mass;
         let a = |k: usize| (f_ext[k] + p.drag[k] * wind[k]) * im;
         Self {
             thrust_accel: u.thrust * im,
             drag_rate: [p.drag[0] * im, p.drag[1] * im, p.drag[2] * im],
-            accel: [a(0), a(1), a(2) - F::splat(G)],
+            accel: [a(0), a(1), a(2) - V::splat(G)],
             torque_accel: [
                 u.torque[0] * p.inv_inertia[0],
                 u.torque[1] * p.inv_inertia[1],
@@ -191,16 +193,16 @@ impl StepConsts {
 /// Eq. 19 on a pack, with linear drag on the air-relative velocity (SPEC §2, f_ext). The
 /// rotation enters only through body z (the third column of R(q)), and q̇ = ½ q ⊗ (0, ω) is
 /// written out (the pure-vector factor saves a quarter of the products).
-#[inline]
-fn derivative(x: &[F; 13], c: &StepConsts) -> [F; 13] {
+#[inline(always)]
+fn derivative<V: Lanes>(x: &[V; 13], c: &StepConsts<V>) -> [V; 13] {
     let (qw, qx, qy, qz) = (x[6], x[7], x[8], x[9]);
     let (wx, wy, wz) = (x[10], x[11], x[12]);
-    let two = F::splat(2.0);
-    let half = F::splat(0.5);
+    let two = V::splat(2.0);
+    let half = V::splat(0.5);
     let bz = [
         two * (qx * qz + qw * qy),
         two * (qy * qz - qw * qx),
-        F::ONE - two * (qx * qx + qy * qy),
+        V::ONE - two * (qx * qx + qy * qy),
     ];
     [
         x[3],
@@ -219,35 +221,34 @@ fn derivative(x: &[F; 13], c: &StepConsts) -> [F; 13] {
     ]
 }
 
-#[inline]
-fn axpy(x: &[F; 13], k: &[F; 13], h: F) -> [F; 13] {
-    std::array::from_fn(|i| x[i] + h * k[i])
+#[inline(always)]
+fn axpy<V: Lanes>(x: &[V; 13], k: &[V; 13], h: V) -> [V; 13] {
+    array(|i| x[i] + h * k[i])
 }
 
 /// One classical RK4 step of eq. 19 for a pack, with the wrench and external force held
 /// constant, then each quaternion renormalised (SPEC §2). J is diagonal (principal axes), so
 /// ω × Jω is written as Euler's equations.
-#[inline]
-pub fn rk4_pack(
-    s: &Pack,
-    u: &PackWrench,
-    f_ext: &[F; 3],
-    wind: &[F; 3],
-    p: &PackParams,
+#[inline(always)]
+pub fn rk4_pack<V: Lanes>(
+    s: &Pack<V>,
+    u: &PackWrench<V>,
+    f_ext: &[V; 3],
+    wind: &[V; 3],
+    p: &PackParams<V>,
     dt: f64,
-) -> Pack {
+) -> Pack<V> {
     let c = StepConsts::new(u, f_ext, wind, p);
     let x = &s.x;
-    let (h, h2, h6) = (F::splat(dt), F::splat(0.5 * dt), F::splat(dt / 6.0));
+    let (h, h2, h6) = (V::splat(dt), V::splat(0.5 * dt), V::splat(dt / 6.0));
     let k1 = derivative(x, &c);
     let k2 = derivative(&axpy(x, &k1, h2), &c);
     let k3 = derivative(&axpy(x, &k2, h2), &c);
     let k4 = derivative(&axpy(x, &k3, h), &c);
-    let two = F::splat(2.0);
-    let mut y: [F; 13] =
-        std::array::from_fn(|i| x[i] + h6 * (k1[i] + two * (k2[i] + k3[i]) + k4[i]));
+    let two = V::splat(2.0);
+    let mut y: [V; 13] = array(|i| x[i] + h6 * (k1[i] + two * (k2[i] + k3[i]) + k4[i]));
     // One division, four products per lane.
-    let inv = F::ONE / (y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9]).sqrt();
+    let inv = V::ONE / (y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9]).sqrt();
     for q in &mut y[6..10] {
         *q *= inv;
     }
@@ -263,13 +264,14 @@ pub fn rk4_step(
     dp: &DroneParams,
     dt: f64,
 ) -> RigidState {
+    type F = X2;
     let splat3 = |v: &Vector3<f64>| [F::splat(v.x), F::splat(v.y), F::splat(v.z)];
     let u = PackWrench {
         thrust: F::splat(u.thrust),
         torque: splat3(&u.torque),
     };
     rk4_pack(
-        &Pack::gather(std::slice::from_ref(s)),
+        &Pack::<F>::gather(std::slice::from_ref(s)),
         &u,
         &splat3(f_ext),
         &splat3(wind),
@@ -388,11 +390,12 @@ mod tests {
         assert!((s.w - Vector3::new(2.0, 1.0, -3.0)).norm() > 0.1);
     }
 
-    #[test]
-    fn pack_lanes_are_independent() {
-        // Four different drones in one pack step exactly as each would alone.
+    /// Eight different drones in packs of `V::N` lanes: each lane's result is the drone's
+    /// alone (the single-drone baseline step), bit for bit.
+    #[inline(always)]
+    fn lanes_are_independent<V: Lanes>() {
         let dp = params(&Airframe::ardrone2());
-        let states: Vec<RigidState> = (0..4)
+        let states: Vec<RigidState> = (0..8)
             .map(|k| {
                 let mut s = RigidState::at_rest(Vector3::new(k as f64, 1.0, 2.0), 0.3 * k as f64);
                 s.w = Vector3::new(0.1 * k as f64, -0.2, 0.3);
@@ -400,37 +403,66 @@ mod tests {
                 s
             })
             .collect();
-        let thrust = [3.0, 4.0, 5.0, 6.0];
-        let u = PackWrench {
-            thrust: F::new(thrust),
-            torque: [
-                F::splat(1e-3),
-                F::splat(-2e-3),
-                F::new([0.0, 1e-4, 2e-4, 3e-4]),
-            ],
-        };
-        let z = [F::ZERO; 3];
-        let pack = rk4_pack(
-            &Pack::gather(&states),
-            &u,
-            &z,
-            &z,
-            &PackParams::gather(&[&dp; 4]),
-            0.005,
-        );
-        for k in 0..4 {
-            let alone = rk4_step(
-                &states[k],
-                &Wrench {
-                    thrust: thrust[k],
-                    torque: Vector3::new(1e-3, -2e-3, [0.0, 1e-4, 2e-4, 3e-4][k]),
-                },
-                &Vector3::zeros(),
-                &Vector3::zeros(),
-                &dp,
+        let thrust = |k: usize| 3.0 + k as f64;
+        let yaw_torque = |k: usize| 1e-4 * k as f64;
+        for (c, chunk) in states.chunks(V::N).enumerate() {
+            let at = |k: usize| c * V::N + k;
+            let u = PackWrench {
+                thrust: V::from_fn(|k| thrust(at(k))),
+                torque: [
+                    V::splat(1e-3),
+                    V::splat(-2e-3),
+                    V::from_fn(|k| yaw_torque(at(k))),
+                ],
+            };
+            let z = [V::ZERO; 3];
+            let pack = rk4_pack(
+                &Pack::<V>::gather(chunk),
+                &u,
+                &z,
+                &z,
+                &PackParams::gather(&[&dp; 8][..chunk.len()]),
                 0.005,
             );
-            assert_eq!(pack.lane(k), alone);
+            for (k, s) in chunk.iter().enumerate() {
+                let alone = rk4_step(
+                    s,
+                    &Wrench {
+                        thrust: thrust(at(k)),
+                        torque: Vector3::new(1e-3, -2e-3, yaw_torque(at(k))),
+                    },
+                    &Vector3::zeros(),
+                    &Vector3::zeros(),
+                    &dp,
+                    0.005,
+                );
+                assert_eq!(pack.lane(k), alone, "lane {k} of {}", V::N);
+            }
+        }
+    }
+
+    #[test]
+    fn pack_lanes_are_independent_at_every_level() {
+        use crate::simd::Level;
+        lanes_are_independent::<X2>();
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2")]
+            fn avx2() {
+                lanes_are_independent::<crate::simd::X4>();
+            }
+            #[target_feature(enable = "avx512f")]
+            fn avx512() {
+                lanes_are_independent::<crate::simd::X8>();
+            }
+            if Level::Avx2.available() {
+                // SAFETY: the CPU has the level's features.
+                unsafe { avx2() };
+            }
+            if Level::Avx512.available() {
+                // SAFETY: as above.
+                unsafe { avx512() };
+            }
         }
     }
 

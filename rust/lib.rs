@@ -6,7 +6,8 @@
 //! Layout: `params` (airframes, config), `dynamics` (eq. 19), `control` (eqs. 20–22),
 //! `planner` (eqs. 1–18 and the APF/MPC baselines), `scenario` (targets, disturbances),
 //! `observe` (observation layout), `state` (a fleet's state as a value), `stages` (the step's
-//! stage functions), `outputs` (the output table), `batch` (the stepped fleets), `metrics`, `rng`, `error`;
+//! stage functions), `outputs` (the output table), `batch` (the stepped fleets), `simd` (SIMD lanes and the
+//! run-time kernel choice), `metrics`, `rng`, `error`;
 //! `python` holds the only pyo3 code.
 
 // Struct-of-arrays code indexes several per-agent arrays with one agent index; zipping five
@@ -27,6 +28,7 @@ pub mod planner;
 pub mod python;
 pub mod rng;
 pub mod scenario;
+pub mod simd;
 pub mod stages;
 pub mod state;
 

@@ -10,10 +10,9 @@
 
 use nalgebra::{Vector3, Vector4};
 use rand::RngExt;
-use wide::{CmpGt, CmpLe};
 
 use crate::control::{self, PackCtrl};
-use crate::dynamics::{self, lanes_of, Pack, PackParams, RigidState, F, LANES};
+use crate::dynamics::{self, Pack, PackParams, RigidState};
 use crate::error::Result;
 use crate::metrics::{self, Metrics};
 use crate::neighbours::{Grid, GRID_MIN, SCAN};
@@ -23,6 +22,7 @@ use crate::planner::{cost, LocalView, Neighbour, PlannerConfig};
 use crate::rng::{self, Rng};
 use crate::scenario::disturbance::{self, Gust};
 use crate::scenario::target::TargetState;
+use crate::simd::{array, Lanes};
 use crate::state::{Broadcast, Clock, Commands, Drones, FleetState, Status, World};
 
 /// Everything the fleets share: the validated config and what is derived from it.
@@ -98,7 +98,6 @@ pub struct Scratch {
     body: Vec<bool>,
     radius: Vec<f64>,
     pub was_active: Vec<bool>,
-    pub flying: Vec<usize>,
 }
 
 impl Scratch {
@@ -124,7 +123,6 @@ impl Scratch {
             body: vec![false; n],
             radius: vec![0.0; n],
             was_active: Vec::with_capacity(n),
-            flying: Vec::with_capacity(n),
         }
     }
 }
@@ -313,134 +311,205 @@ pub fn disturb(
     }
 }
 
-/// Stage 3 — integrate: controller every `ctrl_every` substeps, motor lag, RK4, floor contact.
-/// The flying drones go through in packs of [`LANES`], one per SIMD lane.
-pub fn integrate(
+/// What the integrate stage reads and writes of one fleet.
+pub struct Flight<'a> {
+    pub drones: &'a mut Drones,
+    pub params: &'a [DroneParams],
+    pub cmd: &'a Commands,
+    pub world: &'a World,
+}
+
+/// The most lanes of any SIMD level (`crate::simd`).
+const MAX_LANES: usize = 8;
+
+/// Stage 3 — integrate: controller every `ctrl_every` substeps, motor lag, RK4, floor contact,
+/// then the fall of drones that crashed in the air. Integrates several fleets at once (a
+/// `None` is a fleet that does not step): their flying drones go through in packs, one per
+/// SIMD lane of the run-time level (`crate::simd`), drones of different fleets sharing a pack.
+/// Lanes never mix, so what a drone does depends neither on its pack-mates, nor on how fleets
+/// are grouped, nor on the level.
+pub fn integrate(sh: &Shared, fleets: &mut [Option<Flight<'_>>]) {
+    crate::simd::dispatch!(integrate_packs(sh: &Shared, fleets: &mut [Option<Flight<'_>>]));
+    for f in fleets.iter_mut().flatten() {
+        fall(f.drones, sh.cfg.sim.plan_dt);
+    }
+}
+
+/// The next flying drone (fleet j, drone i) in fleet-then-drone order.
+struct Cursor {
+    j: usize,
+    i: usize,
+}
+
+impl Cursor {
+    #[inline(always)]
+    fn next(&mut self, fleets: &[Option<Flight<'_>>]) -> Option<(usize, usize)> {
+        while self.j < fleets.len() {
+            match &fleets[self.j] {
+                Some(f) if self.i < f.drones.status.len() => {
+                    let i = self.i;
+                    self.i += 1;
+                    if f.drones.status[i].flying() {
+                        return Some((self.j, i));
+                    }
+                }
+                _ => {
+                    self.j += 1;
+                    self.i = 0;
+                }
+            }
+        }
+        None
+    }
+}
+
+#[inline(always)]
+fn integrate_packs<V: Lanes>(sh: &Shared, fleets: &mut [Option<Flight<'_>>]) {
+    let mut cursor = Cursor { j: 0, i: 0 };
+    loop {
+        let mut lanes = [(0, 0); MAX_LANES];
+        let mut len = 0;
+        while len < V::N {
+            match cursor.next(fleets) {
+                Some(ji) => {
+                    lanes[len] = ji;
+                    len += 1;
+                }
+                None => break,
+            }
+        }
+        if len == 0 {
+            return;
+        }
+        integrate_pack::<V>(sh, fleets, &lanes[..len]);
+    }
+}
+
+/// One pack of up to `V::N` flying drones (fleet, drone) over the step's substeps.
+#[inline(always)]
+fn integrate_pack<V: Lanes>(
     sh: &Shared,
-    drones: &mut Drones,
-    params: &[DroneParams],
-    cmd: &Commands,
-    world: &World,
-    flying: &mut Vec<usize>,
+    fleets: &mut [Option<Flight<'_>>],
+    lanes: &[(usize, usize)],
 ) {
     let cfg = &sh.cfg;
     let t = &sh.timing;
     let dt = cfg.sim.sim_dt;
-    let (kp, kv) = (F::splat(cfg.gains.kp()), F::splat(cfg.gains.kv()));
-    let k_rate = F::splat(cfg.gains.rate_bandwidth);
+    let (kp, kv) = (V::splat(cfg.gains.kp()), V::splat(cfg.gains.kv()));
+    let k_rate = V::splat(cfg.gains.rate_bandwidth);
     let lag = cfg.sim.motor_tau > 0.0;
-    let lag_k = F::splat(if lag {
+    let lag_k = V::splat(if lag {
         1.0 - (-dt / cfg.sim.motor_tau).exp()
     } else {
         1.0
     });
-    let wind = [
-        F::splat(world.wind.x),
-        F::splat(world.wind.y),
-        F::splat(world.wind.z),
-    ];
     let rates_mode = cfg.sim.action_mode == ActionMode::ThrustRates;
-    flying.clear();
-    flying.extend((0..sh.n()).filter(|&i| drones.status[i].flying()));
-    for group in flying.chunks(LANES) {
-        let len = group.len();
+    let len = lanes.len();
+    let (pp, pc, mut pack, p_d, f_ext, wind, rate_mask, any_rates, thrust_cmd, w_d, mut motors);
+    let states: [RigidState; MAX_LANES];
+    {
         // Missing lanes repeat the first drone; their results are never read.
-        let at = |k: usize| group[k.min(len - 1)];
-        let states: [RigidState; LANES] = std::array::from_fn(|k| drones.rigid[at(k)]);
-        let dps: [&DroneParams; LANES] = std::array::from_fn(|k| &params[at(k)]);
-        let pp = PackParams::gather(&dps);
-        let pc = PackCtrl::gather(&dps);
-        let mut pack = Pack::gather(&states);
-        let p_d: [F; 3] = std::array::from_fn(|c| lanes_of(group, |&i| cmd.reference[i][c]));
-        let f_ext: [F; 3] =
-            std::array::from_fn(|c| lanes_of(group, |&i| world.gusts[i].accel[c] * params[i].mass));
+        let at = |k: usize| lanes[k.min(len - 1)];
+        let fl = |k: usize| fleets[at(k).0].as_ref().expect("a cursor lane");
+        let dr = |k: usize| at(k).1;
+        states = std::array::from_fn(|k| fl(k).drones.rigid[dr(k)]);
+        let dps: [&DroneParams; MAX_LANES] = std::array::from_fn(|k| &fl(k).params[dr(k)]);
+        pp = PackParams::<V>::gather(&dps[..V::N]);
+        pc = PackCtrl::<V>::gather(&dps[..V::N]);
+        let flat: [[f64; 13]; MAX_LANES] = std::array::from_fn(|k| states[k].flat());
+        pack = Pack {
+            x: array(|c| V::from_fn(|k| flat[k][c])),
+        };
+        p_d = array(|c| V::from_fn(|k| fl(k).cmd.reference[dr(k)][c]));
+        f_ext =
+            array(|c| V::from_fn(|k| fl(k).world.gusts[dr(k)].accel[c] * fl(k).params[dr(k)].mass));
+        wind = array(|c| V::from_fn(|k| fl(k).world.wind[c]));
         // Lanes on body-rate commands (active drones in the thrust_rates mode); a failing drone
         // lands under the position controller whatever the mode.
-        let rate_lane: [bool; LANES] =
-            std::array::from_fn(|k| rates_mode && drones.status[at(k)] == Status::Active);
-        let any_rates = rate_lane.iter().any(|r| *r);
-        let rate_mask = F::new(rate_lane.map(f64::from)).cmp_gt(F::splat(0.5));
-        let thrust_cmd = lanes_of(group, |&i| cmd.rate_cmd[i].0);
-        let w_d: [F; 3] = std::array::from_fn(|c| lanes_of(group, |&i| cmd.rate_cmd[i].1[c]));
-        let mut motors: [F; 4] = std::array::from_fn(|m| lanes_of(group, |&i| drones.motors[i][m]));
-        let mut mcmd = motors;
-        let mut u = control::applied_wrench_pack(&motors, &pc);
-        let mut contact: [Option<(RigidState, bool)>; LANES] = [None; LANES];
-        let mut ctrl_in = 0;
-        for _ in 0..t.substeps {
-            // A countdown rather than `k % ctrl_every`: no integer division per substep.
-            if ctrl_in == 0 {
-                ctrl_in = t.ctrl_every;
-                let mut w = control::position_control_pack(&pack.x, &p_d, kp, kv, &pc);
-                if any_rates {
-                    let tr = control::rate_torque_pack(&pack.x, &w_d, k_rate, &pc);
-                    w.thrust = rate_mask.blend(thrust_cmd, w.thrust);
-                    for c in 0..3 {
-                        w.torque[c] = rate_mask.blend(tr[c], w.torque[c]);
-                    }
-                }
-                mcmd = control::motor_commands_pack(&w, &pc);
-                if !lag {
-                    motors = mcmd;
-                    u = control::applied_wrench_pack(&motors, &pc);
+        let rate_lane = |k: usize| rates_mode && fl(k).drones.status[dr(k)] == Status::Active;
+        any_rates = (0..len).any(rate_lane);
+        rate_mask = V::mask_from(rate_lane);
+        thrust_cmd = V::from_fn(|k| fl(k).cmd.rate_cmd[dr(k)].0);
+        w_d = array(|c| V::from_fn(|k| fl(k).cmd.rate_cmd[dr(k)].1[c]));
+        motors = array(|m| V::from_fn(|k| fl(k).drones.motors[dr(k)][m]));
+    }
+    let mut mcmd = motors;
+    let mut u = control::applied_wrench_pack(&motors, &pc);
+    let mut contact: [Option<(RigidState, bool)>; MAX_LANES] = [None; MAX_LANES];
+    let mut ctrl_in = 0;
+    for _ in 0..t.substeps {
+        // A countdown rather than `k % ctrl_every`: no integer division per substep.
+        if ctrl_in == 0 {
+            ctrl_in = t.ctrl_every;
+            let mut w = control::position_control_pack(&pack.x, &p_d, kp, kv, &pc);
+            if any_rates {
+                let tr = control::rate_torque_pack(&pack.x, &w_d, k_rate, &pc);
+                w.thrust = V::blend(rate_mask, thrust_cmd, w.thrust);
+                for c in 0..3 {
+                    w.torque[c] = V::blend(rate_mask, tr[c], w.torque[c]);
                 }
             }
-            ctrl_in -= 1;
-            if lag {
-                motors = control::motor_lag_pack(&motors, &mcmd, lag_k);
+            mcmd = control::motor_commands_pack(&w, &pc);
+            if !lag {
+                motors = mcmd;
                 u = control::applied_wrench_pack(&motors, &pc);
             }
-            pack = dynamics::rk4_pack(&pack, &u, &f_ext, &wind, &pp, dt);
-            if pack.x[2].cmp_le(F::ZERO).any() {
-                // Floor contact: a soft touch is a landing, anything else a crash (SPEC §2).
-                for (k, slot) in contact.iter_mut().enumerate().take(len) {
-                    let s = pack.lane(k);
-                    if slot.is_none() && s.p.z <= 0.0 {
-                        let soft = s.v.norm() <= cfg.termination.landing_speed;
-                        *slot = Some((s, soft));
-                    }
-                }
-                if contact[..len].iter().all(Option::is_some) {
-                    break;
+        }
+        ctrl_in -= 1;
+        if lag {
+            motors = control::motor_lag_pack(&motors, &mcmd, lag_k);
+            u = control::applied_wrench_pack(&motors, &pc);
+        }
+        pack = dynamics::rk4_pack(&pack, &u, &f_ext, &wind, &pp, dt);
+        if V::any(pack.x[2].le(V::ZERO)) {
+            // Floor contact: a soft touch is a landing, anything else a crash (SPEC §2).
+            for (k, slot) in contact.iter_mut().enumerate().take(len) {
+                let s = pack.lane(k);
+                if slot.is_none() && s.p.z <= 0.0 {
+                    let soft = s.v.norm() <= cfg.termination.landing_speed;
+                    *slot = Some((s, soft));
                 }
             }
+            if contact[..len].iter().all(Option::is_some) {
+                break;
+            }
         }
-        for (k, &i) in group.iter().enumerate() {
-            match contact[k] {
-                Some((mut s, soft)) => {
-                    drones.status[i] = if soft {
-                        Status::Landed
-                    } else {
-                        Status::Crashed
-                    };
-                    s.p.z = 0.0;
+    }
+    for (k, &(j, i)) in lanes.iter().enumerate() {
+        let drones = &mut *fleets[j].as_mut().expect("a cursor lane").drones;
+        match contact[k] {
+            Some((mut s, soft)) => {
+                drones.status[i] = if soft {
+                    Status::Landed
+                } else {
+                    Status::Crashed
+                };
+                s.p.z = 0.0;
+                s.v = Vector3::zeros();
+                s.w = Vector3::zeros();
+                drones.rigid[i] = s;
+                drones.motors[i] = Vector4::zeros();
+            }
+            None => {
+                let s = pack.lane(k);
+                let m = Vector4::from_fn(|m, _| motors[m].lane(k));
+                if finite_state(&s) && m.iter().all(|x| x.is_finite()) {
+                    drones.rigid[i] = s;
+                    drones.motors[i] = m;
+                } else {
+                    // Quarantine: a state that overflowed (an extreme gust, say) must
+                    // never reach an observation. The drone crashes where it was at the
+                    // start of the step, motors off, and falls from there.
+                    let mut s = states[k];
                     s.v = Vector3::zeros();
                     s.w = Vector3::zeros();
                     drones.rigid[i] = s;
                     drones.motors[i] = Vector4::zeros();
-                }
-                None => {
-                    let s = pack.lane(k);
-                    let m = Vector4::from_fn(|m, _| motors[m].as_array_ref()[k]);
-                    if finite_state(&s) && m.iter().all(|x| x.is_finite()) {
-                        drones.rigid[i] = s;
-                        drones.motors[i] = m;
-                    } else {
-                        // Quarantine: a state that overflowed (an extreme gust, say) must
-                        // never reach an observation. The drone crashes where it was at the
-                        // start of the step, motors off, and falls from there.
-                        let mut s = states[k];
-                        s.v = Vector3::zeros();
-                        s.w = Vector3::zeros();
-                        drones.rigid[i] = s;
-                        drones.motors[i] = Vector4::zeros();
-                        drones.status[i] = Status::Crashed;
-                    }
+                    drones.status[i] = Status::Crashed;
                 }
             }
         }
     }
-    fall(drones, cfg.sim.plan_dt);
 }
 
 fn finite_state(s: &RigidState) -> bool {
@@ -831,6 +900,25 @@ mod tests {
     use crate::params::Failure;
     use crate::scenario;
 
+    /// The integrate stage on one fleet.
+    fn integrate_one(
+        sh: &Shared,
+        drones: &mut Drones,
+        params: &[DroneParams],
+        cmd: &Commands,
+        world: &World,
+    ) {
+        integrate(
+            sh,
+            &mut [Some(Flight {
+                drones,
+                params,
+                cmd,
+                world,
+            })],
+        );
+    }
+
     /// The metrics stage on a whole state of three drones, with the collision marks.
     fn run_metrics(sh: &Shared, st: &FleetState, params: &[DroneParams]) -> (Metrics, Vec<bool>) {
         let mut collided = vec![false; 3];
@@ -957,16 +1045,8 @@ mod tests {
         st.drones.rigid[1].v.z = -3.0;
         st.drones.status[2] = Status::Landed;
         let landed = st.drones.rigid[2];
-        let mut flying = Vec::new();
         for _ in 0..10 {
-            integrate(
-                &sh,
-                &mut st.drones,
-                &params,
-                &st.cmd,
-                &st.world,
-                &mut flying,
-            );
+            integrate_one(&sh, &mut st.drones, &params, &st.cmd, &st.world);
         }
         assert!((st.drones.rigid[0].p - p0).norm() < 1e-9, "hover drifted");
         assert_eq!(st.drones.status[1], Status::Crashed);
@@ -975,7 +1055,6 @@ mod tests {
             st.drones.rigid[2], landed,
             "landed drones are not integrated"
         );
-        assert_eq!(flying, vec![0]);
     }
 
     #[test]
@@ -1227,7 +1306,6 @@ mod tests {
         st.drones.rigid[2].q =
             *nalgebra::UnitQuaternion::from_euler_angles(1.5, 0.0, 0.0).quaternion();
         let xy = st.drones.rigid[2].p.xy();
-        let mut flying = Vec::new();
         let s = &mut st;
         run_events(&sh, s);
         assert_eq!(s.drones.status[2], Status::Crashed);
@@ -1235,7 +1313,7 @@ mod tests {
         assert!(z0 > 0.5);
         let mut heights = Vec::new();
         for _ in 0..10 {
-            integrate(&sh, &mut s.drones, &params, &s.cmd, &s.world, &mut flying);
+            integrate_one(&sh, &mut s.drones, &params, &s.cmd, &s.world);
             heights.push(s.drones.rigid[2].p.z);
         }
         // Free fall from 1 m takes 0.45 s: below after the first step, on the floor by the
@@ -1257,15 +1335,7 @@ mod tests {
         // An overflowing force on drone 1 (beyond what the limits allow, as from a bug).
         st.world.gusts[1].accel = Vector3::new(f64::MAX, 0.0, 0.0);
         st.world.gusts[1].remaining = 1.0;
-        let mut flying = Vec::new();
-        integrate(
-            &sh,
-            &mut st.drones,
-            &params,
-            &st.cmd,
-            &st.world,
-            &mut flying,
-        );
+        integrate_one(&sh, &mut st.drones, &params, &st.cmd, &st.world);
         assert_eq!(st.drones.status[1], Status::Crashed);
         assert!(st.drones.rigid.iter().all(super::finite_state));
         assert_eq!(st.drones.rigid[1].p.xy(), p1.xy(), "crashed where it was");

@@ -8,7 +8,7 @@ distributed PSO path planner of Liu et al., "A multi-UAV distributed path planni
 from __future__ import annotations
 
 from uav_env import _compat, experts
-from uav_env._core import __version__
+from uav_env._core import __version__, simd_level, simd_levels
 from uav_env.batch import EXPERTS, SCENARIOS, STATUS, STATUS_NAMES, FleetBatch, resolved_config
 from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv, UavVectorEnv
 from uav_env.envs.pettingzoo import UavParallelEnv, env, parallel_env
@@ -62,6 +62,8 @@ __all__ = [
     "record_episode",
     "register_envs",
     "resolved_config",
+    "simd_level",
+    "simd_levels",
 ]
 
 register_envs()

@@ -790,8 +790,29 @@ fn memory_estimate(
     Ok(Batch::memory_estimate(num_fleets, &sh))
 }
 
+/// The SIMD level the hot path runs at: "baseline" (SSE2 on x86-64), "avx2" or "avx512":
+/// the widest the CPU has unless `UAV_ENV_SIMD` forces one.
+#[pyfunction]
+fn simd_level() -> &'static str {
+    crate::simd::level().name()
+}
+
+/// The SIMD levels this CPU can run, narrowest first (values `UAV_ENV_SIMD` accepts here).
+#[pyfunction]
+fn simd_levels() -> Vec<&'static str> {
+    crate::simd::Level::ALL
+        .into_iter()
+        .filter(|l| l.available())
+        .map(crate::simd::Level::name)
+        .collect()
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // A bad UAV_ENV_SIMD fails the import with its reason, not the first step with a panic.
+    crate::simd::Level::from_env().map_err(pyo3::exceptions::PyValueError::new_err)?;
+    m.add_function(wrap_pyfunction!(simd_level, m)?)?;
+    m.add_function(wrap_pyfunction!(simd_levels, m)?)?;
     m.add_class::<PyFleetBatch>()?;
     m.add_class::<PyExpert>()?;
     m.add_function(wrap_pyfunction!(resolved_config, m)?)?;

@@ -1,0 +1,688 @@
+//! SIMD lanes and the run-time choice of kernel.
+//!
+//! The hot path (the integrate stage: controller + RK4 over the substeps) is written once,
+//! generic over [`Lanes`], a vector of `N` f64 with the operators eq. 19–22 need. Each
+//! implementation is one register of explicit `std::arch` intrinsics: [`X2`] (SSE2, part of
+//! baseline x86-64), [`X4`] (AVX2, `__m256d`) and [`X8`] (AVX-512F, `__m512d`). The library is
+//! built for baseline x86-64; [`level`] picks the widest level the CPU has (or the one
+//! `UAV_ENV_SIMD` names) once per process, and [`dispatch!`] enters the kernel through a
+//! `#[target_feature]` function of that level, into which every lane operation is inlined.
+//!
+//! Results do not depend on the level: every operation is an IEEE add, sub, mul, div, sqrt,
+//! compare or select, correctly rounded at every width; nothing here fuses a multiply and an
+//! add (no `fma` target feature is enabled, and Rust never contracts `a * b + c` by itself).
+//! Lanes never mix, so a drone's result does not depend on its pack-mates either.
+//! `tests/test_simd.py` compares the digests of every level.
+//!
+//! On other architectures `X2` is a plain two-element array and the only level.
+
+use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
+use std::sync::OnceLock;
+
+/// A vector of [`Lanes::N`] f64, one drone per lane. The semantics follow the `wide` crate
+/// the core used before (so the results stayed bit for bit): `-x` is `0 − x`, `max`/`min`
+/// return `self` where `o` is NaN, and a mask selects per lane.
+pub trait Lanes:
+    Copy
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
+    + AddAssign
+    + SubAssign
+    + MulAssign
+{
+    /// Lanes per vector.
+    const N: usize;
+    /// A per-lane boolean.
+    type Mask: Copy;
+    const ZERO: Self;
+    const ONE: Self;
+    fn splat(x: f64) -> Self;
+    /// Lane k holds `f(k)`.
+    fn from_fn(f: impl FnMut(usize) -> f64) -> Self;
+    /// The value of lane k (k < N).
+    fn lane(self, k: usize) -> f64;
+    #[must_use]
+    fn sqrt(self) -> Self;
+    /// Lane-wise maximum; where `o` is NaN, `self`; where `self` is NaN, `o`; of two equal
+    /// values (±0), `o`.
+    #[must_use]
+    fn max(self, o: Self) -> Self;
+    /// Lane-wise minimum with the NaN rule of [`Lanes::max`].
+    #[must_use]
+    fn min(self, o: Self) -> Self;
+    fn gt(self, o: Self) -> Self::Mask;
+    fn lt(self, o: Self) -> Self::Mask;
+    fn le(self, o: Self) -> Self::Mask;
+    /// `t` where `m` is set, `f` elsewhere.
+    fn blend(m: Self::Mask, t: Self, f: Self) -> Self;
+    fn any(m: Self::Mask) -> bool;
+    fn mask_from(f: impl FnMut(usize) -> bool) -> Self::Mask;
+}
+
+/// `[f(0), …, f(M − 1)]`: `std::array::from_fn` for lane vectors in kernel code, where
+/// everything must inline into the level's `#[target_feature]` function (the standard one is
+/// not always inlined, and a lane operation outside that function is a call per operation).
+#[inline(always)]
+pub fn array<V: Lanes, const M: usize>(mut f: impl FnMut(usize) -> V) -> [V; M] {
+    let mut a = [V::ZERO; M];
+    for (i, x) in a.iter_mut().enumerate() {
+        *x = f(i);
+    }
+    a
+}
+
+/// The kernel levels, narrowest first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Level {
+    /// SSE2 on x86-64 (every x86-64 CPU); the portable array elsewhere.
+    Baseline,
+    /// AVX2: four lanes per `__m256d`.
+    Avx2,
+    /// AVX-512F: eight lanes per `__m512d`.
+    Avx512,
+}
+
+impl Level {
+    pub const ALL: [Level; 3] = [Level::Baseline, Level::Avx2, Level::Avx512];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Level::Baseline => "baseline",
+            Level::Avx2 => "avx2",
+            Level::Avx512 => "avx512",
+        }
+    }
+
+    /// Lanes per vector at this level.
+    pub fn lanes(self) -> usize {
+        match self {
+            Level::Baseline => 2,
+            Level::Avx2 => 4,
+            Level::Avx512 => 8,
+        }
+    }
+
+    /// Whether this CPU can run the level.
+    pub fn available(self) -> bool {
+        match self {
+            Level::Baseline => true,
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2 => std::is_x86_feature_detected!("avx2"),
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512 => std::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The widest level this CPU runs.
+    pub fn detect() -> Level {
+        Level::ALL
+            .into_iter()
+            .rev()
+            .find(|l| l.available())
+            .unwrap_or(Level::Baseline)
+    }
+
+    /// The level `UAV_ENV_SIMD` names (`baseline`, `avx2`, `avx512`), else the widest; an
+    /// unknown name or a level this CPU lacks is an error that says so.
+    pub fn from_env() -> Result<Level, String> {
+        match std::env::var("UAV_ENV_SIMD") {
+            Ok(v) if !v.trim().is_empty() => {
+                let name = v.trim().to_ascii_lowercase();
+                let l = Level::ALL
+                    .into_iter()
+                    .find(|l| l.name() == name)
+                    .ok_or_else(|| {
+                        format!(
+                            "UAV_ENV_SIMD={v:?} is not a SIMD level; use one of baseline, avx2, \
+                             avx512"
+                        )
+                    })?;
+                if l.available() {
+                    Ok(l)
+                } else {
+                    Err(format!(
+                        "UAV_ENV_SIMD={v:?}: this CPU cannot run the {} kernel (it runs: {})",
+                        l.name(),
+                        Level::ALL
+                            .into_iter()
+                            .filter(|l| l.available())
+                            .map(Level::name)
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ))
+                }
+            }
+            _ => Ok(Level::detect()),
+        }
+    }
+}
+
+/// The level the hot path runs at, fixed at the first call of the process: `UAV_ENV_SIMD`'s if
+/// set and valid, else the widest the CPU has. (The Python module checks the variable at
+/// import and fails there on a bad value; here a bad value falls back to the widest level.)
+pub fn level() -> Level {
+    static LEVEL: OnceLock<Level> = OnceLock::new();
+    *LEVEL.get_or_init(|| Level::from_env().unwrap_or_else(|_| Level::detect()))
+}
+
+/// Call the generic kernel `$f::<V>($args)` with the lane type of the [`level`], inside a
+/// function compiled for that level's instruction set (so that every `#[inline(always)]`
+/// lane operation becomes one instruction). `$f` must be `#[inline(always)]` down to the
+/// lane operations.
+#[macro_export]
+macro_rules! dispatch {
+    ($f:ident ( $($a:ident : $t:ty),* $(,)? ) $(-> $r:ty)?) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2")]
+            fn avx2($($a: $t),*) $(-> $r)? {
+                $f::<$crate::simd::X4>($($a),*)
+            }
+            #[target_feature(enable = "avx512f")]
+            fn avx512($($a: $t),*) $(-> $r)? {
+                $f::<$crate::simd::X8>($($a),*)
+            }
+            match $crate::simd::level() {
+                // SAFETY: `level()` returns a level only where the CPU has its features.
+                $crate::simd::Level::Avx512 => unsafe { avx512($($a),*) },
+                $crate::simd::Level::Avx2 => unsafe { avx2($($a),*) },
+                $crate::simd::Level::Baseline => $f::<$crate::simd::X2>($($a),*),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $f::<$crate::simd::X2>($($a),*)
+        }
+    }};
+}
+pub use dispatch;
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::Lanes;
+    use std::arch::x86_64::*;
+    use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
+
+    /// Two lanes in one SSE2 register (baseline x86-64).
+    #[derive(Debug, Clone, Copy)]
+    #[repr(transparent)]
+    pub struct X2(__m128d);
+    /// Four lanes in one AVX register; only built inside AVX2 code (see [`crate::dispatch`]).
+    #[derive(Debug, Clone, Copy)]
+    #[repr(transparent)]
+    pub struct X4(__m256d);
+    /// Eight lanes in one AVX-512 register; only built inside AVX-512F code.
+    #[derive(Debug, Clone, Copy)]
+    #[repr(transparent)]
+    pub struct X8(__m512d);
+
+    // SAFETY (every `unsafe` below): X2 needs SSE2, which every x86-64 CPU has; X4 and X8
+    // values are only made by kernels that `dispatch!` entered through a function compiled
+    // for AVX2 or AVX-512F after the CPU was found to have it, and the operations are
+    // `#[inline(always)]` into those functions.
+    macro_rules! ops {
+        ($t:ident, $add:ident, $sub:ident, $mul:ident, $div:ident) => {
+            impl Add for $t {
+                type Output = Self;
+                #[inline(always)]
+                fn add(self, o: Self) -> Self {
+                    unsafe { $t($add(self.0, o.0)) }
+                }
+            }
+            impl Sub for $t {
+                type Output = Self;
+                #[inline(always)]
+                fn sub(self, o: Self) -> Self {
+                    unsafe { $t($sub(self.0, o.0)) }
+                }
+            }
+            impl Mul for $t {
+                type Output = Self;
+                #[inline(always)]
+                fn mul(self, o: Self) -> Self {
+                    unsafe { $t($mul(self.0, o.0)) }
+                }
+            }
+            impl Div for $t {
+                type Output = Self;
+                #[inline(always)]
+                fn div(self, o: Self) -> Self {
+                    unsafe { $t($div(self.0, o.0)) }
+                }
+            }
+            impl Neg for $t {
+                type Output = Self;
+                #[inline(always)]
+                fn neg(self) -> Self {
+                    <$t as Lanes>::ZERO - self
+                }
+            }
+            impl AddAssign for $t {
+                #[inline(always)]
+                fn add_assign(&mut self, o: Self) {
+                    *self = *self + o;
+                }
+            }
+            impl SubAssign for $t {
+                #[inline(always)]
+                fn sub_assign(&mut self, o: Self) {
+                    *self = *self - o;
+                }
+            }
+            impl MulAssign for $t {
+                #[inline(always)]
+                fn mul_assign(&mut self, o: Self) {
+                    *self = *self * o;
+                }
+            }
+        };
+    }
+    ops!(X2, _mm_add_pd, _mm_sub_pd, _mm_mul_pd, _mm_div_pd);
+    ops!(
+        X4,
+        _mm256_add_pd,
+        _mm256_sub_pd,
+        _mm256_mul_pd,
+        _mm256_div_pd
+    );
+    ops!(
+        X8,
+        _mm512_add_pd,
+        _mm512_sub_pd,
+        _mm512_mul_pd,
+        _mm512_div_pd
+    );
+
+    impl Lanes for X2 {
+        const N: usize = 2;
+        type Mask = __m128d;
+        const ZERO: Self = X2(unsafe { std::mem::transmute::<[f64; 2], __m128d>([0.0; 2]) });
+        const ONE: Self = X2(unsafe { std::mem::transmute::<[f64; 2], __m128d>([1.0; 2]) });
+        #[inline(always)]
+        fn splat(x: f64) -> Self {
+            unsafe { X2(_mm_set1_pd(x)) }
+        }
+        #[inline(always)]
+        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
+            let a = [f(0), f(1)];
+            unsafe { X2(_mm_loadu_pd(a.as_ptr())) }
+        }
+        #[inline(always)]
+        fn lane(self, k: usize) -> f64 {
+            let mut a = [0.0; 2];
+            unsafe { _mm_storeu_pd(a.as_mut_ptr(), self.0) };
+            a[k]
+        }
+        #[inline(always)]
+        fn sqrt(self) -> Self {
+            unsafe { X2(_mm_sqrt_pd(self.0)) }
+        }
+        #[inline(always)]
+        fn max(self, o: Self) -> Self {
+            unsafe {
+                let nan = _mm_cmpunord_pd(o.0, o.0);
+                Self::blend(nan, self, X2(_mm_max_pd(self.0, o.0)))
+            }
+        }
+        #[inline(always)]
+        fn min(self, o: Self) -> Self {
+            unsafe {
+                let nan = _mm_cmpunord_pd(o.0, o.0);
+                Self::blend(nan, self, X2(_mm_min_pd(self.0, o.0)))
+            }
+        }
+        #[inline(always)]
+        fn gt(self, o: Self) -> __m128d {
+            unsafe { _mm_cmpgt_pd(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn lt(self, o: Self) -> __m128d {
+            unsafe { _mm_cmplt_pd(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn le(self, o: Self) -> __m128d {
+            unsafe { _mm_cmple_pd(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn blend(m: __m128d, t: Self, f: Self) -> Self {
+            // SSE2 has no blendv: (m ∧ t) ∨ (¬m ∧ f), the same per lane for a 0/all-ones mask.
+            unsafe { X2(_mm_or_pd(_mm_and_pd(m, t.0), _mm_andnot_pd(m, f.0))) }
+        }
+        #[inline(always)]
+        fn any(m: __m128d) -> bool {
+            unsafe { _mm_movemask_pd(m) != 0 }
+        }
+        #[inline(always)]
+        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __m128d {
+            let b = |x: bool| if x { f64::from_bits(u64::MAX) } else { 0.0 };
+            let a = [b(f(0)), b(f(1))];
+            unsafe { _mm_loadu_pd(a.as_ptr()) }
+        }
+    }
+
+    impl Lanes for X4 {
+        const N: usize = 4;
+        type Mask = __m256d;
+        const ZERO: Self = X4(unsafe { std::mem::transmute::<[f64; 4], __m256d>([0.0; 4]) });
+        const ONE: Self = X4(unsafe { std::mem::transmute::<[f64; 4], __m256d>([1.0; 4]) });
+        #[inline(always)]
+        fn splat(x: f64) -> Self {
+            unsafe { X4(_mm256_set1_pd(x)) }
+        }
+        #[inline(always)]
+        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
+            let a = [f(0), f(1), f(2), f(3)];
+            unsafe { X4(_mm256_loadu_pd(a.as_ptr())) }
+        }
+        #[inline(always)]
+        fn lane(self, k: usize) -> f64 {
+            let mut a = [0.0; 4];
+            unsafe { _mm256_storeu_pd(a.as_mut_ptr(), self.0) };
+            a[k]
+        }
+        #[inline(always)]
+        fn sqrt(self) -> Self {
+            unsafe { X4(_mm256_sqrt_pd(self.0)) }
+        }
+        #[inline(always)]
+        fn max(self, o: Self) -> Self {
+            unsafe {
+                let nan = _mm256_cmp_pd::<_CMP_UNORD_Q>(o.0, o.0);
+                Self::blend(nan, self, X4(_mm256_max_pd(self.0, o.0)))
+            }
+        }
+        #[inline(always)]
+        fn min(self, o: Self) -> Self {
+            unsafe {
+                let nan = _mm256_cmp_pd::<_CMP_UNORD_Q>(o.0, o.0);
+                Self::blend(nan, self, X4(_mm256_min_pd(self.0, o.0)))
+            }
+        }
+        #[inline(always)]
+        fn gt(self, o: Self) -> __m256d {
+            unsafe { _mm256_cmp_pd::<_CMP_GT_OQ>(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn lt(self, o: Self) -> __m256d {
+            unsafe { _mm256_cmp_pd::<_CMP_LT_OQ>(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn le(self, o: Self) -> __m256d {
+            unsafe { _mm256_cmp_pd::<_CMP_LE_OQ>(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn blend(m: __m256d, t: Self, f: Self) -> Self {
+            unsafe { X4(_mm256_blendv_pd(f.0, t.0, m)) }
+        }
+        #[inline(always)]
+        fn any(m: __m256d) -> bool {
+            unsafe { _mm256_movemask_pd(m) != 0 }
+        }
+        #[inline(always)]
+        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __m256d {
+            let b = |x: bool| if x { f64::from_bits(u64::MAX) } else { 0.0 };
+            let a = [b(f(0)), b(f(1)), b(f(2)), b(f(3))];
+            unsafe { _mm256_loadu_pd(a.as_ptr()) }
+        }
+    }
+
+    impl Lanes for X8 {
+        const N: usize = 8;
+        type Mask = __mmask8;
+        const ZERO: Self = X8(unsafe { std::mem::transmute::<[f64; 8], __m512d>([0.0; 8]) });
+        const ONE: Self = X8(unsafe { std::mem::transmute::<[f64; 8], __m512d>([1.0; 8]) });
+        #[inline(always)]
+        fn splat(x: f64) -> Self {
+            unsafe { X8(_mm512_set1_pd(x)) }
+        }
+        #[inline(always)]
+        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
+            let a = [f(0), f(1), f(2), f(3), f(4), f(5), f(6), f(7)];
+            unsafe { X8(_mm512_loadu_pd(a.as_ptr())) }
+        }
+        #[inline(always)]
+        fn lane(self, k: usize) -> f64 {
+            let mut a = [0.0; 8];
+            unsafe { _mm512_storeu_pd(a.as_mut_ptr(), self.0) };
+            a[k]
+        }
+        #[inline(always)]
+        fn sqrt(self) -> Self {
+            unsafe { X8(_mm512_sqrt_pd(self.0)) }
+        }
+        #[inline(always)]
+        fn max(self, o: Self) -> Self {
+            unsafe {
+                let nan = _mm512_cmp_pd_mask::<_CMP_UNORD_Q>(o.0, o.0);
+                Self::blend(nan, self, X8(_mm512_max_pd(self.0, o.0)))
+            }
+        }
+        #[inline(always)]
+        fn min(self, o: Self) -> Self {
+            unsafe {
+                let nan = _mm512_cmp_pd_mask::<_CMP_UNORD_Q>(o.0, o.0);
+                Self::blend(nan, self, X8(_mm512_min_pd(self.0, o.0)))
+            }
+        }
+        #[inline(always)]
+        fn gt(self, o: Self) -> __mmask8 {
+            unsafe { _mm512_cmp_pd_mask::<_CMP_GT_OQ>(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn lt(self, o: Self) -> __mmask8 {
+            unsafe { _mm512_cmp_pd_mask::<_CMP_LT_OQ>(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn le(self, o: Self) -> __mmask8 {
+            unsafe { _mm512_cmp_pd_mask::<_CMP_LE_OQ>(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn blend(m: __mmask8, t: Self, f: Self) -> Self {
+            // mask_blend(k, a, b) takes b where k is set.
+            unsafe { X8(_mm512_mask_blend_pd(m, f.0, t.0)) }
+        }
+        #[inline(always)]
+        fn any(m: __mmask8) -> bool {
+            m != 0
+        }
+        #[inline(always)]
+        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __mmask8 {
+            (0..8).fold(0, |m, k| m | (u8::from(f(k)) << k))
+        }
+    }
+}
+#[cfg(target_arch = "x86_64")]
+pub use x86::{X2, X4, X8};
+
+#[cfg(not(target_arch = "x86_64"))]
+mod portable {
+    use super::Lanes;
+    use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
+
+    /// Two lanes as a plain array (the compiler's own vectoriser, NEON on aarch64).
+    #[derive(Debug, Clone, Copy)]
+    pub struct X2([f64; 2]);
+
+    macro_rules! op {
+        ($tr:ident, $f:ident, $tra:ident, $fa:ident, $op:tt) => {
+            impl $tr for X2 {
+                type Output = Self;
+                #[inline(always)]
+                fn $f(self, o: Self) -> Self {
+                    X2([self.0[0] $op o.0[0], self.0[1] $op o.0[1]])
+                }
+            }
+            impl $tra for X2 {
+                #[inline(always)]
+                fn $fa(&mut self, o: Self) {
+                    *self = *self $op o;
+                }
+            }
+        };
+    }
+    op!(Add, add, AddAssign, add_assign, +);
+    op!(Sub, sub, SubAssign, sub_assign, -);
+    op!(Mul, mul, MulAssign, mul_assign, *);
+    impl Div for X2 {
+        type Output = Self;
+        #[inline(always)]
+        fn div(self, o: Self) -> Self {
+            X2([self.0[0] / o.0[0], self.0[1] / o.0[1]])
+        }
+    }
+    impl Neg for X2 {
+        type Output = Self;
+        #[inline(always)]
+        fn neg(self) -> Self {
+            X2::ZERO - self
+        }
+    }
+
+    #[inline(always)]
+    fn zip(a: X2, b: X2, f: impl Fn(f64, f64) -> f64) -> X2 {
+        X2([f(a.0[0], b.0[0]), f(a.0[1], b.0[1])])
+    }
+
+    impl Lanes for X2 {
+        const N: usize = 2;
+        type Mask = [bool; 2];
+        const ZERO: Self = X2([0.0; 2]);
+        const ONE: Self = X2([1.0; 2]);
+        fn splat(x: f64) -> Self {
+            X2([x; 2])
+        }
+        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
+            X2([f(0), f(1)])
+        }
+        fn lane(self, k: usize) -> f64 {
+            self.0[k]
+        }
+        fn sqrt(self) -> Self {
+            X2([self.0[0].sqrt(), self.0[1].sqrt()])
+        }
+        fn max(self, o: Self) -> Self {
+            zip(self, o, |a, b| if b.is_nan() || a > b { a } else { b })
+        }
+        fn min(self, o: Self) -> Self {
+            zip(self, o, |a, b| if b.is_nan() || a < b { a } else { b })
+        }
+        fn gt(self, o: Self) -> [bool; 2] {
+            [self.0[0] > o.0[0], self.0[1] > o.0[1]]
+        }
+        fn lt(self, o: Self) -> [bool; 2] {
+            [self.0[0] < o.0[0], self.0[1] < o.0[1]]
+        }
+        fn le(self, o: Self) -> [bool; 2] {
+            [self.0[0] <= o.0[0], self.0[1] <= o.0[1]]
+        }
+        fn blend(m: [bool; 2], t: Self, f: Self) -> Self {
+            X2([
+                if m[0] { t.0[0] } else { f.0[0] },
+                if m[1] { t.0[1] } else { f.0[1] },
+            ])
+        }
+        fn any(m: [bool; 2]) -> bool {
+            m[0] || m[1]
+        }
+        fn mask_from(mut f: impl FnMut(usize) -> bool) -> [bool; 2] {
+            [f(0), f(1)]
+        }
+    }
+}
+#[cfg(not(target_arch = "x86_64"))]
+pub use portable::X2;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The lane operations of one level against f64 arithmetic, the NaN and ±0 rules
+    /// included.
+    #[inline(always)]
+    fn check<V: Lanes>() {
+        let a = [1.5, -0.0, f64::NAN, 3.0, 0.0, -2.0, 7.0, 1e-300];
+        let b = [0.5, 0.0, 1.0, f64::NAN, -0.0, -2.0, -7.0, 1e300];
+        let n = V::N;
+        let va = V::from_fn(|k| a[k]);
+        let vb = V::from_fn(|k| b[k]);
+        // Bits, but any NaN as one value (a NaN's payload is not part of the result).
+        let key = |x: f64| if x.is_nan() { u64::MAX } else { x.to_bits() };
+        let bits = |v: V| -> Vec<u64> { (0..n).map(|k| key(v.lane(k))).collect() };
+        let want = |f: &dyn Fn(f64, f64) -> f64| -> Vec<u64> {
+            (0..n).map(|k| key(f(a[k], b[k]))).collect()
+        };
+        assert_eq!(bits(va + vb), want(&|x, y| x + y));
+        assert_eq!(bits(va - vb), want(&|x, y| x - y));
+        assert_eq!(bits(va * vb), want(&|x, y| x * y));
+        assert_eq!(bits(va / vb), want(&|x, y| x / y));
+        assert_eq!(bits(-va), want(&|x, _| 0.0 - x));
+        assert_eq!(bits(va.sqrt()), want(&|x, _| x.sqrt()));
+        let max = |x: f64, y: f64| if y.is_nan() || x > y { x } else { y };
+        let min = |x: f64, y: f64| if y.is_nan() || x < y { x } else { y };
+        assert_eq!(bits(va.max(vb)), want(&max));
+        assert_eq!(bits(va.min(vb)), want(&min));
+        let sel = |m: V::Mask| bits(V::blend(m, V::ONE, V::ZERO));
+        let as_bits = |f: &dyn Fn(f64, f64) -> bool| -> Vec<u64> {
+            (0..n)
+                .map(|k| if f(a[k], b[k]) { 1.0f64 } else { 0.0 }.to_bits())
+                .collect()
+        };
+        assert_eq!(sel(va.gt(vb)), as_bits(&|x, y| x > y));
+        assert_eq!(sel(va.lt(vb)), as_bits(&|x, y| x < y));
+        assert_eq!(sel(va.le(vb)), as_bits(&|x, y| x <= y));
+        assert_eq!(sel(V::mask_from(|k| k % 3 == 1)), as_bits_k(n));
+        assert!(V::any(V::mask_from(|k| k == n - 1)));
+        assert!(!V::any(V::mask_from(|_| false)));
+        fn as_bits_k(n: usize) -> Vec<u64> {
+            (0..n)
+                .map(|k| if k % 3 == 1 { 1.0f64 } else { 0.0 }.to_bits())
+                .collect()
+        }
+    }
+
+    fn run_check<V: Lanes>() {
+        check::<V>();
+    }
+
+    #[test]
+    fn every_available_level_computes_like_f64() {
+        for l in Level::ALL.into_iter().filter(|l| l.available()) {
+            match l {
+                Level::Baseline => run_check::<X2>(),
+                #[cfg(target_arch = "x86_64")]
+                Level::Avx2 => {
+                    #[target_feature(enable = "avx2")]
+                    fn go() {
+                        check::<X4>();
+                    }
+                    // SAFETY: the level is available.
+                    unsafe { go() }
+                }
+                #[cfg(target_arch = "x86_64")]
+                Level::Avx512 => {
+                    #[target_feature(enable = "avx512f")]
+                    fn go() {
+                        check::<X8>();
+                    }
+                    // SAFETY: the level is available.
+                    unsafe { go() }
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                _ => {}
+            }
+        }
+    }
+
+    #[test]
+    fn the_widest_level_is_detected() {
+        let l = Level::detect();
+        assert!(l.available());
+        assert!(Level::ALL.iter().all(|m| *m <= l || !m.available()));
+        assert_eq!(l.lanes(), [2, 4, 8][l as usize]);
+    }
+}

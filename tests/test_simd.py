@@ -1,0 +1,112 @@
+"""Run-time SIMD dispatch: every kernel level gives bit-identical trajectories.
+
+Each level runs in a fresh interpreter forced by UAV_ENV_SIMD (the level is fixed once per
+process). Baseline and the default level always run; a level the CPU lacks is skipped.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+import uav_env
+
+ROOT = Path(__file__).resolve().parents[1]
+LEVELS = ("baseline", "avx2", "avx512")
+
+# Hashes what a level could change: observations and rewards (f32), positions and
+# velocities (f64) every step, and the whole f64 state (get_state) every 25 steps. Random
+# actions beyond [-1, 1]; disturbance gusts; 7 fleets of 3 agents (21 drones: packs shared
+# between fleets and a partial last pack at every width) and 8 fleets of 6; both action modes,
+# so the rate controller runs too; episodes end and restart (crashes, time limit).
+DIGEST = """
+import hashlib, sys
+import numpy as np
+import uav_env
+print(uav_env.simd_level())
+h = hashlib.sha256()
+for e, n, mode in ((7, 3, "displacement"), (8, 6, "thrust_rates")):
+    b = uav_env.FleetBatch(e, "disturbance", n_agents=n, seed=11, num_threads=1,
+                           action_mode=mode, episode_time=10.0)
+    rng = np.random.default_rng(5)
+    h.update(b.reset(seed=11).tobytes())
+    for t in range(300):
+        a = rng.uniform(-1.2, 1.2, (b.num_fleets, n, b.action_dim)).astype(np.float32)
+        obs, rew, term, trunc = b.step(a)
+        for x in (obs, rew, term, trunc, b.position, b.velocity):
+            h.update(np.ascontiguousarray(x).tobytes())
+        if t % 25 == 0:
+            h.update(b.get_state())
+print(h.hexdigest())
+"""
+
+
+def run(level: str | None, code: str = DIGEST) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("UAV_ENV_SIMD", None)
+    if level is not None:
+        env["UAV_ENV_SIMD"] = level
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+        cwd=ROOT,
+    )
+
+
+def digest(level: str | None) -> tuple[str, str]:
+    """(level reported by the child, digest)."""
+    p = run(level)
+    assert p.returncode == 0, f"level {level}: exit {p.returncode}\n{p.stdout}\n{p.stderr}"
+    reported, h = p.stdout.split()
+    return reported, h
+
+
+@pytest.fixture(scope="module")
+def baseline() -> str:
+    reported, h = digest("baseline")
+    assert reported == "baseline"
+    return h
+
+
+def test_levels_are_reported_and_the_default_is_the_widest() -> None:
+    levels = uav_env.simd_levels()
+    assert levels[0] == "baseline"
+    assert set(levels) <= set(LEVELS)
+    assert list(levels) == [lv for lv in LEVELS if lv in levels], "narrowest first"
+    reported, _ = digest(None)
+    assert reported == levels[-1]
+
+
+@pytest.mark.parametrize("level", LEVELS[1:])
+def test_every_level_matches_the_baseline_bit_for_bit(baseline: str, level: str) -> None:
+    if level not in uav_env.simd_levels():
+        pytest.skip(f"this CPU cannot run the {level} kernel")
+    reported, h = digest(level)
+    assert reported == level
+    assert h == baseline, f"{level} trajectory differs from baseline"
+
+
+def test_the_default_level_matches_the_baseline(baseline: str) -> None:
+    # The default level runs even where the parametrised cases above skip.
+    _, h = digest(None)
+    assert h == baseline
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [("avx9", "not a SIMD level"), *[(lv, "cannot run") for lv in LEVELS[1:]]],
+)
+def test_a_bad_or_unavailable_level_fails_the_import(value: str, message: str) -> None:
+    if value in uav_env.simd_levels():
+        pytest.skip(f"{value} runs on this CPU")
+    p = run(value, "import uav_env")
+    assert p.returncode != 0
+    assert "ValueError" in p.stderr and message in p.stderr, p.stderr
