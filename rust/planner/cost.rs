@@ -43,9 +43,9 @@ struct Term {
     obstacle: bool,
 }
 
-/// Λ_i for one agent's view, ready to evaluate at many candidates h.
-#[derive(Debug, Clone)]
-pub struct CostModel {
+/// Everything of Λ_i but the neighbour terms.
+#[derive(Debug, Clone, Copy)]
+struct Head {
     to_target: Vector3<f64>,
     target_distance: f64,
     rho: f64,
@@ -54,8 +54,92 @@ pub struct CostModel {
     c_over_sigma: f64,
     inv_sigma: f64,
     planar: bool,
+}
+
+/// Λ_i for one agent's view, ready to evaluate at many candidates h.
+#[derive(Debug, Clone)]
+pub struct CostModel {
+    head: Head,
     len: usize,
     terms: [Term; MAX_TERMS],
+}
+
+impl Head {
+    fn new(view: &LocalView, cost: &CostParams, planar: bool) -> Self {
+        Self {
+            to_target: project(&view.to_target, planar),
+            target_distance: view.target_distance,
+            rho: cost.rho,
+            phi: cost.phi,
+            c_over_sigma: cost.c / cost.sigma,
+            inv_sigma: 1.0 / cost.sigma,
+            planar,
+        }
+    }
+
+    /// Λ_i(h) (eq. 13) over `terms`, for h on the planned axes only (D = 2 in planar
+    /// planning, 3 otherwise).
+    #[inline]
+    fn eval_axes<const D: usize>(&self, terms: impl Iterator<Item = Term>, h: &[f64; D]) -> f64 {
+        let dist = |v: &Vector3<f64>| {
+            let mut s2 = 0.0;
+            for k in 0..D {
+                let e = v[k] - h[k];
+                s2 += e * e;
+            }
+            s2.sqrt()
+        };
+        let mut total = self.rho * self.phi.eval(dist(&self.to_target) - self.target_distance);
+        for t in terms {
+            let d = dist(&t.rel);
+            // Eq. 8 at the candidate position.
+            let a = 1.0 + exp(self.c_over_sigma - d * self.inv_sigma);
+            let e = d - t.desired;
+            total += if t.obstacle {
+                a * self.phi.eval(e.min(0.0))
+            } else {
+                a * self.phi.eval(e)
+            };
+        }
+        total
+    }
+}
+
+/// The neighbours of a view that enter Λ_i, as terms, at most [`MAX_TERMS`] (eq. 1, 13).
+fn kept_terms<'a>(
+    view: &'a LocalView,
+    cost: &'a CostParams,
+    planar: bool,
+) -> impl Iterator<Item = Term> + 'a {
+    let range2 = cost.neighbour_range * cost.neighbour_range;
+    view.neighbours
+        .iter()
+        .filter_map(move |n| {
+            let rel = project(&n.rel_pos, planar);
+            // Eq. 1: E_i holds only neighbours within l. The observation builder already
+            // filters, but a hand-built view may not. NaN positions are dropped too.
+            let r2 = rel.norm_squared();
+            if r2.is_nan() || r2 > range2 {
+                return None;
+            }
+            if n.alive {
+                Some(Term {
+                    rel,
+                    desired: n.desired,
+                    obstacle: false,
+                })
+            } else if cost.failed_as_obstacle {
+                Some(Term {
+                    rel,
+                    desired: 2.0 * cost.c,
+                    obstacle: true,
+                })
+            } else {
+                // Eq. 13: δ_j = 0 removes the failed member.
+                None
+            }
+        })
+        .take(MAX_TERMS)
 }
 
 /// 2^(j/32), j = 0..32, for [`exp`].
@@ -137,45 +221,12 @@ impl CostModel {
     pub fn new(view: &LocalView, cost: &CostParams, planar: bool) -> Self {
         let mut terms = [Term::default(); MAX_TERMS];
         let mut len = 0;
-        let range2 = cost.neighbour_range * cost.neighbour_range;
-        for n in &view.neighbours {
-            if len == MAX_TERMS {
-                break;
-            }
-            let rel = project(&n.rel_pos, planar);
-            // Eq. 1: E_i holds only neighbours within l. The observation builder already
-            // filters, but a hand-built view may not. NaN positions are dropped too.
-            let r2 = rel.norm_squared();
-            if r2.is_nan() || r2 > range2 {
-                continue;
-            }
-            let term = if n.alive {
-                Term {
-                    rel,
-                    desired: n.desired,
-                    obstacle: false,
-                }
-            } else if cost.failed_as_obstacle {
-                Term {
-                    rel,
-                    desired: 2.0 * cost.c,
-                    obstacle: true,
-                }
-            } else {
-                // Eq. 13: δ_j = 0 removes the failed member.
-                continue;
-            };
-            terms[len] = term;
+        for t in kept_terms(view, cost, planar) {
+            terms[len] = t;
             len += 1;
         }
         Self {
-            to_target: project(&view.to_target, planar),
-            target_distance: view.target_distance,
-            rho: cost.rho,
-            phi: cost.phi,
-            c_over_sigma: cost.c / cost.sigma,
-            inv_sigma: 1.0 / cost.sigma,
-            planar,
+            head: Head::new(view, cost, planar),
             len,
             terms,
         }
@@ -190,7 +241,7 @@ impl CostModel {
     #[inline]
     pub fn eval(&self, h: &Vector3<f64>) -> f64 {
         // The model's vectors are already projected, so planar planning reads x and y only.
-        if self.planar {
+        if self.head.planar {
             self.eval_axes(&[h.x, h.y])
         } else {
             self.eval_axes(&[h.x, h.y, h.z])
@@ -201,27 +252,8 @@ impl CostModel {
     /// otherwise), without building or projecting vectors: the PSO's inner loop.
     #[inline]
     pub fn eval_axes<const D: usize>(&self, h: &[f64; D]) -> f64 {
-        let dist = |v: &Vector3<f64>| {
-            let mut s2 = 0.0;
-            for k in 0..D {
-                let e = v[k] - h[k];
-                s2 += e * e;
-            }
-            s2.sqrt()
-        };
-        let mut total = self.rho * self.phi.eval(dist(&self.to_target) - self.target_distance);
-        for t in &self.terms[..self.len] {
-            let d = dist(&t.rel);
-            // Eq. 8 at the candidate position.
-            let a = 1.0 + exp(self.c_over_sigma - d * self.inv_sigma);
-            let e = d - t.desired;
-            total += if t.obstacle {
-                a * self.phi.eval(e.min(0.0))
-            } else {
-                a * self.phi.eval(e)
-            };
-        }
-        total
+        self.head
+            .eval_axes(self.terms[..self.len].iter().copied(), h)
     }
 
     /// Λ_i of four candidates at once, one per SIMD lane (the PSO evaluates its swarm this
@@ -238,16 +270,17 @@ impl CostModel {
             }
             s2.sqrt()
         };
-        let phi = |e: F| match self.phi {
+        let phi = |e: F| match self.head.phi {
             Phi::Square => e * e,
             Phi::Abs => e.abs(),
         };
-        let mut total =
-            F::splat(self.rho) * phi(dist(&self.to_target) - F::splat(self.target_distance));
+        let mut total = F::splat(self.head.rho)
+            * phi(dist(&self.head.to_target) - F::splat(self.head.target_distance));
         for t in &self.terms[..self.len] {
             let d = dist(&t.rel);
             // Eq. 8 at the candidate position.
-            let a = F::ONE + (F::splat(self.c_over_sigma) - d * F::splat(self.inv_sigma)).exp();
+            let a = F::ONE
+                + (F::splat(self.head.c_over_sigma) - d * F::splat(self.head.inv_sigma)).exp();
             let e = d - F::splat(t.desired);
             total += if t.obstacle {
                 a * phi(e.cmp_lt(F::ZERO).blend(e, F::ZERO))
@@ -260,8 +293,16 @@ impl CostModel {
 }
 
 /// Λ_i(h) of eq. 13 for one candidate h. Build a [`CostModel`] to evaluate many candidates.
+/// The same sum as the model's, without building one (the observation needs Λ_i(0) of every
+/// agent every step, and filling the model's term array cost more than the sum).
 pub fn local_cost(view: &LocalView, h: &Vector3<f64>, cost: &CostParams, planar: bool) -> f64 {
-    CostModel::new(view, cost, planar).eval(h)
+    let head = Head::new(view, cost, planar);
+    let terms = kept_terms(view, cost, planar);
+    if planar {
+        head.eval_axes(terms, &[h.x, h.y])
+    } else {
+        head.eval_axes(terms, &[h.x, h.y, h.z])
+    }
 }
 
 /// The dead-band of the paper's algorithm box: Λ_i(0) < Λ_min ⇒ h* = 0. Without it the forced
