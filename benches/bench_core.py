@@ -10,12 +10,15 @@ ran (`UAV_ENV_SIMD=baseline|avx2|avx512` forces one).
 `--vmas` times `FleetBatch` (1024 fleets x 3, 2 threads) and VMAS `simple_spread` on the CPU
 (4096 envs x 3 agents, torch on 2 threads) in the same process, alternating one run of each
 `--runs` times, and reports the medians and their ratio (the machine is shared: only same-run
-ratios compare).
+ratios compare). An agent-step is one agent through one env step on both sides.
+`--vmas-threads 1` runs both sides on one thread: torch's two OpenMP threads lose much more
+than rayon's when another process holds a core, so under load the 2-thread ratio flatters us.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -90,19 +93,23 @@ def vmas_side(num_envs: int, n_agents: int, threads: int) -> tuple[Timed, str]:
     return side, f"vmas {vmas.__version__}, torch {torch.__version__}"
 
 
-def compare_vmas(runs: int) -> None:
-    ours = uav_side(1024, 2, 3)
-    theirs, versions = vmas_side(4096, 3, 2)
+def compare_vmas(runs: int, threads: int) -> None:
+    ours = uav_side(1024, threads, 3)
+    theirs, versions = vmas_side(4096, 3, threads)
     a, b = [], []
     for _ in range(runs):  # alternate, so drifts in machine load hit both sides alike
         a.append(ours.run())
         b.append(theirs.run())
     ma, mb = statistics.median(a), statistics.median(b)
-    print(f"# {versions}; medians of {runs} alternating runs")
+    per_round = statistics.median(x / y for x, y in zip(a, b, strict=True))
+    print(f"# {versions}; medians of {runs} alternating runs; load {os.getloadavg()[0]:.2f}")
     print("| what | agent-steps/s | ratio to VMAS |")
     print("|---|---:|---:|")
-    print(f"| FleetBatch 1024 x 3, 2 threads, fixed_target | {ma:,.0f} | **{ma / mb:.2f}x** |")
-    print(f"| VMAS simple_spread 4096 x 3, CPU, torch 2 threads | {mb:,.0f} | 1x |")
+    print(
+        f"| FleetBatch 1024 x 3, {threads} threads, fixed_target | {ma:,.0f} | "
+        f"**{ma / mb:.2f}x** (per round {per_round:.2f}x) |"
+    )
+    print(f"| VMAS simple_spread 4096 x 3, CPU, torch {threads} threads | {mb:,.0f} | 1x |")
     print(f"# runs: ours {[round(x) for x in a]}, vmas {[round(x) for x in b]}")
 
 
@@ -113,7 +120,8 @@ def main() -> None:
     ap.add_argument("--n-agents", type=int, default=3)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--scenario", default="fixed_target")
-    ap.add_argument("--vmas", action="store_true", help="1024 x 3 on 2 threads against VMAS")
+    ap.add_argument("--vmas", action="store_true", help="1024 x 3 against VMAS, same threads")
+    ap.add_argument("--vmas-threads", type=int, default=2, help="threads of both sides")
     args = ap.parse_args()
     sub = uav_env.FleetBatch(1).substeps
     print(
@@ -122,7 +130,7 @@ def main() -> None:
         f"n={args.n_agents}, {sub} substeps/step"
     )
     if args.vmas:
-        compare_vmas(args.runs)
+        compare_vmas(args.runs, args.vmas_threads)
         return
     print("| fleets | threads | agent-steps/s | drone-substeps/s |")
     print("|---:|---:|---:|---:|")

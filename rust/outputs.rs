@@ -161,8 +161,11 @@ macro_rules! define_outputs {
                         [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>(),
                     );
                 )*
+                // A mapped range knows its length: one allocation, no regrowth.
                 (0..e)
-                    .filter_map(|_| Some(FleetOut { $($name: $name.next()?,)* }))
+                    .map(|_| FleetOut {
+                        $($name: $name.next().expect("lengths checked by Outputs::check"),)*
+                    })
                     .collect()
             }
         }

@@ -22,6 +22,9 @@ import uav_env
 from uav_env import FleetBatch, UavEnvError
 
 ROOT = Path(__file__).resolve().parents[1]
+# Where the uav_env under test lives (the checkout, or an unpacked wheel): child interpreters
+# import the same one.
+PKG_PATH = str(Path(uav_env.__file__).resolve().parents[1])
 
 # Run inside each subprocess: `raises(fn, Error, "text")` checks that fn raises Error (a
 # UavEnvError) mentioning `text` within a second.
@@ -48,7 +51,7 @@ def raises(fn, exc, text="", limit=1.0):
 
 def run(code: str, timeout: float = 60.0, limit_as: int | None = None) -> str:
     """Run `code` after :data:`PRELUDE` in a fresh interpreter; fail on a crash or a hang."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": PKG_PATH}
 
     def limits() -> None:
         if limit_as is not None:
@@ -176,9 +179,9 @@ def test_render_of_a_drone_far_away_is_quick() -> None:
 def test_a_long_step_and_expert_call_stop_on_ctrl_c() -> None:
     out = run("""
         import os, signal, threading
-        # ~1.5·10⁷ drone-substeps per step, several seconds on a busy machine.
-        b = FleetBatch(1024, seed=0, num_threads=1, sim_dt=1e-5, ctrl_dt=1e-5, plan_dt=0.05)
-        a = np.zeros((1024, 3, 2), np.float32)
+        # ~6·10⁷ drone-substeps per step: over a second even at 50 M drone-substeps/s.
+        b = FleetBatch(4096, seed=0, num_threads=1, sim_dt=1e-5, ctrl_dt=1e-5, plan_dt=0.05)
+        a = np.zeros((4096, 3, 2), np.float32)
 
         def interrupted(fn):
             threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
@@ -410,7 +413,7 @@ def test_the_readme_python_blocks_run(k: int, tmp_path: Path) -> None:
     if "ray" in block.split():
         pytest.importorskip("ray")
     # Each block alone, in a fresh interpreter, in a scratch directory (they write files).
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
+    env = {**os.environ, "PYTHONPATH": PKG_PATH, "MPLBACKEND": "Agg"}
     p = subprocess.run(
         [sys.executable, "-c", block],
         capture_output=True,

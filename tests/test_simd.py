@@ -16,7 +16,9 @@ import pytest
 
 import uav_env
 
-ROOT = Path(__file__).resolve().parents[1]
+# Where the uav_env under test lives (the checkout, or an unpacked wheel): the children import
+# the same one, from a directory that holds nothing else.
+PKG_PATH = Path(uav_env.__file__).resolve().parents[1]
 LEVELS = ("baseline", "avx2", "avx512")
 
 # Hashes what a level could change: observations and rewards (f32), positions and
@@ -47,7 +49,7 @@ print(h.hexdigest())
 
 
 def run(level: str | None, code: str = DIGEST) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(PKG_PATH)}
     env.pop("UAV_ENV_SIMD", None)
     if level is not None:
         env["UAV_ENV_SIMD"] = level
@@ -57,7 +59,7 @@ def run(level: str | None, code: str = DIGEST) -> subprocess.CompletedProcess[st
         text=True,
         timeout=300,
         env=env,
-        cwd=ROOT,
+        cwd=PKG_PATH,
     )
 
 
