@@ -102,13 +102,16 @@ def test_the_default_level_matches_the_baseline(baseline: str) -> None:
     assert h == baseline
 
 
+# An unknown name everywhere; a level this CPU lacks only where there is one (none on an
+# AVX-512 machine: asking for a level it has is the digest test above).
 @pytest.mark.parametrize(
     ("value", "message"),
-    [("avx9", "not a SIMD level"), *[(lv, "cannot run") for lv in LEVELS[1:]]],
+    [
+        ("avx9", "not a SIMD level"),
+        *[(lv, "cannot run") for lv in LEVELS[1:] if lv not in uav_env.simd_levels()],
+    ],
 )
 def test_a_bad_or_unavailable_level_fails_the_import(value: str, message: str) -> None:
-    if value in uav_env.simd_levels():
-        pytest.skip(f"{value} runs on this CPU")
     p = run(value, "import uav_env")
     assert p.returncode != 0
     assert "ValueError" in p.stderr and message in p.stderr, p.stderr
