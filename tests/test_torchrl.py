@@ -404,6 +404,35 @@ def test_fast_rollout_hands_over_to_torchrl() -> None:
 # --- the experts as policies -----------------------------------------------------------------
 
 
+def test_rollouts_reuse_only_buffers_nobody_holds() -> None:
+    # Large trajectory buffers are pooled between rollouts: one still held (or any view of
+    # it) must never be written by a later rollout, and a dropped one is reused.
+    from uav_env.envs import torchrl as tr
+
+    env = FleetEnv(256, n_agents=3, seed=0, num_threads=1)
+    first = env.rollout(40, break_when_any_done=False)
+    kept = first.clone()
+    obs_view = first[GROUP, "observation"][:, 5]
+    kept_view = obs_view.clone()
+    for _ in range(3):
+        env.rollout(40, break_when_any_done=False)
+    for k in kept.keys(True, True):
+        torch.testing.assert_close(first[k], kept[k], rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(obs_view, kept_view)
+    del first, kept
+    ptrs = {b.ctypes.data for b in tr._POOL}
+    torch.manual_seed(7)  # the random actions come from torch's global generator
+    again = env.rollout(40, break_when_any_done=False)
+    assert again[GROUP, "observation"].numpy().ctypes.data in ptrs
+    twin = FleetEnv(256, n_agents=3, seed=0, num_threads=1)
+    for _ in range(4):  # `again` is env's fifth rollout
+        twin.rollout(40, break_when_any_done=False)
+    torch.manual_seed(7)
+    ref = twin.rollout(40, break_when_any_done=False)
+    for k in ref.keys(True, True):
+        torch.testing.assert_close(again[k], ref[k], rtol=0, atol=0, equal_nan=True)
+
+
 def test_expert_policy_flies_the_formation() -> None:
     env = FleetEnv(4, "fixed_target", 3, seed=0, num_threads=1)
     pol = ExpertPolicy(env, "pso")

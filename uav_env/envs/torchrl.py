@@ -53,6 +53,8 @@ import functools
 import inspect
 import math
 import os
+import sys
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -645,11 +647,45 @@ class _Trajectory:
         return {k: out[k] for k in self.layout}
 
 
+#: Trajectory buffers of earlier rollouts, kept for reuse (see :func:`_empty`).
+_POOL: list[np.ndarray] = []
+_POOL_LOCK = threading.Lock()
+#: Pool only buffers this large (smaller ones fault in few pages), up to this many bytes.
+_POOL_MIN_BYTES = 1 << 20
+_POOL_MAX_BYTES = 1 << 30
+
+
 def _empty(shape: Sequence[int], dtype: type) -> np.ndarray:
     """A trajectory's array, from torch's allocator (4 KiB pages): numpy asks the kernel for
     huge pages for arrays of 4 MiB and more, and their first touch (2 MiB zeroed at once,
-    out of cache by the time the rows arrive) made rollouts ~10 % slower here."""
-    return torch.empty(tuple(shape), dtype=_TORCH_DTYPES[dtype]).numpy()
+    out of cache by the time the rows arrive) made rollouts ~10 % slower here.
+
+    A large array reuses the buffer of an earlier rollout that nothing refers to any more:
+    the trajectory tensors share their memory with these buffers (``torch.from_numpy``), so a
+    buffer whose only reference is the pool's is free. A fresh 47 MB array (E = 1024, n = 3,
+    100 steps of observations) costs ~11 k page faults on its first touch, ~0.3 ms per step
+    of a rollout here; a reused one is already mapped. Every element a rollout hands out is
+    written by it first, so nothing of the earlier rollout shows."""
+    torch_dtype = _TORCH_DTYPES[dtype]
+    nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+    if nbytes < _POOL_MIN_BYTES:
+        return torch.empty(tuple(shape), dtype=torch_dtype).numpy()
+    with _POOL_LOCK:
+        for buf in _POOL:
+            # References when free: the list's, `buf`'s and getrefcount's argument.
+            if buf.nbytes == nbytes and sys.getrefcount(buf) == 3:
+                return buf.view(dtype).reshape(shape)
+        total = sum(b.nbytes for b in _POOL)
+        i = 0
+        while total + nbytes > _POOL_MAX_BYTES and i < len(_POOL):
+            if sys.getrefcount(_POOL[i]) == 2:  # the list's and the argument
+                total -= _POOL.pop(i).nbytes
+            else:
+                i += 1
+        buf = torch.empty(nbytes, dtype=torch.uint8).numpy()
+        if total + nbytes <= _POOL_MAX_BYTES:
+            _POOL.append(buf)
+        return buf.view(dtype).reshape(shape)
 
 
 def _copy(dst: np.ndarray, src: np.ndarray) -> None:
