@@ -95,12 +95,17 @@ def own_errors(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     return e_t, e_j, dist, mask
 
 
+def _within(e_t: np.ndarray, e_j: np.ndarray, mask: np.ndarray, tol: float) -> np.ndarray:
+    """Rows whose target error and every live, valid neighbour's error are all ≤ `tol`."""
+    return (e_t <= tol) & ~(mask & (e_j > tol)).any(axis=1)
+
+
 def in_band(obs: np.ndarray, tol: float = 0.1) -> np.ndarray:
     """Per row of observations (N, O): whether the agent's own errors are all within `tol` —
     |‖P_d − x_i‖ − d_p| and |‖x_j − x_i‖ − d_ij| for every valid, live neighbour slot (the
     per-agent form of the convergence band of SPEC §7)."""
     e_t, e_j, _, mask = own_errors(obs)
-    return (e_t <= tol) & ~(mask & (e_j > tol)).any(axis=1)
+    return _within(e_t, e_j, mask, tol)
 
 
 class BandBonus(VecEnvWrapper):
@@ -156,20 +161,31 @@ class BandBonus(VecEnvWrapper):
         active = np.fromiter((i.get("active", True) for i in infos), bool, len(infos))
         e_t, e_j, dist, mask = own_errors(judged)
         shaped = np.zeros(len(rew))
-        band = (e_t <= self.tol) & ~(mask & (e_j > self.tol)).any(axis=1)
+        band = _within(e_t, e_j, mask, self.tol)
         if self.bonus:
             shaped += self.bonus * band
         if self.band_speed:
             speed = np.linalg.norm(judged[:, _OWN["velocity"]], axis=1)
             shaped -= self.band_speed * speed * band
         if self.precise_bonus:
-            tight = (e_t <= self.precise_tol) & ~(mask & (e_j > self.precise_tol)).any(axis=1)
-            shaped += self.precise_bonus * tight
+            shaped += self.precise_bonus * _within(e_t, e_j, mask, self.precise_tol)
         if self.proximity:
             near = np.clip(1.0 - dist / self.margin, 0.0, None) * mask
             shaped -= self.proximity * near.sum(axis=1)
         rew = rew + shaped * active
         return obs, rew.astype(np.float32), done, infos
+
+
+def check_shaping(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse shaping values that would make the reward non-finite or flip a term's sign."""
+    for flag in ("band_bonus", "precise_bonus", "proximity_penalty", "band_speed_penalty"):
+        v = getattr(args, flag)
+        if not (np.isfinite(v) and v >= 0):
+            p.error(f"--{flag.replace('_', '-')} must be a finite number >= 0; got {v}")
+    for flag in ("precise_tol", "proximity_margin"):
+        v = getattr(args, flag)
+        if not (np.isfinite(v) and v > 0):
+            p.error(f"--{flag.replace('_', '-')} must be a finite distance > 0 m; got {v}")
 
 
 def reward_weight(n_agents: int, slots: int, per_term: bool) -> float:
@@ -337,6 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     # (it slowed the approach at every n; t_c is one of the bars).
     p.set_defaults(lr_schedule="linear", reward_config=list(GENERAL_REWARD))
     args = p.parse_args(argv)
+    check_shaping(p, args)
     torch.set_num_threads(args.torch_threads)
     hp = hyperparameters(args)
     out = args.out or Path("runs") / f"general_s{args.seed}"

@@ -144,6 +144,12 @@ def test_eval_cli_grid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert "| 4 | pso |" in (tmp_path / "grid.md").read_text()
 
 
+def _offline(out: Path) -> list[str]:
+    """train_general.py flags of a test run: no periodic evaluation, checkpoints or progress
+    bar, outputs in `out`."""
+    return ["--eval-freq", "0", "--checkpoint-freq", "0", "--no-progress", "--out", str(out)]
+
+
 def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
     mod = _script("train_general")
     out = tmp_path / "gen"
@@ -164,13 +170,7 @@ def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
         "1",
         "--timesteps",
         "1000",
-        "--eval-freq",
-        "0",
-        "--checkpoint-freq",
-        "0",
-        "--no-progress",
-        "--out",
-        str(out),
+        *_offline(out),
     ]
     assert mod.main(args) == 0
     parts = json.loads((out / "parts.json").read_text())
@@ -232,13 +232,7 @@ def _train_tiny(out: Path, seed: int) -> dict[str, np.ndarray]:
         "0.05",
         "--proximity-penalty",
         "0.5",
-        "--eval-freq",
-        "0",
-        "--checkpoint-freq",
-        "0",
-        "--no-progress",
-        "--out",
-        str(out),
+        *_offline(out),
     ]
     assert mod.main(args) == 0
     pol = load_policy(out / "final_model.zip")
@@ -254,3 +248,17 @@ def test_train_general_is_repeatable_bit_for_bit(tmp_path: Path) -> None:
     assert a.keys() == b.keys()
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert any(not np.array_equal(a[k], c[k]) for k in a)
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [("--proximity-margin", "0"), ("--precise-tol", "-0.1"), ("--band-bonus", "nan")],
+)
+def test_train_general_refuses_bad_shaping(
+    flag: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mod = _script("train_general")
+    with pytest.raises(SystemExit):
+        mod.main([flag, value, *_offline(tmp_path / "x")])
+    assert flag in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
