@@ -655,6 +655,15 @@ _POOL_MIN_BYTES = 1 << 20
 _POOL_MAX_BYTES = 1 << 30
 
 
+def _refs(pool: list[np.ndarray], i: int) -> int:
+    return sys.getrefcount(pool[i])
+
+
+#: What :func:`_refs` reads for a buffer only the pool holds, measured rather than assumed
+#: (interpreters differ in the references a call adds).
+_FREE_REFS = _refs([np.empty(1)], 0)
+
+
 def _empty(shape: Sequence[int], dtype: type) -> np.ndarray:
     """A trajectory's array, from torch's allocator (4 KiB pages): numpy asks the kernel for
     huge pages for arrays of 4 MiB and more, and their first touch (2 MiB zeroed at once,
@@ -671,14 +680,13 @@ def _empty(shape: Sequence[int], dtype: type) -> np.ndarray:
     if nbytes < _POOL_MIN_BYTES:
         return torch.empty(tuple(shape), dtype=torch_dtype).numpy()
     with _POOL_LOCK:
-        for buf in _POOL:
-            # References when free: the list's, `buf`'s and getrefcount's argument.
-            if buf.nbytes == nbytes and sys.getrefcount(buf) == 3:
-                return buf.view(dtype).reshape(shape)
+        for i in range(len(_POOL)):
+            if _POOL[i].nbytes == nbytes and _refs(_POOL, i) == _FREE_REFS:
+                return _POOL[i].view(dtype).reshape(shape)
         total = sum(b.nbytes for b in _POOL)
         i = 0
         while total + nbytes > _POOL_MAX_BYTES and i < len(_POOL):
-            if sys.getrefcount(_POOL[i]) == 2:  # the list's and the argument
+            if _refs(_POOL, i) == _FREE_REFS:
                 total -= _POOL.pop(i).nbytes
             else:
                 i += 1
