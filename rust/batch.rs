@@ -257,6 +257,9 @@ impl Fleet {
     fn emit(&self, out: &mut FleetOut<'_>, with_final: bool) {
         let (st, r) = (&self.state, &self.res);
         out.obs.copy_from_slice(&r.obs);
+        for dst in out.tap.iter_mut().flatten() {
+            dst.copy_from_slice(&r.obs);
+        }
         out.reward.copy_from_slice(&r.reward);
         out.terminated.copy_from_slice(&r.terminated);
         out.truncated.copy_from_slice(&r.truncated);

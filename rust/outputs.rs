@@ -114,17 +114,87 @@ impl Elem for u8 {
     const DTYPE: &'static str = "uint8";
 }
 
+/// Extra destinations of a step's observations: the (E, T, n·O) observation trajectories of
+/// a rollout, flat and C-ordered. The step writes fleet e's observations to `next[e, t]` and,
+/// when t + 1 < T, to `root[e, t + 1]` (TorchRL's next root is this step's observation), from
+/// the worker that computed them, while they are in its cache: copied afterwards from Python,
+/// the same rows cost a second pass over memory on one thread.
+pub struct ObsTap<'a> {
+    pub next: &'a mut [f32],
+    pub root: Option<&'a mut [f32]>,
+    /// The step's index in the trajectory, < `steps`.
+    pub t: usize,
+    /// T, the trajectory's length.
+    pub steps: usize,
+    /// n·O, one fleet's observations.
+    pub row: usize,
+}
+
+type FleetTaps<'a> = Vec<Option<&'a mut [f32]>>;
+
+impl ObsTap<'_> {
+    /// Checks the buffers hold E·T rows and t < T.
+    pub fn check(&self, e: usize) -> Result<()> {
+        let want = e * self.steps * self.row;
+        for (what, len) in [
+            ("next", Some(self.next.len())),
+            ("root", self.root.as_ref().map(|r| r.len())),
+        ] {
+            match len {
+                Some(len) if len != want => {
+                    return Err(Error::Shape {
+                        what: format!("observation trajectory {what}"),
+                        expected: format!("{want} elements (E·T·n·O)"),
+                        got: format!("{len} elements"),
+                    })
+                }
+                _ => {}
+            }
+        }
+        if self.t >= self.steps {
+            return Err(Error::Shape {
+                what: "observation trajectory step t".into(),
+                expected: format!("t < T = {}", self.steps),
+                got: format!("t = {}", self.t),
+            });
+        }
+        Ok(())
+    }
+
+    /// Per fleet, its row of step t of `next` and of step t + 1 of `root` (if any).
+    fn split(&mut self) -> (FleetTaps<'_>, FleetTaps<'_>) {
+        let (t, row, per) = (self.t, self.row, self.steps * self.row);
+        let next = self
+            .next
+            .chunks_mut(per)
+            .map(|c| Some(&mut c[t * row..(t + 1) * row]))
+            .collect();
+        let root = match self.root.as_deref_mut() {
+            Some(r) if t + 1 < self.steps => r
+                .chunks_mut(per)
+                .map(|c| Some(&mut c[(t + 1) * row..(t + 2) * row]))
+                .collect(),
+            _ => Vec::new(),
+        };
+        (next, root)
+    }
+}
+
 macro_rules! define_outputs {
     ($($name:ident : $t:ty [$($d:tt),*]),* $(,)?) => {
         /// The caller's output buffers (numpy arrays on the Python side), flat and C-ordered,
         /// E fleets each.
         pub struct Outputs<'a> {
             $(pub $name: &'a mut [$t],)*
+            /// Where else a step writes its observations (a rollout's trajectory), if anywhere.
+            pub tap: Option<ObsTap<'a>>,
         }
 
         /// One fleet's share of [`Outputs`].
         pub struct FleetOut<'a> {
             $(pub $name: &'a mut [$t],)*
+            /// This fleet's rows of the [`ObsTap`]: step t of `next`, step t + 1 of `root`.
+            pub tap: [Option<&'a mut [f32]>; 2],
         }
 
         /// Owned output buffers, for Rust callers and tests.
@@ -151,6 +221,16 @@ macro_rules! define_outputs {
                         });
                     }
                 )*
+                if let Some(tap) = &self.tap {
+                    tap.check(e)?;
+                    if tap.row != d.n * d.o {
+                        return Err(Error::Shape {
+                            what: "observation trajectory rows".into(),
+                            expected: format!("{} values (n·O)", d.n * d.o),
+                            got: format!("{} values", tap.row),
+                        });
+                    }
+                }
                 Ok(())
             }
 
@@ -161,10 +241,18 @@ macro_rules! define_outputs {
                         [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>(),
                     );
                 )*
+                let (mut next, mut root) = match self.tap.as_mut() {
+                    Some(tap) => tap.split(),
+                    None => (Vec::new(), Vec::new()),
+                };
+                next.resize_with(e, || None);
+                root.resize_with(e, || None);
                 // A mapped range knows its length: one allocation, no regrowth.
-                (0..e)
-                    .map(|_| FleetOut {
+                next.into_iter()
+                    .zip(root)
+                    .map(|tap| FleetOut {
                         $($name: $name.next().expect("lengths checked by Outputs::check"),)*
+                        tap: [tap.0, tap.1],
                     })
                     .collect()
             }
@@ -181,7 +269,7 @@ macro_rules! define_outputs {
             }
 
             pub fn view(&mut self) -> Outputs<'_> {
-                Outputs { $($name: &mut self.$name,)* }
+                Outputs { $($name: &mut self.$name,)* tap: None }
             }
         }
     };

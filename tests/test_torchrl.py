@@ -284,6 +284,7 @@ def _both_rollouts(
     n_fleets: int = 16,
     config: Any = None,
     threads: int = 1,
+    n: int = 3,
     **kwargs: Any,
 ) -> tuple[Any, Any]:
     """FleetEnv.rollout and EnvBase.rollout on twin envs, from the same torch seed: each
@@ -291,7 +292,7 @@ def _both_rollouts(
     out = []
     for rollout in (FleetEnv.rollout, EnvBase.rollout):
         env = FleetEnv(
-            n_fleets, "fixed_target", 3, seed=0, num_threads=threads, **(config or _CRASHY)
+            n_fleets, "fixed_target", n, seed=0, num_threads=threads, **(config or _CRASHY)
         )
         policy = make_policy(env)
         torch.manual_seed(0)
@@ -349,6 +350,13 @@ def test_fast_rollout_info_state_and_both_stackings(monkeypatch: pytest.MonkeyPa
         _assert_same_rollout(fast, generic)
     assert fast[0]["next", GROUP, "info", "status"].dtype == torch.uint8
     assert fast[0]["state"].shape == (17, 150, 3 * 14 + 6)
+    # One drone: observation rows too narrow for the workers to write them into the
+    # trajectories (the copies run in Python, split between two threads).
+    fast, generic = _both_rollouts(
+        _POLICIES["random"], 120, threads=2, n=1, break_when_any_done=False
+    )
+    _assert_same_rollout(fast, generic)
+    assert fast[0][GROUP, "observation"].shape == (16, 120, 1, 20)
     # One step, and one fleet.
     for steps, fleets in ((1, 16), (40, 1)):
         fast, generic = _both_rollouts(

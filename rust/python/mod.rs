@@ -3,7 +3,7 @@
 
 use numpy::{
     PyArray1, PyArray2, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn,
-    PyUntypedArrayMethods,
+    PyReadwriteArrayDyn, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
@@ -13,7 +13,7 @@ use serde_json::Value;
 
 use crate::batch::{AutoReset, Batch};
 use crate::error::Error;
-use crate::outputs::{Dims, Outputs, N_METRICS, OUTPUTS};
+use crate::outputs::{Dims, ObsTap, Outputs, N_METRICS, OUTPUTS};
 use crate::params::Config;
 use crate::planner::{PlannerConfig, PlannerKind};
 use crate::scenario;
@@ -256,10 +256,21 @@ macro_rules! define_buffers {
                 py: Python<'_>,
                 f: impl FnOnce(&mut Outputs<'_>) -> R + Send,
             ) -> PyResult<R> {
+                self.with_tap(py, None, f)
+            }
+
+            /// [`Self::with`], the observations also written to `tap`.
+            fn with_tap<R: Send>(
+                &self,
+                py: Python<'_>,
+                tap: Option<ObsTap<'_>>,
+                f: impl FnOnce(&mut Outputs<'_>) -> R + Send,
+            ) -> PyResult<R> {
                 $(let mut $name = self.$name.bind(py).try_readwrite()?;)*
                 let err = |e: numpy::AsSliceError| PyRuntimeError::new_err(e.to_string());
                 let mut out = Outputs {
                     $($name: $name.as_slice_mut().map_err(err)?,)*
+                    tap,
                 };
                 Ok(py.detach(move || guarded(|| f(&mut out)))?)
             }
@@ -365,11 +376,19 @@ impl PyFleetBatch {
     }
 
     /// One step of every fleet. `actions` is float32, C-contiguous, shape (E, n, A).
+    ///
+    /// With `obs_next` (and optionally `obs_root`), float32 C-contiguous (E, T, n, O)
+    /// trajectories, the observations are also written to `obs_next[:, t]` and
+    /// `obs_root[:, t + 1]` (if t + 1 < T) by the workers, as a rollout stores them.
     #[allow(clippy::type_complexity)]
+    #[pyo3(signature = (actions, obs_next=None, obs_root=None, t=0))]
     fn step(
         &mut self,
         py: Python<'_>,
         actions: PyReadonlyArrayDyn<'_, f32>,
+        mut obs_next: Option<PyReadwriteArrayDyn<'_, f32>>,
+        mut obs_root: Option<PyReadwriteArrayDyn<'_, f32>>,
+        t: usize,
     ) -> PyResult<(
         Py<PyArrayDyn<f32>>,
         Py<PyArrayDyn<f32>>,
@@ -393,8 +412,49 @@ impl PyFleetBatch {
         let acts = actions
             .as_slice()
             .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        let o = self.batch.shared.layout.dim();
+        let traj_shape = |what: &str, arr: &PyReadwriteArrayDyn<'_, f32>| -> PyResult<usize> {
+            match arr.shape() {
+                [ae, steps, an, ao] if (*ae, *an, *ao) == (e, n, o) => Ok(*steps),
+                got => Err(Error::Shape {
+                    what: format!("observation trajectory {what}"),
+                    expected: format!("({e}, T, {n}, {o})"),
+                    got: format!("{got:?}").replace('[', "(").replace(']', ")"),
+                }
+                .into()),
+            }
+        };
+        let slice_err = |e: numpy::AsSliceError| PyRuntimeError::new_err(e.to_string());
+        let tap = match obs_next.as_mut() {
+            None => None,
+            Some(next) => {
+                let steps = traj_shape("obs_next", next)?;
+                let root = match obs_root.as_mut() {
+                    Some(r) => {
+                        let root_steps = traj_shape("obs_root", r)?;
+                        if root_steps != steps {
+                            return Err(Error::Shape {
+                                what: "observation trajectory obs_root".into(),
+                                expected: format!("T = {steps}, as obs_next"),
+                                got: format!("T = {root_steps}"),
+                            }
+                            .into());
+                        }
+                        Some(r.as_slice_mut().map_err(slice_err)?)
+                    }
+                    None => None,
+                };
+                Some(ObsTap {
+                    next: next.as_slice_mut().map_err(slice_err)?,
+                    root,
+                    t,
+                    steps,
+                    row: n * o,
+                })
+            }
+        };
         let b = &mut self.batch;
-        let r = self.bufs.with(py, |out| b.step(acts, out));
+        let r = self.bufs.with_tap(py, tap, |out| b.step(acts, out));
         self.settle(r)?;
         Ok((
             self.bufs.obs.clone_ref(py),
