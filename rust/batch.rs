@@ -257,7 +257,7 @@ impl Fleet {
     fn emit(&self, out: &mut FleetOut<'_>, with_final: bool) {
         let (st, r) = (&self.state, &self.res);
         out.obs.copy_from_slice(&r.obs);
-        for dst in out.tap.iter_mut().flatten() {
+        if let Some(dst) = out.tap.as_deref_mut() {
             dst.copy_from_slice(&r.obs);
         }
         out.reward.copy_from_slice(&r.reward);

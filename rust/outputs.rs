@@ -114,14 +114,13 @@ impl Elem for u8 {
     const DTYPE: &'static str = "uint8";
 }
 
-/// Extra destinations of a step's observations: the (E, T, n·O) observation trajectories of
-/// a rollout, flat and C-ordered. The step writes fleet e's observations to `next[e, t]` and,
-/// when t + 1 < T, to `root[e, t + 1]` (TorchRL's next root is this step's observation), from
-/// the worker that computed them, while they are in its cache: copied afterwards from Python,
-/// the same rows cost a second pass over memory on one thread.
+/// Another destination of a step's observations: the (E, T, n·O) observation trajectory of
+/// a rollout, flat and C-ordered. The step writes fleet e's observations to `traj[e, t]` from
+/// the worker that computed them, while they are in its cache and in parallel: copied
+/// afterwards from Python, the rows (one per fleet, T rows apart) cost a second pass over
+/// memory on one thread.
 pub struct ObsTap<'a> {
-    pub next: &'a mut [f32],
-    pub root: Option<&'a mut [f32]>,
+    pub traj: &'a mut [f32],
     /// The step's index in the trajectory, < `steps`.
     pub t: usize,
     /// T, the trajectory's length.
@@ -130,26 +129,16 @@ pub struct ObsTap<'a> {
     pub row: usize,
 }
 
-type FleetTaps<'a> = Vec<Option<&'a mut [f32]>>;
-
 impl ObsTap<'_> {
-    /// Checks the buffers hold E·T rows and t < T.
+    /// Checks the buffer holds E·T rows and t < T.
     pub fn check(&self, e: usize) -> Result<()> {
         let want = e * self.steps * self.row;
-        for (what, len) in [
-            ("next", Some(self.next.len())),
-            ("root", self.root.as_ref().map(|r| r.len())),
-        ] {
-            match len {
-                Some(len) if len != want => {
-                    return Err(Error::Shape {
-                        what: format!("observation trajectory {what}"),
-                        expected: format!("{want} elements (E·T·n·O)"),
-                        got: format!("{len} elements"),
-                    })
-                }
-                _ => {}
-            }
+        if self.traj.len() != want {
+            return Err(Error::Shape {
+                what: "observation trajectory".into(),
+                expected: format!("{want} elements (E·T·n·O)"),
+                got: format!("{} elements", self.traj.len()),
+            });
         }
         if self.t >= self.steps {
             return Err(Error::Shape {
@@ -161,22 +150,13 @@ impl ObsTap<'_> {
         Ok(())
     }
 
-    /// Per fleet, its row of step t of `next` and of step t + 1 of `root` (if any).
-    fn split(&mut self) -> (FleetTaps<'_>, FleetTaps<'_>) {
-        let (t, row, per) = (self.t, self.row, self.steps * self.row);
-        let next = self
-            .next
-            .chunks_mut(per)
+    /// Per fleet, its row of step t.
+    fn split(&mut self) -> Vec<Option<&mut [f32]>> {
+        let (t, row) = (self.t, self.row);
+        self.traj
+            .chunks_mut(self.steps * row)
             .map(|c| Some(&mut c[t * row..(t + 1) * row]))
-            .collect();
-        let root = match self.root.as_deref_mut() {
-            Some(r) if t + 1 < self.steps => r
-                .chunks_mut(per)
-                .map(|c| Some(&mut c[(t + 1) * row..(t + 2) * row]))
-                .collect(),
-            _ => Vec::new(),
-        };
-        (next, root)
+            .collect()
     }
 }
 
@@ -193,8 +173,8 @@ macro_rules! define_outputs {
         /// One fleet's share of [`Outputs`].
         pub struct FleetOut<'a> {
             $(pub $name: &'a mut [$t],)*
-            /// This fleet's rows of the [`ObsTap`]: step t of `next`, step t + 1 of `root`.
-            pub tap: [Option<&'a mut [f32]>; 2],
+            /// This fleet's row of the [`ObsTap`], if any.
+            pub tap: Option<&'a mut [f32]>,
         }
 
         /// Owned output buffers, for Rust callers and tests.
@@ -241,18 +221,13 @@ macro_rules! define_outputs {
                         [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>(),
                     );
                 )*
-                let (mut next, mut root) = match self.tap.as_mut() {
-                    Some(tap) => tap.split(),
-                    None => (Vec::new(), Vec::new()),
-                };
-                next.resize_with(e, || None);
-                root.resize_with(e, || None);
+                let mut taps = self.tap.as_mut().map(ObsTap::split).unwrap_or_default();
+                taps.resize_with(e, || None);
                 // A mapped range knows its length: one allocation, no regrowth.
-                next.into_iter()
-                    .zip(root)
+                taps.into_iter()
                     .map(|tap| FleetOut {
                         $($name: $name.next().expect("lengths checked by Outputs::check"),)*
-                        tap: [tap.0, tap.1],
+                        tap,
                     })
                     .collect()
             }

@@ -198,32 +198,29 @@ def test_million_agent_steps_of_disturbance_stay_finite(rng: np.random.Generator
 
 
 @pytest.mark.parametrize("threads", [1, 2])
-def test_step_writes_the_observations_into_trajectories(
+def test_step_writes_the_observations_into_a_trajectory(
     threads: int, rng: np.random.Generator
 ) -> None:
-    # The rollout path: the workers also write step t's observations to next[:, t] and
-    # root[:, t + 1]; what they write is what the step returns, and nothing else changes.
+    # The rollout path: the workers also write step t's observations to traj[:, t]; what
+    # they write is what the step returns, nothing else of the trajectory is touched and
+    # the batch steps as it would without.
     e, steps = 9, 6
     b = FleetBatch(e, n_agents=4, seed=3, num_threads=threads)
     twin = FleetBatch(e, n_agents=4, seed=3, num_threads=threads)
     b.reset()
     twin.reset()
-    shape = (e, steps, 4, b.obs_dim)
-    nxt = np.full(shape, np.nan, np.float32)
-    root = np.full(shape, np.nan, np.float32)
-    for t in range(steps):
+    traj = np.full((e, steps, 4, b.obs_dim), np.nan, np.float32)
+    for t in range(steps - 1):
         a = random_actions(b, rng)
-        obs = b._core.step(a, nxt, root, t)[0]
+        obs = b._core.step(a, traj, t)[0]
         want = twin.step(a)[0]
         np.testing.assert_array_equal(obs, want)
-        np.testing.assert_array_equal(nxt[:, t], want)
-        if t + 1 < steps:
-            np.testing.assert_array_equal(root[:, t + 1], want)
-    assert np.isnan(root[:, 0]).all()  # step 0 of the roots is the reset's, not a step's
+        np.testing.assert_array_equal(traj[:, t], want)
+    assert np.isnan(traj[:, -1]).all()
     assert b.get_state() == twin.get_state()
 
 
-def test_trajectory_taps_refuse_bad_buffers_without_stepping() -> None:
+def test_trajectory_tap_refuses_bad_buffers_without_stepping() -> None:
     b = FleetBatch(4, n_agents=3, seed=0, num_threads=1)
     b.reset()
     before = b.get_state()
@@ -231,12 +228,11 @@ def test_trajectory_taps_refuse_bad_buffers_without_stepping() -> None:
     o = b.obs_dim
     good = np.zeros((4, 5, 3, o), np.float32)
     cases = [
-        ((np.zeros((4, 5, 3, o + 1), np.float32), None, 0), uav_env.ShapeError, r"\(4, T, 3, "),
-        ((np.zeros((3, 5, 3, o), np.float32), None, 0), uav_env.ShapeError, "obs_next"),
-        ((good, None, 5), uav_env.ShapeError, "t < T = 5"),
-        ((good, np.zeros((4, 6, 3, o), np.float32), 0), uav_env.ShapeError, "as obs_next"),
-        ((np.zeros((4, 10, 3, o), np.float32)[:, ::2], None, 0), RuntimeError, "contiguous"),
-        ((good, good, 0), TypeError, "borrowed"),
+        ((np.zeros((4, 5, 3, o + 1), np.float32), 0), uav_env.ShapeError, r"\(4, T, 3, "),
+        ((np.zeros((3, 5, 3, o), np.float32), 0), uav_env.ShapeError, "obs_into"),
+        ((good, 5), uav_env.ShapeError, "t < T = 5"),
+        ((np.zeros((4, 10, 3, o), np.float32)[:, ::2], 0), RuntimeError, "contiguous"),
+        ((b._core.obs[:, None], 0), TypeError, "borrowed"),  # the batch's own buffer
     ]
     for args, err, match in cases:
         with pytest.raises(err, match=match):

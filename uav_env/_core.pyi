@@ -42,8 +42,7 @@ class FleetBatch:
     def step(
         self,
         actions: NDArray[np.float32],
-        obs_next: NDArray[np.float32] | None = None,
-        obs_root: NDArray[np.float32] | None = None,
+        obs_into: NDArray[np.float32] | None = None,
         t: int = 0,
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]]: ...
     def expert_actions(self, name: str) -> NDArray[np.float32]: ...

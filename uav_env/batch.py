@@ -283,19 +283,16 @@ class FleetBatch:
         return tuple(_readonly(x) for x in out)  # type: ignore[return-value]
 
     def _step_buffers(
-        self,
-        actions: ArrayLike,
-        obs_next: NDArray[np.float32] | None = None,
-        obs_root: NDArray[np.float32] | None = None,
-        t: int = 0,
+        self, actions: ArrayLike, obs_into: NDArray[np.float32] | None = None, t: int = 0
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]]:
         # The env facades' step: the batch's own buffers, for callers that copy what they
         # hand out anyway (a view per output costs ~0.45 µs, docs/BENCHMARKS.md). A rollout
-        # passes its (E, T, n, O) observation trajectories: the workers write step t's
-        # observations into obs_next[:, t] and obs_root[:, t + 1] too.
-        if obs_next is None:
-            return self._core.step(as_float32(actions, "actions"))
-        return self._core.step(as_float32(actions, "actions"), obs_next, obs_root, t)
+        # passes its (E, T, n, O) observation trajectory: the workers also write step t's
+        # observations into obs_into[:, t].
+        a = as_float32(actions, "actions")
+        if obs_into is None:
+            return self._core.step(a)
+        return self._core.step(a, obs_into, t)
 
     def expert_actions(self, name: str = "pso") -> NDArray[np.float32]:
         """Actions (E, n, A) of the named expert (``"pso"``, ``"apf"``, ``"mpc"``) for the

@@ -377,17 +377,15 @@ impl PyFleetBatch {
 
     /// One step of every fleet. `actions` is float32, C-contiguous, shape (E, n, A).
     ///
-    /// With `obs_next` (and optionally `obs_root`), float32 C-contiguous (E, T, n, O)
-    /// trajectories, the observations are also written to `obs_next[:, t]` and
-    /// `obs_root[:, t + 1]` (if t + 1 < T) by the workers, as a rollout stores them.
+    /// With `obs_into`, a float32 C-contiguous (E, T, n, O) trajectory, the observations are
+    /// also written to `obs_into[:, t]` by the workers, as a rollout stores them.
     #[allow(clippy::type_complexity)]
-    #[pyo3(signature = (actions, obs_next=None, obs_root=None, t=0))]
+    #[pyo3(signature = (actions, obs_into=None, t=0))]
     fn step(
         &mut self,
         py: Python<'_>,
         actions: PyReadonlyArrayDyn<'_, f32>,
-        mut obs_next: Option<PyReadwriteArrayDyn<'_, f32>>,
-        mut obs_root: Option<PyReadwriteArrayDyn<'_, f32>>,
+        mut obs_into: Option<PyReadwriteArrayDyn<'_, f32>>,
         t: usize,
     ) -> PyResult<(
         Py<PyArrayDyn<f32>>,
@@ -413,40 +411,24 @@ impl PyFleetBatch {
             .as_slice()
             .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
         let o = self.batch.shared.layout.dim();
-        let traj_shape = |what: &str, arr: &PyReadwriteArrayDyn<'_, f32>| -> PyResult<usize> {
-            match arr.shape() {
-                [ae, steps, an, ao] if (*ae, *an, *ao) == (e, n, o) => Ok(*steps),
-                got => Err(Error::Shape {
-                    what: format!("observation trajectory {what}"),
-                    expected: format!("({e}, T, {n}, {o})"),
-                    got: format!("{got:?}").replace('[', "(").replace(']', ")"),
-                }
-                .into()),
-            }
-        };
-        let slice_err = |e: numpy::AsSliceError| PyRuntimeError::new_err(e.to_string());
-        let tap = match obs_next.as_mut() {
+        let tap = match obs_into.as_mut() {
             None => None,
-            Some(next) => {
-                let steps = traj_shape("obs_next", next)?;
-                let root = match obs_root.as_mut() {
-                    Some(r) => {
-                        let root_steps = traj_shape("obs_root", r)?;
-                        if root_steps != steps {
-                            return Err(Error::Shape {
-                                what: "observation trajectory obs_root".into(),
-                                expected: format!("T = {steps}, as obs_next"),
-                                got: format!("T = {root_steps}"),
-                            }
-                            .into());
+            Some(traj) => {
+                let steps = match traj.shape() {
+                    [ae, steps, an, ao] if (*ae, *an, *ao) == (e, n, o) => *steps,
+                    got => {
+                        return Err(Error::Shape {
+                            what: "observation trajectory obs_into".into(),
+                            expected: format!("({e}, T, {n}, {o})"),
+                            got: format!("{got:?}").replace('[', "(").replace(']', ")"),
                         }
-                        Some(r.as_slice_mut().map_err(slice_err)?)
+                        .into())
                     }
-                    None => None,
                 };
                 Some(ObsTap {
-                    next: next.as_slice_mut().map_err(slice_err)?,
-                    root,
+                    traj: traj
+                        .as_slice_mut()
+                        .map_err(|e| PyRuntimeError::new_err(e.to_string()))?,
                     t,
                     steps,
                     row: n * o,

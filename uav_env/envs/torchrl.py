@@ -799,8 +799,6 @@ class _FastRollout:
         # The root's leaves at step 0, and what replaced the shifted "next" leaves of later
         # roots: (step, the fleets' rows (None: all), leaves).
         self.first: dict[_Key, np.ndarray] = {}
-        # The roots' observations (E, T, n, O), written by the workers (see `alloc`).
-        self.root_obs: np.ndarray | None = None
         self.patches: list[tuple[int, np.ndarray | None, dict[_Key, np.ndarray]]] = []
 
     # --- the loop ---
@@ -813,7 +811,8 @@ class _FastRollout:
         cap = self.max_steps
         if self.break_any:  # it stops at the time limit at the latest
             cap = min(cap, max(env.max_steps, 1))
-        self.alloc(cap)
+        self.next.alloc(cap)
+        self.actions.alloc(cap)
         if self.policy is None:
             spec = env.full_action_spec[_ACTION]
             self.low, self.high = spec.space.low, spec.space.high
@@ -821,11 +820,14 @@ class _FastRollout:
         zeros = np.zeros(self.e, np.bool_)
         no = np.zeros((self.e, self.n), np.bool_)
         reset: tuple[np.ndarray, TensorDictBase] | None = None
-        # The batch's workers write the observations into both trajectories (the roots are
-        # the "next" leaves a step later) where their rows are wide enough to be stored
-        # (E, T, ...); otherwise, with two or more threads, the workers idle while Python
-        # copies a step, so the copy is split with a helper thread.
-        split = b.num_threads > 1 and self.e > 1 and self.root_obs is None
+        # The batch's workers write the observations into the trajectory where its rows are
+        # wide enough to be stored (E, T, ...) (from their caches, in parallel: a copy from
+        # Python is a second pass over memory on one thread). Otherwise, with two or more
+        # threads, the workers idle while Python copies a step, so the copy is split with a
+        # helper thread. (The roots are copied at the end, one contiguous run per fleet: in
+        # the step, their rows cost more than that copy.)
+        tap = not self.next.staged[_OBS]
+        split = not tap and b.num_threads > 1 and self.e > 1
         helper, h = (_helper(), self.e // 2) if split else (None, 0)
         t = 0
         while True:
@@ -836,11 +838,9 @@ class _FastRollout:
                 if action is None:
                     return self.hand_over(t)
             step = self.next.at(t)
-            if self.root_obs is not None:
+            if tap:
                 del step[_OBS]
-                _, rew, term, trunc = b._step_buffers(
-                    action, self.next.blocks[_OBS], self.root_obs, t
-                )
+                _, rew, term, trunc = b._step_buffers(action, self.next.blocks[_OBS], t)
             else:
                 _, rew, term, trunc = b._step_buffers(action)
             done = core.done
@@ -857,7 +857,9 @@ class _FastRollout:
             if t == self.max_steps or (self.break_any and done.any()):
                 break
             if t == self.next.cap:
-                self.alloc(min(self.max_steps, 2 * self.next.cap))
+                cap = min(self.max_steps, 2 * self.next.cap)
+                self.next.alloc(cap)
+                self.actions.alloc(cap)
             reset = None
             if not self.break_any and done.any():
                 mask = done.copy()
@@ -867,21 +869,6 @@ class _FastRollout:
                     rows = None if mask.all() else mask
                     self.patches.append((t, rows, _numpy_leaves(reset[1], env._reset_layout)))
         return self.result(t)
-
-    def alloc(self, cap: int) -> None:
-        """(Re)allocate the trajectories for `cap` steps, keeping the steps written so far;
-        the roots' observations too when the workers write them (wide rows)."""
-        old = self.next.cap
-        self.next.alloc(cap)
-        self.actions.alloc(cap)
-        if self.next.staged[_OBS]:
-            return
-        root = _empty(self.next.blocks[_OBS].shape, np.float32)
-        if old:
-            root[:, :old] = self.root_obs[:, :old]
-            # The step before the reallocation could not write its root row (t + 1 = T).
-            root[:, old] = self.next.blocks[_OBS][:, old - 1]
-        self.root_obs = root
 
     def rand_action(self, t: int) -> np.ndarray:
         # Bounded.rand: zeros(shape).uniform_() * (high - low) + low, kept within the bounds;
@@ -940,8 +927,6 @@ class _FastRollout:
         for k, v in shared.items():
             if v._version != versions[k]:
                 np.copyto(self.next.leaves_at(t - 1)[k], v.numpy())
-                if k == _OBS and self.root_obs is not None:
-                    np.copyto(self.root_obs[:, t], v.numpy())
         if set(td.keys(True, True)) != expected:
             return None
         action = td.get(_ACTION)
@@ -975,14 +960,6 @@ class _FastRollout:
         nxt = self.next.views(steps)
         leaves: dict[_Key, np.ndarray] = {}
         for k, (shape, dtype) in self.env._reset_layout.items():
-            if k == _OBS and self.root_obs is not None:
-                root = self.root_obs
-                if steps < root.shape[1]:  # stopped early: the first `steps`, contiguous
-                    root = _empty((e, steps, *shape[1:]), dtype)
-                    copies.add(root, self.root_obs[:, :steps], split=True)
-                # (the copy runs below; step 0 is the reset's either way)
-                leaves[k] = root
-                continue
             root = _empty((e, steps, *shape[1:]), dtype)
             root[:, 0] = self.first[k]
             copies.add(root[:, 1:], nxt[k][:, : steps - 1], split=True)
@@ -997,8 +974,6 @@ class _FastRollout:
                 v = out
             leaves[("next", *k)] = v
         copies.run()
-        if self.root_obs is not None:
-            leaves[_OBS][:, 0] = self.first[_OBS]
         for t, rows, patch in self.patches:
             if t >= steps:
                 continue
