@@ -1,7 +1,11 @@
 //! Pure-Rust throughput of `Batch::step` (no Python): agent-steps/s and drone-substeps/s.
-//! `cargo bench --bench core_step -- [fleets] [threads] [steps] [n_agents]` (n = 3 by default,
-//! the scenario's geometry for n). The Python benchmark
-//! `benches/bench_core.py` measures the user-facing path; this one isolates the core.
+//! `cargo bench --bench core_step -- [fleets] [threads] [steps] [n_agents] [--digest]` (n = 3
+//! by default, the scenario's geometry for n). The Python benchmark `benches/bench_core.py`
+//! measures the user-facing path; this one isolates the core.
+//!
+//! `--digest` also prints an FNV-1a hash of every observation, reward and position of the
+//! timed steps: equal on every SIMD level and architecture (the results do not depend on the
+//! kernel), which is how the aarch64 build is compared with x86-64's under emulation.
 
 use std::time::Instant;
 
@@ -17,6 +21,13 @@ fn main() {
     let threads = args.get(1).copied().unwrap_or(1);
     let steps = args.get(2).copied().unwrap_or(100);
     let n_agents = args.get(3).copied().unwrap_or(3);
+    let digest = std::env::args().any(|a| a == "--digest");
+    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut feed = |bytes: &[u8]| {
+        for b in bytes {
+            hash = (hash ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
     let cfg: Config = _core::scenario::config("fixed_target", n_agents).unwrap();
     let mut b = Batch::new(cfg, fleets, 1, Some(threads), AutoReset::NextStep).unwrap();
     let mut out = OwnedOutputs::new(b.num_fleets(), b.dims());
@@ -31,6 +42,20 @@ fn main() {
         let t = Instant::now();
         for _ in 0..steps {
             b.step(&actions, &mut out.view()).unwrap();
+            if digest {
+                let f32s = out
+                    .obs
+                    .iter()
+                    .chain(&out.reward)
+                    .flat_map(|x| x.to_le_bytes());
+                feed(&f32s.collect::<Vec<u8>>());
+                feed(
+                    &out.position
+                        .iter()
+                        .flat_map(|x| x.to_le_bytes())
+                        .collect::<Vec<u8>>(),
+                );
+            }
         }
         rates.push((fleets * b.shared.n() * steps) as f64 / t.elapsed().as_secs_f64());
     }
@@ -40,4 +65,7 @@ fn main() {
         "fleets={fleets} threads={threads} agent-steps/s={med:.0} drone-substeps/s={:.0}",
         med * b.shared.timing.substeps as f64
     );
+    if digest {
+        println!("digest={hash:016x} simd={}", _core::simd::level().name());
+    }
 }

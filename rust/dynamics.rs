@@ -443,10 +443,10 @@ mod tests {
 
     #[test]
     fn pack_lanes_are_independent_at_every_level() {
-        use crate::simd::Level;
         lanes_are_independent::<X2>();
         #[cfg(target_arch = "x86_64")]
         {
+            use crate::simd::Level;
             #[target_feature(enable = "avx2")]
             fn avx2() {
                 lanes_are_independent::<crate::simd::X4>();

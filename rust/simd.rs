@@ -14,7 +14,8 @@
 //! Lanes never mix, so a drone's result does not depend on its pack-mates either.
 //! `tests/test_simd.py` compares the digests of every level.
 //!
-//! On other architectures `X2` is a plain two-element array and the only level.
+//! On aarch64 `X2` is one NEON register (`float64x2_t`) and the only level; on other
+//! architectures a plain two-element array.
 
 use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
 use std::sync::OnceLock;
@@ -77,7 +78,7 @@ pub fn array<V: Lanes, const M: usize>(mut f: impl FnMut(usize) -> V) -> [V; M] 
 /// The kernel levels, narrowest first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Level {
-    /// SSE2 on x86-64 (every x86-64 CPU); the portable array elsewhere.
+    /// SSE2 on x86-64 (every x86-64 CPU), NEON on aarch64; the portable array elsewhere.
     Baseline,
     /// AVX2: four lanes per `__m256d`.
     Avx2,
@@ -499,12 +500,139 @@ mod x86 {
 #[cfg(target_arch = "x86_64")]
 pub use x86::{X2, X4, X8};
 
-#[cfg(not(target_arch = "x86_64"))]
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::Lanes;
+    use std::arch::aarch64::*;
+    use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
+
+    // SAFETY (every `unsafe` below but the loads and stores, which say why): NEON is part of
+    // every aarch64 CPU and enabled for the target by default.
+
+    /// Two lanes in one NEON register (NEON is part of every aarch64 CPU, so no run-time
+    /// choice is needed). The operations are IEEE adds, multiplies, divisions and square
+    /// roots per lane, as on x86-64: the results are bit for bit those of every x86 level.
+    #[derive(Debug, Clone, Copy)]
+    #[repr(transparent)]
+    pub struct X2(float64x2_t);
+
+    macro_rules! op {
+        ($tr:ident, $f:ident, $tra:ident, $fa:ident, $intr:ident) => {
+            impl $tr for X2 {
+                type Output = Self;
+                #[inline(always)]
+                fn $f(self, o: Self) -> Self {
+                    X2(unsafe { $intr(self.0, o.0) })
+                }
+            }
+            impl $tra for X2 {
+                #[inline(always)]
+                fn $fa(&mut self, o: Self) {
+                    *self = X2(unsafe { $intr(self.0, o.0) });
+                }
+            }
+        };
+    }
+    op!(Add, add, AddAssign, add_assign, vaddq_f64);
+    op!(Sub, sub, SubAssign, sub_assign, vsubq_f64);
+    op!(Mul, mul, MulAssign, mul_assign, vmulq_f64);
+    impl Div for X2 {
+        type Output = Self;
+        #[inline(always)]
+        fn div(self, o: Self) -> Self {
+            X2(unsafe { vdivq_f64(self.0, o.0) })
+        }
+    }
+    impl Neg for X2 {
+        type Output = Self;
+        #[inline(always)]
+        fn neg(self) -> Self {
+            X2::ZERO - self
+        }
+    }
+
+    impl Lanes for X2 {
+        const N: usize = 2;
+        type Mask = uint64x2_t;
+        // SAFETY: float64x2_t is two f64 in lane order.
+        const ZERO: Self = X2(unsafe { std::mem::transmute::<[f64; 2], float64x2_t>([0.0; 2]) });
+        const ONE: Self = X2(unsafe { std::mem::transmute::<[f64; 2], float64x2_t>([1.0; 2]) });
+        #[inline(always)]
+        fn splat(x: f64) -> Self {
+            X2(unsafe { vdupq_n_f64(x) })
+        }
+        #[inline(always)]
+        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
+            let a = [f(0), f(1)];
+            // SAFETY: two in-bounds f64.
+            X2(unsafe { vld1q_f64(a.as_ptr()) })
+        }
+        #[inline(always)]
+        fn lane(self, k: usize) -> f64 {
+            let mut a = [0.0; 2];
+            // SAFETY: two in-bounds f64.
+            unsafe { vst1q_f64(a.as_mut_ptr(), self.0) };
+            a[k]
+        }
+        #[inline(always)]
+        fn sqrt(self) -> Self {
+            X2(unsafe { vsqrtq_f64(self.0) })
+        }
+        // x86's maxpd/minpd rule, which the other levels keep: `self` where `o` is NaN,
+        // else `self` if it is strictly greater (smaller), else `o` (NEON's fmax would
+        // propagate a NaN and order ±0).
+        #[inline(always)]
+        fn max(self, o: Self) -> Self {
+            unsafe {
+                let pick = vbslq_f64(vcgtq_f64(self.0, o.0), self.0, o.0);
+                X2(vbslq_f64(vceqq_f64(o.0, o.0), pick, self.0))
+            }
+        }
+        #[inline(always)]
+        fn min(self, o: Self) -> Self {
+            unsafe {
+                let pick = vbslq_f64(vcltq_f64(self.0, o.0), self.0, o.0);
+                X2(vbslq_f64(vceqq_f64(o.0, o.0), pick, self.0))
+            }
+        }
+        #[inline(always)]
+        fn gt(self, o: Self) -> uint64x2_t {
+            unsafe { vcgtq_f64(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn lt(self, o: Self) -> uint64x2_t {
+            unsafe { vcltq_f64(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn le(self, o: Self) -> uint64x2_t {
+            unsafe { vcleq_f64(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn blend(m: uint64x2_t, t: Self, f: Self) -> Self {
+            X2(unsafe { vbslq_f64(m, t.0, f.0) })
+        }
+        #[inline(always)]
+        fn any(m: uint64x2_t) -> bool {
+            unsafe { vmaxvq_u32(vreinterpretq_u32_u64(m)) != 0 }
+        }
+        #[inline(always)]
+        fn mask_from(mut f: impl FnMut(usize) -> bool) -> uint64x2_t {
+            let b = |x: bool| if x { u64::MAX } else { 0 };
+            let a = [b(f(0)), b(f(1))];
+            // SAFETY: two in-bounds u64.
+            unsafe { vld1q_u64(a.as_ptr()) }
+        }
+    }
+}
+#[cfg(target_arch = "aarch64")]
+pub use neon::X2;
+
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
 mod portable {
     use super::Lanes;
     use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
 
-    /// Two lanes as a plain array (the compiler's own vectoriser, NEON on aarch64).
+    /// Two lanes as a plain array (the compiler's own vectoriser).
     #[derive(Debug, Clone, Copy)]
     pub struct X2([f64; 2]);
 
@@ -594,7 +722,7 @@ mod portable {
         }
     }
 }
-#[cfg(not(target_arch = "x86_64"))]
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
 pub use portable::X2;
 
 #[cfg(test)]
