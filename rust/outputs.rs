@@ -151,11 +151,11 @@ impl ObsTap<'_> {
     }
 
     /// Per fleet, its row of step t.
-    fn split(&mut self) -> Vec<Option<&mut [f32]>> {
+    fn split(&mut self) -> Vec<&mut [f32]> {
         let (t, row) = (self.t, self.row);
         self.traj
             .chunks_mut(self.steps * row)
-            .map(|c| Some(&mut c[t * row..(t + 1) * row]))
+            .map(|c| &mut c[t * row..(t + 1) * row])
             .collect()
     }
 }
@@ -221,13 +221,13 @@ macro_rules! define_outputs {
                         [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>(),
                     );
                 )*
-                let mut taps = self.tap.as_mut().map(ObsTap::split).unwrap_or_default();
-                taps.resize_with(e, || None);
+                // (No tap: an empty Vec, which does not allocate.)
+                let mut taps = self.tap.as_mut().map(ObsTap::split).unwrap_or_default().into_iter();
                 // A mapped range knows its length: one allocation, no regrowth.
-                taps.into_iter()
-                    .map(|tap| FleetOut {
+                (0..e)
+                    .map(|_| FleetOut {
                         $($name: $name.next().expect("lengths checked by Outputs::check"),)*
-                        tap,
+                        tap: taps.next(),
                     })
                     .collect()
             }
