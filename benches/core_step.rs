@@ -5,7 +5,8 @@
 //!
 //! `--digest` also prints an FNV-1a hash of every observation, reward and position of the
 //! timed steps: equal on every SIMD level and architecture (the results do not depend on the
-//! kernel), which is how the aarch64 build is compared with x86-64's under emulation.
+//! kernel), which is how the aarch64 build is compared with x86-64's under emulation. The
+//! hashing runs inside the timed loop, so time a run without `--digest`.
 
 use std::time::Instant;
 
