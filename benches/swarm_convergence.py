@@ -86,13 +86,23 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--settle", type=float, help="override pso.settle")
+    ap.add_argument(
+        "--keep-order",
+        choices=["on", "off"],
+        help="override pso.keep_order, the ring-order guard (default on for n > 3)",
+    )
     ap.add_argument("--episode-time", type=float, help="override sim.episode_time, s")
     ap.add_argument("--failures", action="store_true", help="list the runs that miss the bar")
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
     config: dict[str, Any] = {}
+    pso: dict[str, Any] = {}
     if args.settle is not None:
-        config["pso"] = {"settle": args.settle}
+        pso["settle"] = args.settle
+    if args.keep_order is not None:
+        pso["keep_order"] = args.keep_order == "on"
+    if pso:
+        config["pso"] = pso
     if args.episode_time is not None:
         config["sim"] = {"episode_time": args.episode_time}
     print(

@@ -156,6 +156,7 @@ OTHER_FIELDS: dict[str, st.SearchStrategy] = {
         max_size=3,
     ),
     "pso.deterministic": st.booleans(),
+    "pso.keep_order": st.booleans(),
     "pso.allow_divergent": st.booleans(),
     "apf.dead_band": st.booleans(),
     "mpc.model": st.sampled_from(["position_loop", "acceleration", "quadratic"]),

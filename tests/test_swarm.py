@@ -210,6 +210,52 @@ def test_pso_swarm_settles_inside_the_dead_band(n: int) -> None:
     assert m.converged.all()
 
 
+def _in_ring_order(tr) -> np.ndarray:
+    """Per run: the agents' final order around the target is 0..n−1 either way round."""
+    rel = tr.position[-1, ..., :2] - tr.target[-1, :, None, :2]
+    n = rel.shape[1]
+    order = np.argsort(np.arctan2(rel[..., 1], rel[..., 0]), axis=-1)
+    step = np.diff(np.concatenate([order, order[:, :1]], axis=1), axis=1) % n
+    return (step == 1).all(-1) | (step == n - 1).all(-1)
+
+
+def test_the_order_guard_is_on_for_swarms_only() -> None:
+    """SPEC §10 [choice]: `pso.keep_order` defaults to n > 3; the paper's trio is untouched."""
+    for n, on in [(1, False), (3, False), (4, True), (24, True)]:
+        assert FleetBatch(1, n_agents=n, num_threads=1).config["pso"]["keep_order"] is on
+    b = FleetBatch(1, n_agents=6, num_threads=1, pso={"keep_order": False})
+    assert b.config["pso"]["keep_order"] is False
+    with pytest.raises(ConfigError, match="keep_order"):
+        FleetBatch(1, n_agents=6, pso={"keep_order": "yes"})
+
+
+def test_ring_neighbours_do_not_swap_places_on_the_approach() -> None:
+    """The n = 6 tangles: without the order guard two index neighbours pass each other on the
+    approach in 3 of these 10 starts (seed 31) and the hexagon settles with E_F ≈ 0.55 m; with
+    it (the default) all 10 settle in index order. Measured over seeds 0–39 and 100–139
+    (800 runs): 799 settle with it, 720 without (benches/swarm_convergence.py)."""
+    off = simulate("pso", "fixed_target", runs=10, seed=31, n_agents=6, pso={"keep_order": False})
+    assert (~_in_ring_order(off)).sum() >= 2
+    assert run_metrics(off).final_e_f.max() > 0.4
+    tr = simulate("pso", "fixed_target", runs=10, seed=31, n_agents=6)
+    m = run_metrics(tr)
+    assert _in_ring_order(tr).all()
+    assert _settled(tr).all(), m.in_dead_band
+    assert m.collisions.sum() == 0
+    assert (m.final_e_f < 0.05).all(), m.final_e_f
+
+
+def test_the_guard_lets_a_hexagon_re_form_around_a_switching_target() -> None:
+    """After a jump of 3 m the target is outside the n = 6 ring, so the order seen from it is
+    not the ring's: agents that are not between their ring neighbours are free to get there.
+    Every run converges on every leg (SPEC §7), no collision."""
+    tr = simulate("pso", "switching_target", runs=10, seed=0, n_agents=6)
+    m = run_metrics(tr)
+    assert m.converged.all(), m.t_c
+    assert m.collisions.sum() == 0
+    assert _in_ring_order(tr).all()
+
+
 def test_without_settling_a_24_ring_keeps_hopping() -> None:
     """The paper's immediate stop at n = 24 (pso.settle = 0): the ring freezes with
     Λ_i ≈ Λ_min everywhere and some agents never get inside the dead-band."""

@@ -62,6 +62,136 @@ pub struct CostModel {
     head: Head,
     len: usize,
     terms: [Term; MAX_TERMS],
+    order: Option<OrderGuard>,
+}
+
+/// The order guard of the PSO's `keep_order` option [SPEC §10 choice, docs/SCALING.md]: ring
+/// neighbours may not swap places around the target (the n = 6 tangles, where two index
+/// neighbours pass each other on the approach and the ring settles with E_F ≈ 0.55 m).
+///
+/// Agent i may move at most half-way, less a margin, towards the ray (from the target) of a
+/// neighbour that bounds it, so two agents that both keep to their half of a gap cannot cross
+/// in one period. Which neighbours bound it:
+/// - i sees exactly two ring neighbours (the alive neighbours of least d_ij) and lies between
+///   them, on the shorter arc: those two. Between is where a ring triple belongs whichever way
+///   the ring turns (a mirrored ring is as good a formation), and the numbering of the starts
+///   by angle puts every triple there at the start. An agent that is not between its ring
+///   neighbours (after a switching target jumps outside the ring, say) is not guarded, so it
+///   can get there.
+/// - otherwise (a ring neighbour out of range, or failed): every alive neighbour in view, the
+///   nearest on each side. The starts' numbering makes their order the formation's as well.
+///
+/// The margin keeps gaps from closing to nothing, where a tracking error or f32 rounding would
+/// decide the order: an agent closer in angle than the margin is sent back out to it, and one
+/// squeezed between two neighbours to the middle of its gap.
+///
+/// The guard is the sector from `lo` anticlockwise to `hi` (unit vectors from the target, width
+/// < π): a candidate outside it costs [`ORDER_PENALTY`] plus a slope on its distance past the
+/// sector's edge, so the swarm still has a direction back. The dead-band test reads Λ_i(0)
+/// without it.
+#[derive(Debug, Clone, Copy)]
+struct OrderGuard {
+    /// x_i − P_d, planar.
+    from_target: [f64; 2],
+    lo: [f64; 2],
+    hi: [f64; 2],
+    /// The sector's bisector.
+    mid: [f64; 2],
+}
+
+/// What leaving the order sector costs: far above Λ_i of any agent that is not colliding (a
+/// start 7 m out has Λ_i ~ 10²), so a guarded agent takes any move inside the sector first.
+pub const ORDER_PENALTY: f64 = 1e3;
+
+/// The least arc (m) the guard keeps between an agent's ray and a neighbour's, at the agent's
+/// own radius or the ring's (d_p), whichever is smaller: 0.1 m is 3° on the n = 6 ring and a
+/// twentieth of the ring spacing at any n.
+const ORDER_MIN_ARC: f64 = 0.1;
+
+/// Below this distance from the target (share of d_p) an agent's angle is not defined.
+const ORDER_MIN_RADIUS: f64 = 1e-6;
+
+impl OrderGuard {
+    fn new(view: &LocalView) -> Option<Self> {
+        use std::f64::consts::{FRAC_PI_2, TAU};
+        let p = [-view.to_target.x, -view.to_target.y];
+        let r = p[0].hypot(p[1]);
+        let d_p = view.target_distance;
+        if !(r >= ORDER_MIN_RADIUS * d_p && r.is_finite() && d_p > 0.0) {
+            return None;
+        }
+        let theta = p[1].atan2(p[0]);
+        // Anticlockwise angle from i to a neighbour, in [0, 2π).
+        let ccw = |n: &super::Neighbour| {
+            let q = [p[0] + n.rel_pos.x, p[1] + n.rel_pos.y];
+            let a = (q[1].atan2(q[0]) - theta).rem_euclid(TAU);
+            (a.is_finite() && q[0].hypot(q[1]) >= ORDER_MIN_RADIUS * d_p).then_some(a)
+        };
+        let alive = || view.neighbours.iter().filter(|n| n.alive);
+        // The ring neighbours: the alive neighbours of least d_ij.
+        let least = alive().map(|n| n.desired).fold(f64::INFINITY, f64::min);
+        let mut ring = alive().filter(|n| n.desired <= least * (1.0 + 1e-4));
+        let (ahead, behind) = match (ring.next(), ring.next(), ring.next()) {
+            (Some(j), Some(k), None) => {
+                let (Some(a), Some(b)) = (ccw(j), ccw(k)) else {
+                    return None;
+                };
+                let (a, b) = (a.min(b), a.max(b));
+                // Between them: the arc from b through i to a is the shorter one (0.2 rad of
+                // slack for n = 4, whose ring neighbours are exactly half a turn apart).
+                if b - a < std::f64::consts::PI - 0.2 {
+                    return None;
+                }
+                (a, TAU - b)
+            }
+            _ => {
+                let (mut ahead, mut behind) = (f64::INFINITY, f64::INFINITY);
+                for a in alive().filter_map(ccw) {
+                    ahead = ahead.min(a);
+                    behind = behind.min(TAU - a);
+                }
+                if !ahead.is_finite() {
+                    return None;
+                }
+                (ahead, behind)
+            }
+        };
+        let margin = (ORDER_MIN_ARC / r.min(d_p)).min(FRAC_PI_2);
+        let (mut lo, mut hi) = (
+            theta - 0.5 * (behind - margin),
+            theta + 0.5 * (ahead - margin),
+        );
+        if lo > hi {
+            // Squeezed: the middle of the gap.
+            let m = 0.5 * (lo + hi);
+            (lo, hi) = (m, m);
+        }
+        let unit = |t: f64| [t.cos(), t.sin()];
+        Some(Self {
+            from_target: p,
+            lo: unit(lo),
+            hi: unit(hi),
+            mid: unit(0.5 * (lo + hi)),
+        })
+    }
+
+    /// The penalty of candidate h (planar part): 0 inside the sector.
+    #[inline]
+    fn penalty(&self, hx: f64, hy: f64) -> f64 {
+        let w = [self.from_target[0] + hx, self.from_target[1] + hy];
+        let cross = |a: &[f64; 2], b: &[f64; 2]| a[0] * b[1] - a[1] * b[0];
+        // Distances (m) past the sector's two edges; the half-plane behind the bisector is out
+        // too (it matters for a sector narrowed to one ray).
+        let past = (-cross(&self.lo, &w))
+            .max(-cross(&w, &self.hi))
+            .max(-(self.mid[0] * w[0] + self.mid[1] * w[1]));
+        // A nanometre of slack: a sector narrowed to one ray keeps that ray despite rounding.
+        if past > 1e-9 {
+            ORDER_PENALTY * (1.0 + past)
+        } else {
+            0.0
+        }
+    }
 }
 
 impl Head {
@@ -229,6 +359,29 @@ impl CostModel {
             head: Head::new(view, cost, planar),
             len,
             terms,
+            order: None,
+        }
+    }
+
+    /// Add the order guard ([`OrderGuard`]) when the view has one: agent i not on the target,
+    /// and an alive neighbour in view.
+    pub fn with_order_guard(mut self, view: &LocalView) -> Self {
+        self.order = OrderGuard::new(view);
+        self
+    }
+
+    /// Whether the order guard is on for this view.
+    pub fn guarded(&self) -> bool {
+        self.order.is_some()
+    }
+
+    /// Λ_i(h) of eq. 13 alone, without the order guard's penalty: the dead-band's test.
+    pub fn eval_unguarded(&self, h: &Vector3<f64>) -> f64 {
+        let terms = self.terms[..self.len].iter().copied();
+        if self.head.planar {
+            self.head.eval_axes(terms, &[h.x, h.y])
+        } else {
+            self.head.eval_axes(terms, &[h.x, h.y, h.z])
         }
     }
 
@@ -252,8 +405,13 @@ impl CostModel {
     /// otherwise), without building or projecting vectors: the PSO's inner loop.
     #[inline]
     pub fn eval_axes<const D: usize>(&self, h: &[f64; D]) -> f64 {
-        self.head
-            .eval_axes(self.terms[..self.len].iter().copied(), h)
+        let total = self
+            .head
+            .eval_axes(self.terms[..self.len].iter().copied(), h);
+        match &self.order {
+            Some(g) => total + g.penalty(h[0], h[1]),
+            None => total,
+        }
     }
 
     /// Λ_i of four candidates at once, one per SIMD lane (the PSO evaluates its swarm this
@@ -288,7 +446,13 @@ impl CostModel {
                 a * phi(e)
             };
         }
-        total.to_array()
+        let mut out = total.to_array();
+        if let Some(g) = &self.order {
+            for (o, hk) in out.iter_mut().zip(h) {
+                *o += g.penalty(hk[0], hk[1]);
+            }
+        }
+        out
     }
 }
 
@@ -637,7 +801,7 @@ pub(crate) mod testkit {
 
 #[cfg(test)]
 mod tests {
-    use super::testkit::{neighbour, rng, v, view};
+    use super::testkit::{neighbour, rng, v, view, D_P};
     use super::*;
     use rand::RngExt;
 
@@ -847,6 +1011,136 @@ mod tests {
         let p = params();
         assert_eq!(cap_displacement(&v(0.03, 0.04), &p, true), v(0.03, 0.04));
         assert_eq!(cap_displacement(&v(1.0, -2.0), &p, true), v(0.4, -0.4));
+    }
+
+    /// Agent i on the ring at angle 0 (D_P from the target), its neighbours given as (angle in
+    /// degrees around the target, radius, d_ij).
+    fn ring_view(nbrs: &[(f64, f64, f64)]) -> LocalView {
+        let me = v(D_P, 0.0);
+        let at = |deg: f64, r: f64| {
+            let t = deg.to_radians();
+            v(r * t.cos(), r * t.sin())
+        };
+        let ns = nbrs
+            .iter()
+            .map(|&(deg, r, d)| neighbour(at(deg, r) - me, d, true))
+            .collect();
+        view(-me, ns)
+    }
+
+    /// The displacement that takes i along the ring to `deg`.
+    fn along_ring(deg: f64) -> Vector3<f64> {
+        let t = deg.to_radians();
+        v(D_P * t.cos(), D_P * t.sin()) - v(D_P, 0.0)
+    }
+
+    fn guarded(view: &LocalView) -> CostModel {
+        CostModel::new(view, &params(), true).with_order_guard(view)
+    }
+
+    /// Whether the guard penalises candidate h.
+    fn blocked(m: &CostModel, h: Vector3<f64>) -> bool {
+        let extra = m.eval(&h) - m.eval_unguarded(&h);
+        assert!(extra == 0.0 || extra >= ORDER_PENALTY, "penalty {extra}");
+        extra > 0.0
+    }
+
+    /// The margin at the ring, in degrees (0.1 m of arc at d_p = 1.9 m).
+    fn margin_deg() -> f64 {
+        (ORDER_MIN_ARC / D_P).to_degrees()
+    }
+
+    #[test]
+    fn order_guard_keeps_an_agent_between_its_ring_neighbours() {
+        let s = 1.9; // ring neighbours' d_ij; the third neighbour is farther round the ring
+        let w = ring_view(&[(20.0, 3.0, s), (-60.0, D_P, s), (180.0, D_P, 3.8)]);
+        let m = guarded(&w);
+        assert!(m.guarded());
+        // Staying, moving radially and moving along the ring up to half of each gap less half
+        // the margin are free; Λ_i itself is unchanged there.
+        let ahead = 0.5 * (20.0 - margin_deg());
+        let behind = 0.5 * (60.0 - margin_deg());
+        for h in [
+            Vector3::zeros(),
+            v(0.3, 0.0),
+            v(-0.3, 0.0),
+            along_ring(ahead - 0.5),
+            along_ring(-behind + 0.5),
+        ] {
+            assert!(!blocked(&m, h), "{h:?}");
+            assert_eq!(
+                m.eval(&h),
+                local_cost(&w, &h, &params(), true),
+                "the guard is only a penalty"
+            );
+        }
+        // Past the half-gap on either side, and across a ring neighbour's ray, it costs.
+        for deg in [ahead + 0.5, 25.0, -behind - 0.5, -70.0] {
+            assert!(blocked(&m, along_ring(deg)), "{deg}°");
+        }
+        // The penalty grows with the distance past the edge, so the swarm has a way back.
+        assert!(m.eval(&along_ring(30.0)) > m.eval(&along_ring(15.0)));
+        // The four-lane evaluation agrees.
+        let hs = [
+            along_ring(5.0),
+            along_ring(15.0),
+            v(0.3, 0.0),
+            along_ring(-40.0),
+        ];
+        let quad = m.eval_axes4(&hs.map(|h| [h.x, h.y]));
+        for (h, c) in hs.iter().zip(quad) {
+            assert!((c - m.eval(h)).abs() <= 1e-9 * c.abs().max(1.0), "{h:?}");
+        }
+    }
+
+    #[test]
+    fn order_guard_frees_an_agent_that_is_not_between_its_ring_neighbours() {
+        // Both ring neighbours on the same side: i must be free to get between them.
+        let w = ring_view(&[(20.0, D_P, 1.9), (80.0, D_P, 1.9)]);
+        let m = guarded(&w);
+        assert!(!m.guarded());
+        assert!(!blocked(&m, along_ring(40.0)));
+    }
+
+    #[test]
+    fn order_guard_falls_back_to_every_neighbour_in_view() {
+        // One ring neighbour in view (the other out of range): every alive neighbour bounds i,
+        // the nearest on each side; a failed member does not.
+        let mut w = ring_view(&[(20.0, D_P, 1.9), (-90.0, D_P, 2.69), (-30.0, D_P, 3.8)]);
+        w.neighbours[2].alive = false;
+        let m = guarded(&w);
+        assert!(m.guarded());
+        let behind = 0.5 * (90.0 - margin_deg());
+        assert!(!blocked(&m, along_ring(-behind + 0.5)));
+        assert!(blocked(&m, along_ring(-behind - 0.5)));
+        assert!(blocked(&m, along_ring(12.0)));
+        // No neighbour, or i on the target: no guard.
+        assert!(!guarded(&ring_view(&[])).guarded());
+        let mut on_target = ring_view(&[(20.0, D_P, 1.9)]);
+        on_target.to_target = Vector3::zeros();
+        assert!(!guarded(&on_target).guarded());
+    }
+
+    #[test]
+    fn order_guard_sends_an_agent_too_close_in_angle_back_out() {
+        // 1° from a ring neighbour's ray, closer than the margin: staying costs, moving away
+        // does not, and the dead-band test ignores the guard.
+        let w = ring_view(&[(1.0, 3.5, 1.9), (-60.0, D_P, 1.9)]);
+        let m = guarded(&w);
+        assert!(blocked(&m, Vector3::zeros()));
+        assert!(!blocked(&m, along_ring(-3.0)));
+        assert_eq!(
+            m.eval_unguarded(&Vector3::zeros()),
+            local_cost(&w, &Vector3::zeros(), &params(), true)
+        );
+        // Squeezed between two neighbours closer than two margins: the middle of the gap.
+        let w = ring_view(&[(1.0, 3.5, 1.9), (-1.0, 3.5, 1.9)]);
+        let m = guarded(&w);
+        assert!(!blocked(&m, v(0.3, 0.0)));
+        assert!(blocked(&m, along_ring(1.0)));
+        assert!(blocked(&m, along_ring(-1.0)));
+        // ...and never the opposite ray.
+        assert!(blocked(&m, v(-2.0 * D_P, 0.0)));
     }
 
     #[test]

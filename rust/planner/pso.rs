@@ -39,6 +39,11 @@
 //! (a few evaluations, [`Pso::still_settled`]) and searches again only when that model finds a
 //! step within 5 cm gaining at least the tolerance.
 //!
+//! The order guard [SPEC §10 choice, `keep_order`; the default for n > 3]: every candidate's
+//! cost carries a penalty when it would take the agent more than half-way towards a bounding
+//! neighbour's ray around the target ([`CostModel::with_order_guard`]), so ring neighbours keep
+//! their order on the approach; the dead-band test reads Λ_i(0) without it.
+//!
 //! The swarm lives in a thread-local scratch buffer: after the first plan on a thread, planning
 //! does not allocate.
 
@@ -79,6 +84,13 @@ pub struct PsoParams {
     /// [`crate::params::SWARM_SETTLE`] for n > 3.
     #[serde(default)]
     pub settle: f64,
+    /// The order guard [SPEC §10 choice, `CostModel::with_order_guard`]: a candidate may not
+    /// take the agent more than half-way (less a margin) to the ray, from the target, of the
+    /// ring neighbours it lies between (or of the nearest neighbour in view on each side), so
+    /// ring neighbours cannot swap places on the approach. Scenario default: off for n ≤ 3
+    /// (the paper), on for n > 3.
+    #[serde(default)]
+    pub keep_order: bool,
 }
 
 impl Default for PsoParams {
@@ -92,6 +104,7 @@ impl Default for PsoParams {
             deterministic: false,
             allow_divergent: false,
             settle: 0.0,
+            keep_order: false,
         }
     }
 }
@@ -370,14 +383,21 @@ impl Pso {
 
 impl Planner for Pso {
     fn plan(&self, view: &LocalView, rng: &mut Rng) -> Vector3<f64> {
-        let model = CostModel::new(view, &self.cost, self.planar);
-        let here = model.eval(&Vector3::zeros());
-        // Dead-band (algorithm box); a non-finite view carries no usable information, so the
-        // agent holds its position rather than acting on it.
-        if !here.is_finite() {
-            return Vector3::zeros();
+        let mut model = CostModel::new(view, &self.cost, self.planar);
+        if self.params.keep_order {
+            model = model.with_order_guard(view);
         }
-        let in_band = here < self.cost.lambda_min;
+        let zero = Vector3::zeros();
+        // Dead-band (algorithm box), on Λ_i(0) itself; a non-finite view carries no usable
+        // information, so the agent holds its position rather than acting on it.
+        let lambda0 = model.eval_unguarded(&zero);
+        if !lambda0.is_finite() {
+            return zero;
+        }
+        let in_band = lambda0 < self.cost.lambda_min;
+        // With the order guard, staying put costs its penalty where the agent is too close in
+        // angle to a neighbour (`CostModel::with_order_guard`); otherwise this is Λ_i(0).
+        let here = model.eval(&zero);
         if in_band && self.params.settle == 0.0 {
             return Vector3::zeros();
         }

@@ -76,10 +76,12 @@ pub fn config(name: &str, n_agents: usize) -> Result<Config> {
 /// neighbours keep the n ≤ 6 spacing, the start square so that n drones fit 1 m apart, and the
 /// arena so that it holds the ring around the target's whole path and the starts, with 10 m
 /// of margin. For n ≤ 6 these are the paper's values (d_p = 1.9 m, ±5 m starts, ±20 m arena).
-/// With it goes the PSO's settling rule for n > 3 (`pso.settle`, [`params::swarm_settle`]).
+/// With it go the PSO's rules for n > 3: settling (`pso.settle`, [`params::swarm_settle`]) and
+/// the order guard (`pso.keep_order`).
 pub fn with_swarm_geometry(c: &mut Config) {
     let n = c.n_agents;
     c.pso.settle = params::swarm_settle(n);
+    c.pso.keep_order = n > 3;
     let d_p = Config::default().geometry.target_distance;
     c.geometry.target_distance = params::swarm_radius(d_p, n);
     c.start.half_width = params::start_half_width(n, c.start.min_separation);
@@ -132,6 +134,7 @@ mod tests {
                 // The paper's dead-band for its three agents, settling beyond (SPEC §10).
                 let settle = if n <= 3 { 0.0 } else { params::SWARM_SETTLE };
                 assert_eq!(c.pso.settle, settle, "{name} n = {n}");
+                assert_eq!(c.pso.keep_order, n > 3, "{name} n = {n}");
                 if n <= 6 {
                     assert_eq!(c.geometry.target_distance, 1.9);
                     assert_eq!(c.start.half_width, 5.0);
