@@ -2,11 +2,13 @@
 
 For n = 3 … 192 (E = total / n fleets) and one fleet of 1024: `FleetBatch.step` agent-steps/s
 (random actions, default physics) and PSO agent-plans/s (`expert_actions("pso")` on the
-current observations, which are mid-flight after a warm-up). Median of `--runs` timed runs
-after a warm-up, on `--threads` threads, the sizes taking turns in each round. With linear
+current observations, which are mid-flight after a warm-up of 30 PSO steps). Each timed run
+starts from the state after that warm-up, restored with `set_state`, then `--warm` untimed
+steps (default 2) bring that batch's data back into the caches the other sizes used. Median of
+`--runs` timed runs on `--threads` threads, the sizes taking turns in each round. With linear
 total cost the per-agent rates stay flat.
 
-    python benches/bench_scale.py [--total 3072] [--threads 2] [--runs 5] [--plot FILE.png]
+    python benches/bench_scale.py [--total 3072] [--threads 2] [--runs 5] [--warm 2] [--plot F.png]
 """
 
 from __future__ import annotations
@@ -33,10 +35,16 @@ class Row:
         self.steps = max(5, int(150_000 / self.agents))
         for _ in range(30):  # leave the start square: neighbours as in flight
             self.b.step(self.b.expert_actions("pso"))
+        # Every timed run starts from this state (`set_state`, outside the timing), so every
+        # round times the same steps and no episode ends (and resets) inside a timed run.
+        self.state = self.b.get_state()
         self.step_rates: list[float] = []
         self.plan_rates: list[float] = []
 
-    def run(self) -> None:
+    def run(self, warm: int) -> None:
+        self.b.set_state(self.state)
+        for _ in range(warm):  # untimed: this batch's data back in cache after the others ran
+            self.b.step(self.acts)
         t = time.perf_counter()
         for _ in range(self.steps):
             self.b.step(self.acts)
@@ -54,6 +62,12 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[3, 6, 12, 24, 48, 96, 192])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument(
+        "--warm",
+        type=int,
+        default=2,
+        help="untimed steps before each timed run (0: time it straight after the other sizes)",
+    )
     ap.add_argument("--plot", default=None, help="write a log-log plot (PNG) here")
     args = ap.parse_args()
     print(
@@ -68,7 +82,7 @@ def main() -> None:
     table = [Row(n, e, args.threads) for n, e in sizes]
     for _ in range(args.runs):
         for row in table:
-            row.run()
+            row.run(args.warm)
     rows = []
     for row in table:
         s, p = statistics.median(row.step_rates), statistics.median(row.plan_rates)

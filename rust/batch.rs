@@ -624,6 +624,12 @@ impl Batch {
         let pool = self.pool.as_ref();
         // Whole groups per chunk, so a group is never split by an interruption check.
         let chunk = chunk.max(group).div_ceil(group).saturating_mul(group);
+        // Tasks of at most a sixteenth of a chunk's work: rayon's adaptive split hands each
+        // thread a few big pieces, and with large fleets (16 of 192 drones) one piece left
+        // at the end kept a thread idle for a tenth of the step. Tiny fleets keep two per
+        // task, where a task costs more than their work.
+        let max_len = (chunk / (16 * group)).max(1);
+        let min_len = 2usize.div_ceil(group).min(max_len);
         for (k, (fleets, outs)) in self
             .fleets
             .chunks_mut(chunk)
@@ -638,7 +644,8 @@ impl Batch {
                     fleets
                         .par_chunks_mut(group)
                         .zip(outs.par_chunks_mut(group))
-                        .with_min_len(2usize.div_ceil(group))
+                        .with_min_len(min_len)
+                        .with_max_len(max_len)
                         .for_each(|(fl, o)| f(sh, fl, o));
                 }),
                 _ => {

@@ -195,12 +195,22 @@ impl Grid {
             );
             return &out[..found];
         }
+        // The cells that meet the square of half-width r (plus the filter's margin) around p:
+        // 3 × 3 for a search of the whole range, 2 × 2 at most for one of half the cell, which
+        // is what an agent's first search (its last K-th nearest, `stages`) usually is.
+        let reach = r * (1.0 + MARGIN);
         let coord = |v: f64, o: f64, cells: usize| {
-            // `as` saturates (and maps NaN to 0): a wild point lands in some cell. A query
-            // point may lie outside the agents' bounding box: clamped into the grid.
-            let c = ((v - o) * self.inv).floor() as i64;
+            // floor without a libm call (baseline x86-64 has no rounding instruction); `as`
+            // saturates and maps NaN to 0, so a wild point lands in some cell. A query point
+            // may lie outside the agents' bounding box: clamped into the grid.
+            let floor = |t: f64| {
+                let c = t as i64;
+                c - i64::from(t < c as f64)
+            };
             let hi = cells as i64 - 1;
-            ((c - 1).clamp(0, hi) as usize, (c + 1).clamp(0, hi) as usize)
+            let lo_c = floor((v - o - reach) * self.inv);
+            let hi_c = floor((v - o + reach) * self.inv);
+            (lo_c.clamp(0, hi) as usize, hi_c.clamp(0, hi) as usize)
         };
         let (x_lo, x_hi) = coord(p.x, self.ox, self.nx);
         let (y_lo, y_hi) = coord(p.y, self.oy, self.ny);
@@ -308,18 +318,25 @@ mod tests {
             queries.push(Vector3::new(half + 4.0, 0.0, 1.0));
             queries.push(Vector3::new(-half - 40.0, -half - 40.0, 1.0));
             queries.push(pos[0] + Vector3::new(5.0, 0.0, 0.0));
-            for q in &queries {
-                let mut got: Vec<usize> = g
-                    .within(q, 5.0)
-                    .iter()
-                    .map(|&j| j as usize)
-                    .filter(|&j| (pos[j] - q).xy().norm() <= 5.0)
-                    .collect();
-                got.sort_unstable();
-                let want: Vec<usize> = (0..n)
-                    .filter(|&j| (pos[j] - q).xy().norm() <= 5.0)
-                    .collect();
-                assert_eq!(got, want, "n = {n}, half width {half}, query {q:?}");
+            // Searches of the whole cell and of less (which visit fewer cells), and one
+            // exactly as far as an agent.
+            let gap = (pos[1] - pos[0]).xy().norm().min(5.0);
+            for r in [5.0, 3.7, 2.5, 1.0, 0.3, gap] {
+                for q in &queries {
+                    let mut got: Vec<usize> = g
+                        .within(q, r)
+                        .iter()
+                        .map(|&j| j as usize)
+                        .filter(|&j| (pos[j] - q).xy().norm() <= r)
+                        .collect();
+                    got.sort_unstable();
+                    let want: Vec<usize> =
+                        (0..n).filter(|&j| (pos[j] - q).xy().norm() <= r).collect();
+                    assert_eq!(
+                        got, want,
+                        "n = {n}, half width {half}, r = {r}, query {q:?}"
+                    );
+                }
             }
         }
     }

@@ -108,6 +108,10 @@ pub const ORDER_PENALTY: f64 = 1e3;
 /// twentieth of the ring spacing at any n.
 const ORDER_MIN_ARC: f64 = 0.1;
 
+/// How far past the sector's edge (m) is still inside: a nanometre, so that a sector narrowed
+/// to one ray keeps that ray despite rounding.
+const ORDER_SLACK: f64 = 1e-9;
+
 /// Below this distance from the target (share of d_p) an agent's angle is not defined.
 const ORDER_MIN_RADIUS: f64 = 1e-6;
 
@@ -185,8 +189,7 @@ impl OrderGuard {
         let past = (-cross(&self.lo, &w))
             .max(-cross(&w, &self.hi))
             .max(-(self.mid[0] * w[0] + self.mid[1] * w[1]));
-        // A nanometre of slack: a sector narrowed to one ray keeps that ray despite rounding.
-        if past > 1e-9 {
+        if past > ORDER_SLACK {
             ORDER_PENALTY * (1.0 + past)
         } else {
             0.0
@@ -446,13 +449,20 @@ impl CostModel {
                 a * phi(e)
             };
         }
-        let mut out = total.to_array();
         if let Some(g) = &self.order {
-            for (o, hk) in out.iter_mut().zip(h) {
-                *o += g.penalty(hk[0], hk[1]);
-            }
+            // The scalar penalty's operations on four lanes, without its branch (about half
+            // of a swarm's candidates are outside the sector mid-flight, at random).
+            let sp = F::splat;
+            let w = [sp(g.from_target[0]) + hx[0], sp(g.from_target[1]) + hx[1]];
+            // a × w for a unit vector a; −(w × hi) is hi × w.
+            let cross = |a: &[f64; 2]| sp(a[0]) * w[1] - sp(a[1]) * w[0];
+            let past = (-cross(&g.lo))
+                .max(cross(&g.hi))
+                .max(-(sp(g.mid[0]) * w[0] + sp(g.mid[1]) * w[1]));
+            let pen = sp(ORDER_PENALTY) * (F::ONE + past);
+            total += sp(ORDER_SLACK).cmp_lt(past).blend(pen, F::ZERO);
         }
-        out
+        total.to_array()
     }
 }
 
