@@ -99,8 +99,11 @@ struct OrderGuard {
     mid: [f64; 2],
 }
 
-/// What leaving the order sector costs: far above Λ_i of any agent that is not colliding (a
-/// start 7 m out has Λ_i ~ 10²), so a guarded agent takes any move inside the sector first.
+/// What leaving the order sector costs: above what one move can gain on Λ_i (a 0.4 m step
+/// changes the target term by at most 2ρ·e·0.4, ~10² for a start 7 m out at n ≤ 6 and ~180 at
+/// n = 192, whose starts are up to 44 m inside the ring), so a guarded agent takes any move
+/// inside the sector first. On far larger rings (n ≳ 1000, starts ~280 m inside the ring) the
+/// first moves of the approach can outweigh it.
 pub const ORDER_PENALTY: f64 = 1e3;
 
 /// The least arc (m) the guard keeps between an agent's ray and a neighbour's, at the agent's
