@@ -381,6 +381,12 @@ impl CostModel {
         self.order.is_some()
     }
 
+    /// The order guard's penalty at h (0 without a guard): [`CostModel::eval`] is
+    /// [`CostModel::eval_unguarded`] plus this.
+    pub fn guard_penalty(&self, h: &Vector3<f64>) -> f64 {
+        self.order.as_ref().map_or(0.0, |g| g.penalty(h.x, h.y))
+    }
+
     /// Λ_i(h) of eq. 13 alone, without the order guard's penalty: the dead-band's test.
     pub fn eval_unguarded(&self, h: &Vector3<f64>) -> f64 {
         let terms = self.terms[..self.len].iter().copied();
@@ -1055,6 +1061,7 @@ mod tests {
     fn blocked(m: &CostModel, h: Vector3<f64>) -> bool {
         let extra = m.eval(&h) - m.eval_unguarded(&h);
         assert!(extra == 0.0 || extra >= ORDER_PENALTY, "penalty {extra}");
+        assert_eq!(m.eval(&h), m.eval_unguarded(&h) + m.guard_penalty(&h));
         extra > 0.0
     }
 

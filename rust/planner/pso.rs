@@ -397,7 +397,7 @@ impl Planner for Pso {
         let in_band = lambda0 < self.cost.lambda_min;
         // With the order guard, staying put costs its penalty where the agent is too close in
         // angle to a neighbour (`CostModel::with_order_guard`); otherwise this is Λ_i(0).
-        let here = model.eval(&zero);
+        let here = lambda0 + model.guard_penalty(&zero);
         if in_band && self.params.settle == 0.0 {
             return Vector3::zeros();
         }
