@@ -119,25 +119,27 @@ const ORDER_SLACK: f64 = 1e-9;
 const ORDER_MIN_RADIUS: f64 = 1e-6;
 
 impl OrderGuard {
-    fn new(view: &LocalView) -> Option<Self> {
+    /// The guard of a model's view: its head and neighbour terms, so that the guard sees
+    /// exactly the neighbours the cost does (in range, finite, members rather than obstacles).
+    fn new(head: &Head, terms: &[Term]) -> Option<Self> {
         use std::f64::consts::{FRAC_PI_2, TAU};
-        let p = [-view.to_target.x, -view.to_target.y];
+        let p = [-head.to_target.x, -head.to_target.y];
         let r = p[0].hypot(p[1]);
-        let d_p = view.target_distance;
+        let d_p = head.target_distance;
         if !(r >= ORDER_MIN_RADIUS * d_p && r.is_finite() && d_p > 0.0) {
             return None;
         }
         let theta = p[1].atan2(p[0]);
         // Anticlockwise angle from i to a neighbour, in [0, 2π).
-        let ccw = |n: &super::Neighbour| {
-            let q = [p[0] + n.rel_pos.x, p[1] + n.rel_pos.y];
+        let ccw = |t: &Term| {
+            let q = [p[0] + t.rel.x, p[1] + t.rel.y];
             let a = (q[1].atan2(q[0]) - theta).rem_euclid(TAU);
             (a.is_finite() && q[0].hypot(q[1]) >= ORDER_MIN_RADIUS * d_p).then_some(a)
         };
-        let alive = || view.neighbours.iter().filter(|n| n.alive);
+        let alive = || terms.iter().filter(|t| !t.obstacle);
         // The ring neighbours: the alive neighbours of least d_ij.
-        let least = alive().map(|n| n.desired).fold(f64::INFINITY, f64::min);
-        let mut ring = alive().filter(|n| n.desired <= least * (1.0 + 1e-4));
+        let least = alive().map(|t| t.desired).fold(f64::INFINITY, f64::min);
+        let mut ring = alive().filter(|t| t.desired <= least * (1.0 + 1e-4));
         let (ahead, behind) = match (ring.next(), ring.next(), ring.next()) {
             (Some(j), Some(k), None) => {
                 let (Some(a), Some(b)) = (ccw(j), ccw(k)) else {
@@ -370,9 +372,9 @@ impl CostModel {
     }
 
     /// Add the order guard ([`OrderGuard`]) when the view has one: agent i not on the target,
-    /// and an alive neighbour in view.
-    pub fn with_order_guard(mut self, view: &LocalView) -> Self {
-        self.order = OrderGuard::new(view);
+    /// and a member among the neighbour terms.
+    pub fn with_order_guard(mut self) -> Self {
+        self.order = OrderGuard::new(&self.head, &self.terms[..self.len]);
         self
     }
 
@@ -1054,7 +1056,7 @@ mod tests {
     }
 
     fn guarded(view: &LocalView) -> CostModel {
-        CostModel::new(view, &params(), true).with_order_guard(view)
+        CostModel::new(view, &params(), true).with_order_guard()
     }
 
     /// Whether the guard penalises candidate h.

@@ -385,7 +385,7 @@ impl Planner for Pso {
     fn plan(&self, view: &LocalView, rng: &mut Rng) -> Vector3<f64> {
         let mut model = CostModel::new(view, &self.cost, self.planar);
         if self.params.keep_order {
-            model = model.with_order_guard(view);
+            model = model.with_order_guard();
         }
         let zero = Vector3::zeros();
         // Dead-band (algorithm box), on Λ_i(0) itself; a non-finite view carries no usable
