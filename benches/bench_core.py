@@ -28,9 +28,16 @@ import numpy as np
 import uav_env
 
 
-def measure(fleets: int, threads: int, n_agents: int, runs: int, scenario: str) -> float:
+def measure(
+    fleets: int, threads: int, n_agents: int, runs: int, scenario: str, precision: str
+) -> float:
     b = uav_env.FleetBatch(
-        fleets, scenario=scenario, n_agents=n_agents, seed=0, num_threads=threads
+        fleets,
+        scenario=scenario,
+        n_agents=n_agents,
+        seed=0,
+        num_threads=threads,
+        sim={"precision": precision},
     )
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (fleets, n_agents, b.action_dim)).astype(np.float32)
@@ -62,8 +69,15 @@ class Timed:
         return self.agents * self.steps / (time.perf_counter() - t)
 
 
-def uav_side(fleets: int, threads: int, n_agents: int) -> Timed:
-    b = uav_env.FleetBatch(fleets, "fixed_target", n_agents=n_agents, seed=0, num_threads=threads)
+def uav_side(fleets: int, threads: int, n_agents: int, precision: str) -> Timed:
+    b = uav_env.FleetBatch(
+        fleets,
+        "fixed_target",
+        n_agents=n_agents,
+        seed=0,
+        num_threads=threads,
+        sim={"precision": precision},
+    )
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (fleets, n_agents, b.action_dim)).astype(np.float32)
     return Timed(
@@ -93,24 +107,29 @@ def vmas_side(num_envs: int, n_agents: int, threads: int) -> tuple[Timed, str]:
     return side, f"vmas {vmas.__version__}, torch {torch.__version__}"
 
 
-def compare_vmas(runs: int, threads: int) -> None:
-    ours = uav_side(1024, threads, 3)
+def compare_vmas(runs: int, threads: int, precisions: list[str]) -> None:
+    ours = {p: uav_side(1024, threads, 3, p) for p in precisions}
     theirs, versions = vmas_side(4096, 3, threads)
-    a, b = [], []
-    for _ in range(runs):  # alternate, so drifts in machine load hit both sides alike
-        a.append(ours.run())
+    a: dict[str, list[float]] = {p: [] for p in precisions}
+    b = []
+    for _ in range(runs):  # alternate, so drifts in machine load hit every side alike
+        for p in precisions:
+            a[p].append(ours[p].run())
         b.append(theirs.run())
-    ma, mb = statistics.median(a), statistics.median(b)
-    per_round = statistics.median(x / y for x, y in zip(a, b, strict=True))
+    mb = statistics.median(b)
     print(f"# {versions}; medians of {runs} alternating runs; load {os.getloadavg()[0]:.2f}")
     print("| what | agent-steps/s | ratio to VMAS |")
     print("|---|---:|---:|")
-    print(
-        f"| FleetBatch 1024 x 3, {threads} threads, fixed_target | {ma:,.0f} | "
-        f"**{ma / mb:.2f}x** (per round {per_round:.2f}x) |"
-    )
+    for p in precisions:
+        ma = statistics.median(a[p])
+        per_round = statistics.median(x / y for x, y in zip(a[p], b, strict=True))
+        print(
+            f"| FleetBatch 1024 x 3, {threads} threads, fixed_target, {p} | {ma:,.0f} | "
+            f"**{ma / mb:.2f}x** (per round {per_round:.2f}x) |"
+        )
     print(f"| VMAS simple_spread 4096 x 3, CPU, torch {threads} threads | {mb:,.0f} | 1x |")
-    print(f"# runs: ours {[round(x) for x in a]}, vmas {[round(x) for x in b]}")
+    runs_ours = ", ".join(f"{p} {[round(x) for x in a[p]]}" for p in precisions)
+    print(f"# runs: {runs_ours}, vmas {[round(x) for x in b]}")
 
 
 def main() -> None:
@@ -122,6 +141,13 @@ def main() -> None:
     ap.add_argument("--scenario", default="fixed_target")
     ap.add_argument("--vmas", action="store_true", help="1024 x 3 against VMAS, same threads")
     ap.add_argument("--vmas-threads", type=int, default=2, help="threads of both sides")
+    ap.add_argument(
+        "--precision",
+        nargs="+",
+        choices=["f64", "f32"],
+        default=["f64", "f32"],
+        help="sim.precision of the FleetBatch side (each one timed)",
+    )
     args = ap.parse_args()
     sub = uav_env.FleetBatch(1).substeps
     print(
@@ -130,14 +156,15 @@ def main() -> None:
         f"n={args.n_agents}, {sub} substeps/step"
     )
     if args.vmas:
-        compare_vmas(args.runs, args.vmas_threads)
+        compare_vmas(args.runs, args.vmas_threads, args.precision)
         return
-    print("| fleets | threads | agent-steps/s | drone-substeps/s |")
-    print("|---:|---:|---:|---:|")
-    for e in args.fleets:
-        for t in args.threads:
-            r = measure(e, t, args.n_agents, args.runs, args.scenario)
-            print(f"| {e} | {t} | {r:,.0f} | {r * sub:,.0f} |", flush=True)
+    print("| precision | fleets | threads | agent-steps/s | drone-substeps/s |")
+    print("|---|---:|---:|---:|---:|")
+    for p in args.precision:
+        for e in args.fleets:
+            for t in args.threads:
+                r = measure(e, t, args.n_agents, args.runs, args.scenario, p)
+                print(f"| {p} | {e} | {t} | {r:,.0f} | {r * sub:,.0f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,12 +1,13 @@
 //! Pure-Rust throughput of `Batch::step` (no Python): agent-steps/s and drone-substeps/s.
-//! `cargo bench --bench core_step -- [fleets] [threads] [steps] [n_agents] [--digest]` (n = 3
+//! `cargo bench --bench core_step -- [fleets] [threads] [steps] [n_agents] [--digest] [--f64|--f32]` (n = 3
 //! by default, the scenario's geometry for n). The Python benchmark `benches/bench_core.py`
 //! measures the user-facing path; this one isolates the core.
 //!
 //! `--digest` also prints an FNV-1a hash of every observation, reward and position of the
 //! timed steps: equal on every SIMD level and architecture (the results do not depend on the
 //! kernel), which is how the aarch64 build is compared with x86-64's under emulation. The
-//! hashing runs inside the timed loop, so time a run without `--digest`.
+//! hashing runs inside the timed loop, so time a run without `--digest`. `--f64` or
+//! `--f32` sets `sim.precision`, otherwise the default (f32) runs.
 
 use std::time::Instant;
 
@@ -29,7 +30,14 @@ fn main() {
             hash = (hash ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
         }
     };
-    let cfg: Config = _core::scenario::config("fixed_target", n_agents).unwrap();
+    let mut cfg: Config = _core::scenario::config("fixed_target", n_agents).unwrap();
+    for a in std::env::args() {
+        match a.as_str() {
+            "--f64" => cfg.sim.precision = _core::simd::Precision::F64,
+            "--f32" => cfg.sim.precision = _core::simd::Precision::F32,
+            _ => {}
+        }
+    }
     let mut b = Batch::new(cfg, fleets, 1, Some(threads), AutoReset::NextStep).unwrap();
     let mut out = OwnedOutputs::new(b.num_fleets(), b.dims());
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0);
@@ -67,6 +75,10 @@ fn main() {
         med * b.shared.timing.substeps as f64
     );
     if digest {
-        println!("digest={hash:016x} simd={}", _core::simd::level().name());
+        println!(
+            "digest={hash:016x} simd={} precision={:?}",
+            _core::simd::level().name(),
+            b.shared.cfg.sim.precision
+        );
     }
 }

@@ -398,8 +398,9 @@ pub fn thread_pool(num_threads: Option<usize>) -> Result<Option<rayon::ThreadPoo
 }
 
 /// Fleets stepped together: their flying drones share SIMD packs in the integrate stage.
-/// `8 / gcd(n, 8)` fleets hold a whole number of 8-lane packs (24 drones at n = 3); the
-/// grouping changes no result (lanes never mix, see `stages::integrate`).
+/// `16 / gcd(n, 16)` fleets hold a whole number of packs at every level and precision (48
+/// drones at n = 3: three 16-lane f32 packs on AVX-512, six 8-lane f64 ones); the grouping
+/// changes no result (lanes never mix, see `stages::integrate`).
 pub fn group_size(n: usize) -> usize {
     let (mut a, mut b) = (n.max(1), GROUP_MAX);
     while b != 0 {
@@ -409,7 +410,7 @@ pub fn group_size(n: usize) -> usize {
 }
 
 /// The most fleets in a group.
-const GROUP_MAX: usize = 8;
+const GROUP_MAX: usize = 16;
 
 /// One env step of up to [`GROUP_MAX`] fleets, `actions[k]` for `fleets[k]`: each fleet's
 /// stages up to integrate, one integrate for all of them, then each fleet's remaining stages.

@@ -7,7 +7,7 @@
 
 use nalgebra::{Quaternion, Vector3, Vector4};
 
-use crate::dynamics::{lanes_of, Pack, PackWrench, RigidState, Wrench};
+use crate::dynamics::{lanes_of, Pack, PackPoint, PackWrench, RigidState, Wrench};
 use crate::params::{DroneParams, Gains, G};
 use crate::simd::{array, Lanes, X2};
 
@@ -34,24 +34,29 @@ pub struct PackCtrl<V> {
 impl<V: Lanes> PackCtrl<V> {
     #[inline(always)]
     pub fn gather(dp: &[&DroneParams]) -> Self {
-        let l = |f: &dyn Fn(&DroneParams) -> f64| lanes_of(dp, |d| f(d));
+        // A macro, not a closure over `&dyn Fn`: a dynamic call per lane would not inline.
+        macro_rules! l {
+            ($f:expr) => {
+                lanes_of(dp, $f)
+            };
+        }
         Self {
-            mass: l(&|d| d.mass),
-            thrust_max: l(&|d| d.thrust_max),
-            tan_tilt: l(&|d| d.tan_tilt),
-            motor_max: l(&|d| d.motor_max),
-            k_att: [l(&|d| d.k_att.x), l(&|d| d.k_att.y), l(&|d| d.k_att.z)],
-            k_rate: [l(&|d| d.k_rate.x), l(&|d| d.k_rate.y), l(&|d| d.k_rate.z)],
+            mass: l!(|d| d.mass),
+            thrust_max: l!(|d| d.thrust_max),
+            tan_tilt: l!(|d| d.tan_tilt),
+            motor_max: l!(|d| d.motor_max),
+            k_att: [l!(|d| d.k_att.x), l!(|d| d.k_att.y), l!(|d| d.k_att.z)],
+            k_rate: [l!(|d| d.k_rate.x), l!(|d| d.k_rate.y), l!(|d| d.k_rate.z)],
             inertia: [
-                l(&|d| d.inertia.x),
-                l(&|d| d.inertia.y),
-                l(&|d| d.inertia.z),
+                l!(|d| d.inertia.x),
+                l!(|d| d.inertia.y),
+                l!(|d| d.inertia.z),
             ],
-            arm: l(&|d| 0.25 / d.unmix_arm),
-            unmix_arm: l(&|d| d.unmix_arm),
-            yaw: l(&|d| 0.25 / d.unmix_yaw),
-            unmix_yaw: l(&|d| d.unmix_yaw),
-            heading: [l(&|d| d.heading_half[0]), l(&|d| d.heading_half[1])],
+            arm: l!(|d| 0.25 / d.unmix_arm),
+            unmix_arm: l!(|d| d.unmix_arm),
+            yaw: l!(|d| 0.25 / d.unmix_yaw),
+            unmix_yaw: l!(|d| d.unmix_yaw),
+            heading: [l!(|d| d.heading_half[0]), l!(|d| d.heading_half[1])],
         }
     }
 }
@@ -60,16 +65,16 @@ impl<V: Lanes> PackCtrl<V> {
 /// V = m(a_c − g) with a_c = −K_p(p − p_d) − K_v v (v_d = 0, SPEC §3), its vertical part at least
 /// 5 % of the weight (a quadrotor cannot push down, and the direction must stay defined), its
 /// horizontal part saturated at the tilt limit (the vertical component has priority), its norm
-/// within T_max.
+/// within T_max. `e_p` is the position error p − p_d ([`Pack::position_error`]).
 #[inline(always)]
 pub fn desired_force_pack<V: Lanes>(
     x: &[V; 13],
-    p_d: &[V; 3],
+    e_p: &[V; 3],
     kp: V,
     kv: V,
     c: &PackCtrl<V>,
 ) -> [V; 3] {
-    let mut f: [V; 3] = array(|k| (-(x[k] - p_d[k]) * kp - x[3 + k] * kv) * c.mass);
+    let mut f: [V; 3] = array(|k| (-e_p[k] * kp - x[3 + k] * kv) * c.mass);
     let weight = c.mass * V::splat(G);
     f[2] = (f[2] + weight).max(V::splat(0.05) * weight);
     // Compared squared so the unsaturated case needs no square root.
@@ -140,12 +145,12 @@ fn with_heading_pack<V: Lanes>(t: &[V; 3], h: &[V; 2]) -> [V; 4] {
 #[inline(always)]
 pub fn position_control_pack<V: Lanes>(
     x: &[V; 13],
-    p_d: &[V; 3],
+    e_p: &[V; 3],
     kp: V,
     kv: V,
     c: &PackCtrl<V>,
 ) -> PackWrench<V> {
-    let f = desired_force_pack(x, p_d, kp, kv, c);
+    let f = desired_force_pack(x, e_p, kp, kv, c);
     let n = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
     let qd = with_heading_pack(&tilt_attitude_pack(&f, n), &c.heading);
     PackWrench {
@@ -229,9 +234,10 @@ pub fn desired_force(
     kv: f64,
     dp: &DroneParams,
 ) -> Vector3<f64> {
+    let pack = one(s);
     let f = desired_force_pack(
-        &one(s).x,
-        &splat3(p_d),
+        &pack.x,
+        &pack.position_error(&PackPoint::gather(&[*p_d])),
         F::splat(kp),
         F::splat(kv),
         &PackCtrl::<F>::gather(&[dp]),
@@ -255,9 +261,10 @@ pub fn position_control(
     gains: &Gains,
     dp: &DroneParams,
 ) -> Wrench {
+    let pack = one(s);
     let u = position_control_pack(
-        &one(s).x,
-        &splat3(p_d),
+        &pack.x,
+        &pack.position_error(&PackPoint::gather(&[*p_d])),
         F::splat(gains.kp()),
         F::splat(gains.kv()),
         &PackCtrl::<F>::gather(&[dp]),
@@ -297,20 +304,36 @@ mod tests {
 
     /// Fly a 1 m step along `axis` starting at yaw `yaw0` while the attitude loop holds
     /// `heading`; return (settling time to 5 %, overshoot), both measured along the step.
-    fn step_response_at(af: &Airframe, axis: usize, yaw0: f64, heading: f64) -> (f64, f64) {
+    /// Runs the batch kernel's pack code on lane 0 of `V` (f64 or f32 lanes), the state read
+    /// back and re-packed every 20 substeps as the batch does once per env step.
+    fn step_response_at<V: Lanes>(
+        af: &Airframe,
+        axis: usize,
+        yaw0: f64,
+        heading: f64,
+    ) -> (f64, f64) {
         let gains = Gains::default();
         let dp = DroneParams::new(af, &gains, 0.0, 1.0, 1.0, 1.0).with_heading(heading);
-        let mut s = RigidState::at_rest(Vector3::new(0.0, 0.0, 1.0), yaw0);
+        let s = RigidState::at_rest(Vector3::new(0.0, 0.0, 1.0), yaw0);
         let mut target = s.p;
         target[axis] += 1.0;
         let dt = 0.005;
-        let zero = Vector3::zeros();
+        let c = PackCtrl::<V>::gather(&[&dp]);
+        let pp = crate::dynamics::PackParams::<V>::gather(&[&dp]);
+        let p_d = crate::dynamics::PackPoint::<V>::gather(&[target]);
+        let (kp, kv) = (V::splat(gains.kp()), V::splat(gains.kv()));
+        let zero = [V::ZERO; 3];
+        let mut pack = Pack::<V>::gather(&[s]);
         let mut settle = 0.0;
         let mut peak: f64 = 0.0;
         for k in 0..2000 {
-            let w = position_control(&s, &target, &gains, &dp);
-            let (_, u) = mix_wrench(w.thrust, &w.torque, &dp);
-            s = rk4_step(&s, &u, &zero, &zero, &dp, dt);
+            let w = position_control_pack(&pack.x, &pack.position_error(&p_d), kp, kv, &c);
+            let u = applied_wrench_pack(&motor_commands_pack(&w, &c), &c);
+            pack = crate::dynamics::rk4_pack(&pack, &u, &zero, &zero, &pp, dt);
+            let s = pack.lane(0);
+            if (k + 1) % 20 == 0 {
+                pack = Pack::gather(&[s]);
+            }
             let x = s.p[axis] - (target[axis] - 1.0);
             // Off-axis drift counts too: a wrong-frame attitude error pushes sideways.
             let off = (s.p - target).norm() - (x - 1.0).abs();
@@ -322,8 +345,12 @@ mod tests {
         (settle, peak - 1.0)
     }
 
-    fn step_response(af: &Airframe, axis: usize) -> (f64, f64) {
-        step_response_at(af, axis, 0.0, 0.0)
+    /// `step_response_at` on f64 lanes and on f32 lanes, the physics tests' two kernels.
+    fn both(af: &Airframe, axis: usize, yaw0: f64, heading: f64) -> [(f64, f64); 2] {
+        [
+            step_response_at::<X2>(af, axis, yaw0, heading),
+            step_response_at::<crate::simd::F4>(af, axis, yaw0, heading),
+        ]
     }
 
     #[test]
@@ -333,25 +360,33 @@ mod tests {
         use std::f64::consts::PI;
         for af in [Airframe::ardrone2(), Airframe::cf2x()] {
             for axis in [0, 1] {
-                let (ts0, os0) = step_response_at(&af, axis, 0.0, 0.0);
+                let at0 = both(&af, axis, 0.0, 0.0);
                 for yaw in [PI / 2.0, PI, -3.0 * PI / 4.0, 2.6] {
-                    // Held at its own yaw: the same response within 5 %.
-                    let (ts, os) = step_response_at(&af, axis, yaw, yaw);
-                    assert!(
-                        (ts - ts0).abs() <= 0.05 * ts0 && (os - os0).abs() <= 0.05 * os0.max(0.01),
-                        "axis {axis}, yaw {yaw}: settles in {ts} s with overshoot {os}; at yaw \
-                         0: {ts0} s, {os0}"
-                    );
-                    // Turning to heading 0 while it steps: the yaw manoeuvre shares the motors,
-                    // so it may take a little longer, but it must not fly off (the old
-                    // q ⊗ q_d* error reversed roll and pitch near yaw π).
-                    let (ts, os) = step_response_at(&af, axis, yaw, 0.0);
-                    println!("axis {axis} yaw {yaw:+.3} turning to 0: {ts:.3} s, {os:.4}");
-                    assert!(
-                        ts <= 1.2 * ts0 && os <= 0.02,
-                        "axis {axis}, yaw {yaw} turning to 0: settles in {ts} s with overshoot \
-                         {os}; at yaw 0: {ts0} s, {os0}"
-                    );
+                    let held = both(&af, axis, yaw, yaw);
+                    let turning = both(&af, axis, yaw, 0.0);
+                    for (lanes, ((ts0, os0), ((ts, os), (tt, ot)))) in ["f64", "f32"]
+                        .iter()
+                        .zip(at0.iter().zip(held.iter().zip(turning.iter())))
+                    {
+                        // Held at its own yaw: the same response within 5 %.
+                        assert!(
+                            (ts - ts0).abs() <= 0.05 * ts0
+                                && (os - os0).abs() <= 0.05 * os0.max(0.01),
+                            "{lanes}, axis {axis}, yaw {yaw}: settles in {ts} s with overshoot \
+                             {os}; at yaw 0: {ts0} s, {os0}"
+                        );
+                        // Turning to heading 0 while it steps: the yaw manoeuvre shares the
+                        // motors, so it may take a little longer, but it must not fly off (the
+                        // old q ⊗ q_d* error reversed roll and pitch near yaw π).
+                        println!(
+                            "{lanes} axis {axis} yaw {yaw:+.3} turning to 0: {tt:.3} s, {ot:.4}"
+                        );
+                        assert!(
+                            *tt <= 1.2 * ts0 && *ot <= 0.02,
+                            "{lanes}, axis {axis}, yaw {yaw} turning to 0: settles in {tt} s with \
+                             overshoot {ot}; at yaw 0: {ts0} s, {os0}"
+                        );
+                    }
                 }
             }
         }
@@ -384,10 +419,15 @@ mod tests {
     fn position_step_settles_for_both_airframes() {
         for af in [Airframe::ardrone2(), Airframe::cf2x()] {
             for axis in [0, 2] {
-                let (ts, os) = step_response(&af, axis);
+                let [(ts, os), (ts32, os32)] = both(&af, axis, 0.0, 0.0);
                 assert!(ts <= 4.0, "axis {axis}: settling {ts} s > 4 s");
                 assert!(os <= 0.10, "axis {axis}: overshoot {os} > 10 %");
                 assert!(ts > 0.5, "axis {axis}: settled implausibly fast ({ts} s)");
+                // The f32 kernel flies the same step: within a substep and 1e-4 of overshoot.
+                assert!(
+                    (ts32 - ts).abs() <= 0.005 + 1e-12 && (os32 - os).abs() < 1e-4,
+                    "axis {axis}: f32 settles in {ts32} s with overshoot {os32}, f64 {ts} s, {os}"
+                );
             }
         }
     }

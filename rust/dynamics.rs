@@ -72,9 +72,17 @@ pub fn cos_tilt(q: &Quaternion<f64>) -> f64 {
 }
 
 /// The states of a pack of drones, flat as (p, v, q = (w, x, y, z), ω), one drone per lane.
+///
+/// With narrow (f32) lanes a component is the pair `x + lo`: `x` at the lanes' precision,
+/// which the equations read, and in `lo` what rounding to it dropped, accumulated exactly by
+/// [`rk4_pack`]'s two-sum. The state therefore keeps ~48 bits however small an increment is
+/// against its value (a position's 5 ms step against its tens of metres, a fall's velocity),
+/// while every derivative and the controller are f32 arithmetic. With f64 lanes `lo` is zero
+/// and never read.
 #[derive(Debug, Clone, Copy)]
 pub struct Pack<V> {
     pub x: [V; 13],
+    pub lo: [V; 13],
 }
 
 impl RigidState {
@@ -95,20 +103,97 @@ impl<V: Lanes> Pack<V> {
     #[inline(always)]
     pub fn gather(states: &[RigidState]) -> Self {
         let lane = |k: usize| states.get(k).unwrap_or(&states[0]);
+        let mut flat = [[0.0; 13]; 16];
+        for (k, f) in flat.iter_mut().enumerate().take(V::N) {
+            *f = lane(k).flat();
+        }
+        Self::from_flat(&flat)
+    }
+
+    /// Pack flat states, lane k from `flat[k]` (k < `V::N`); with narrow lanes each value is
+    /// split into its rounded part and the exact f64 remainder.
+    #[inline(always)]
+    pub fn from_flat(flat: &[[f64; 13]]) -> Self {
         Self {
-            x: array(|i| V::from_fn(|k| lane(k).flat()[i])),
+            x: array(|i| V::from_fn(|k| flat[k][i])),
+            lo: if V::NARROW {
+                array(|i| V::from_fn(|k| flat[k][i] - V::round(flat[k][i])))
+            } else {
+                [V::ZERO; 13]
+            },
         }
     }
 
-    /// The state in lane `k`.
+    /// The state in lane `k`. With narrow lanes the f64 sum of each pair, and the quaternion
+    /// renormalised in f64 (see [`rk4_pack`]).
     #[inline(always)]
     pub fn lane(&self, k: usize) -> RigidState {
-        let v = |i: usize| self.x[i].lane(k);
+        let v = |i: usize| {
+            if V::NARROW {
+                self.x[i].lane(k) + self.lo[i].lane(k)
+            } else {
+                self.x[i].lane(k)
+            }
+        };
+        let mut q = Quaternion::new(v(6), v(7), v(8), v(9));
+        if V::NARROW {
+            let inv = 1.0 / (q.w * q.w + q.i * q.i + q.j * q.j + q.k * q.k).sqrt();
+            q = Quaternion::new(q.w * inv, q.i * inv, q.j * inv, q.k * inv);
+        }
         RigidState {
             p: Vector3::new(v(0), v(1), v(2)),
             v: Vector3::new(v(3), v(4), v(5)),
-            q: Quaternion::new(v(6), v(7), v(8), v(9)),
+            q,
             w: Vector3::new(v(10), v(11), v(12)),
+        }
+    }
+}
+
+/// A point per lane (a position reference), split like a [`Pack`]'s components.
+#[derive(Debug, Clone, Copy)]
+pub struct PackPoint<V> {
+    pub x: [V; 3],
+    pub lo: [V; 3],
+}
+
+impl<V: Lanes> PackPoint<V> {
+    /// Pack up to `V::N` points; missing lanes repeat the first.
+    #[inline(always)]
+    pub fn gather(points: &[Vector3<f64>]) -> Self {
+        Self::from_fn(|k| *points.get(k).unwrap_or(&points[0]))
+    }
+
+    /// Lane k holds `f(k)`.
+    #[inline(always)]
+    pub fn from_fn(mut f: impl FnMut(usize) -> Vector3<f64>) -> Self {
+        let mut pts = [Vector3::zeros(); 16];
+        for (k, p) in pts.iter_mut().enumerate().take(V::N) {
+            *p = f(k);
+        }
+        Self {
+            x: array(|c| V::from_fn(|k| pts[k][c])),
+            lo: if V::NARROW {
+                array(|c| V::from_fn(|k| pts[k][c] - V::round(pts[k][c])))
+            } else {
+                [V::ZERO; 3]
+            },
+        }
+    }
+}
+
+impl<V: Lanes> Pack<V> {
+    /// The position error p − p_d the controller acts on (eq. 20). With narrow lanes the
+    /// difference of the rounded parts is exact wherever p and p_d are within a factor of two
+    /// of each other (Sterbenz), and the remainders' difference is added to it: the error is
+    /// that of the f64 positions to f32's relative precision *of the error*, so the flight
+    /// does not depend on where in the arena it happens (at 50 m an f32 position alone is
+    /// rounded to 4 µm).
+    #[inline(always)]
+    pub fn position_error(&self, p_d: &PackPoint<V>) -> [V; 3] {
+        if V::NARROW {
+            array(|c| (self.x[c] - p_d.x[c]) + (self.lo[c] - p_d.lo[c]))
+        } else {
+            array(|c| self.x[c] - p_d.x[c])
         }
     }
 }
@@ -140,19 +225,24 @@ pub struct PackParams<V> {
 impl<V: Lanes> PackParams<V> {
     #[inline(always)]
     pub fn gather(dp: &[&DroneParams]) -> Self {
-        let l = |f: &dyn Fn(&DroneParams) -> f64| lanes_of(dp, |d| f(d));
+        // A macro, not a closure over `&dyn Fn`: a dynamic call per lane would not inline.
+        macro_rules! l {
+            ($f:expr) => {
+                lanes_of(dp, $f)
+            };
+        }
         Self {
-            inv_mass: l(&|d| d.inv_mass),
-            drag: [l(&|d| d.drag.x), l(&|d| d.drag.y), l(&|d| d.drag.z)],
+            inv_mass: l!(|d| d.inv_mass),
+            drag: [l!(|d| d.drag.x), l!(|d| d.drag.y), l!(|d| d.drag.z)],
             inv_inertia: [
-                l(&|d| d.inv_inertia.x),
-                l(&|d| d.inv_inertia.y),
-                l(&|d| d.inv_inertia.z),
+                l!(|d| d.inv_inertia.x),
+                l!(|d| d.inv_inertia.y),
+                l!(|d| d.inv_inertia.z),
             ],
             euler: [
-                l(&|d| (d.inertia.y - d.inertia.z) * d.inv_inertia.x),
-                l(&|d| (d.inertia.z - d.inertia.x) * d.inv_inertia.y),
-                l(&|d| (d.inertia.x - d.inertia.y) * d.inv_inertia.z),
+                l!(|d| (d.inertia.y - d.inertia.z) * d.inv_inertia.x),
+                l!(|d| (d.inertia.z - d.inertia.x) * d.inv_inertia.y),
+                l!(|d| (d.inertia.x - d.inertia.y) * d.inv_inertia.z),
             ],
         }
     }
@@ -229,6 +319,13 @@ fn axpy<V: Lanes>(x: &[V; 13], k: &[V; 13], h: V) -> [V; 13] {
 /// One classical RK4 step of eq. 19 for a pack, with the wrench and external force held
 /// constant, then each quaternion renormalised (SPEC §2). J is diagonal (principal axes), so
 /// ω × Jω is written as Euler's equations.
+///
+/// Narrow (f32) lanes add each increment to the state with Knuth's two-sum, which yields the
+/// rounding error of `x + Δ` exactly, and accumulate that error in `lo` (see [`Pack`]); their
+/// quaternion is renormalised once per env step, in f64, by [`Pack::lane`]. Renormalising the
+/// f32 quaternion every substep would round each component on its own and turn the attitude by
+/// ~1e-7 rad each time: over 2 000 substeps more than the momentum-conservation tolerance. RK4
+/// itself drifts the norm by O((ω·dt)⁵) per substep, ~1e-9 at 3 rad/s.
 #[inline(always)]
 pub fn rk4_pack<V: Lanes>(
     s: &Pack<V>,
@@ -246,16 +343,30 @@ pub fn rk4_pack<V: Lanes>(
     let k3 = derivative(&axpy(x, &k2, h2), &c);
     let k4 = derivative(&axpy(x, &k3, h), &c);
     let two = V::splat(2.0);
-    let mut y: [V; 13] = array(|i| x[i] + h6 * (k1[i] + two * (k2[i] + k3[i]) + k4[i]));
+    let inc: [V; 13] = array(|i| h6 * (k1[i] + two * (k2[i] + k3[i]) + k4[i]));
+    if V::NARROW {
+        let mut y = *s;
+        for i in 0..13 {
+            // Two-sum: hi + err == x + inc exactly (no operation here may be fused or
+            // reordered, and none is: every lane operation is one IEEE instruction).
+            let hi = x[i] + inc[i];
+            let b = hi - x[i];
+            let err = (x[i] - (hi - b)) + (inc[i] - b);
+            y.x[i] = hi;
+            y.lo[i] = s.lo[i] + err;
+        }
+        return y;
+    }
+    let mut y: [V; 13] = array(|i| x[i] + inc[i]);
     // One division, four products per lane.
     let inv = V::ONE / (y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9]).sqrt();
     for q in &mut y[6..10] {
         *q *= inv;
     }
-    Pack { x: y }
+    Pack { x: y, lo: s.lo }
 }
 
-/// One RK4 step of a single drone (the pack code on one lane).
+/// One RK4 step of a single drone (the pack code on one f64 lane).
 pub fn rk4_step(
     s: &RigidState,
     u: &Wrench,
@@ -264,21 +375,33 @@ pub fn rk4_step(
     dp: &DroneParams,
     dt: f64,
 ) -> RigidState {
-    type F = X2;
-    let splat3 = |v: &Vector3<f64>| [F::splat(v.x), F::splat(v.y), F::splat(v.z)];
+    rk4_substeps::<X2>(s, u, f_ext, wind, dp, dt, 1)
+}
+
+/// `substeps` RK4 steps of a single drone in lane 0 of a `V` pack, the state read back once
+/// at the end: what the batch kernel does over one env step (for narrow lanes, one f64
+/// renormalisation of the quaternion per call).
+pub fn rk4_substeps<V: Lanes>(
+    s: &RigidState,
+    u: &Wrench,
+    f_ext: &Vector3<f64>,
+    wind: &Vector3<f64>,
+    dp: &DroneParams,
+    dt: f64,
+    substeps: usize,
+) -> RigidState {
+    let splat3 = |v: &Vector3<f64>| [V::splat(v.x), V::splat(v.y), V::splat(v.z)];
     let u = PackWrench {
-        thrust: F::splat(u.thrust),
+        thrust: V::splat(u.thrust),
         torque: splat3(&u.torque),
     };
-    rk4_pack(
-        &Pack::<F>::gather(std::slice::from_ref(s)),
-        &u,
-        &splat3(f_ext),
-        &splat3(wind),
-        &PackParams::gather(&[dp]),
-        dt,
-    )
-    .lane(0)
+    let (f_ext, wind) = (splat3(f_ext), splat3(wind));
+    let p = PackParams::gather(&[dp]);
+    let mut pack = Pack::<V>::gather(std::slice::from_ref(s));
+    for _ in 0..substeps {
+        pack = rk4_pack(&pack, &u, &f_ext, &wind, &p, dt);
+    }
+    pack.lane(0)
 }
 
 #[cfg(test)]
@@ -297,105 +420,130 @@ mod tests {
         }
     }
 
+    /// The physics tests run on both kernels' arithmetic: f64 lanes one substep a call, and
+    /// f32 lanes 20 substeps a call (one env step of the default physics, as the batch runs
+    /// them), with the same tolerances.
+    fn both(
+        mut f: impl FnMut(&dyn Fn(&RigidState, &Wrench, &DroneParams, usize) -> RigidState, usize),
+    ) {
+        let z = Vector3::zeros();
+        f(
+            &|s, u, dp, n| {
+                let mut s = *s;
+                for _ in 0..n {
+                    s = rk4_step(&s, u, &z, &z, dp, 0.005);
+                }
+                s
+            },
+            1,
+        );
+        f(
+            &|s, u, dp, n| {
+                assert_eq!(n % 20, 0, "whole env steps");
+                let mut s = *s;
+                for _ in 0..n / 20 {
+                    s = rk4_substeps::<crate::simd::F4>(&s, u, &z, &z, dp, 0.005, 20);
+                }
+                s
+            },
+            20,
+        );
+    }
+
     #[test]
     fn hover_thrust_holds_position() {
-        let dp = params(&Airframe::ardrone2());
-        let mut s = RigidState::at_rest(Vector3::new(1.0, 2.0, 1.0), 0.3);
-        let u = Wrench {
-            thrust: dp.hover_thrust(),
-            torque: Vector3::zeros(),
-        };
-        let z = Vector3::zeros();
-        let p0 = s.p;
-        for _ in 0..2000 {
-            s = rk4_step(&s, &u, &z, &z, &dp, 0.005);
-        }
-        let drift = (s.p - p0).norm();
-        assert!(drift < 1e-3, "hover drifted {drift} m in 10 s");
+        both(|run, _| {
+            let dp = params(&Airframe::ardrone2());
+            let s = RigidState::at_rest(Vector3::new(1.0, 2.0, 1.0), 0.3);
+            let u = Wrench {
+                thrust: dp.hover_thrust(),
+                torque: Vector3::zeros(),
+            };
+            let drift = (run(&s, &u, &dp, 2000).p - s.p).norm();
+            assert!(drift < 1e-3, "hover drifted {drift} m in 10 s");
+        });
     }
 
     #[test]
     fn free_fall_matches_half_g_t_squared() {
-        let dp = params(&no_drag());
-        let mut s = RigidState::at_rest(Vector3::new(0.0, 0.0, 100.0), 0.0);
-        let u = Wrench {
-            thrust: 0.0,
-            torque: Vector3::zeros(),
-        };
-        let z = Vector3::zeros();
-        let steps = 400;
-        let dt = 0.005;
-        for _ in 0..steps {
-            s = rk4_step(&s, &u, &z, &z, &dp, dt);
-        }
-        let t = steps as f64 * dt;
-        let fall = 100.0 - s.p.z;
-        let expected = 0.5 * G * t * t;
-        assert!(
-            ((fall - expected) / expected).abs() < 1e-6,
-            "fell {fall} m, expected {expected}"
-        );
-        assert!(((s.v.z + G * t) / (G * t)).abs() < 1e-6);
+        both(|run, _| {
+            let dp = params(&no_drag());
+            let s = RigidState::at_rest(Vector3::new(0.0, 0.0, 100.0), 0.0);
+            let u = Wrench {
+                thrust: 0.0,
+                torque: Vector3::zeros(),
+            };
+            let steps = 400;
+            let s = run(&s, &u, &dp, steps);
+            let t = steps as f64 * 0.005;
+            let fall = 100.0 - s.p.z;
+            let expected = 0.5 * G * t * t;
+            assert!(
+                ((fall - expected) / expected).abs() < 1e-6,
+                "fell {fall} m, expected {expected}"
+            );
+            assert!(((s.v.z + G * t) / (G * t)).abs() < 1e-6);
+        });
     }
 
     #[test]
     fn quaternion_norm_stays_unit() {
-        let dp = params(&Airframe::ardrone2());
-        let mut s = RigidState::at_rest(Vector3::zeros(), 0.0);
-        s.w = Vector3::new(3.0, -2.0, 5.0);
-        let u = Wrench {
-            thrust: dp.hover_thrust(),
-            torque: Vector3::new(1e-4, -2e-4, 5e-5),
-        };
-        let z = Vector3::zeros();
-        let mut worst: f64 = 0.0;
-        for _ in 0..100_000 {
-            s = rk4_step(&s, &u, &z, &z, &dp, 0.005);
-            worst = worst.max((s.q.norm() - 1.0).abs());
-        }
-        assert!(worst < 1e-6, "quaternion norm deviated by {worst}");
+        both(|run, per_call| {
+            let dp = params(&Airframe::ardrone2());
+            let mut s = RigidState::at_rest(Vector3::zeros(), 0.0);
+            s.w = Vector3::new(3.0, -2.0, 5.0);
+            let u = Wrench {
+                thrust: dp.hover_thrust(),
+                torque: Vector3::new(1e-4, -2e-4, 5e-5),
+            };
+            let mut worst: f64 = 0.0;
+            for _ in 0..100_000 / per_call {
+                s = run(&s, &u, &dp, per_call);
+                worst = worst.max((s.q.norm() - 1.0).abs());
+            }
+            assert!(worst < 1e-6, "quaternion norm deviated by {worst}");
+        });
     }
 
     #[test]
     fn torque_free_spin_conserves_momentum_and_energy() {
-        let dp = params(&no_drag());
-        let mut s = RigidState::at_rest(Vector3::zeros(), 0.0);
-        // Asymmetric J with a spin off every principal axis: the motion is non-trivial.
-        s.w = Vector3::new(2.0, 1.0, -3.0);
-        let u = Wrench {
-            thrust: 0.0,
-            torque: Vector3::zeros(),
-        };
-        let z = Vector3::zeros();
-        let l = |s: &RigidState| dp.inertia.component_mul(&s.w).norm();
-        let e = |s: &RigidState| 0.5 * s.w.dot(&dp.inertia.component_mul(&s.w));
-        let (l0, e0) = (l(&s), e(&s));
-        // World-frame angular momentum R(q)·Jω is conserved as a vector too.
-        let lw = |s: &RigidState| {
-            let jw = dp.inertia.component_mul(&s.w);
-            let r = nalgebra::UnitQuaternion::from_quaternion(s.q);
-            r * jw
-        };
-        let lw0 = lw(&s);
-        for _ in 0..2000 {
-            s = rk4_step(&s, &u, &z, &z, &dp, 0.005);
-        }
-        assert!(((l(&s) - l0) / l0).abs() < 1e-6, "|Jω| drift");
-        assert!(((e(&s) - e0) / e0).abs() < 1e-6, "energy drift");
-        assert!(
-            (lw(&s) - lw0).norm() / lw0.norm() < 1e-6,
-            "world momentum drift"
-        );
-        // The spin really did move: ω changed direction.
-        assert!((s.w - Vector3::new(2.0, 1.0, -3.0)).norm() > 0.1);
+        both(|run, _| {
+            let dp = params(&no_drag());
+            let mut s = RigidState::at_rest(Vector3::zeros(), 0.0);
+            // Asymmetric J with a spin off every principal axis: the motion is non-trivial.
+            s.w = Vector3::new(2.0, 1.0, -3.0);
+            let u = Wrench {
+                thrust: 0.0,
+                torque: Vector3::zeros(),
+            };
+            let l = |s: &RigidState| dp.inertia.component_mul(&s.w).norm();
+            let e = |s: &RigidState| 0.5 * s.w.dot(&dp.inertia.component_mul(&s.w));
+            let (l0, e0) = (l(&s), e(&s));
+            // World-frame angular momentum R(q)·Jω is conserved as a vector too.
+            let lw = |s: &RigidState| {
+                let jw = dp.inertia.component_mul(&s.w);
+                let r = nalgebra::UnitQuaternion::from_quaternion(s.q);
+                r * jw
+            };
+            let lw0 = lw(&s);
+            let s = run(&s, &u, &dp, 2000);
+            assert!(((l(&s) - l0) / l0).abs() < 1e-6, "|Jω| drift");
+            assert!(((e(&s) - e0) / e0).abs() < 1e-6, "energy drift");
+            assert!(
+                (lw(&s) - lw0).norm() / lw0.norm() < 1e-6,
+                "world momentum drift"
+            );
+            // The spin really did move: ω changed direction.
+            assert!((s.w - Vector3::new(2.0, 1.0, -3.0)).norm() > 0.1);
+        });
     }
 
-    /// Eight different drones in packs of `V::N` lanes: each lane's result is the drone's
-    /// alone (the single-drone baseline step), bit for bit.
+    /// Sixteen different drones in packs of `V::N` lanes: each lane's result is the drone's
+    /// alone (the single-drone step on baseline lanes `S` of the same precision), bit for bit.
     #[inline(always)]
-    fn lanes_are_independent<V: Lanes>() {
+    fn lanes_are_independent<V: Lanes, S: Lanes>() {
         let dp = params(&Airframe::ardrone2());
-        let states: Vec<RigidState> = (0..8)
+        let states: Vec<RigidState> = (0..16)
             .map(|k| {
                 let mut s = RigidState::at_rest(Vector3::new(k as f64, 1.0, 2.0), 0.3 * k as f64);
                 s.w = Vector3::new(0.1 * k as f64, -0.2, 0.3);
@@ -421,11 +569,11 @@ mod tests {
                 &u,
                 &z,
                 &z,
-                &PackParams::gather(&[&dp; 8][..chunk.len()]),
+                &PackParams::gather(&[&dp; 16][..chunk.len()]),
                 0.005,
             );
             for (k, s) in chunk.iter().enumerate() {
-                let alone = rk4_step(
+                let alone = rk4_substeps::<S>(
                     s,
                     &Wrench {
                         thrust: thrust(at(k)),
@@ -435,6 +583,7 @@ mod tests {
                     &Vector3::zeros(),
                     &dp,
                     0.005,
+                    1,
                 );
                 assert_eq!(pack.lane(k), alone, "lane {k} of {}", V::N);
             }
@@ -443,17 +592,21 @@ mod tests {
 
     #[test]
     fn pack_lanes_are_independent_at_every_level() {
-        lanes_are_independent::<X2>();
+        use crate::simd::F4;
+        lanes_are_independent::<X2, X2>();
+        lanes_are_independent::<F4, F4>();
         #[cfg(target_arch = "x86_64")]
         {
-            use crate::simd::Level;
+            use crate::simd::{Level, F16, F8, X4, X8};
             #[target_feature(enable = "avx2")]
             fn avx2() {
-                lanes_are_independent::<crate::simd::X4>();
+                lanes_are_independent::<X4, X2>();
+                lanes_are_independent::<F8, F4>();
             }
             #[target_feature(enable = "avx512f")]
             fn avx512() {
-                lanes_are_independent::<crate::simd::X8>();
+                lanes_are_independent::<X8, X2>();
+                lanes_are_independent::<F16, F4>();
             }
             if Level::Avx2.available() {
                 // SAFETY: the CPU has the level's features.

@@ -11,6 +11,7 @@ use crate::planner::apf::ApfParams;
 use crate::planner::mpc::MpcParams;
 use crate::planner::pso::PsoParams;
 use crate::planner::PlannerConfig;
+pub use crate::simd::Precision;
 
 /// Standard gravity, m/s². World gravity is (0, 0, −G) (SPEC §1).
 pub const G: f64 = 9.81;
@@ -439,6 +440,11 @@ pub struct Simulation {
     pub max_rate: f64,
     /// Motor lag time constant, s (0 = off).
     pub motor_tau: f64,
+    /// Arithmetic of the integrate stage (controller + RK4): "f32" (default) or "f64" lanes
+    /// (`crate::simd::Precision`). A stored configuration without the field is f64, the only
+    /// precision before it existed, so older snapshots and replay files stay exact.
+    #[serde(default = "Precision::legacy")]
+    pub precision: Precision,
 }
 
 impl Default for Simulation {
@@ -455,6 +461,7 @@ impl Default for Simulation {
             action_mode: ActionMode::Displacement,
             max_rate: 3.0,
             motor_tau: 0.0,
+            precision: Precision::default(),
         }
     }
 }

@@ -36,6 +36,14 @@ pub trait Lanes:
 {
     /// Lanes per vector.
     const N: usize;
+    /// Whether the lanes are narrower than the f64 state they integrate (the f32 lanes): the
+    /// kernel then carries each state component as a compensated pair (`dynamics::Pack`).
+    const NARROW: bool = false;
+    /// `x` rounded to the lanes' precision and back: what `splat(x).lane(0)` reads.
+    #[inline(always)]
+    fn round(x: f64) -> f64 {
+        x
+    }
     /// A per-lane boolean.
     type Mask: Copy;
     const ZERO: Self;
@@ -171,13 +179,42 @@ pub fn level() -> Level {
     *LEVEL.get_or_init(|| Level::from_env().unwrap_or_else(|_| Level::detect()))
 }
 
-/// Call the generic kernel `$f::<V>($args)` with the lane type of the [`level`], inside a
-/// function compiled for that level's instruction set (so that every `#[inline(always)]`
-/// lane operation becomes one instruction). `$f` must be `#[inline(always)]` down to the
-/// lane operations.
+/// The arithmetic of the integrate kernel (`sim.precision`): f32 lanes (the default, with
+/// twice the drones per register, [`single`]) or f64 lanes. Either is bit for bit the same at
+/// every level. The state between steps, the planners, observations' inputs and metrics stay
+/// f64 whatever the precision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    F64,
+    #[default]
+    F32,
+}
+
+impl Precision {
+    /// The precision of a stored configuration that names none: it was written before the
+    /// field existed, when the kernel was f64 only (so old snapshots and replays stay exact).
+    pub fn legacy() -> Self {
+        Precision::F64
+    }
+
+    /// Lanes per vector of this precision at `level`.
+    pub fn lanes(self, level: Level) -> usize {
+        match self {
+            Precision::F64 => level.lanes(),
+            Precision::F32 => 2 * level.lanes(),
+        }
+    }
+}
+
+/// Call the generic kernel `$f::<V>($args)` with the lane type of the [`level`] and the
+/// [`Precision`] `$p`, inside a function compiled for that level's instruction set (so that
+/// every `#[inline(always)]` lane operation becomes one instruction). `$f` must be
+/// `#[inline(always)]` down to the lane operations.
 #[macro_export]
 macro_rules! dispatch {
-    ($f:ident ( $($a:ident : $t:ty),* $(,)? ) $(-> $r:ty)?) => {{
+    ($p:expr; $f:ident ( $($a:ident : $t:ty),* $(,)? ) $(-> $r:ty)?) => {{
+        use $crate::simd::Precision;
         #[cfg(target_arch = "x86_64")]
         {
             #[target_feature(enable = "avx2")]
@@ -188,20 +225,37 @@ macro_rules! dispatch {
             fn avx512($($a: $t),*) $(-> $r)? {
                 $f::<$crate::simd::X8>($($a),*)
             }
-            match $crate::simd::level() {
+            #[target_feature(enable = "avx2")]
+            fn avx2_f32($($a: $t),*) $(-> $r)? {
+                $f::<$crate::simd::F8>($($a),*)
+            }
+            #[target_feature(enable = "avx512f")]
+            fn avx512_f32($($a: $t),*) $(-> $r)? {
+                $f::<$crate::simd::F16>($($a),*)
+            }
+            match ($crate::simd::level(), $p) {
                 // SAFETY: `level()` returns a level only where the CPU has its features.
-                $crate::simd::Level::Avx512 => unsafe { avx512($($a),*) },
-                $crate::simd::Level::Avx2 => unsafe { avx2($($a),*) },
-                $crate::simd::Level::Baseline => $f::<$crate::simd::X2>($($a),*),
+                ($crate::simd::Level::Avx512, Precision::F64) => unsafe { avx512($($a),*) },
+                ($crate::simd::Level::Avx2, Precision::F64) => unsafe { avx2($($a),*) },
+                ($crate::simd::Level::Baseline, Precision::F64) => $f::<$crate::simd::X2>($($a),*),
+                ($crate::simd::Level::Avx512, Precision::F32) => unsafe { avx512_f32($($a),*) },
+                ($crate::simd::Level::Avx2, Precision::F32) => unsafe { avx2_f32($($a),*) },
+                ($crate::simd::Level::Baseline, Precision::F32) => $f::<$crate::simd::F4>($($a),*),
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
-            $f::<$crate::simd::X2>($($a),*)
+            match $p {
+                Precision::F64 => $f::<$crate::simd::X2>($($a),*),
+                Precision::F32 => $f::<$crate::simd::F4>($($a),*),
+            }
         }
     }};
 }
 pub use dispatch;
+
+pub mod single;
+pub use single::*;
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -733,8 +787,48 @@ mod tests {
     /// included.
     #[inline(always)]
     fn check<V: Lanes>() {
-        let a = [1.5, -0.0, f64::NAN, 3.0, 0.0, -2.0, 7.0, 1e-300];
-        let b = [0.5, 0.0, 1.0, f64::NAN, -0.0, -2.0, -7.0, 1e300];
+        // Lanes of the lane type's precision: `V::round` is the identity for f64 lanes and
+        // rounds to f32 for the narrow ones. f64 has more than 2·24 + 2 bits, so an f64
+        // operation on two f32 values rounded to f32 is the f32 operation (double rounding is
+        // innocuous for + − × ÷ √): `want` is exact at either precision.
+        let a = [
+            1.5,
+            -0.0,
+            f64::NAN,
+            3.0,
+            0.0,
+            -2.0,
+            7.0,
+            1e-300,
+            0.1,
+            1e30,
+            -3.3,
+            1e-40,
+            2.0,
+            5.5,
+            -1e-3,
+            1.0 / 3.0,
+        ]
+        .map(V::round);
+        let b = [
+            0.5,
+            0.0,
+            1.0,
+            f64::NAN,
+            -0.0,
+            -2.0,
+            -7.0,
+            1e300,
+            0.2,
+            1e10,
+            3.3,
+            1e-40,
+            -2.0,
+            0.7,
+            7e-4,
+            3.0,
+        ]
+        .map(V::round);
         let n = V::N;
         let va = V::from_fn(|k| a[k]);
         let vb = V::from_fn(|k| b[k]);
@@ -742,7 +836,7 @@ mod tests {
         let key = |x: f64| if x.is_nan() { u64::MAX } else { x.to_bits() };
         let bits = |v: V| -> Vec<u64> { (0..n).map(|k| key(v.lane(k))).collect() };
         let want = |f: &dyn Fn(f64, f64) -> f64| -> Vec<u64> {
-            (0..n).map(|k| key(f(a[k], b[k]))).collect()
+            (0..n).map(|k| key(V::round(f(a[k], b[k])))).collect()
         };
         assert_eq!(bits(va + vb), want(&|x, y| x + y));
         assert_eq!(bits(va - vb), want(&|x, y| x - y));
@@ -778,15 +872,19 @@ mod tests {
     }
 
     #[test]
-    fn every_available_level_computes_like_f64() {
+    fn every_available_level_computes_like_scalar_arithmetic() {
         for l in Level::ALL.into_iter().filter(|l| l.available()) {
             match l {
-                Level::Baseline => run_check::<X2>(),
+                Level::Baseline => {
+                    run_check::<X2>();
+                    run_check::<F4>();
+                }
                 #[cfg(target_arch = "x86_64")]
                 Level::Avx2 => {
                     #[target_feature(enable = "avx2")]
                     fn go() {
                         check::<X4>();
+                        check::<F8>();
                     }
                     // SAFETY: the level is available.
                     unsafe { go() }
@@ -796,6 +894,7 @@ mod tests {
                     #[target_feature(enable = "avx512f")]
                     fn go() {
                         check::<X8>();
+                        check::<F16>();
                     }
                     // SAFETY: the level is available.
                     unsafe { go() }
@@ -812,5 +911,6 @@ mod tests {
         assert!(l.available());
         assert!(Level::ALL.iter().all(|m| *m <= l || !m.available()));
         assert_eq!(l.lanes(), [2, 4, 8][l as usize]);
+        assert_eq!(Precision::F32.lanes(l), 2 * l.lanes());
     }
 }

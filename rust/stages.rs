@@ -12,7 +12,7 @@ use nalgebra::{Vector3, Vector4};
 use rand::RngExt;
 
 use crate::control::{self, PackCtrl};
-use crate::dynamics::{self, Pack, PackParams, RigidState};
+use crate::dynamics::{self, Pack, PackParams, PackPoint, RigidState};
 use crate::error::Result;
 use crate::metrics::{self, Metrics};
 use crate::neighbours::{Grid, GRID_MIN, SCAN};
@@ -320,7 +320,7 @@ pub struct Flight<'a> {
 }
 
 /// The most lanes of any SIMD level (`crate::simd`).
-const MAX_LANES: usize = 8;
+const MAX_LANES: usize = 16;
 
 /// Stage 3 — integrate: controller every `ctrl_every` substeps, motor lag, RK4, floor contact,
 /// then the fall of drones that crashed in the air. Integrates several fleets at once (a
@@ -329,7 +329,7 @@ const MAX_LANES: usize = 8;
 /// Lanes never mix, so what a drone does depends neither on its pack-mates, nor on how fleets
 /// are grouped, nor on the level.
 pub fn integrate(sh: &Shared, fleets: &mut [Option<Flight<'_>>]) {
-    crate::simd::dispatch!(integrate_packs(sh: &Shared, fleets: &mut [Option<Flight<'_>>]));
+    crate::simd::dispatch!(sh.cfg.sim.precision; integrate_packs(sh: &Shared, fleets: &mut [Option<Flight<'_>>]));
     for f in fleets.iter_mut().flatten() {
         fall(f.drones, sh.cfg.sim.plan_dt);
     }
@@ -412,15 +412,21 @@ fn integrate_pack<V: Lanes>(
         let at = |k: usize| lanes[k.min(len - 1)];
         let fl = |k: usize| fleets[at(k).0].as_ref().expect("a cursor lane");
         let dr = |k: usize| at(k).1;
-        states = std::array::from_fn(|k| fl(k).drones.rigid[dr(k)]);
-        let dps: [&DroneParams; MAX_LANES] = std::array::from_fn(|k| &fl(k).params[dr(k)]);
+        // Plain loops over the pack's lanes, not `std::array::from_fn`, which is not always
+        // inlined into the level's kernel.
+        let mut st = [fl(0).drones.rigid[dr(0)]; MAX_LANES];
+        let mut dps: [&DroneParams; MAX_LANES] = [&fl(0).params[dr(0)]; MAX_LANES];
+        let mut flat = [[0.0; 13]; MAX_LANES];
+        for k in 0..V::N {
+            st[k] = fl(k).drones.rigid[dr(k)];
+            dps[k] = &fl(k).params[dr(k)];
+            flat[k] = st[k].flat();
+        }
+        states = st;
         pp = PackParams::<V>::gather(&dps[..V::N]);
         pc = PackCtrl::<V>::gather(&dps[..V::N]);
-        let flat: [[f64; 13]; MAX_LANES] = std::array::from_fn(|k| states[k].flat());
-        pack = Pack {
-            x: array(|c| V::from_fn(|k| flat[k][c])),
-        };
-        p_d = array(|c| V::from_fn(|k| fl(k).cmd.reference[dr(k)][c]));
+        pack = Pack::<V>::from_flat(&flat);
+        p_d = PackPoint::<V>::from_fn(|k| fl(k).cmd.reference[dr(k)]);
         f_ext =
             array(|c| V::from_fn(|k| fl(k).world.gusts[dr(k)].accel[c] * fl(k).params[dr(k)].mass));
         wind = array(|c| V::from_fn(|k| fl(k).world.wind[c]));
@@ -441,7 +447,8 @@ fn integrate_pack<V: Lanes>(
         // A countdown rather than `k % ctrl_every`: no integer division per substep.
         if ctrl_in == 0 {
             ctrl_in = t.ctrl_every;
-            let mut w = control::position_control_pack(&pack.x, &p_d, kp, kv, &pc);
+            let e_p = pack.position_error(&p_d);
+            let mut w = control::position_control_pack(&pack.x, &e_p, kp, kv, &pc);
             if any_rates {
                 let tr = control::rate_torque_pack(&pack.x, &w_d, k_rate, &pc);
                 w.thrust = V::blend(rate_mask, thrust_cmd, w.thrust);
@@ -897,7 +904,7 @@ fn write_row(v: &LocalView, s: &RigidState, layout: &ObsLayout, row: &mut [f32])
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::params::Failure;
+    use crate::params::{Failure, Precision};
     use crate::scenario;
 
     /// The integrate stage on one fleet.
@@ -1037,24 +1044,40 @@ mod tests {
 
     #[test]
     fn integrate_hovers_at_the_reference_and_detects_the_floor() {
-        let sh = shared("fixed_target", 3);
-        let (mut st, params) = fleet(&sh, 2);
-        let p0 = st.drones.rigid[0].p;
-        // Agent 1 falls onto the floor fast (a crash), agent 2 is already landed.
-        st.drones.rigid[1].p.z = 0.01;
-        st.drones.rigid[1].v.z = -3.0;
-        st.drones.status[2] = Status::Landed;
-        let landed = st.drones.rigid[2];
-        for _ in 0..10 {
-            integrate_one(&sh, &mut st.drones, &params, &st.cmd, &st.world);
+        // f64 lanes hold the reference to rounding; f32 lanes to a bounded offset: their
+        // thrust balances gravity to ~1e-7 relative, a residual acceleration of ~1e-6 m/s²
+        // that the position loop holds at a_res / K_p ≈ 2e-7 m (no drift: the same after
+        // 30 s as after 1 s).
+        for (precision, steps, tol) in [
+            (Precision::F64, 10, 1e-9),
+            (Precision::F32, 10, 1e-6),
+            (Precision::F32, 300, 1e-6),
+        ] {
+            let mut cfg = scenario::config("fixed_target", 3).unwrap();
+            cfg.sim.precision = precision;
+            let sh = Shared::new(cfg).unwrap();
+            let (mut st, params) = fleet(&sh, 2);
+            let p0 = st.drones.rigid[0].p;
+            // Agent 1 falls onto the floor fast (a crash), agent 2 is already landed.
+            st.drones.rigid[1].p.z = 0.01;
+            st.drones.rigid[1].v.z = -3.0;
+            st.drones.status[2] = Status::Landed;
+            let landed = st.drones.rigid[2];
+            for _ in 0..steps {
+                integrate_one(&sh, &mut st.drones, &params, &st.cmd, &st.world);
+            }
+            let drift = (st.drones.rigid[0].p - p0).norm();
+            assert!(
+                drift < tol,
+                "{precision:?}: hover drifted {drift} m in {steps} steps"
+            );
+            assert_eq!(st.drones.status[1], Status::Crashed);
+            assert_eq!(st.drones.rigid[1].p.z, 0.0);
+            assert_eq!(
+                st.drones.rigid[2], landed,
+                "landed drones are not integrated"
+            );
         }
-        assert!((st.drones.rigid[0].p - p0).norm() < 1e-9, "hover drifted");
-        assert_eq!(st.drones.status[1], Status::Crashed);
-        assert_eq!(st.drones.rigid[1].p.z, 0.0);
-        assert_eq!(
-            st.drones.rigid[2], landed,
-            "landed drones are not integrated"
-        );
     }
 
     #[test]

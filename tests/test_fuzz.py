@@ -104,6 +104,7 @@ OTHER_FIELDS: dict[str, st.SearchStrategy] = {
     "sim.airframe": st.sampled_from([*_core.AIRFRAMES, "dji", ""]),
     "sim.planning_3d": st.one_of(st.booleans(), _BAD_ANY),
     "sim.action_mode": st.sampled_from(["displacement", "thrust_rates", "rpm"]),
+    "sim.precision": st.sampled_from(["f32", "f64", "f16", "double"]),
     "gains.att_bandwidth": st.lists(_number("gains.att_bandwidth[]"), min_size=2, max_size=4),
     "cost.phi": st.sampled_from(["square", "abs", "cube"]),
     "cost.failed_as_obstacle": st.booleans(),

@@ -119,6 +119,19 @@ def _digest(arrays: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def _with_recorded_precision(
+    overrides: Mapping[str, Any], config: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The overrides to rebuild a recorded batch with, its kernel precision pinned: the
+    default may have changed since it was recorded, and a file whose configuration names no
+    ``sim.precision`` was recorded when the kernel was f64 only."""
+    out = dict(overrides)
+    sim = dict(out.get("sim") or {})
+    sim.setdefault("precision", config.get("sim", {}).get("precision", "f64"))
+    out["sim"] = sim
+    return out
+
+
 def _capture(b: FleetBatch, i: int) -> dict[str, Any]:
     """Fleet `i`'s current frame (copies, one slice per array: no per-agent loop)."""
     n = b.n_agents
@@ -436,7 +449,7 @@ class Replay:
             seed=m["seed"],
             num_threads=num_threads,
             autoreset="disabled",
-            **m["overrides"],
+            **_with_recorded_precision(m["overrides"], m["config"]),
         )
         blob = self.initial_state
         if blob is not None and hasattr(b, "set_fleet_state"):
