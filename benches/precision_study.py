@@ -4,9 +4,9 @@
 f32 lanes (the default, twice the drones per register) or f64 lanes. This script measures
 what that changes, from Python, on the batch's own step:
 
-1. physics on the batch: a hover at the reference (offset after 1 s and 30 s), a free fall
-   of a failed member (against ½gt² before it lands) and a 1 m position step (the controller's
-   settling time and overshoot), each at both precisions;
+1. physics on the batch: a hover in place (offset after 1 s and 30 s), the speed under a
+   constant displacement action, a failed member's landing (the Rust tests check free
+   fall, energy and momentum, the quaternion's norm and the step response on both kernels);
 2. how far the two trajectories of one seed drift apart under the PSO planner (chaotic
    divergence: the planner's decisions amplify any difference);
 3. the SPEC §7 metrics of every scenario under PSO at both precisions, on the same seeds.
@@ -56,45 +56,35 @@ def hover(precision: str) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def free_fall(precision: str) -> float:
-    """Relative error of the fall of a member that fails at t = 0 against ½gt², after 0.3 s
-    (before it reaches the floor from the 1 m flight altitude... so a higher start)."""
-    b = batch(
-        precision,
-        sim={"precision": precision, "altitude": 50.0},
-        failures=[{"agent": 0, "time": 0.0}],
-    )
-    # A failed member's motors stop: it falls under gravity alone (drag acts on its speed).
-    z0 = float(b.position[0, 0, 2])
-    zero = np.zeros((1, 1, b.action_dim), np.float32)
-    b.step(zero)
-    z1 = float(b.position[0, 0, 2])
-    v1 = float(b.velocity[0, 0, 2])
-    return z0 - z1, v1
-
-
-def step_response(precision: str) -> tuple[float, float]:
-    """A 1 m displacement along x held once, then zero: settling time to 2 % and overshoot."""
+def cruise(precision: str) -> float:
+    """Speed after 6 s of the same displacement action (+x) every step."""
     b = batch(precision)
-    x0 = float(b.position[0, 0, 0])
-    box = float(b.config["planner"]["h_box"][0]) if "planner" in b.config else 1.0
     a = np.zeros((1, 1, b.action_dim), np.float32)
-    a[0, 0, 0] = min(1.0, 1.0 / box)
-    target = None
-    xs = []
-    for k in range(60):
-        b.step(a if k == 0 else np.zeros_like(a))
-        if target is None:
-            target = float(b.reference[0, 0, 0]) if hasattr(b, "reference") else None
-        xs.append(float(b.position[0, 0, 0]))
-    x = np.asarray(xs)
-    goal = target if target is not None else x[-1]
-    d = goal - x0
-    err = np.abs(x - goal) / abs(d)
-    outside = np.flatnonzero(err > 0.02)
-    settle = (outside[-1] + 1) * 0.1 if len(outside) else 0.0
-    over = max(0.0, float(np.max((x - goal) * math.copysign(1.0, d))) / abs(d))
-    return settle, over
+    a[0, 0, 0] = 1.0
+    for _ in range(60):
+        b.step(a)
+    return float(b.velocity[0, 0, 0])
+
+
+def landing(precision: str) -> tuple[float, float]:
+    """A member that fails at 3 s lands under its position loop: when it touches down, and
+    its speed one step before."""
+    b = uav_env.FleetBatch(
+        1,
+        "member_failure",
+        seed=3,
+        num_threads=1,
+        autoreset="disabled",
+        sim={"precision": precision},
+    )
+    zero = np.zeros((1, 3, b.action_dim), np.float32)
+    speed = 0.0
+    for _ in range(b.max_steps):
+        b.step(zero)
+        if b.position[0, 0, 2] == 0.0:
+            return float(b.time[0]), speed
+        speed = float(np.linalg.norm(b.velocity[0, 0]))
+    return math.nan, speed
 
 
 def divergence(runs: int, seed: int, n_agents: int) -> list[tuple[float, float, float]]:
@@ -107,7 +97,7 @@ def divergence(runs: int, seed: int, n_agents: int) -> list[tuple[float, float, 
     d = np.linalg.norm(tr["f64"].position - tr["f32"].position, axis=-1)  # (T+1, E, n)
     out = []
     for t in (0.1, 1.0, 5.0, 10.0, 30.0):
-        k = min(int(round(t / 0.1)), d.shape[0] - 1)
+        k = min(round(t / 0.1), d.shape[0] - 1)
         out.append((t, float(np.median(d[k])), float(np.max(d[k]))))
     return out
 
@@ -123,38 +113,45 @@ def main() -> None:
         f"simd={uav_env.simd_level()}, {time.strftime('%Y-%m-%d %H:%M')}"
     )
     print("\n## Physics on the batch\n")
-    print("| precision | hover offset 1 s (m) | hover offset 30 s (m) | fall in 0.1 s (m) "
-          "| v_z after 0.1 s (m/s) | step settling (s) | step overshoot |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print(
+        "| precision | hover offset after 1 s (m) | after 30 s (m) | cruise speed (m/s) "
+        "| failed member lands at (s) | at speed (m/s) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|")
     for p in PRECISIONS:
         h1, h30 = hover(p)
-        fall, vz = free_fall(p)
-        ts, os_ = step_response(p)
-        print(f"| {p} | {h1:.2e} | {h30:.2e} | {fall:.9f} | {vz:.9f} | {ts:.1f} | {os_:.4f} |")
+        land, v = landing(p)
+        print(f"| {p} | {h1:.2e} | {h30:.2e} | {cruise(p):.6f} | {land:.1f} | {v:.4f} |")
 
-    print(f"\n## f64 against f32 trajectories (PSO, fixed_target, n = {args.n_agents}, "
-          f"{args.runs} runs, seed {args.seed})\n")
+    print(
+        f"\n## f64 against f32 trajectories (PSO, fixed_target, n = {args.n_agents}, "
+        f"{args.runs} runs, seed {args.seed})\n"
+    )
     print("| t (s) | median ‖Δp‖ (m) | max ‖Δp‖ (m) |")
     print("|---:|---:|---:|")
     for t, med, mx in divergence(args.runs, args.seed, args.n_agents):
         print(f"| {t:g} | {med:.2e} | {mx:.2e} |")
 
-    print(f"\n## SPEC §7 metrics under PSO (n = {args.n_agents}, {args.runs} runs, "
-          f"seed {args.seed})\n")
-    print("| scenario | precision | converged | t_c (s) | err D_T (m) | final E_F (m) "
-          "| osc. std (m) | collisions |")
+    print(
+        f"\n## SPEC §7 metrics under PSO (n = {args.n_agents}, {args.runs} runs, "
+        f"seed {args.seed})\n"
+    )
+    print(
+        "| scenario | precision | converged | t_c (s) | err D_T (m) | final E_F (m) "
+        "| osc. std (m) | collisions |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for sc in SCENARIOS:
         for p in PRECISIONS:
-            m = run_metrics(
-                simulate("pso", sc, args.runs, args.seed, args.n_agents, sim={"precision": p})
-            )
+            tr = simulate("pso", sc, args.runs, args.seed, args.n_agents, sim={"precision": p})
+            m = run_metrics(tr)
             c = m.converged
             tc = f"{np.nanmean(m.t_c[c]):.2f}" if c.any() else "—"
             osc = f"{np.nanmean(m.oscillation[c]):.4f}" if c.any() else "—"
+            err = np.abs(m.final_d_t - tr.target_distance)
             print(
                 f"| {sc} | {p} | {int(c.sum())}/{len(c)} | {tc} | "
-                f"{np.mean(m.tracking):.4f} | {np.nanmean(m.final_e_f):.3f} | {osc} | "
+                f"{np.mean(err):.4f} | {np.nanmean(m.final_e_f):.3f} | {osc} | "
                 f"{int(m.collisions.sum())} |"
             )
 

@@ -1,11 +1,13 @@
 //! SIMD lanes and the run-time choice of kernel.
 //!
 //! The hot path (the integrate stage: controller + RK4 over the substeps) is written once,
-//! generic over [`Lanes`], a vector of `N` f64 with the operators eq. 19–22 need. Each
-//! implementation is one register of explicit `std::arch` intrinsics: [`X2`] (SSE2, part of
-//! baseline x86-64), [`X4`] (AVX2, `__m256d`) and [`X8`] (AVX-512F, `__m512d`). The library is
-//! built for baseline x86-64; [`level`] picks the widest level the CPU has (or the one
-//! `UAV_ENV_SIMD` names) once per process, and [`dispatch!`] enters the kernel through a
+//! generic over [`Lanes`], a vector of `N` numbers with the operators eq. 19–22 need, read and
+//! written as f64. Each implementation is one register of explicit `std::arch` intrinsics:
+//! [`X2`] (SSE2, part of baseline x86-64), [`X4`] (AVX2, `__m256d`) and [`X8`] (AVX-512F,
+//! `__m512d`) of f64, and their f32 counterparts with twice the lanes, [`F4`], [`F8`], [`F16`]
+//! ([`single`], `sim.precision = "f32"`, the default). The library is built for baseline
+//! x86-64; [`level`] picks the widest level the CPU has (or the one `UAV_ENV_SIMD` names) once
+//! per process, and [`dispatch!`] enters the kernel of the env's [`Precision`] through a
 //! `#[target_feature]` function of that level, into which every lane operation is inlined.
 //!
 //! Results do not depend on the level: every operation is an IEEE add, sub, mul, div, sqrt,
@@ -15,7 +17,7 @@
 //! `tests/test_simd.py` compares the digests of every level.
 //!
 //! On aarch64 `X2` is one NEON register (`float64x2_t`) and the only level; on other
-//! architectures a plain two-element array.
+//! architectures a plain two-element array. `F4` is a plain four-element array on both.
 
 use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
 use std::sync::OnceLock;

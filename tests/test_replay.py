@@ -73,6 +73,25 @@ def test_save_load_is_lossless_and_differences_see_a_change(tmp_path: Path) -> N
     assert "first at row 61" in next(d for d in diff if d.startswith("positions:"))
 
 
+def test_a_file_from_before_sim_precision_replays_on_the_f64_kernel() -> None:
+    kw = {"num_threads": 1, "seed": 5}
+    r64 = Replay.record(
+        uav_env.FleetBatch(1, "disturbance", 3, sim={"precision": "f64"}, **kw), None, 100, seed=2
+    )
+    # A file written before the field existed names no precision: it was the f64 kernel's.
+    meta = json.loads(json.dumps(r64.meta))
+    del meta["config"]["sim"]["precision"]
+    meta["overrides"] = {k: v for k, v in meta["overrides"].items() if k != "sim"}
+    old = Replay(meta, r64.arrays)
+    assert old.resimulate().differences(r64) == []
+    # A file of the default (f32) kernel names it and re-simulates on it, and the two kernels'
+    # trajectories differ.
+    r32 = Replay.record(uav_env.FleetBatch(1, "disturbance", 3, **kw), None, 100, seed=2)
+    assert r32.config["sim"]["precision"] == "f32"
+    assert r32.resimulate().differences(r32) == []
+    assert r32.positions.tobytes() != r64.positions.tobytes()
+
+
 def test_gym_env_expert_objects_and_overrides() -> None:
     g = gym.make("uav_env/FixedTarget-v0", episode_time=5.0, airframe="cf2x")
     r = Replay.record(g, None, seed=1)

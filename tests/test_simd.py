@@ -25,26 +25,29 @@ LEVELS = ("baseline", "avx2", "avx512")
 # velocities (f64) every step, and the whole f64 state (get_state) every 25 steps. Random
 # actions beyond [-1, 1]; disturbance gusts; 7 fleets of 3 agents (21 drones: packs shared
 # between fleets and a partial last pack at every width) and 8 fleets of 6; both action modes,
-# so the rate controller runs too; episodes end and restart (crashes, time limit).
+# so the rate controller runs too; episodes end and restart (crashes, time limit). One digest
+# per kernel precision (sim.precision): f32 lanes (the default) and f64 lanes.
 DIGEST = """
 import hashlib, sys
 import numpy as np
 import uav_env
 print(uav_env.simd_level())
-h = hashlib.sha256()
-for e, n, mode in ((7, 3, "displacement"), (8, 6, "thrust_rates")):
-    b = uav_env.FleetBatch(e, "disturbance", n_agents=n, seed=11, num_threads=1,
-                           action_mode=mode, episode_time=10.0)
-    rng = np.random.default_rng(5)
-    h.update(b.reset(seed=11).tobytes())
-    for t in range(300):
-        a = rng.uniform(-1.2, 1.2, (b.num_fleets, n, b.action_dim)).astype(np.float32)
-        obs, rew, term, trunc = b.step(a)
-        for x in (obs, rew, term, trunc, b.position, b.velocity):
-            h.update(np.ascontiguousarray(x).tobytes())
-        if t % 25 == 0:
-            h.update(b.get_state())
-print(h.hexdigest())
+for precision in ("f32", "f64"):
+    h = hashlib.sha256()
+    for e, n, mode in ((7, 3, "displacement"), (8, 6, "thrust_rates")):
+        b = uav_env.FleetBatch(e, "disturbance", n_agents=n, seed=11, num_threads=1,
+                               sim={"action_mode": mode, "episode_time": 10.0,
+                                    "precision": precision})
+        rng = np.random.default_rng(5)
+        h.update(b.reset(seed=11).tobytes())
+        for t in range(300):
+            a = rng.uniform(-1.2, 1.2, (b.num_fleets, n, b.action_dim)).astype(np.float32)
+            obs, rew, term, trunc = b.step(a)
+            for x in (obs, rew, term, trunc, b.position, b.velocity):
+                h.update(np.ascontiguousarray(x).tobytes())
+            if t % 25 == 0:
+                h.update(b.get_state())
+    print(precision, h.hexdigest())
 """
 
 
@@ -63,18 +66,20 @@ def run(level: str | None, code: str = DIGEST) -> subprocess.CompletedProcess[st
     )
 
 
-def digest(level: str | None) -> tuple[str, str]:
-    """(level reported by the child, digest)."""
+def digest(level: str | None) -> tuple[str, dict[str, str]]:
+    """(level reported by the child, {precision: digest})."""
     p = run(level)
     assert p.returncode == 0, f"level {level}: exit {p.returncode}\n{p.stdout}\n{p.stderr}"
-    reported, h = p.stdout.split()
-    return reported, h
+    reported, *rows = p.stdout.splitlines()
+    return reported, dict(row.split() for row in rows)
 
 
 @pytest.fixture(scope="module")
-def baseline() -> str:
+def baseline() -> dict[str, str]:
     reported, h = digest("baseline")
     assert reported == "baseline"
+    # The precision is really applied: the two kernels' trajectories differ.
+    assert set(h) == {"f32", "f64"} and h["f32"] != h["f64"]
     return h
 
 
@@ -88,7 +93,7 @@ def test_levels_are_reported_and_the_default_is_the_widest() -> None:
 
 
 @pytest.mark.parametrize("level", LEVELS[1:])
-def test_every_level_matches_the_baseline_bit_for_bit(baseline: str, level: str) -> None:
+def test_every_level_matches_the_baseline_bit_for_bit(baseline: dict[str, str], level: str) -> None:
     if level not in uav_env.simd_levels():
         pytest.skip(f"this CPU cannot run the {level} kernel")
     reported, h = digest(level)
@@ -96,7 +101,7 @@ def test_every_level_matches_the_baseline_bit_for_bit(baseline: str, level: str)
     assert h == baseline, f"{level} trajectory differs from baseline"
 
 
-def test_the_default_level_matches_the_baseline(baseline: str) -> None:
+def test_the_default_level_matches_the_baseline(baseline: dict[str, str]) -> None:
     # The default level runs even where the parametrised cases above skip.
     _, h = digest(None)
     assert h == baseline

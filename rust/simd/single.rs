@@ -393,7 +393,7 @@ mod portable {
         fn splat(x: f64) -> Self {
             F4([narrow(x); 4])
         }
-        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
+        fn from_fn(f: impl FnMut(usize) -> f64) -> Self {
             F4(super::narrow_all(f))
         }
         fn lane(self, k: usize) -> f64 {
