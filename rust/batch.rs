@@ -285,7 +285,9 @@ impl Fleet {
 
 /// Identifies snapshot bytes.
 pub const STATE_FORMAT: &str = "uav_env.state";
-/// Bumped whenever [`FleetState`], [`Results`] or [`Config`] change shape.
+/// Bumped whenever [`FleetState`], [`Results`] or [`Config`] change shape, except for a field
+/// added with a serde default that reproduces how older snapshots ran (`sim.precision`: absent
+/// means the f64 kernel), which older snapshots still load with.
 pub const STATE_VERSION: u32 = 2;
 
 #[derive(Serialize, Deserialize)]
@@ -619,39 +621,45 @@ impl Batch {
     {
         let e = self.fleets.len();
         let d = self.dims();
-        let mut outs = out.split(e, d);
         let sh = &self.shared;
         let interrupt = self.interrupt;
         let pool = self.pool.as_ref();
         // Whole groups per chunk, so a group is never split by an interruption check.
         let chunk = chunk.max(group).div_ceil(group).saturating_mul(group);
-        // Tasks of at most a sixteenth of a chunk's work: rayon's adaptive split hands each
-        // thread a few big pieces, and with large fleets (16 of 192 drones) one piece left
-        // at the end kept a thread idle for a tenth of the step. Tiny fleets keep two per
-        // task, where a task costs more than their work.
-        let max_len = (chunk / (16 * group)).max(1);
-        let min_len = 2usize.div_ceil(group).min(max_len);
-        for (k, (fleets, outs)) in self
+        let mut group_outs = out.split_groups(group, e, d);
+        let run = |fl: &mut [Fleet], go: &mut Outputs<'_>| {
+            let mut outs = go.split(fl.len(), d);
+            f(sh, fl, &mut outs);
+        };
+        for (k, (fleets, gouts)) in self
             .fleets
             .chunks_mut(chunk)
-            .zip(outs.chunks_mut(chunk))
+            .zip(group_outs.chunks_mut(chunk / group))
             .enumerate()
         {
             if k > 0 && interrupt() {
                 return Err(Error::Interrupted);
             }
+            // Tasks of at most a sixteenth of the chunk's work: rayon's adaptive split hands
+            // each thread a few big pieces, and with large fleets (16 of 192 drones) one piece
+            // left at the end kept a thread idle for a tenth of the step; sixteen pieces also
+            // let one thread take over when the other is slowed. A sixteenth of the fleets the
+            // chunk really holds (a batch smaller than a chunk is one chunk). Tiny fleets keep
+            // two per task, where a task costs more than their work.
+            let max_len = (fleets.len() / (16 * group)).max(1);
+            let min_len = 2usize.div_ceil(group).min(max_len);
             match pool {
                 Some(pool) if fleets.len() >= MIN_PARALLEL_FLEETS => pool.install(|| {
                     fleets
                         .par_chunks_mut(group)
-                        .zip(outs.par_chunks_mut(group))
+                        .zip(gouts.par_iter_mut())
                         .with_min_len(min_len)
                         .with_max_len(max_len)
-                        .for_each(|(fl, o)| f(sh, fl, o));
+                        .for_each(|(fl, go)| run(fl, go));
                 }),
                 _ => {
-                    for (fl, o) in fleets.chunks_mut(group).zip(outs.chunks_mut(group)) {
-                        f(sh, fl, o);
+                    for (fl, go) in fleets.chunks_mut(group).zip(gouts.iter_mut()) {
+                        run(fl, go);
                     }
                 }
             }

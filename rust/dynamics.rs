@@ -16,7 +16,7 @@
 use nalgebra::{Quaternion, Vector3};
 
 use crate::params::{DroneParams, G};
-use crate::simd::{array, Lanes, X2};
+use crate::simd::{array, Lanes, MAX_LANES, X2};
 
 /// One drone's rigid-body state. `q` is a Hamilton unit quaternion (w, x, y, z) rotating body
 /// vectors into the world frame; `w` is the body-frame angular velocity.
@@ -103,7 +103,7 @@ impl<V: Lanes> Pack<V> {
     #[inline(always)]
     pub fn gather(states: &[RigidState]) -> Self {
         let lane = |k: usize| states.get(k).unwrap_or(&states[0]);
-        let mut flat = [[0.0; 13]; 16];
+        let mut flat = [[0.0; 13]; MAX_LANES];
         for (k, f) in flat.iter_mut().enumerate().take(V::N) {
             *f = lane(k).flat();
         }
@@ -166,7 +166,7 @@ impl<V: Lanes> PackPoint<V> {
     /// Lane k holds `f(k)`.
     #[inline(always)]
     pub fn from_fn(mut f: impl FnMut(usize) -> Vector3<f64>) -> Self {
-        let mut pts = [Vector3::zeros(); 16];
+        let mut pts = [Vector3::zeros(); MAX_LANES];
         for (k, p) in pts.iter_mut().enumerate().take(V::N) {
             *p = f(k);
         }

@@ -150,6 +150,20 @@ impl ObsTap<'_> {
         Ok(())
     }
 
+    /// Per group of `group` fleets (the last may be shorter), its share of the trajectory.
+    fn split_groups(&mut self, group: usize) -> Vec<ObsTap<'_>> {
+        let (t, steps, row) = (self.t, self.steps, self.row);
+        self.traj
+            .chunks_mut(group * steps * row)
+            .map(|traj| ObsTap {
+                traj,
+                t,
+                steps,
+                row,
+            })
+            .collect()
+    }
+
     /// Per fleet, its row of step t.
     fn split(&mut self) -> Vec<&mut [f32]> {
         let (t, row) = (self.t, self.row);
@@ -212,6 +226,30 @@ macro_rules! define_outputs {
                     }
                 }
                 Ok(())
+            }
+
+            /// One [`Outputs`] per group of `group` consecutive fleets, the last holding
+            /// what is left of `e` (lengths checked by [`Outputs::check`]): a step splits
+            /// these into [`FleetOut`]s inside its parallel tasks, so the per-fleet slicing is
+            /// not serial work before them.
+            pub fn split_groups(&mut self, group: usize, e: usize, d: Dims) -> Vec<Outputs<'_>> {
+                $(
+                    let mut $name = self.$name.chunks_mut(
+                        group * [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>(),
+                    );
+                )*
+                let mut taps = self
+                    .tap
+                    .as_mut()
+                    .map(|t| t.split_groups(group))
+                    .unwrap_or_default()
+                    .into_iter();
+                (0..e.div_ceil(group))
+                    .map(|_| Outputs {
+                        $($name: $name.next().expect("lengths checked by Outputs::check"),)*
+                        tap: taps.next(),
+                    })
+                    .collect()
             }
 
             /// One [`FleetOut`] per fleet (lengths checked by [`Outputs::check`]).

@@ -1277,3 +1277,18 @@ fn check2(name: &str, v: &[f64; 2]) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stored_config_without_a_precision_is_the_f64_kernels() {
+        assert_eq!(Config::default().sim.precision, Precision::F32);
+        let mut v = serde_json::to_value(Config::default()).unwrap();
+        let sim = v["sim"].as_object_mut().unwrap();
+        assert_eq!(sim.remove("precision"), Some(serde_json::json!("f32")));
+        let old: Config = serde_json::from_value(v).unwrap();
+        assert_eq!(old.sim.precision, Precision::F64);
+    }
+}

@@ -73,6 +73,10 @@ pub trait Lanes:
     fn mask_from(f: impl FnMut(usize) -> bool) -> Self::Mask;
 }
 
+/// The most lanes of any level and precision (16 f32 on AVX-512): the size of the kernel's
+/// per-lane scratch arrays.
+pub const MAX_LANES: usize = 16;
+
 /// `[f(0), …, f(M − 1)]`: `std::array::from_fn` for lane vectors in kernel code, where
 /// everything must inline into the level's `#[target_feature]` function (the standard one is
 /// not always inlined, and a lane operation outside that function is a call per operation).
@@ -914,5 +918,6 @@ mod tests {
         assert!(Level::ALL.iter().all(|m| *m <= l || !m.available()));
         assert_eq!(l.lanes(), [2, 4, 8][l as usize]);
         assert_eq!(Precision::F32.lanes(l), 2 * l.lanes());
+        assert_eq!(Precision::F32.lanes(Level::Avx512), MAX_LANES);
     }
 }

@@ -22,7 +22,7 @@ use crate::planner::{cost, LocalView, Neighbour, PlannerConfig};
 use crate::rng::{self, Rng};
 use crate::scenario::disturbance::{self, Gust};
 use crate::scenario::target::TargetState;
-use crate::simd::{array, Lanes};
+use crate::simd::{array, Lanes, MAX_LANES};
 use crate::state::{Broadcast, Clock, Commands, Drones, FleetState, Status, World};
 
 /// Everything the fleets share: the validated config and what is derived from it.
@@ -318,9 +318,6 @@ pub struct Flight<'a> {
     pub cmd: &'a Commands,
     pub world: &'a World,
 }
-
-/// The most lanes of any SIMD level (`crate::simd`).
-const MAX_LANES: usize = 16;
 
 /// Stage 3 — integrate: controller every `ctrl_every` substeps, motor lag, RK4, floor contact,
 /// then the fall of drones that crashed in the air. Integrates several fleets at once (a
@@ -1045,9 +1042,8 @@ mod tests {
     #[test]
     fn integrate_hovers_at_the_reference_and_detects_the_floor() {
         // f64 lanes hold the reference to rounding; f32 lanes to a bounded offset: their
-        // thrust balances gravity to ~1e-7 relative, a residual acceleration of ~1e-6 m/s²
-        // that the position loop holds at a_res / K_p ≈ 2e-7 m (no drift: the same after
-        // 30 s as after 1 s).
+        // thrust balances gravity to ~1e-7 relative, and the drone settles 0.4 µm away and
+        // stays there (the same after 30 s as after 1000 s, benches/precision_study.py).
         for (precision, steps, tol) in [
             (Precision::F64, 10, 1e-9),
             (Precision::F32, 10, 1e-6),
