@@ -114,14 +114,8 @@ impl<V: Lanes> Pack<V> {
     /// split into its rounded part and the exact f64 remainder.
     #[inline(always)]
     pub fn from_flat(flat: &[[f64; 13]]) -> Self {
-        Self {
-            x: array(|i| V::from_fn(|k| flat[k][i])),
-            lo: if V::NARROW {
-                array(|i| V::from_fn(|k| flat[k][i] - V::round(flat[k][i])))
-            } else {
-                [V::ZERO; 13]
-            },
-        }
+        let (x, lo) = split_pairs(|k, i| flat[k][i]);
+        Self { x, lo }
     }
 
     /// The state in lane `k`. With narrow lanes the f64 sum of each pair, and the quaternion
@@ -170,15 +164,23 @@ impl<V: Lanes> PackPoint<V> {
         for (k, p) in pts.iter_mut().enumerate().take(V::N) {
             *p = f(k);
         }
-        Self {
-            x: array(|c| V::from_fn(|k| pts[k][c])),
-            lo: if V::NARROW {
-                array(|c| V::from_fn(|k| pts[k][c] - V::round(pts[k][c])))
-            } else {
-                [V::ZERO; 3]
-            },
-        }
+        let (x, lo) = split_pairs(|k, c| pts[k][c]);
+        Self { x, lo }
     }
+}
+
+/// `M` lane vectors of the values `at(lane, i)` and, with narrow lanes, of what rounding each
+/// to the lanes' precision drops (the exact f64 remainder; zeros with f64 lanes): the
+/// compensated pairs of [`Pack`] and [`PackPoint`].
+#[inline(always)]
+fn split_pairs<V: Lanes, const M: usize>(at: impl Fn(usize, usize) -> f64) -> ([V; M], [V; M]) {
+    let x = array(|i| V::from_fn(|k| at(k, i)));
+    let lo = if V::NARROW {
+        array(|i| V::from_fn(|k| at(k, i) - V::round(at(k, i))))
+    } else {
+        [V::ZERO; M]
+    };
+    (x, lo)
 }
 
 impl<V: Lanes> Pack<V> {
