@@ -260,6 +260,266 @@ macro_rules! dispatch {
 }
 pub use dispatch;
 
+/// The arithmetic operator traits of a lane type from its four binary operations (intrinsics,
+/// or closures over arrays); `-x` is `0 − x`. Shared by every lane type of both precisions.
+macro_rules! lane_ops {
+    ($t:ident, $add:expr, $sub:expr, $mul:expr, $div:expr) => {
+        impl Add for $t {
+            type Output = Self;
+            #[inline(always)]
+            fn add(self, o: Self) -> Self {
+                #[allow(unused_unsafe)]
+                unsafe {
+                    $t($add(self.0, o.0))
+                }
+            }
+        }
+        impl Sub for $t {
+            type Output = Self;
+            #[inline(always)]
+            fn sub(self, o: Self) -> Self {
+                #[allow(unused_unsafe)]
+                unsafe {
+                    $t($sub(self.0, o.0))
+                }
+            }
+        }
+        impl Mul for $t {
+            type Output = Self;
+            #[inline(always)]
+            fn mul(self, o: Self) -> Self {
+                #[allow(unused_unsafe)]
+                unsafe {
+                    $t($mul(self.0, o.0))
+                }
+            }
+        }
+        impl Div for $t {
+            type Output = Self;
+            #[inline(always)]
+            fn div(self, o: Self) -> Self {
+                #[allow(unused_unsafe)]
+                unsafe {
+                    $t($div(self.0, o.0))
+                }
+            }
+        }
+        impl Neg for $t {
+            type Output = Self;
+            #[inline(always)]
+            fn neg(self) -> Self {
+                <$t as Lanes>::ZERO - self
+            }
+        }
+        impl AddAssign for $t {
+            #[inline(always)]
+            fn add_assign(&mut self, o: Self) {
+                *self = *self + o;
+            }
+        }
+        impl SubAssign for $t {
+            #[inline(always)]
+            fn sub_assign(&mut self, o: Self) {
+                *self = *self - o;
+            }
+        }
+        impl MulAssign for $t {
+            #[inline(always)]
+            fn mul_assign(&mut self, o: Self) {
+                *self = *self * o;
+            }
+        }
+    };
+}
+
+/// [`Lanes`] for one x86 register type, f64 or f32, from its intrinsics. The three families
+/// differ only in how they compare and select: SSE2 (`sse`: compare intrinsics, and/andnot/or
+/// select), AVX (`avx`: `cmp::<IMM>`, `blendv`) and AVX-512 (`avx512`: compares into a
+/// k-mask, `mask_blend`). `$to` converts an f64 to the element (the identity or rounding to
+/// f32), `$ones` is an all-ones element (a set mask lane). Every operation is one IEEE
+/// instruction; `max`/`min` return `self` where `o` is NaN (x86's maxpd/minpd rule with the
+/// operands swapped).
+#[cfg(target_arch = "x86_64")]
+macro_rules! x86_lanes {
+    (@common $t:ident, $reg:ty, $e:ty, $n:literal, $narrow:literal, $to:path,
+     $set1:ident, $loadu:ident, $storeu:ident, $sqrt:ident) => {
+        const N: usize = $n;
+        const NARROW: bool = $narrow;
+        const ZERO: Self = $t(unsafe { std::mem::transmute::<[$e; $n], $reg>([0.0; $n]) });
+        const ONE: Self = $t(unsafe { std::mem::transmute::<[$e; $n], $reg>([1.0; $n]) });
+        #[inline(always)]
+        #[allow(clippy::useless_conversion)]
+        fn round(x: f64) -> f64 {
+            f64::from($to(x))
+        }
+        #[inline(always)]
+        fn splat(x: f64) -> Self {
+            unsafe { $t($set1($to(x))) }
+        }
+        #[inline(always)]
+        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
+            // A plain loop: `std::array::from_fn` is not always inlined into the kernel.
+            let mut a = [<$e>::default(); $n];
+            for (k, x) in a.iter_mut().enumerate() {
+                *x = $to(f(k));
+            }
+            unsafe { $t($loadu(a.as_ptr())) }
+        }
+        #[inline(always)]
+        #[allow(clippy::useless_conversion)]
+        fn lane(self, k: usize) -> f64 {
+            let mut a = [<$e>::default(); $n];
+            unsafe { $storeu(a.as_mut_ptr(), self.0) };
+            f64::from(a[k])
+        }
+        #[inline(always)]
+        fn sqrt(self) -> Self {
+            unsafe { $t($sqrt(self.0)) }
+        }
+    };
+    (@vector_mask_from $e:ty, $n:literal, $ones:expr, $loadu:ident) => {
+        #[inline(always)]
+        fn mask_from(mut f: impl FnMut(usize) -> bool) -> Self::Mask {
+            let mut a = [<$e>::default(); $n];
+            for (k, x) in a.iter_mut().enumerate() {
+                if f(k) {
+                    *x = $ones;
+                }
+            }
+            unsafe { $loadu(a.as_ptr()) }
+        }
+    };
+    (sse $t:ident, $reg:ty, $e:ty, $n:literal, $narrow:literal, $to:path, $ones:expr,
+     $set1:ident, $loadu:ident, $storeu:ident, $sqrt:ident, $max:ident, $min:ident,
+     $unord:ident, $gt:ident, $lt:ident, $le:ident, $and:ident, $andnot:ident, $or:ident,
+     $movemask:ident) => {
+        impl Lanes for $t {
+            type Mask = $reg;
+            x86_lanes!(@common $t, $reg, $e, $n, $narrow, $to, $set1, $loadu, $storeu, $sqrt);
+            x86_lanes!(@vector_mask_from $e, $n, $ones, $loadu);
+            #[inline(always)]
+            fn max(self, o: Self) -> Self {
+                unsafe { Self::blend($unord(o.0, o.0), self, $t($max(self.0, o.0))) }
+            }
+            #[inline(always)]
+            fn min(self, o: Self) -> Self {
+                unsafe { Self::blend($unord(o.0, o.0), self, $t($min(self.0, o.0))) }
+            }
+            #[inline(always)]
+            fn gt(self, o: Self) -> $reg {
+                unsafe { $gt(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn lt(self, o: Self) -> $reg {
+                unsafe { $lt(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn le(self, o: Self) -> $reg {
+                unsafe { $le(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn blend(m: $reg, t: Self, f: Self) -> Self {
+                // SSE has no blendv: (m ∧ t) ∨ (¬m ∧ f), per lane for a 0/all-ones mask.
+                unsafe { $t($or($and(m, t.0), $andnot(m, f.0))) }
+            }
+            #[inline(always)]
+            fn any(m: $reg) -> bool {
+                unsafe { $movemask(m) != 0 }
+            }
+        }
+    };
+    (avx $t:ident, $reg:ty, $e:ty, $n:literal, $narrow:literal, $to:path, $ones:expr,
+     $set1:ident, $loadu:ident, $storeu:ident, $sqrt:ident, $max:ident, $min:ident,
+     $cmp:ident, $blendv:ident, $movemask:ident) => {
+        impl Lanes for $t {
+            type Mask = $reg;
+            x86_lanes!(@common $t, $reg, $e, $n, $narrow, $to, $set1, $loadu, $storeu, $sqrt);
+            x86_lanes!(@vector_mask_from $e, $n, $ones, $loadu);
+            #[inline(always)]
+            fn max(self, o: Self) -> Self {
+                unsafe {
+                    let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
+                    Self::blend(nan, self, $t($max(self.0, o.0)))
+                }
+            }
+            #[inline(always)]
+            fn min(self, o: Self) -> Self {
+                unsafe {
+                    let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
+                    Self::blend(nan, self, $t($min(self.0, o.0)))
+                }
+            }
+            #[inline(always)]
+            fn gt(self, o: Self) -> $reg {
+                unsafe { $cmp::<_CMP_GT_OQ>(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn lt(self, o: Self) -> $reg {
+                unsafe { $cmp::<_CMP_LT_OQ>(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn le(self, o: Self) -> $reg {
+                unsafe { $cmp::<_CMP_LE_OQ>(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn blend(m: $reg, t: Self, f: Self) -> Self {
+                unsafe { $t($blendv(f.0, t.0, m)) }
+            }
+            #[inline(always)]
+            fn any(m: $reg) -> bool {
+                unsafe { $movemask(m) != 0 }
+            }
+        }
+    };
+    (avx512 $t:ident, $reg:ty, $e:ty, $n:literal, $narrow:literal, $to:path, $mask:ty,
+     $bits:ty, $set1:ident, $loadu:ident, $storeu:ident, $sqrt:ident, $max:ident,
+     $min:ident, $cmp:ident, $mblend:ident) => {
+        impl Lanes for $t {
+            type Mask = $mask;
+            x86_lanes!(@common $t, $reg, $e, $n, $narrow, $to, $set1, $loadu, $storeu, $sqrt);
+            #[inline(always)]
+            fn max(self, o: Self) -> Self {
+                unsafe {
+                    let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
+                    Self::blend(nan, self, $t($max(self.0, o.0)))
+                }
+            }
+            #[inline(always)]
+            fn min(self, o: Self) -> Self {
+                unsafe {
+                    let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
+                    Self::blend(nan, self, $t($min(self.0, o.0)))
+                }
+            }
+            #[inline(always)]
+            fn gt(self, o: Self) -> $mask {
+                unsafe { $cmp::<_CMP_GT_OQ>(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn lt(self, o: Self) -> $mask {
+                unsafe { $cmp::<_CMP_LT_OQ>(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn le(self, o: Self) -> $mask {
+                unsafe { $cmp::<_CMP_LE_OQ>(self.0, o.0) }
+            }
+            #[inline(always)]
+            fn blend(m: $mask, t: Self, f: Self) -> Self {
+                // mask_blend(k, a, b) takes b where k is set.
+                unsafe { $t($mblend(m, f.0, t.0)) }
+            }
+            #[inline(always)]
+            fn any(m: $mask) -> bool {
+                m != 0
+            }
+            #[inline(always)]
+            fn mask_from(mut f: impl FnMut(usize) -> bool) -> $mask {
+                (0..$n).fold(0, |m, k| m | (<$bits>::from(f(k)) << k))
+            }
+        }
+    };
+}
+
 pub mod single;
 pub use single::*;
 
@@ -286,276 +546,40 @@ mod x86 {
     // values are only made by kernels that `dispatch!` entered through a function compiled
     // for AVX2 or AVX-512F after the CPU was found to have it, and the operations are
     // `#[inline(always)]` into those functions.
-    macro_rules! ops {
-        ($t:ident, $add:ident, $sub:ident, $mul:ident, $div:ident) => {
-            impl Add for $t {
-                type Output = Self;
-                #[inline(always)]
-                fn add(self, o: Self) -> Self {
-                    unsafe { $t($add(self.0, o.0)) }
-                }
-            }
-            impl Sub for $t {
-                type Output = Self;
-                #[inline(always)]
-                fn sub(self, o: Self) -> Self {
-                    unsafe { $t($sub(self.0, o.0)) }
-                }
-            }
-            impl Mul for $t {
-                type Output = Self;
-                #[inline(always)]
-                fn mul(self, o: Self) -> Self {
-                    unsafe { $t($mul(self.0, o.0)) }
-                }
-            }
-            impl Div for $t {
-                type Output = Self;
-                #[inline(always)]
-                fn div(self, o: Self) -> Self {
-                    unsafe { $t($div(self.0, o.0)) }
-                }
-            }
-            impl Neg for $t {
-                type Output = Self;
-                #[inline(always)]
-                fn neg(self) -> Self {
-                    <$t as Lanes>::ZERO - self
-                }
-            }
-            impl AddAssign for $t {
-                #[inline(always)]
-                fn add_assign(&mut self, o: Self) {
-                    *self = *self + o;
-                }
-            }
-            impl SubAssign for $t {
-                #[inline(always)]
-                fn sub_assign(&mut self, o: Self) {
-                    *self = *self - o;
-                }
-            }
-            impl MulAssign for $t {
-                #[inline(always)]
-                fn mul_assign(&mut self, o: Self) {
-                    *self = *self * o;
-                }
-            }
-        };
+    /// f64 lanes take f64 as they are.
+    #[inline(always)]
+    fn wide(x: f64) -> f64 {
+        x
     }
-    ops!(X2, _mm_add_pd, _mm_sub_pd, _mm_mul_pd, _mm_div_pd);
-    ops!(
+
+    lane_ops!(X2, _mm_add_pd, _mm_sub_pd, _mm_mul_pd, _mm_div_pd);
+    lane_ops!(
         X4,
         _mm256_add_pd,
         _mm256_sub_pd,
         _mm256_mul_pd,
         _mm256_div_pd
     );
-    ops!(
+    lane_ops!(
         X8,
         _mm512_add_pd,
         _mm512_sub_pd,
         _mm512_mul_pd,
         _mm512_div_pd
     );
-
-    impl Lanes for X2 {
-        const N: usize = 2;
-        type Mask = __m128d;
-        const ZERO: Self = X2(unsafe { std::mem::transmute::<[f64; 2], __m128d>([0.0; 2]) });
-        const ONE: Self = X2(unsafe { std::mem::transmute::<[f64; 2], __m128d>([1.0; 2]) });
-        #[inline(always)]
-        fn splat(x: f64) -> Self {
-            unsafe { X2(_mm_set1_pd(x)) }
-        }
-        #[inline(always)]
-        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
-            let a = [f(0), f(1)];
-            unsafe { X2(_mm_loadu_pd(a.as_ptr())) }
-        }
-        #[inline(always)]
-        fn lane(self, k: usize) -> f64 {
-            let mut a = [0.0; 2];
-            unsafe { _mm_storeu_pd(a.as_mut_ptr(), self.0) };
-            a[k]
-        }
-        #[inline(always)]
-        fn sqrt(self) -> Self {
-            unsafe { X2(_mm_sqrt_pd(self.0)) }
-        }
-        #[inline(always)]
-        fn max(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm_cmpunord_pd(o.0, o.0);
-                Self::blend(nan, self, X2(_mm_max_pd(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm_cmpunord_pd(o.0, o.0);
-                Self::blend(nan, self, X2(_mm_min_pd(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> __m128d {
-            unsafe { _mm_cmpgt_pd(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> __m128d {
-            unsafe { _mm_cmplt_pd(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> __m128d {
-            unsafe { _mm_cmple_pd(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn blend(m: __m128d, t: Self, f: Self) -> Self {
-            // SSE2 has no blendv: (m ∧ t) ∨ (¬m ∧ f), the same per lane for a 0/all-ones mask.
-            unsafe { X2(_mm_or_pd(_mm_and_pd(m, t.0), _mm_andnot_pd(m, f.0))) }
-        }
-        #[inline(always)]
-        fn any(m: __m128d) -> bool {
-            unsafe { _mm_movemask_pd(m) != 0 }
-        }
-        #[inline(always)]
-        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __m128d {
-            let b = |x: bool| if x { f64::from_bits(u64::MAX) } else { 0.0 };
-            let a = [b(f(0)), b(f(1))];
-            unsafe { _mm_loadu_pd(a.as_ptr()) }
-        }
-    }
-
-    impl Lanes for X4 {
-        const N: usize = 4;
-        type Mask = __m256d;
-        const ZERO: Self = X4(unsafe { std::mem::transmute::<[f64; 4], __m256d>([0.0; 4]) });
-        const ONE: Self = X4(unsafe { std::mem::transmute::<[f64; 4], __m256d>([1.0; 4]) });
-        #[inline(always)]
-        fn splat(x: f64) -> Self {
-            unsafe { X4(_mm256_set1_pd(x)) }
-        }
-        #[inline(always)]
-        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
-            let a = [f(0), f(1), f(2), f(3)];
-            unsafe { X4(_mm256_loadu_pd(a.as_ptr())) }
-        }
-        #[inline(always)]
-        fn lane(self, k: usize) -> f64 {
-            let mut a = [0.0; 4];
-            unsafe { _mm256_storeu_pd(a.as_mut_ptr(), self.0) };
-            a[k]
-        }
-        #[inline(always)]
-        fn sqrt(self) -> Self {
-            unsafe { X4(_mm256_sqrt_pd(self.0)) }
-        }
-        #[inline(always)]
-        fn max(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm256_cmp_pd::<_CMP_UNORD_Q>(o.0, o.0);
-                Self::blend(nan, self, X4(_mm256_max_pd(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm256_cmp_pd::<_CMP_UNORD_Q>(o.0, o.0);
-                Self::blend(nan, self, X4(_mm256_min_pd(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> __m256d {
-            unsafe { _mm256_cmp_pd::<_CMP_GT_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> __m256d {
-            unsafe { _mm256_cmp_pd::<_CMP_LT_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> __m256d {
-            unsafe { _mm256_cmp_pd::<_CMP_LE_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn blend(m: __m256d, t: Self, f: Self) -> Self {
-            unsafe { X4(_mm256_blendv_pd(f.0, t.0, m)) }
-        }
-        #[inline(always)]
-        fn any(m: __m256d) -> bool {
-            unsafe { _mm256_movemask_pd(m) != 0 }
-        }
-        #[inline(always)]
-        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __m256d {
-            let b = |x: bool| if x { f64::from_bits(u64::MAX) } else { 0.0 };
-            let a = [b(f(0)), b(f(1)), b(f(2)), b(f(3))];
-            unsafe { _mm256_loadu_pd(a.as_ptr()) }
-        }
-    }
-
-    impl Lanes for X8 {
-        const N: usize = 8;
-        type Mask = __mmask8;
-        const ZERO: Self = X8(unsafe { std::mem::transmute::<[f64; 8], __m512d>([0.0; 8]) });
-        const ONE: Self = X8(unsafe { std::mem::transmute::<[f64; 8], __m512d>([1.0; 8]) });
-        #[inline(always)]
-        fn splat(x: f64) -> Self {
-            unsafe { X8(_mm512_set1_pd(x)) }
-        }
-        #[inline(always)]
-        fn from_fn(mut f: impl FnMut(usize) -> f64) -> Self {
-            let a = [f(0), f(1), f(2), f(3), f(4), f(5), f(6), f(7)];
-            unsafe { X8(_mm512_loadu_pd(a.as_ptr())) }
-        }
-        #[inline(always)]
-        fn lane(self, k: usize) -> f64 {
-            let mut a = [0.0; 8];
-            unsafe { _mm512_storeu_pd(a.as_mut_ptr(), self.0) };
-            a[k]
-        }
-        #[inline(always)]
-        fn sqrt(self) -> Self {
-            unsafe { X8(_mm512_sqrt_pd(self.0)) }
-        }
-        #[inline(always)]
-        fn max(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm512_cmp_pd_mask::<_CMP_UNORD_Q>(o.0, o.0);
-                Self::blend(nan, self, X8(_mm512_max_pd(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm512_cmp_pd_mask::<_CMP_UNORD_Q>(o.0, o.0);
-                Self::blend(nan, self, X8(_mm512_min_pd(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> __mmask8 {
-            unsafe { _mm512_cmp_pd_mask::<_CMP_GT_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> __mmask8 {
-            unsafe { _mm512_cmp_pd_mask::<_CMP_LT_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> __mmask8 {
-            unsafe { _mm512_cmp_pd_mask::<_CMP_LE_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn blend(m: __mmask8, t: Self, f: Self) -> Self {
-            // mask_blend(k, a, b) takes b where k is set.
-            unsafe { X8(_mm512_mask_blend_pd(m, f.0, t.0)) }
-        }
-        #[inline(always)]
-        fn any(m: __mmask8) -> bool {
-            m != 0
-        }
-        #[inline(always)]
-        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __mmask8 {
-            (0..8).fold(0, |m, k| m | (u8::from(f(k)) << k))
-        }
-    }
+    #[rustfmt::skip]
+    x86_lanes!(sse X2, __m128d, f64, 2, false, wide, f64::from_bits(u64::MAX),
+        _mm_set1_pd, _mm_loadu_pd, _mm_storeu_pd, _mm_sqrt_pd, _mm_max_pd, _mm_min_pd,
+        _mm_cmpunord_pd, _mm_cmpgt_pd, _mm_cmplt_pd, _mm_cmple_pd, _mm_and_pd, _mm_andnot_pd,
+        _mm_or_pd, _mm_movemask_pd);
+    #[rustfmt::skip]
+    x86_lanes!(avx X4, __m256d, f64, 4, false, wide, f64::from_bits(u64::MAX),
+        _mm256_set1_pd, _mm256_loadu_pd, _mm256_storeu_pd, _mm256_sqrt_pd, _mm256_max_pd,
+        _mm256_min_pd, _mm256_cmp_pd, _mm256_blendv_pd, _mm256_movemask_pd);
+    #[rustfmt::skip]
+    x86_lanes!(avx512 X8, __m512d, f64, 8, false, wide, __mmask8, u8,
+        _mm512_set1_pd, _mm512_loadu_pd, _mm512_storeu_pd, _mm512_sqrt_pd, _mm512_max_pd,
+        _mm512_min_pd, _mm512_cmp_pd_mask, _mm512_mask_blend_pd);
 }
 #[cfg(target_arch = "x86_64")]
 pub use x86::{X2, X4, X8};

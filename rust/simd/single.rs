@@ -19,7 +19,8 @@ fn narrow(x: f64) -> f32 {
 }
 
 /// `[f(0), …, f(M − 1)]` as f32: a plain loop, because `std::array::from_fn` is not always
-/// inlined into the level's `#[target_feature]` kernel (then it is a call per vector).
+/// inlined into the kernel (the x86 lanes have the same loop in `x86_lanes!`).
+#[cfg(not(target_arch = "x86_64"))]
 #[inline(always)]
 fn narrow_all<const M: usize>(mut f: impl FnMut(usize) -> f64) -> [f32; M] {
     let mut a = [0.0f32; M];
@@ -29,81 +30,9 @@ fn narrow_all<const M: usize>(mut f: impl FnMut(usize) -> f64) -> [f32; M] {
     a
 }
 
-/// The arithmetic operator traits of a lane type from its four binary intrinsics (or
-/// closures over arrays); `-x` is `0 − x` as for the f64 lanes.
-macro_rules! ops {
-    ($t:ident, $add:expr, $sub:expr, $mul:expr, $div:expr) => {
-        impl Add for $t {
-            type Output = Self;
-            #[inline(always)]
-            fn add(self, o: Self) -> Self {
-                #[allow(unused_unsafe)]
-                unsafe {
-                    $t($add(self.0, o.0))
-                }
-            }
-        }
-        impl Sub for $t {
-            type Output = Self;
-            #[inline(always)]
-            fn sub(self, o: Self) -> Self {
-                #[allow(unused_unsafe)]
-                unsafe {
-                    $t($sub(self.0, o.0))
-                }
-            }
-        }
-        impl Mul for $t {
-            type Output = Self;
-            #[inline(always)]
-            fn mul(self, o: Self) -> Self {
-                #[allow(unused_unsafe)]
-                unsafe {
-                    $t($mul(self.0, o.0))
-                }
-            }
-        }
-        impl Div for $t {
-            type Output = Self;
-            #[inline(always)]
-            fn div(self, o: Self) -> Self {
-                #[allow(unused_unsafe)]
-                unsafe {
-                    $t($div(self.0, o.0))
-                }
-            }
-        }
-        impl Neg for $t {
-            type Output = Self;
-            #[inline(always)]
-            fn neg(self) -> Self {
-                <$t as Lanes>::ZERO - self
-            }
-        }
-        impl AddAssign for $t {
-            #[inline(always)]
-            fn add_assign(&mut self, o: Self) {
-                *self = *self + o;
-            }
-        }
-        impl SubAssign for $t {
-            #[inline(always)]
-            fn sub_assign(&mut self, o: Self) {
-                *self = *self - o;
-            }
-        }
-        impl MulAssign for $t {
-            #[inline(always)]
-            fn mul_assign(&mut self, o: Self) {
-                *self = *self * o;
-            }
-        }
-    };
-}
-
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{narrow, narrow_all, Lanes};
+    use super::{narrow, Lanes};
     use std::arch::x86_64::*;
     use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
 
@@ -124,237 +53,34 @@ mod x86 {
     // of every x86-64 CPU; F8 and F16 values are only made inside kernels that `dispatch!`
     // entered through a function compiled for AVX2 or AVX-512F after the CPU was found to
     // have it.
-    ops!(F4, _mm_add_ps, _mm_sub_ps, _mm_mul_ps, _mm_div_ps);
-    ops!(
+    lane_ops!(F4, _mm_add_ps, _mm_sub_ps, _mm_mul_ps, _mm_div_ps);
+    lane_ops!(
         F8,
         _mm256_add_ps,
         _mm256_sub_ps,
         _mm256_mul_ps,
         _mm256_div_ps
     );
-    ops!(
+    lane_ops!(
         F16,
         _mm512_add_ps,
         _mm512_sub_ps,
         _mm512_mul_ps,
         _mm512_div_ps
     );
-
-    impl Lanes for F4 {
-        const N: usize = 4;
-        const NARROW: bool = true;
-        #[inline(always)]
-        fn round(x: f64) -> f64 {
-            f64::from(narrow(x))
-        }
-        type Mask = __m128;
-        const ZERO: Self = F4(unsafe { std::mem::transmute::<[f32; 4], __m128>([0.0; 4]) });
-        const ONE: Self = F4(unsafe { std::mem::transmute::<[f32; 4], __m128>([1.0; 4]) });
-        #[inline(always)]
-        fn splat(x: f64) -> Self {
-            unsafe { F4(_mm_set1_ps(narrow(x))) }
-        }
-        #[inline(always)]
-        fn from_fn(f: impl FnMut(usize) -> f64) -> Self {
-            let a: [f32; 4] = narrow_all(f);
-            unsafe { F4(_mm_loadu_ps(a.as_ptr())) }
-        }
-        #[inline(always)]
-        fn lane(self, k: usize) -> f64 {
-            let mut a = [0.0f32; 4];
-            unsafe { _mm_storeu_ps(a.as_mut_ptr(), self.0) };
-            f64::from(a[k])
-        }
-        #[inline(always)]
-        fn sqrt(self) -> Self {
-            unsafe { F4(_mm_sqrt_ps(self.0)) }
-        }
-        #[inline(always)]
-        fn max(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm_cmpunord_ps(o.0, o.0);
-                Self::blend(nan, self, F4(_mm_max_ps(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm_cmpunord_ps(o.0, o.0);
-                Self::blend(nan, self, F4(_mm_min_ps(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> __m128 {
-            unsafe { _mm_cmpgt_ps(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> __m128 {
-            unsafe { _mm_cmplt_ps(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> __m128 {
-            unsafe { _mm_cmple_ps(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn blend(m: __m128, t: Self, f: Self) -> Self {
-            // SSE has no blendv: (m ∧ t) ∨ (¬m ∧ f), per lane for a 0/all-ones mask.
-            unsafe { F4(_mm_or_ps(_mm_and_ps(m, t.0), _mm_andnot_ps(m, f.0))) }
-        }
-        #[inline(always)]
-        fn any(m: __m128) -> bool {
-            unsafe { _mm_movemask_ps(m) != 0 }
-        }
-        #[inline(always)]
-        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __m128 {
-            let b = |x: bool| if x { f32::from_bits(u32::MAX) } else { 0.0 };
-            let a = [b(f(0)), b(f(1)), b(f(2)), b(f(3))];
-            unsafe { _mm_loadu_ps(a.as_ptr()) }
-        }
-    }
-
-    impl Lanes for F8 {
-        const N: usize = 8;
-        const NARROW: bool = true;
-        #[inline(always)]
-        fn round(x: f64) -> f64 {
-            f64::from(narrow(x))
-        }
-        type Mask = __m256;
-        const ZERO: Self = F8(unsafe { std::mem::transmute::<[f32; 8], __m256>([0.0; 8]) });
-        const ONE: Self = F8(unsafe { std::mem::transmute::<[f32; 8], __m256>([1.0; 8]) });
-        #[inline(always)]
-        fn splat(x: f64) -> Self {
-            unsafe { F8(_mm256_set1_ps(narrow(x))) }
-        }
-        #[inline(always)]
-        fn from_fn(f: impl FnMut(usize) -> f64) -> Self {
-            let a: [f32; 8] = narrow_all(f);
-            unsafe { F8(_mm256_loadu_ps(a.as_ptr())) }
-        }
-        #[inline(always)]
-        fn lane(self, k: usize) -> f64 {
-            let mut a = [0.0f32; 8];
-            unsafe { _mm256_storeu_ps(a.as_mut_ptr(), self.0) };
-            f64::from(a[k])
-        }
-        #[inline(always)]
-        fn sqrt(self) -> Self {
-            unsafe { F8(_mm256_sqrt_ps(self.0)) }
-        }
-        #[inline(always)]
-        fn max(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(o.0, o.0);
-                Self::blend(nan, self, F8(_mm256_max_ps(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(o.0, o.0);
-                Self::blend(nan, self, F8(_mm256_min_ps(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> __m256 {
-            unsafe { _mm256_cmp_ps::<_CMP_GT_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> __m256 {
-            unsafe { _mm256_cmp_ps::<_CMP_LT_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> __m256 {
-            unsafe { _mm256_cmp_ps::<_CMP_LE_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn blend(m: __m256, t: Self, f: Self) -> Self {
-            unsafe { F8(_mm256_blendv_ps(f.0, t.0, m)) }
-        }
-        #[inline(always)]
-        fn any(m: __m256) -> bool {
-            unsafe { _mm256_movemask_ps(m) != 0 }
-        }
-        #[inline(always)]
-        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __m256 {
-            let b = |x: bool| if x { f32::from_bits(u32::MAX) } else { 0.0 };
-            let mut a = [0.0f32; 8];
-            for (k, x) in a.iter_mut().enumerate() {
-                *x = b(f(k));
-            }
-            unsafe { _mm256_loadu_ps(a.as_ptr()) }
-        }
-    }
-
-    impl Lanes for F16 {
-        const N: usize = 16;
-        const NARROW: bool = true;
-        #[inline(always)]
-        fn round(x: f64) -> f64 {
-            f64::from(narrow(x))
-        }
-        type Mask = __mmask16;
-        const ZERO: Self = F16(unsafe { std::mem::transmute::<[f32; 16], __m512>([0.0; 16]) });
-        const ONE: Self = F16(unsafe { std::mem::transmute::<[f32; 16], __m512>([1.0; 16]) });
-        #[inline(always)]
-        fn splat(x: f64) -> Self {
-            unsafe { F16(_mm512_set1_ps(narrow(x))) }
-        }
-        #[inline(always)]
-        fn from_fn(f: impl FnMut(usize) -> f64) -> Self {
-            let a: [f32; 16] = narrow_all(f);
-            unsafe { F16(_mm512_loadu_ps(a.as_ptr())) }
-        }
-        #[inline(always)]
-        fn lane(self, k: usize) -> f64 {
-            let mut a = [0.0f32; 16];
-            unsafe { _mm512_storeu_ps(a.as_mut_ptr(), self.0) };
-            f64::from(a[k])
-        }
-        #[inline(always)]
-        fn sqrt(self) -> Self {
-            unsafe { F16(_mm512_sqrt_ps(self.0)) }
-        }
-        #[inline(always)]
-        fn max(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(o.0, o.0);
-                Self::blend(nan, self, F16(_mm512_max_ps(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe {
-                let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(o.0, o.0);
-                Self::blend(nan, self, F16(_mm512_min_ps(self.0, o.0)))
-            }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> __mmask16 {
-            unsafe { _mm512_cmp_ps_mask::<_CMP_GT_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> __mmask16 {
-            unsafe { _mm512_cmp_ps_mask::<_CMP_LT_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> __mmask16 {
-            unsafe { _mm512_cmp_ps_mask::<_CMP_LE_OQ>(self.0, o.0) }
-        }
-        #[inline(always)]
-        fn blend(m: __mmask16, t: Self, f: Self) -> Self {
-            // mask_blend(k, a, b) takes b where k is set.
-            unsafe { F16(_mm512_mask_blend_ps(m, f.0, t.0)) }
-        }
-        #[inline(always)]
-        fn any(m: __mmask16) -> bool {
-            m != 0
-        }
-        #[inline(always)]
-        fn mask_from(mut f: impl FnMut(usize) -> bool) -> __mmask16 {
-            (0..16).fold(0, |m, k| m | (u16::from(f(k)) << k))
-        }
-    }
+    #[rustfmt::skip]
+    x86_lanes!(sse F4, __m128, f32, 4, true, narrow, f32::from_bits(u32::MAX),
+        _mm_set1_ps, _mm_loadu_ps, _mm_storeu_ps, _mm_sqrt_ps, _mm_max_ps, _mm_min_ps,
+        _mm_cmpunord_ps, _mm_cmpgt_ps, _mm_cmplt_ps, _mm_cmple_ps, _mm_and_ps, _mm_andnot_ps,
+        _mm_or_ps, _mm_movemask_ps);
+    #[rustfmt::skip]
+    x86_lanes!(avx F8, __m256, f32, 8, true, narrow, f32::from_bits(u32::MAX),
+        _mm256_set1_ps, _mm256_loadu_ps, _mm256_storeu_ps, _mm256_sqrt_ps, _mm256_max_ps,
+        _mm256_min_ps, _mm256_cmp_ps, _mm256_blendv_ps, _mm256_movemask_ps);
+    #[rustfmt::skip]
+    x86_lanes!(avx512 F16, __m512, f32, 16, true, narrow, __mmask16, u16,
+        _mm512_set1_ps, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_sqrt_ps, _mm512_max_ps,
+        _mm512_min_ps, _mm512_cmp_ps_mask, _mm512_mask_blend_ps);
 }
 #[cfg(target_arch = "x86_64")]
 pub use x86::{F16, F4, F8};
@@ -372,7 +98,7 @@ mod portable {
     fn zip(a: [f32; 4], b: [f32; 4], f: impl Fn(f32, f32) -> f32) -> [f32; 4] {
         std::array::from_fn(|k| f(a[k], b[k]))
     }
-    ops!(
+    lane_ops!(
         F4,
         |a, b| zip(a, b, |x, y| x + y),
         |a, b| zip(a, b, |x, y| x - y),
