@@ -38,6 +38,11 @@ fn main() {
             _ => {}
         }
     }
+    if let Ok(d) = std::env::var("SIMDT") {
+        let d: f64 = d.parse().unwrap();
+        cfg.sim.sim_dt = d;
+        cfg.sim.ctrl_dt = d;
+    }
     let mut b = Batch::new(cfg, fleets, 1, Some(threads), AutoReset::NextStep).unwrap();
     let mut out = OwnedOutputs::new(b.num_fleets(), b.dims());
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0);

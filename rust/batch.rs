@@ -18,7 +18,7 @@ use crate::metrics::Metrics;
 use crate::outputs::{final_info_dim, Dims, FleetOut, Outputs, N_METRICS};
 use crate::params::{ActionMode, Config, DroneParams};
 use crate::planner::{self, LocalView, Planner, PlannerKind};
-use crate::stages::{self, Flight, Scratch, Shared};
+use crate::stages::{self, Flight, PackCache, Scratch, Shared};
 use crate::state::FleetState;
 
 pub use crate::state::Status;
@@ -98,9 +98,16 @@ pub struct Fleet {
     /// restored into another fleet keeps that fleet's index.
     pub index: u64,
     pub state: FleetState,
-    pub params: Vec<DroneParams>,
+    /// Derived from the state whenever it changes wholesale; private so that every change
+    /// takes a new `stamp`.
+    params: Vec<DroneParams>,
+    /// Identifies this derivation of `params` (`stages::next_stamp`).
+    stamp: u64,
     pub res: Results,
     scratch: Scratch,
+    /// The integrate stage's parameter packs of the group this fleet leads (see
+    /// `stages::PackCache`); any content gives the same results.
+    packs: PackCache,
 }
 
 impl Fleet {
@@ -110,8 +117,10 @@ impl Fleet {
             index,
             state: FleetState::new(n, seed, index),
             params: Vec::with_capacity(n),
+            stamp: 0,
             res: Results::new(n, sh.obs_dim()),
             scratch: Scratch::new(n, sh.layout.slots),
+            packs: PackCache::default(),
         };
         f.reset(sh);
         f
@@ -134,6 +143,7 @@ impl Fleet {
 
     fn start_episode(&mut self, sh: &Shared) {
         stages::reset_episode(sh, &mut self.state, &mut self.params);
+        self.stamp = stages::next_stamp();
         self.observe(sh);
     }
 
@@ -185,6 +195,7 @@ impl Fleet {
         Flight {
             drones: &mut st.drones,
             params: &self.params,
+            stamp: self.stamp,
             cmd: &st.cmd,
             world: &st.world,
         }
@@ -422,6 +433,8 @@ pub fn step_group(sh: &Shared, fleets: &mut [Fleet], actions: &[&[f32]], mode: A
     for (k, fl) in fleets.iter_mut().enumerate() {
         go[k] = fl.step_begin(sh, actions[k], mode);
     }
+    // The group's leader keeps its parameter packs from one step to the next.
+    let mut packs = std::mem::take(&mut fleets[0].packs);
     {
         let len = fleets.len();
         let mut it = fleets.iter_mut().enumerate();
@@ -429,8 +442,9 @@ pub fn step_group(sh: &Shared, fleets: &mut [Fleet], actions: &[&[f32]], mode: A
             let (k, fl) = it.next()?;
             go[k].then(|| fl.flight())
         });
-        stages::integrate(sh, &mut flights[..len]);
+        stages::integrate(sh, &mut flights[..len], &mut packs);
     }
+    fleets[0].packs = packs;
     for (k, fl) in fleets.iter_mut().enumerate() {
         if go[k] {
             fl.step_end(sh, mode);
@@ -991,6 +1005,7 @@ impl Batch {
         f.state
             .drones
             .params_into(&sh.cfg, &sh.airframe, &mut f.params);
+        f.stamp = stages::next_stamp();
     }
 
     /// Restore every fleet from [`Batch::get_state`] bytes and rewrite the outputs.
@@ -1028,6 +1043,7 @@ mod tests {
     use super::*;
     use crate::outputs::OwnedOutputs;
     use crate::rng::{self, Rng, Stream};
+    use crate::simd::Precision;
     use rand::RngExt;
 
     fn batch(name: &str, n: usize, e: usize, threads: usize) -> (Batch, OwnedOutputs) {
@@ -1076,6 +1092,36 @@ mod tests {
         b.set_state(&snap, &mut out.view()).unwrap();
         let mut r = rng_at_snap.clone();
         assert_eq!(run(&mut b, &mut out, 250, &mut r), first);
+    }
+
+    #[test]
+    fn the_parameter_packs_kept_between_steps_change_no_result() {
+        // Episodes of 4.5 s with a member failing at 3 s (its lane moves the others along) and
+        // parameters randomised per episode; 7 fleets of 3, so the last group is short.
+        let mut cfg = crate::scenario::config("member_failure", 3).unwrap();
+        cfg.sim.episode_time = 4.5;
+        cfg.randomize.mass = 0.2;
+        cfg.randomize.inertia = 0.2;
+        cfg.randomize.thrust = 0.1;
+        for precision in [Precision::F32, Precision::F64] {
+            cfg.sim.precision = precision;
+            let trace = |fresh_packs: bool| {
+                let mut b = Batch::new(cfg.clone(), 7, 3, Some(1), AutoReset::SameStep).unwrap();
+                let mut out = OwnedOutputs::new(7, b.dims());
+                let mut rng = rng::stream(9, 0, 0, Stream::Action);
+                let mut trace = Vec::new();
+                for _ in 0..130 {
+                    if fresh_packs {
+                        b.fleets
+                            .iter_mut()
+                            .for_each(|f| f.packs = PackCache::default());
+                    }
+                    trace.extend(run(&mut b, &mut out, 1, &mut rng));
+                }
+                trace
+            };
+            assert_eq!(trace(false), trace(true), "{precision:?}");
+        }
     }
 
     #[test]

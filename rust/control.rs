@@ -7,7 +7,7 @@
 
 use nalgebra::{Quaternion, Vector3, Vector4};
 
-use crate::dynamics::{lanes_of, Pack, PackPoint, PackWrench, RigidState, Wrench};
+use crate::dynamics::{value_rows, Pack, PackPoint, PackWrench, RigidState, Wrench};
 use crate::params::{DroneParams, Gains, G};
 use crate::simd::{array, Lanes, X2};
 
@@ -31,33 +31,60 @@ pub struct PackCtrl<V> {
     pub heading: [V; 2],
 }
 
+/// How many values per drone a [`PackCtrl`] holds.
+pub const CTRL_VALUES: usize = 19;
+
 impl<V: Lanes> PackCtrl<V> {
+    /// One drone's values, in the order [`PackCtrl::from_values`] reads them.
+    #[inline(always)]
+    pub fn values(d: &DroneParams) -> [f64; CTRL_VALUES] {
+        [
+            d.mass,
+            d.thrust_max,
+            d.tan_tilt,
+            d.motor_max,
+            d.k_att.x,
+            d.k_att.y,
+            d.k_att.z,
+            d.k_rate.x,
+            d.k_rate.y,
+            d.k_rate.z,
+            d.inertia.x,
+            d.inertia.y,
+            d.inertia.z,
+            0.25 / d.unmix_arm,
+            d.unmix_arm,
+            0.25 / d.unmix_yaw,
+            d.unmix_yaw,
+            d.heading_half[0],
+            d.heading_half[1],
+        ]
+    }
+
+    /// The pack whose value r is `row(r)` (in the order of [`PackCtrl::values`]).
+    #[inline(always)]
+    pub fn from_values(row: impl Fn(usize) -> V) -> Self {
+        Self {
+            mass: row(0),
+            thrust_max: row(1),
+            tan_tilt: row(2),
+            motor_max: row(3),
+            k_att: [row(4), row(5), row(6)],
+            k_rate: [row(7), row(8), row(9)],
+            inertia: [row(10), row(11), row(12)],
+            arm: row(13),
+            unmix_arm: row(14),
+            yaw: row(15),
+            unmix_yaw: row(16),
+            heading: [row(17), row(18)],
+        }
+    }
+
+    /// Pack up to `V::N` drones' parameters (missing lanes repeat the first).
     #[inline(always)]
     pub fn gather(dp: &[&DroneParams]) -> Self {
-        // A macro, not a closure over `&dyn Fn`: a dynamic call per lane would not inline.
-        macro_rules! l {
-            ($f:expr) => {
-                lanes_of(dp, $f)
-            };
-        }
-        Self {
-            mass: l!(|d| d.mass),
-            thrust_max: l!(|d| d.thrust_max),
-            tan_tilt: l!(|d| d.tan_tilt),
-            motor_max: l!(|d| d.motor_max),
-            k_att: [l!(|d| d.k_att.x), l!(|d| d.k_att.y), l!(|d| d.k_att.z)],
-            k_rate: [l!(|d| d.k_rate.x), l!(|d| d.k_rate.y), l!(|d| d.k_rate.z)],
-            inertia: [
-                l!(|d| d.inertia.x),
-                l!(|d| d.inertia.y),
-                l!(|d| d.inertia.z),
-            ],
-            arm: l!(|d| 0.25 / d.unmix_arm),
-            unmix_arm: l!(|d| d.unmix_arm),
-            yaw: l!(|d| 0.25 / d.unmix_yaw),
-            unmix_yaw: l!(|d| d.unmix_yaw),
-            heading: [l!(|d| d.heading_half[0]), l!(|d| d.heading_half[1])],
-        }
+        let rows = value_rows(dp, Self::values);
+        Self::from_values(|r| V::from_row(&rows[r]))
     }
 }
 

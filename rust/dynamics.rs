@@ -97,6 +97,19 @@ impl RigidState {
     }
 }
 
+impl RigidState {
+    /// The inverse of [`RigidState::flat`].
+    #[inline(always)]
+    pub fn from_flat(f: &[f64; 13]) -> Self {
+        Self {
+            p: Vector3::new(f[0], f[1], f[2]),
+            v: Vector3::new(f[3], f[4], f[5]),
+            q: Quaternion::new(f[6], f[7], f[8], f[9]),
+            w: Vector3::new(f[10], f[11], f[12]),
+        }
+    }
+}
+
 impl<V: Lanes> Pack<V> {
     /// Pack up to `V::N` states; missing lanes repeat the first state, so every lane holds
     /// finite, well-conditioned numbers.
@@ -116,6 +129,45 @@ impl<V: Lanes> Pack<V> {
     pub fn from_flat(flat: &[[f64; 13]]) -> Self {
         let (x, lo) = split_pairs(|k, i| flat[k][i]);
         Self { x, lo }
+    }
+
+    /// Pack states given transposed, component i of lane k at `rows[i][k]`: the same pack as
+    /// [`Pack::from_flat`], with each lane vector converted from one contiguous row.
+    #[inline(always)]
+    pub fn from_rows(rows: &[[f64; MAX_LANES]; 13]) -> Self {
+        let (x, lo) = split_rows(rows);
+        Self { x, lo }
+    }
+
+    /// Every lane's state, transposed: `rows()[i][k]` is component i of [`Pack::lane`]`(k)`
+    /// (the same sums and the same f64 renormalisation, computed a row at a time).
+    #[inline(always)]
+    pub fn rows(&self) -> [[f64; MAX_LANES]; 13] {
+        let mut r = [[0.0; MAX_LANES]; 13];
+        for (i, row) in r.iter_mut().enumerate() {
+            let x = self.x[i].lanes();
+            if V::NARROW {
+                let lo = self.lo[i].lanes();
+                for k in 0..V::N {
+                    row[k] = x[k] + lo[k];
+                }
+            } else {
+                *row = x;
+            }
+        }
+        if V::NARROW {
+            let mut inv = [0.0; MAX_LANES];
+            for (k, v) in inv.iter_mut().enumerate().take(V::N) {
+                let (w, x, y, z) = (r[6][k], r[7][k], r[8][k], r[9][k]);
+                *v = 1.0 / (w * w + x * x + y * y + z * z).sqrt();
+            }
+            for row in &mut r[6..10] {
+                for (q, v) in row.iter_mut().zip(inv).take(V::N) {
+                    *q *= v;
+                }
+            }
+        }
+        r
     }
 
     /// The state in lane `k`. With narrow lanes the f64 sum of each pair, and the quaternion
@@ -160,13 +212,42 @@ impl<V: Lanes> PackPoint<V> {
     /// Lane k holds `f(k)`.
     #[inline(always)]
     pub fn from_fn(mut f: impl FnMut(usize) -> Vector3<f64>) -> Self {
-        let mut pts = [Vector3::zeros(); MAX_LANES];
-        for (k, p) in pts.iter_mut().enumerate().take(V::N) {
-            *p = f(k);
+        let mut rows = [[0.0; MAX_LANES]; 3];
+        for k in 0..V::N {
+            let p = f(k);
+            for (c, row) in rows.iter_mut().enumerate() {
+                row[k] = p[c];
+            }
         }
-        let (x, lo) = split_pairs(|k, c| pts[k][c]);
+        Self::from_rows(&rows)
+    }
+
+    /// Points given transposed, coordinate c of lane k at `rows[c][k]`.
+    #[inline(always)]
+    pub fn from_rows(rows: &[[f64; MAX_LANES]; 3]) -> Self {
+        let (x, lo) = split_rows(rows);
         Self { x, lo }
     }
+}
+
+/// [`split_pairs`] of transposed values, value i of lane k at `rows[i][k]`: each row is
+/// contiguous, so its conversion is a few vector instructions rather than a loop of scalar
+/// ones. The same pairs (the same roundings and the same exact remainders).
+#[inline(always)]
+fn split_rows<V: Lanes, const M: usize>(rows: &[[f64; MAX_LANES]; M]) -> ([V; M], [V; M]) {
+    let x = array(|i| V::from_row(&rows[i]));
+    let lo = if V::NARROW {
+        array(|i| {
+            let mut r = [0.0; MAX_LANES];
+            for (d, &v) in r.iter_mut().zip(&rows[i]).take(V::N) {
+                *d = v - V::round(v);
+            }
+            V::from_row(&r)
+        })
+    } else {
+        [V::ZERO; M]
+    };
+    (x, lo)
 }
 
 /// `M` lane vectors of the values `at(lane, i)` and, with narrow lanes, of what rounding each
@@ -200,13 +281,6 @@ impl<V: Lanes> Pack<V> {
     }
 }
 
-/// Gather one f64 field of up to `V::N` items into a lane vector (missing lanes repeat the
-/// first item).
-#[inline(always)]
-pub fn lanes_of<V: Lanes, T>(items: &[T], f: impl Fn(&T) -> f64) -> V {
-    V::from_fn(|k| f(items.get(k).unwrap_or(&items[0])))
-}
-
 /// A pack's wrench (one per lane).
 #[derive(Debug, Clone, Copy)]
 pub struct PackWrench<V> {
@@ -224,30 +298,61 @@ pub struct PackParams<V> {
     pub euler: [V; 3],
 }
 
+/// How many values per drone a [`PackParams`] holds.
+pub const DYN_VALUES: usize = 10;
+
 impl<V: Lanes> PackParams<V> {
+    /// One drone's values, in the order [`PackParams::from_values`] reads them.
     #[inline(always)]
-    pub fn gather(dp: &[&DroneParams]) -> Self {
-        // A macro, not a closure over `&dyn Fn`: a dynamic call per lane would not inline.
-        macro_rules! l {
-            ($f:expr) => {
-                lanes_of(dp, $f)
-            };
-        }
+    pub fn values(d: &DroneParams) -> [f64; DYN_VALUES] {
+        [
+            d.inv_mass,
+            d.drag.x,
+            d.drag.y,
+            d.drag.z,
+            d.inv_inertia.x,
+            d.inv_inertia.y,
+            d.inv_inertia.z,
+            (d.inertia.y - d.inertia.z) * d.inv_inertia.x,
+            (d.inertia.z - d.inertia.x) * d.inv_inertia.y,
+            (d.inertia.x - d.inertia.y) * d.inv_inertia.z,
+        ]
+    }
+
+    /// The pack whose value r is `row(r)` (in the order of [`PackParams::values`]).
+    #[inline(always)]
+    pub fn from_values(row: impl Fn(usize) -> V) -> Self {
         Self {
-            inv_mass: l!(|d| d.inv_mass),
-            drag: [l!(|d| d.drag.x), l!(|d| d.drag.y), l!(|d| d.drag.z)],
-            inv_inertia: [
-                l!(|d| d.inv_inertia.x),
-                l!(|d| d.inv_inertia.y),
-                l!(|d| d.inv_inertia.z),
-            ],
-            euler: [
-                l!(|d| (d.inertia.y - d.inertia.z) * d.inv_inertia.x),
-                l!(|d| (d.inertia.z - d.inertia.x) * d.inv_inertia.y),
-                l!(|d| (d.inertia.x - d.inertia.y) * d.inv_inertia.z),
-            ],
+            inv_mass: row(0),
+            drag: [row(1), row(2), row(3)],
+            inv_inertia: [row(4), row(5), row(6)],
+            euler: [row(7), row(8), row(9)],
         }
     }
+
+    /// Pack up to `V::N` drones' parameters (missing lanes repeat the first).
+    #[inline(always)]
+    pub fn gather(dp: &[&DroneParams]) -> Self {
+        let rows = value_rows(dp, Self::values);
+        Self::from_values(|r| V::from_row(&rows[r]))
+    }
+}
+
+/// `f` of up to `V::N` items, transposed: value r of lane k at `[r][k]` (missing lanes repeat
+/// the first item).
+#[inline(always)]
+pub fn value_rows<T, const M: usize>(
+    items: &[&T],
+    f: impl Fn(&T) -> [f64; M],
+) -> [[f64; MAX_LANES]; M] {
+    let mut rows = [[0.0; MAX_LANES]; M];
+    for k in 0..MAX_LANES {
+        let v = f(items.get(k).unwrap_or(&items[0]));
+        for (row, x) in rows.iter_mut().zip(v) {
+            row[k] = x;
+        }
+    }
+    rows
 }
 
 /// Everything in eq. 19 that is constant over one step, folded once per step.

@@ -55,6 +55,22 @@ pub trait Lanes:
     fn from_fn(f: impl FnMut(usize) -> f64) -> Self;
     /// The value of lane k (k < N).
     fn lane(self, k: usize) -> f64;
+    /// Every lane's value (the first N; the rest zero): one store for a whole pack's lanes,
+    /// where N calls of [`Lanes::lane`] may store the vector N times.
+    #[inline(always)]
+    fn lanes(self) -> [f64; MAX_LANES] {
+        let mut a = [0.0; MAX_LANES];
+        for (k, x) in a.iter_mut().enumerate().take(Self::N) {
+            *x = self.lane(k);
+        }
+        a
+    }
+    /// Lane k holds `row[k]` (k < N): [`Lanes::from_fn`] on a contiguous row, which converts in
+    /// a few vector instructions.
+    #[inline(always)]
+    fn from_row(row: &[f64; MAX_LANES]) -> Self {
+        Self::from_fn(|k| row[k])
+    }
     #[must_use]
     fn sqrt(self) -> Self;
     /// Lane-wise maximum; where `o` is NaN, `self`; where `self` is NaN, `o`; of two equal
@@ -371,6 +387,17 @@ macro_rules! x86_lanes {
             let mut a = [<$e>::default(); $n];
             unsafe { $storeu(a.as_mut_ptr(), self.0) };
             f64::from(a[k])
+        }
+        #[inline(always)]
+        #[allow(clippy::useless_conversion)]
+        fn lanes(self) -> [f64; $crate::simd::MAX_LANES] {
+            let mut a = [<$e>::default(); $n];
+            unsafe { $storeu(a.as_mut_ptr(), self.0) };
+            let mut out = [0.0; $crate::simd::MAX_LANES];
+            for (o, x) in out.iter_mut().zip(a) {
+                *o = f64::from(x);
+            }
+            out
         }
         #[inline(always)]
         fn sqrt(self) -> Self {

@@ -11,8 +11,8 @@
 use nalgebra::{Vector3, Vector4};
 use rand::RngExt;
 
-use crate::control::{self, PackCtrl};
-use crate::dynamics::{self, Pack, PackParams, PackPoint, RigidState};
+use crate::control::{self, PackCtrl, CTRL_VALUES};
+use crate::dynamics::{self, Pack, PackParams, PackPoint, RigidState, DYN_VALUES};
 use crate::error::Result;
 use crate::metrics::{self, Metrics};
 use crate::neighbours::{Grid, GRID_MIN, SCAN};
@@ -315,6 +315,8 @@ pub fn disturb(
 pub struct Flight<'a> {
     pub drones: &'a mut Drones,
     pub params: &'a [DroneParams],
+    /// Changes whenever `params` are derived anew ([`next_stamp`]).
+    pub stamp: u64,
     pub cmd: &'a Commands,
     pub world: &'a World,
 }
@@ -325,8 +327,10 @@ pub struct Flight<'a> {
 /// SIMD lane of the run-time level (`crate::simd`), drones of different fleets sharing a pack.
 /// Lanes never mix, so what a drone does depends neither on its pack-mates, nor on how fleets
 /// are grouped, nor on the level.
-pub fn integrate(sh: &Shared, fleets: &mut [Option<Flight<'_>>]) {
-    crate::simd::dispatch!(sh.cfg.sim.precision; integrate_packs(sh: &Shared, fleets: &mut [Option<Flight<'_>>]));
+/// `cache` keeps the packs' parameters from one call to the next (see [`PackCache`]); any
+/// cache gives the same results.
+pub fn integrate(sh: &Shared, fleets: &mut [Option<Flight<'_>>], cache: &mut PackCache) {
+    crate::simd::dispatch!(sh.cfg.sim.precision; integrate_packs(sh: &Shared, fleets: &mut [Option<Flight<'_>>], cache: &mut PackCache));
     for f in fleets.iter_mut().flatten() {
         fall(f.drones, sh.cfg.sim.plan_dt);
     }
@@ -360,10 +364,79 @@ impl Cursor {
     }
 }
 
+/// How many values per drone the packs' parameters hold.
+const PARAM_VALUES: usize = DYN_VALUES + CTRL_VALUES;
+
+/// The parameters of the packs of the last [`integrate`] call, transposed (value r of lane k
+/// of pack p at `rows[(p·R + r)·N + k]`), each lane keyed by its drone's fleet stamp and index.
+/// Within an episode the same drones fill the same packs step after step, so their
+/// parameters are read back in a few vector loads instead of gathered field by field per lane
+/// (a tenth of the stage at 16 lanes). A key that differs (a fleet reset, a drone that
+/// stopped flying and moved the others along) regathers that pack.
+#[derive(Debug, Clone, Default)]
+pub struct PackCache {
+    lanes: usize,
+    keys: Vec<(u64, usize)>,
+    rows: Vec<f64>,
+}
+
+impl PackCache {
+    /// Pack `p`'s parameters for lanes keyed `key` (`V::N` of them) with parameters `dps`.
+    #[inline(always)]
+    fn params<V: Lanes>(
+        &mut self,
+        p: usize,
+        key: &[(u64, usize)],
+        dps: &[&DroneParams],
+    ) -> (PackParams<V>, PackCtrl<V>) {
+        let n = V::N;
+        if self.lanes != n {
+            *self = Self {
+                lanes: n,
+                ..Self::default()
+            };
+        }
+        let (ko, ro) = (p * n, p * n * PARAM_VALUES);
+        if self.keys.len() < ko + n {
+            // Never a fleet stamp (`next_stamp` counts up from 0).
+            self.keys.resize(ko + n, (u64::MAX, 0));
+            self.rows.resize(ro + n * PARAM_VALUES, 0.0);
+        }
+        let rows = &mut self.rows[ro..ro + n * PARAM_VALUES];
+        if self.keys[ko..ko + n] != key[..n] {
+            for (k, d) in dps[..n].iter().enumerate() {
+                let values = PackParams::<V>::values(d)
+                    .into_iter()
+                    .chain(PackCtrl::<V>::values(d));
+                for (r, x) in values.enumerate() {
+                    rows[r * n + k] = x;
+                }
+            }
+            self.keys[ko..ko + n].copy_from_slice(&key[..n]);
+        }
+        let row = |r: usize| V::from_fn(|k| rows[r * n + k]);
+        (
+            PackParams::from_values(row),
+            PackCtrl::from_values(|r| row(DYN_VALUES + r)),
+        )
+    }
+}
+
+/// A fresh stamp for a fleet whose drones' parameters were (re)derived: what [`PackCache`]
+/// keys on. Unique in the process, so no two parameter sets share one.
+pub fn next_stamp() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+}
+
 #[inline(always)]
-fn integrate_packs<V: Lanes>(sh: &Shared, fleets: &mut [Option<Flight<'_>>]) {
+fn integrate_packs<V: Lanes>(
+    sh: &Shared,
+    fleets: &mut [Option<Flight<'_>>],
+    cache: &mut PackCache,
+) {
     let mut cursor = Cursor { j: 0, i: 0 };
-    loop {
+    for p in 0.. {
         let mut lanes = [(0, 0); MAX_LANES];
         let mut len = 0;
         while len < V::N {
@@ -378,7 +451,9 @@ fn integrate_packs<V: Lanes>(sh: &Shared, fleets: &mut [Option<Flight<'_>>]) {
         if len == 0 {
             return;
         }
-        integrate_pack::<V>(sh, fleets, &lanes[..len]);
+        integrate_pack::<V>(sh, fleets, &lanes[..len], |key, dps| {
+            cache.params(p, key, dps)
+        });
     }
 }
 
@@ -388,6 +463,7 @@ fn integrate_pack<V: Lanes>(
     sh: &Shared,
     fleets: &mut [Option<Flight<'_>>],
     lanes: &[(usize, usize)],
+    params: impl FnOnce(&[(u64, usize)], &[&DroneParams]) -> (PackParams<V>, PackCtrl<V>),
 ) {
     let cfg = &sh.cfg;
     let t = &sh.timing;
@@ -403,38 +479,57 @@ fn integrate_pack<V: Lanes>(
     let rates_mode = cfg.sim.action_mode == ActionMode::ThrustRates;
     let len = lanes.len();
     let (pp, pc, mut pack, p_d, f_ext, wind, rate_mask, any_rates, thrust_cmd, w_d, mut motors);
-    let states: [RigidState; MAX_LANES];
     {
-        // Missing lanes repeat the first drone; their results are never read.
+        // Missing lanes repeat the last drone; their results are never read.
         let at = |k: usize| lanes[k.min(len - 1)];
         let fl = |k: usize| fleets[at(k).0].as_ref().expect("a cursor lane");
-        let dr = |k: usize| at(k).1;
-        // Plain loops over the pack's lanes, not `std::array::from_fn`, which is not always
-        // inlined into the level's kernel.
-        let mut st = [fl(0).drones.rigid[dr(0)]; MAX_LANES];
-        let mut dps: [&DroneParams; MAX_LANES] = [&fl(0).params[dr(0)]; MAX_LANES];
-        let mut flat = [[0.0; 13]; MAX_LANES];
+        // One pass over the pack's drones into transposed rows (value c of lane k at
+        // `row[c][k]`): each lane vector is then one contiguous row, converted to the lanes'
+        // precision in a few vector instructions. Plain loops, not `std::array::from_fn`,
+        // which is not always inlined into the level's kernel.
+        let mut state = [[0.0; MAX_LANES]; 13];
+        let mut reference = [[0.0; MAX_LANES]; 3];
+        let mut force = [[0.0; MAX_LANES]; 3];
+        let mut air = [[0.0; MAX_LANES]; 3];
+        let mut rates = [[0.0; MAX_LANES]; 3];
+        let mut thrust = [0.0; MAX_LANES];
+        let mut motor = [[0.0; MAX_LANES]; 4];
+        let mut rate_lanes = [false; MAX_LANES];
+        let mut dps: [&DroneParams; MAX_LANES] = [&fl(0).params[at(0).1]; MAX_LANES];
+        let mut key = [(0, 0); MAX_LANES];
         for k in 0..V::N {
-            st[k] = fl(k).drones.rigid[dr(k)];
-            dps[k] = &fl(k).params[dr(k)];
-            flat[k] = st[k].flat();
+            let (f, i) = (fl(k), at(k).1);
+            let dp = &f.params[i];
+            dps[k] = dp;
+            key[k] = (f.stamp, i);
+            for (row, x) in state.iter_mut().zip(f.drones.rigid[i].flat()) {
+                row[k] = x;
+            }
+            let (rate_thrust, rate_w) = f.cmd.rate_cmd[i];
+            for c in 0..3 {
+                reference[c][k] = f.cmd.reference[i][c];
+                force[c][k] = f.world.gusts[i].accel[c] * dp.mass;
+                air[c][k] = f.world.wind[c];
+                rates[c][k] = rate_w[c];
+            }
+            thrust[k] = rate_thrust;
+            for (row, x) in motor.iter_mut().zip(f.drones.motors[i].iter()) {
+                row[k] = *x;
+            }
+            // Lanes on body-rate commands (active drones in the thrust_rates mode); a failing
+            // drone lands under the position controller whatever the mode.
+            rate_lanes[k] = rates_mode && f.drones.status[i] == Status::Active;
         }
-        states = st;
-        pp = PackParams::<V>::gather(&dps[..V::N]);
-        pc = PackCtrl::<V>::gather(&dps[..V::N]);
-        pack = Pack::<V>::from_flat(&flat);
-        p_d = PackPoint::<V>::from_fn(|k| fl(k).cmd.reference[dr(k)]);
-        f_ext =
-            array(|c| V::from_fn(|k| fl(k).world.gusts[dr(k)].accel[c] * fl(k).params[dr(k)].mass));
-        wind = array(|c| V::from_fn(|k| fl(k).world.wind[c]));
-        // Lanes on body-rate commands (active drones in the thrust_rates mode); a failing drone
-        // lands under the position controller whatever the mode.
-        let rate_lane = |k: usize| rates_mode && fl(k).drones.status[dr(k)] == Status::Active;
-        any_rates = (0..len).any(rate_lane);
-        rate_mask = V::mask_from(rate_lane);
-        thrust_cmd = V::from_fn(|k| fl(k).cmd.rate_cmd[dr(k)].0);
-        w_d = array(|c| V::from_fn(|k| fl(k).cmd.rate_cmd[dr(k)].1[c]));
-        motors = array(|m| V::from_fn(|k| fl(k).drones.motors[dr(k)][m]));
+        (pp, pc) = params(&key[..V::N], &dps[..V::N]);
+        pack = Pack::<V>::from_rows(&state);
+        p_d = PackPoint::<V>::from_rows(&reference);
+        f_ext = array(|c| V::from_row(&force[c]));
+        wind = array(|c| V::from_row(&air[c]));
+        any_rates = rate_lanes[..len].iter().any(|&r| r);
+        rate_mask = V::mask_from(|k| rate_lanes[k]);
+        thrust_cmd = V::from_row(&thrust);
+        w_d = array(|c| V::from_row(&rates[c]));
+        motors = array(|m| V::from_row(&motor[m]));
     }
     let mut mcmd = motors;
     let mut u = control::applied_wrench_pack(&motors, &pc);
@@ -479,6 +574,9 @@ fn integrate_pack<V: Lanes>(
             }
         }
     }
+    // Read back transposed, a row per component (one store per lane vector).
+    let rows = pack.rows();
+    let motor_rows: [[f64; MAX_LANES]; 4] = std::array::from_fn(|m| motors[m].lanes());
     for (k, &(j, i)) in lanes.iter().enumerate() {
         let drones = &mut *fleets[j].as_mut().expect("a cursor lane").drones;
         match contact[k] {
@@ -495,16 +593,17 @@ fn integrate_pack<V: Lanes>(
                 drones.motors[i] = Vector4::zeros();
             }
             None => {
-                let s = pack.lane(k);
-                let m = Vector4::from_fn(|m, _| motors[m].lane(k));
+                let s = RigidState::from_flat(&std::array::from_fn(|c| rows[c][k]));
+                let m = Vector4::from_fn(|m, _| motor_rows[m][k]);
                 if finite_state(&s) && m.iter().all(|x| x.is_finite()) {
                     drones.rigid[i] = s;
                     drones.motors[i] = m;
                 } else {
                     // Quarantine: a state that overflowed (an extreme gust, say) must
                     // never reach an observation. The drone crashes where it was at the
-                    // start of the step, motors off, and falls from there.
-                    let mut s = states[k];
+                    // start of the step (its state is written only here), motors off, and
+                    // falls from there.
+                    let mut s = drones.rigid[i];
                     s.v = Vector3::zeros();
                     s.w = Vector3::zeros();
                     drones.rigid[i] = s;
@@ -917,9 +1016,11 @@ mod tests {
             &mut [Some(Flight {
                 drones,
                 params,
+                stamp: next_stamp(),
                 cmd,
                 world,
             })],
+            &mut PackCache::default(),
         );
     }
 
