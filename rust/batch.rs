@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::metrics::Metrics;
-use crate::outputs::{final_info_dim, Dims, FleetOut, Outputs, N_METRICS};
+use crate::outputs::{final_info_dim, Dims, Outputs, N_METRICS};
 use crate::params::{ActionMode, Config, DroneParams};
 use crate::planner::{self, LocalView, Planner, PlannerKind};
 use crate::stages::{self, Flight, PackCache, Scratch, Shared};
@@ -265,31 +265,41 @@ impl Fleet {
         }
     }
 
-    fn emit(&self, out: &mut FleetOut<'_>, with_final: bool) {
-        let (st, r) = (&self.state, &self.res);
-        out.obs.copy_from_slice(&r.obs);
-        if let Some(dst) = out.tap.as_deref_mut() {
-            dst.copy_from_slice(&r.obs);
+    /// Write this fleet's results into fleet k's share of `out` (a group's outputs, their
+    /// lengths checked by [`Outputs::check`]).
+    fn emit(&self, out: &mut Outputs<'_>, k: usize, d: Dims, with_final: bool) {
+        /// Fleet k's share of a buffer of `len` values per fleet.
+        #[inline(always)]
+        fn share<T>(buf: &mut [T], k: usize, len: usize) -> &mut [T] {
+            &mut buf[k * len..(k + 1) * len]
         }
-        out.reward.copy_from_slice(&r.reward);
-        out.terminated.copy_from_slice(&r.terminated);
-        out.truncated.copy_from_slice(&r.truncated);
-        for (i, s) in st.drones.rigid.iter().enumerate() {
-            out.position[3 * i..3 * i + 3].copy_from_slice(s.p.as_slice());
-            out.velocity[3 * i..3 * i + 3].copy_from_slice(s.v.as_slice());
-            out.alive[i] = st.drones.status[i] == Status::Active;
-            out.status[i] = st.drones.status[i] as u8;
+        let (st, r, n) = (&self.state, &self.res, d.n);
+        share(out.obs, k, n * d.o).copy_from_slice(&r.obs);
+        if let Some(tap) = out.tap.as_mut() {
+            tap.row_of(k).copy_from_slice(&r.obs);
         }
-        out.target_position
-            .copy_from_slice(st.world.target.position.as_slice());
-        out.cost.copy_from_slice(&r.cost);
-        out.dead_band.copy_from_slice(&r.dead_band);
-        out.metrics.copy_from_slice(&r.metrics.as_array());
-        out.time[0] = st.clock.time;
-        out.done[0] = st.clock.done;
+        share(out.reward, k, n).copy_from_slice(&r.reward);
+        share(out.terminated, k, n).copy_from_slice(&r.terminated);
+        share(out.truncated, k, n).copy_from_slice(&r.truncated);
+        let position = share(out.position, k, 3 * n);
+        let velocity = share(out.velocity, k, 3 * n);
+        let alive = share(out.alive, k, n);
+        let status = share(out.status, k, n);
+        for (i, (s, st)) in st.drones.rigid.iter().zip(&st.drones.status).enumerate() {
+            position[3 * i..3 * i + 3].copy_from_slice(s.p.as_slice());
+            velocity[3 * i..3 * i + 3].copy_from_slice(s.v.as_slice());
+            alive[i] = *st == Status::Active;
+            status[i] = *st as u8;
+        }
+        share(out.target_position, k, 3).copy_from_slice(st.world.target.position.as_slice());
+        share(out.cost, k, n).copy_from_slice(&r.cost);
+        share(out.dead_band, k, n).copy_from_slice(&r.dead_band);
+        share(out.metrics, k, N_METRICS).copy_from_slice(&r.metrics.as_array());
+        out.time[k] = st.clock.time;
+        out.done[k] = st.clock.done;
         if with_final {
-            out.final_obs.copy_from_slice(&r.final_obs);
-            out.final_info.copy_from_slice(&r.final_info);
+            share(out.final_obs, k, n * d.o).copy_from_slice(&r.final_obs);
+            share(out.final_info, k, d.f).copy_from_slice(&r.final_info);
         }
     }
 }
@@ -613,11 +623,12 @@ impl Batch {
     /// stopped (the fleets before the stop have run).
     fn for_each<G>(&mut self, out: &mut Outputs<'_>, chunk: usize, f: G) -> Result<()>
     where
-        G: Fn(&Shared, &mut Fleet, &mut FleetOut<'_>) + Sync,
+        G: Fn(&Shared, &mut Fleet, &mut Outputs<'_>, usize, Dims) + Sync,
     {
+        let d = self.dims();
         self.for_groups(out, chunk, 1, |sh, fleets, outs| {
-            for (fl, o) in fleets.iter_mut().zip(outs.iter_mut()) {
-                f(sh, fl, o);
+            for (k, fl) in fleets.iter_mut().enumerate() {
+                f(sh, fl, outs, k, d);
             }
         })
     }
@@ -631,7 +642,7 @@ impl Batch {
         f: G,
     ) -> Result<()>
     where
-        G: Fn(&Shared, &mut [Fleet], &mut [FleetOut<'_>]) + Sync,
+        G: Fn(&Shared, &mut [Fleet], &mut Outputs<'_>) + Sync,
     {
         let e = self.fleets.len();
         let d = self.dims();
@@ -641,10 +652,7 @@ impl Batch {
         // Whole groups per chunk, so a group is never split by an interruption check.
         let chunk = chunk.max(group).div_ceil(group).saturating_mul(group);
         let mut group_outs = out.split_groups(group, e, d);
-        let run = |fl: &mut [Fleet], go: &mut Outputs<'_>| {
-            let mut outs = go.split(fl.len(), d);
-            f(sh, fl, &mut outs);
-        };
+        let run = |fl: &mut [Fleet], go: &mut Outputs<'_>| f(sh, fl, go);
         for (k, (fleets, gouts)) in self
             .fleets
             .chunks_mut(chunk)
@@ -685,7 +693,7 @@ impl Batch {
     /// leaves them at different steps, so the batch refuses to step until it is reset.
     fn for_each_mut<G>(&mut self, out: &mut Outputs<'_>, what: &str, f: G) -> Result<()>
     where
-        G: Fn(&Shared, &mut Fleet, &mut FleetOut<'_>) + Sync,
+        G: Fn(&Shared, &mut Fleet, &mut Outputs<'_>, usize, Dims) + Sync,
     {
         let chunk = self.chunk(self.step_work());
         let r = self.for_each(out, chunk, f);
@@ -700,10 +708,10 @@ impl Batch {
         out.check(self.fleets.len(), self.dims())?;
         self.seed = seed;
         self.poisoned = None;
-        self.for_each_mut(out, "reset", |sh, fl, o| {
+        self.for_each_mut(out, "reset", |sh, fl, o, k, d| {
             fl.reseed(seed);
             fl.reset(sh);
-            fl.emit(o, false);
+            fl.emit(o, k, d, false);
         })
     }
 
@@ -727,7 +735,9 @@ impl Batch {
                 fl.reset(&self.shared);
             }
         }
-        self.for_each(out, usize::MAX, |_, fl, o| fl.emit(o, false))
+        self.for_each(out, usize::MAX, |_, fl, o, k, d| {
+            fl.emit(o, k, d, false);
+        })
     }
 
     /// Validate a batch of actions [E, n, A] without touching any state.
@@ -759,6 +769,7 @@ impl Batch {
         let same = mode == AutoReset::SameStep;
         let chunk = self.chunk(self.step_work());
         let group = group_size(self.shared.n());
+        let d = self.dims();
         let r = self.for_groups(out, chunk, group, |sh, fleets, outs| {
             let mut acts: [&[f32]; GROUP_MAX] = [&[]; GROUP_MAX];
             for (a, fl) in acts.iter_mut().zip(fleets.iter()) {
@@ -766,8 +777,8 @@ impl Batch {
                 *a = &actions[e * per..(e + 1) * per];
             }
             step_group(sh, fleets, &acts[..fleets.len()], mode);
-            for (fl, o) in fleets.iter_mut().zip(outs.iter_mut()) {
-                fl.emit(o, same && fl.state.clock.done);
+            for (k, fl) in fleets.iter_mut().enumerate() {
+                fl.emit(outs, k, d, same && fl.state.clock.done);
             }
         });
         if r.is_err() {
@@ -1018,8 +1029,8 @@ impl Batch {
         }
         self.poisoned = None;
         let same = self.autoreset == AutoReset::SameStep;
-        self.for_each(out, usize::MAX, |_, fl, o| {
-            fl.emit(o, same && fl.state.clock.done);
+        self.for_each(out, usize::MAX, |_, fl, o, k, d| {
+            fl.emit(o, k, d, same && fl.state.clock.done);
         })
     }
 
@@ -1032,8 +1043,8 @@ impl Batch {
         let (st, r) = s.fleets.into_iter().next().expect("checked: one fleet");
         self.install(i, st, r);
         let same = self.autoreset == AutoReset::SameStep;
-        self.for_each(out, usize::MAX, |_, fl, o| {
-            fl.emit(o, same && fl.state.clock.done);
+        self.for_each(out, usize::MAX, |_, fl, o, k, d| {
+            fl.emit(o, k, d, same && fl.state.clock.done);
         })
     }
 }

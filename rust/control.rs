@@ -7,9 +7,9 @@
 
 use nalgebra::{Quaternion, Vector3, Vector4};
 
-use crate::dynamics::{value_rows, Pack, PackPoint, PackWrench, RigidState, Wrench};
+use crate::dynamics::{value_row, value_rows, Pack, PackPoint, PackWrench, RigidState, Wrench};
 use crate::params::{DroneParams, Gains, G};
-use crate::simd::{array, Lanes, X2};
+use crate::simd::{array, Lanes, MAX_LANES, X2};
 
 /// The per-drone constants of the controller and mixer, packed.
 #[derive(Debug, Clone, Copy)]
@@ -61,22 +61,29 @@ impl<V: Lanes> PackCtrl<V> {
         ]
     }
 
-    /// The pack whose value r is `row(r)` (in the order of [`PackCtrl::values`]).
+    /// The pack of the drones' values transposed, value r of lane k at `rows[r·stride + k]`
+    /// (in the order of [`PackCtrl::values`]).
     #[inline(always)]
-    pub fn from_values(row: impl Fn(usize) -> V) -> Self {
+    pub fn from_values(rows: &[f64], stride: usize) -> Self {
+        // A macro, not a closure: a closure may stay a call outside the level's kernel.
+        macro_rules! row {
+            ($r:expr) => {
+                value_row(rows, stride, $r)
+            };
+        }
         Self {
-            mass: row(0),
-            thrust_max: row(1),
-            tan_tilt: row(2),
-            motor_max: row(3),
-            k_att: [row(4), row(5), row(6)],
-            k_rate: [row(7), row(8), row(9)],
-            inertia: [row(10), row(11), row(12)],
-            arm: row(13),
-            unmix_arm: row(14),
-            yaw: row(15),
-            unmix_yaw: row(16),
-            heading: [row(17), row(18)],
+            mass: row!(0),
+            thrust_max: row!(1),
+            tan_tilt: row!(2),
+            motor_max: row!(3),
+            k_att: [row!(4), row!(5), row!(6)],
+            k_rate: [row!(7), row!(8), row!(9)],
+            inertia: [row!(10), row!(11), row!(12)],
+            arm: row!(13),
+            unmix_arm: row!(14),
+            yaw: row!(15),
+            unmix_yaw: row!(16),
+            heading: [row!(17), row!(18)],
         }
     }
 
@@ -84,7 +91,7 @@ impl<V: Lanes> PackCtrl<V> {
     #[inline(always)]
     pub fn gather(dp: &[&DroneParams]) -> Self {
         let rows = value_rows(dp, Self::values);
-        Self::from_values(|r| V::from_row(&rows[r]))
+        Self::from_values(rows.as_flattened(), MAX_LANES)
     }
 }
 

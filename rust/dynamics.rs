@@ -319,14 +319,21 @@ impl<V: Lanes> PackParams<V> {
         ]
     }
 
-    /// The pack whose value r is `row(r)` (in the order of [`PackParams::values`]).
+    /// The pack of the drones' values transposed, value r of lane k at `rows[r·stride + k]`
+    /// (in the order of [`PackParams::values`]).
     #[inline(always)]
-    pub fn from_values(row: impl Fn(usize) -> V) -> Self {
+    pub fn from_values(rows: &[f64], stride: usize) -> Self {
+        // A macro, not a closure: a closure may stay a call outside the level's kernel.
+        macro_rules! row {
+            ($r:expr) => {
+                value_row(rows, stride, $r)
+            };
+        }
         Self {
-            inv_mass: row(0),
-            drag: [row(1), row(2), row(3)],
-            inv_inertia: [row(4), row(5), row(6)],
-            euler: [row(7), row(8), row(9)],
+            inv_mass: row!(0),
+            drag: [row!(1), row!(2), row!(3)],
+            inv_inertia: [row!(4), row!(5), row!(6)],
+            euler: [row!(7), row!(8), row!(9)],
         }
     }
 
@@ -334,8 +341,15 @@ impl<V: Lanes> PackParams<V> {
     #[inline(always)]
     pub fn gather(dp: &[&DroneParams]) -> Self {
         let rows = value_rows(dp, Self::values);
-        Self::from_values(|r| V::from_row(&rows[r]))
+        Self::from_values(rows.as_flattened(), MAX_LANES)
     }
+}
+
+/// Lane k holds `rows[r·stride + k]`.
+#[inline(always)]
+pub fn value_row<V: Lanes>(rows: &[f64], stride: usize, r: usize) -> V {
+    let row = &rows[r * stride..r * stride + V::N];
+    V::from_fn(|k| row[k])
 }
 
 /// `f` of up to `V::N` items, transposed: value r of lane k at `[r][k]` (missing lanes repeat

@@ -164,13 +164,10 @@ impl ObsTap<'_> {
             .collect()
     }
 
-    /// Per fleet, its row of step t.
-    fn split(&mut self) -> Vec<&mut [f32]> {
-        let (t, row) = (self.t, self.row);
-        self.traj
-            .chunks_mut(self.steps * row)
-            .map(|c| &mut c[t * row..(t + 1) * row])
-            .collect()
+    /// Fleet k's row of step t (k counted within these rows).
+    pub fn row_of(&mut self, k: usize) -> &mut [f32] {
+        let at = (k * self.steps + self.t) * self.row;
+        &mut self.traj[at..at + self.row]
     }
 }
 
@@ -182,13 +179,6 @@ macro_rules! define_outputs {
             $(pub $name: &'a mut [$t],)*
             /// Where else a step writes its observations (a rollout's trajectory), if anywhere.
             pub tap: Option<ObsTap<'a>>,
-        }
-
-        /// One fleet's share of [`Outputs`].
-        pub struct FleetOut<'a> {
-            $(pub $name: &'a mut [$t],)*
-            /// This fleet's row of the [`ObsTap`], if any.
-            pub tap: Option<&'a mut [f32]>,
         }
 
         /// Owned output buffers, for Rust callers and tests.
@@ -230,8 +220,8 @@ macro_rules! define_outputs {
 
             /// One [`Outputs`] per group of `group` consecutive fleets, the last holding
             /// what is left of `e` (lengths checked by [`Outputs::check`]): a step splits
-            /// these into [`FleetOut`]s inside its parallel tasks, so the per-fleet slicing is
-            /// not serial work before them.
+            /// these per fleet inside its parallel tasks, so the per-fleet slicing is not serial
+            /// work before them.
             pub fn split_groups(&mut self, group: usize, e: usize, d: Dims) -> Vec<Outputs<'_>> {
                 $(
                     let mut $name = self.$name.chunks_mut(
@@ -252,23 +242,6 @@ macro_rules! define_outputs {
                     .collect()
             }
 
-            /// One [`FleetOut`] per fleet (lengths checked by [`Outputs::check`]).
-            pub fn split(&mut self, e: usize, d: Dims) -> Vec<FleetOut<'_>> {
-                $(
-                    let mut $name = self.$name.chunks_mut(
-                        [1usize $(, $crate::output_dim!(d, $d))*].iter().product::<usize>(),
-                    );
-                )*
-                // (No tap: an empty Vec, which does not allocate.)
-                let mut taps = self.tap.as_mut().map(ObsTap::split).unwrap_or_default().into_iter();
-                // A mapped range knows its length: one allocation, no regrowth.
-                (0..e)
-                    .map(|_| FleetOut {
-                        $($name: $name.next().expect("lengths checked by Outputs::check"),)*
-                        tap: taps.next(),
-                    })
-                    .collect()
-            }
         }
 
         impl OwnedOutputs {
@@ -306,9 +279,13 @@ mod tests {
         let e = o.view().check(3, d).unwrap_err().to_string();
         assert!(e.contains("output buffer obs"), "{e}");
         let mut v = o.view();
-        let parts = v.split(2, d);
-        assert_eq!(parts.len(), 2);
-        assert_eq!(parts[1].position.len(), 9);
+        let groups = v.split_groups(2, 2, d);
+        assert_eq!(groups.len(), 1);
+        assert_eq!(groups[0].position.len(), 18);
+        let mut v = o.view();
+        let groups = v.split_groups(1, 2, d);
+        assert_eq!(groups.len(), 2);
+        assert_eq!(groups[1].position.len(), 9);
         let names: Vec<&str> = OUTPUTS.iter().map(|r| r.0).collect();
         assert_eq!(names.len(), 16);
         assert!(OUTPUTS.contains(&("obs", "float32", "n, o")));

@@ -414,10 +414,9 @@ impl PackCache {
             }
             self.keys[ko..ko + n].copy_from_slice(&key[..n]);
         }
-        let row = |r: usize| V::from_fn(|k| rows[r * n + k]);
         (
-            PackParams::from_values(row),
-            PackCtrl::from_values(|r| row(DYN_VALUES + r)),
+            PackParams::from_values(rows, n),
+            PackCtrl::from_values(&rows[DYN_VALUES * n..], n),
         )
     }
 }
@@ -451,19 +450,19 @@ fn integrate_packs<V: Lanes>(
         if len == 0 {
             return;
         }
-        integrate_pack::<V>(sh, fleets, &lanes[..len], |key, dps| {
-            cache.params(p, key, dps)
-        });
+        integrate_pack::<V>(sh, fleets, &lanes[..len], cache, p);
     }
 }
 
-/// One pack of up to `V::N` flying drones (fleet, drone) over the step's substeps.
+/// One pack of up to `V::N` flying drones (fleet, drone) over the step's substeps, the
+/// `pack_index`-th of the call.
 #[inline(always)]
 fn integrate_pack<V: Lanes>(
     sh: &Shared,
     fleets: &mut [Option<Flight<'_>>],
     lanes: &[(usize, usize)],
-    params: impl FnOnce(&[(u64, usize)], &[&DroneParams]) -> (PackParams<V>, PackCtrl<V>),
+    cache: &mut PackCache,
+    pack_index: usize,
 ) {
     let cfg = &sh.cfg;
     let t = &sh.timing;
@@ -520,7 +519,7 @@ fn integrate_pack<V: Lanes>(
             // drone lands under the position controller whatever the mode.
             rate_lanes[k] = rates_mode && f.drones.status[i] == Status::Active;
         }
-        (pp, pc) = params(&key[..V::N], &dps[..V::N]);
+        (pp, pc) = cache.params(pack_index, &key[..V::N], &dps[..V::N]);
         pack = Pack::<V>::from_rows(&state);
         p_d = PackPoint::<V>::from_rows(&reference);
         f_ext = array(|c| V::from_row(&force[c]));
