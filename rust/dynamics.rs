@@ -131,19 +131,18 @@ impl<V: Lanes> Pack<V> {
         Self { x, lo }
     }
 
-    /// Pack states given transposed, component i of lane k at `rows[i][k]`: the same pack as
-    /// [`Pack::from_flat`], with each lane vector converted from one contiguous row.
+    /// Set the pack to states given transposed, component i of lane k at `rows[i][k]`: the
+    /// same pack as [`Pack::from_flat`], with each lane vector converted from one contiguous
+    /// row. In place: the kernel's arrays are large enough that a returned one is a memcpy.
     #[inline(always)]
-    pub fn from_rows(rows: &[[f64; MAX_LANES]; 13]) -> Self {
-        let (x, lo) = split_rows(rows);
-        Self { x, lo }
+    pub fn set_rows(&mut self, rows: &[[f64; MAX_LANES]; 13]) {
+        split_rows_into(rows, &mut self.x, &mut self.lo);
     }
 
-    /// Every lane's state, transposed: `rows()[i][k]` is component i of [`Pack::lane`]`(k)`
-    /// (the same sums and the same f64 renormalisation, computed a row at a time).
+    /// Every lane's state, transposed into `r`: `r[i][k]` is component i of
+    /// [`Pack::lane`]`(k)` (the same sums and the same f64 renormalisation, a row at a time).
     #[inline(always)]
-    pub fn rows(&self) -> [[f64; MAX_LANES]; 13] {
-        let mut r = [[0.0; MAX_LANES]; 13];
+    pub fn rows_into(&self, r: &mut [[f64; MAX_LANES]; 13]) {
         for (i, row) in r.iter_mut().enumerate() {
             let x = self.x[i].lanes();
             if V::NARROW {
@@ -167,7 +166,6 @@ impl<V: Lanes> Pack<V> {
                 }
             }
         }
-        r
     }
 
     /// The state in lane `k`. With narrow lanes the f64 sum of each pair, and the quaternion
@@ -225,29 +223,36 @@ impl<V: Lanes> PackPoint<V> {
     /// Points given transposed, coordinate c of lane k at `rows[c][k]`.
     #[inline(always)]
     pub fn from_rows(rows: &[[f64; MAX_LANES]; 3]) -> Self {
-        let (x, lo) = split_rows(rows);
-        Self { x, lo }
+        let mut p = Self {
+            x: [V::ZERO; 3],
+            lo: [V::ZERO; 3],
+        };
+        split_rows_into(rows, &mut p.x, &mut p.lo);
+        p
     }
 }
 
-/// [`split_pairs`] of transposed values, value i of lane k at `rows[i][k]`: each row is
-/// contiguous, so its conversion is a few vector instructions rather than a loop of scalar
-/// ones. The same pairs (the same roundings and the same exact remainders).
+/// [`split_pairs`] of transposed values, value i of lane k at `rows[i][k]`, into `x` and `lo`:
+/// each row is contiguous, so its conversion is a few vector instructions rather than a loop
+/// of scalar ones. The same pairs (the same roundings and the same exact remainders).
 #[inline(always)]
-fn split_rows<V: Lanes, const M: usize>(rows: &[[f64; MAX_LANES]; M]) -> ([V; M], [V; M]) {
-    let x = array(|i| V::from_row(&rows[i]));
-    let lo = if V::NARROW {
-        array(|i| {
+fn split_rows_into<V: Lanes, const M: usize>(
+    rows: &[[f64; MAX_LANES]; M],
+    x: &mut [V; M],
+    lo: &mut [V; M],
+) {
+    for (i, row) in rows.iter().enumerate() {
+        x[i] = V::from_row(row);
+        lo[i] = if V::NARROW {
             let mut r = [0.0; MAX_LANES];
-            for (d, &v) in r.iter_mut().zip(&rows[i]).take(V::N) {
+            for (d, &v) in r.iter_mut().zip(row).take(V::N) {
                 *d = v - V::round(v);
             }
             V::from_row(&r)
-        })
-    } else {
-        [V::ZERO; M]
-    };
-    (x, lo)
+        } else {
+            V::ZERO
+        };
+    }
 }
 
 /// `M` lane vectors of the values `at(lane, i)` and, with narrow lanes, of what rounding each

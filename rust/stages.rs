@@ -477,7 +477,11 @@ fn integrate_pack<V: Lanes>(
     });
     let rates_mode = cfg.sim.action_mode == ActionMode::ThrustRates;
     let len = lanes.len();
-    let (pp, pc, mut pack, p_d, f_ext, wind, rate_mask, any_rates, thrust_cmd, w_d, mut motors);
+    let (pp, pc, p_d, f_ext, wind, rate_mask, any_rates, thrust_cmd, w_d, mut motors);
+    let mut pack = Pack::<V> {
+        x: [V::ZERO; 13],
+        lo: [V::ZERO; 13],
+    };
     {
         // Missing lanes repeat the last drone; their results are never read.
         let at = |k: usize| lanes[k.min(len - 1)];
@@ -520,7 +524,7 @@ fn integrate_pack<V: Lanes>(
             rate_lanes[k] = rates_mode && f.drones.status[i] == Status::Active;
         }
         (pp, pc) = cache.params(pack_index, &key[..V::N], &dps[..V::N]);
-        pack = Pack::<V>::from_rows(&state);
+        pack.set_rows(&state);
         p_d = PackPoint::<V>::from_rows(&reference);
         f_ext = array(|c| V::from_row(&force[c]));
         wind = array(|c| V::from_row(&air[c]));
@@ -574,7 +578,8 @@ fn integrate_pack<V: Lanes>(
         }
     }
     // Read back transposed, a row per component (one store per lane vector).
-    let rows = pack.rows();
+    let mut rows = [[0.0; MAX_LANES]; 13];
+    pack.rows_into(&mut rows);
     let motor_rows: [[f64; MAX_LANES]; 4] = std::array::from_fn(|m| motors[m].lanes());
     for (k, &(j, i)) in lanes.iter().enumerate() {
         let drones = &mut *fleets[j].as_mut().expect("a cursor lane").drones;
@@ -962,37 +967,39 @@ pub fn terminate(sh: &Shared, clock: &Clock, terminated: &[bool], truncated: &mu
     time_up || terminated.iter().all(|t| *t)
 }
 
-/// Write one observation row from a view and the agent's own rigid state.
+/// Write one observation row from a view and the agent's own rigid state. Each block is
+/// filled as a fixed-size array and copied in once (constant offsets, no bounds checks).
 fn write_row(v: &LocalView, s: &RigidState, layout: &ObsLayout, row: &mut [f32]) {
-    let put3 = |row: &mut [f32], o: usize, x: &Vector3<f64>| {
-        row[o] = x.x as f32;
-        row[o + 1] = x.y as f32;
-        row[o + 2] = x.z as f32;
-    };
-    put3(row, ObsLayout::TARGET_OFFSET, &v.to_target);
-    put3(row, ObsLayout::VELOCITY, &v.velocity);
+    fn put3<const M: usize>(block: &mut [f32; M], o: usize, x: &Vector3<f64>) {
+        block[o] = x.x as f32;
+        block[o + 1] = x.y as f32;
+        block[o + 2] = x.z as f32;
+    }
+    let mut own = [0.0f32; ObsLayout::OWN];
+    put3(&mut own, ObsLayout::TARGET_OFFSET, &v.to_target);
+    put3(&mut own, ObsLayout::VELOCITY, &v.velocity);
     let q = &s.q;
-    row[ObsLayout::ATTITUDE] = q.w as f32;
-    row[ObsLayout::ATTITUDE + 1] = q.i as f32;
-    row[ObsLayout::ATTITUDE + 2] = q.j as f32;
-    row[ObsLayout::ATTITUDE + 3] = q.k as f32;
-    put3(row, ObsLayout::ANGULAR_VELOCITY, &s.w);
-    put3(row, ObsLayout::TARGET_VELOCITY, &v.target_velocity);
-    row[ObsLayout::TARGET_DISTANCE] = v.target_distance as f32;
-    put3(row, ObsLayout::LAST_H, &v.last_h);
-    for k in 0..layout.slots {
-        let o = layout.slot_offset(k);
-        let slot = &mut row[o..o + ObsLayout::SLOT];
-        match v.neighbours.get(k) {
-            Some(nb) => {
-                put3(slot, ObsLayout::SLOT_REL_POS, &nb.rel_pos);
-                put3(slot, ObsLayout::SLOT_REL_VEL, &nb.rel_vel);
-                slot[ObsLayout::SLOT_DESIRED] = nb.desired as f32;
-                slot[ObsLayout::SLOT_ALIVE] = f32::from(u8::from(nb.alive));
-                slot[ObsLayout::SLOT_VALID] = 1.0;
-            }
-            None => slot.iter_mut().for_each(|x| *x = 0.0),
+    own[ObsLayout::ATTITUDE] = q.w as f32;
+    own[ObsLayout::ATTITUDE + 1] = q.i as f32;
+    own[ObsLayout::ATTITUDE + 2] = q.j as f32;
+    own[ObsLayout::ATTITUDE + 3] = q.k as f32;
+    put3(&mut own, ObsLayout::ANGULAR_VELOCITY, &s.w);
+    put3(&mut own, ObsLayout::TARGET_VELOCITY, &v.target_velocity);
+    own[ObsLayout::TARGET_DISTANCE] = v.target_distance as f32;
+    put3(&mut own, ObsLayout::LAST_H, &v.last_h);
+    row[..ObsLayout::OWN].copy_from_slice(&own);
+    let slots = row[ObsLayout::OWN..ObsLayout::OWN + ObsLayout::SLOT * layout.slots]
+        .chunks_exact_mut(ObsLayout::SLOT);
+    for (k, dst) in slots.enumerate() {
+        let mut slot = [0.0f32; ObsLayout::SLOT];
+        if let Some(nb) = v.neighbours.get(k) {
+            put3(&mut slot, ObsLayout::SLOT_REL_POS, &nb.rel_pos);
+            put3(&mut slot, ObsLayout::SLOT_REL_VEL, &nb.rel_vel);
+            slot[ObsLayout::SLOT_DESIRED] = nb.desired as f32;
+            slot[ObsLayout::SLOT_ALIVE] = f32::from(u8::from(nb.alive));
+            slot[ObsLayout::SLOT_VALID] = 1.0;
         }
+        dst.copy_from_slice(&slot);
     }
 }
 
