@@ -816,7 +816,10 @@ fn nearest_heard(sh: &Shared, st: &FleetState, i: usize, pi: &Vector3<f64>, sc: 
 /// K nearest neighbours it hears (SPEC §10: within range l, not dropped this period, as they
 /// were `comm.latency` periods ago, their reported position with the configured noise). The
 /// scratch's `heard_*` and grid hold this step's broadcast (see [`observe`]).
-fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch) {
+/// Each neighbour's slot of the agent's observation `slots` (the row after the own block) is
+/// written as the neighbour is found, from the values in registers: read back from the view's
+/// fresh stores, it stalled on store forwarding.
+fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch, slots: &mut [f32]) {
     let n = sh.n();
     let comm = &sh.cfg.comm;
     let rigid = &st.drones.rigid;
@@ -840,13 +843,20 @@ fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch) {
                 *x += comm.range_noise * comm_gauss(st.rng.comm, step, link, axis as u64);
             }
         }
-        v.neighbours.push(Neighbour {
+        let nb = Neighbour {
             rel_pos,
             rel_vel: scratch.heard_v[j] - vi,
             desired: sh.desired[i * n + j],
             alive: scratch.heard_active[j],
-        });
+        };
+        let k = v.neighbours.len();
+        write_slot(
+            &nb,
+            &mut slots[k * ObsLayout::SLOT..(k + 1) * ObsLayout::SLOT],
+        );
+        v.neighbours.push(nb);
     }
+    slots[v.neighbours.len() * ObsLayout::SLOT..].fill(0.0);
 }
 
 /// Stage 6 — observe: each agent's observation row, its local cost Λ_i(0) and whether that is
@@ -878,9 +888,10 @@ pub fn observe(
         scratch.grid.build(&scratch.heard_p, sh.cfg.comm.range);
     }
     for i in 0..sh.n() {
-        build_view(sh, st, i, scratch);
         let row = &mut obs[i * o_dim..(i + 1) * o_dim];
-        write_row(&scratch.view, &st.drones.rigid[i], &sh.layout, row);
+        let (own, slots) = row.split_at_mut(ObsLayout::OWN);
+        build_view(sh, st, i, scratch, slots);
+        write_own(st, i, sh.cfg.geometry.target_distance, own);
         (cost[i], dead_band[i]) = if st.drones.status[i] == Status::Active {
             let c = cost::local_cost(
                 &scratch.view,
@@ -967,40 +978,42 @@ pub fn terminate(sh: &Shared, clock: &Clock, terminated: &[bool], truncated: &mu
     time_up || terminated.iter().all(|t| *t)
 }
 
-/// Write one observation row from a view and the agent's own rigid state. Each block is
-/// filled as a fixed-size array and copied in once (constant offsets, no bounds checks).
-fn write_row(v: &LocalView, s: &RigidState, layout: &ObsLayout, row: &mut [f32]) {
-    fn put3<const M: usize>(block: &mut [f32; M], o: usize, x: &Vector3<f64>) {
-        block[o] = x.x as f32;
-        block[o + 1] = x.y as f32;
-        block[o + 2] = x.z as f32;
-    }
+fn put3<const M: usize>(block: &mut [f32; M], o: usize, x: &Vector3<f64>) {
+    block[o] = x.x as f32;
+    block[o + 1] = x.y as f32;
+    block[o + 2] = x.z as f32;
+}
+
+/// Write agent i's own block of its observation row from the state (the values
+/// [`build_view`] puts in the view, read from where they live rather than from the view's
+/// fresh stores), as a fixed-size array copied in once (constant offsets, no bounds checks).
+fn write_own(st: &FleetState, i: usize, target_distance: f64, dst: &mut [f32]) {
+    let s = &st.drones.rigid[i];
+    let target = &st.world.target;
     let mut own = [0.0f32; ObsLayout::OWN];
-    put3(&mut own, ObsLayout::TARGET_OFFSET, &v.to_target);
-    put3(&mut own, ObsLayout::VELOCITY, &v.velocity);
+    put3(&mut own, ObsLayout::TARGET_OFFSET, &(target.position - s.p));
+    put3(&mut own, ObsLayout::VELOCITY, &s.v);
     let q = &s.q;
     own[ObsLayout::ATTITUDE] = q.w as f32;
     own[ObsLayout::ATTITUDE + 1] = q.i as f32;
     own[ObsLayout::ATTITUDE + 2] = q.j as f32;
     own[ObsLayout::ATTITUDE + 3] = q.k as f32;
     put3(&mut own, ObsLayout::ANGULAR_VELOCITY, &s.w);
-    put3(&mut own, ObsLayout::TARGET_VELOCITY, &v.target_velocity);
-    own[ObsLayout::TARGET_DISTANCE] = v.target_distance as f32;
-    put3(&mut own, ObsLayout::LAST_H, &v.last_h);
-    row[..ObsLayout::OWN].copy_from_slice(&own);
-    let slots = row[ObsLayout::OWN..ObsLayout::OWN + ObsLayout::SLOT * layout.slots]
-        .chunks_exact_mut(ObsLayout::SLOT);
-    for (k, dst) in slots.enumerate() {
-        let mut slot = [0.0f32; ObsLayout::SLOT];
-        if let Some(nb) = v.neighbours.get(k) {
-            put3(&mut slot, ObsLayout::SLOT_REL_POS, &nb.rel_pos);
-            put3(&mut slot, ObsLayout::SLOT_REL_VEL, &nb.rel_vel);
-            slot[ObsLayout::SLOT_DESIRED] = nb.desired as f32;
-            slot[ObsLayout::SLOT_ALIVE] = f32::from(u8::from(nb.alive));
-            slot[ObsLayout::SLOT_VALID] = 1.0;
-        }
-        dst.copy_from_slice(&slot);
-    }
+    put3(&mut own, ObsLayout::TARGET_VELOCITY, &target.velocity);
+    own[ObsLayout::TARGET_DISTANCE] = target_distance as f32;
+    put3(&mut own, ObsLayout::LAST_H, &st.cmd.last_h[i]);
+    dst.copy_from_slice(&own);
+}
+
+/// Write one neighbour slot of an observation row.
+fn write_slot(nb: &Neighbour, dst: &mut [f32]) {
+    let mut slot = [0.0f32; ObsLayout::SLOT];
+    put3(&mut slot, ObsLayout::SLOT_REL_POS, &nb.rel_pos);
+    put3(&mut slot, ObsLayout::SLOT_REL_VEL, &nb.rel_vel);
+    slot[ObsLayout::SLOT_DESIRED] = nb.desired as f32;
+    slot[ObsLayout::SLOT_ALIVE] = f32::from(u8::from(nb.alive));
+    slot[ObsLayout::SLOT_VALID] = 1.0;
+    dst.copy_from_slice(&slot);
 }
 
 #[cfg(test)]
