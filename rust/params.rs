@@ -109,9 +109,15 @@ impl Airframe {
 
 /// One drone's physical parameters with the derived quantities the hot path needs. Per drone,
 /// so that domain randomisation of mass, inertia and thrust costs nothing extra.
+///
+/// `repr(C)` keeps the declared order: what every step reads of it once the integrate stage
+/// keeps its packs (the mass for the gust force, the body radius for the metrics) shares the
+/// first cache line.
 #[derive(Debug, Clone)]
+#[repr(C)]
 pub struct DroneParams {
     pub mass: f64,
+    pub body_radius: f64,
     /// 1/mass, 1/kg (the hot path multiplies instead of dividing).
     pub inv_mass: f64,
     pub inertia: Vector3<f64>,
@@ -123,7 +129,6 @@ pub struct DroneParams {
     /// tan of the tilt limit.
     pub tan_tilt: f64,
     pub drag: Vector3<f64>,
-    pub body_radius: f64,
     /// Motor first-order lag time constant, s (0 = instantaneous).
     pub motor_tau: f64,
     /// Mixer: motor thrusts → (F_th, τx, τy, τz).
