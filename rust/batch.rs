@@ -466,9 +466,10 @@ pub fn step_group(sh: &Shared, fleets: &mut [Fleet], actions: &[&[f32]], mode: A
 pub const MAX_BATCH_BYTES: usize = 64 << 30;
 
 /// Bytes per drone besides the outputs: its state (≈ 400), parameters (≈ 460, two 4×4
-/// mixers) and step scratch (≈ 100), rounded up; `tests/test_hardening.py` checks the
-/// estimate against the resident memory of a large batch.
-const BYTES_PER_DRONE: usize = 1024;
+/// mixers), step scratch (≈ 100) and its lane of a kept parameter pack (≈ 250, see
+/// `stages::PackCache`), rounded up; `tests/test_hardening.py` checks the estimate against
+/// the resident memory of a large batch, before and after it steps.
+const BYTES_PER_DRONE: usize = 1280;
 
 /// A long call checks for an interruption (Ctrl-C) between chunks of about this many
 /// drone-substeps (≈ 10–50 ms of work).

@@ -116,18 +116,25 @@ def test_a_batch_the_system_cannot_hold_is_refused_under_ulimit() -> None:
 
 def test_the_memory_estimate_matches_the_resident_memory() -> None:
     # The estimate the limit is applied to is within a factor of two of what a large batch
-    # really takes.
+    # really takes, as built and once it has stepped (the buffers a step grows, such as the
+    # integrate stage's kept parameter packs, count too).
     out = run("""
         def rss():
             return int(open("/proc/self/statm").read().split()[1]) * 4096
         before = rss()
         b = FleetBatch(2**15, seed=0, num_threads=1)
         print("USED", rss() - before)
+        a = np.zeros((2**15, 3, b.action_dim), np.float32)
+        b.step(a)
+        b.step(a)
+        print("STEPPED", rss() - before)
         print("EST", uav_env._core.memory_estimate(2**15, "fixed_target", 3, "{}"))
     """)
     used = int(out.split("USED")[1].split()[0])
+    stepped = int(out.split("STEPPED")[1].split()[0])
     est = int(out.split("EST")[1].split()[0])
     assert 0.5 * est <= used <= 2.0 * est, (used, est)
+    assert 0.5 * est <= stepped <= 2.0 * est, (stepped, est)
 
 
 # --- hangs ------------------------------------------------------------------------------
