@@ -1,5 +1,5 @@
 //! Pure-Rust throughput of `Batch::step` (no Python): agent-steps/s and drone-substeps/s.
-//! `cargo bench --bench core_step -- [fleets] [threads] [steps] [n_agents] [--digest] [--f64|--f32]` (n = 3
+//! `cargo bench --bench core_step -- [fleets] [threads] [steps] [n_agents] [--digest] [--f64|--f32] [--sim-dt=S]` (n = 3
 //! by default, the scenario's geometry for n). The Python benchmark `benches/bench_core.py`
 //! measures the user-facing path; this one isolates the core.
 //!
@@ -7,7 +7,8 @@
 //! timed steps: equal on every SIMD level and architecture (the results do not depend on the
 //! kernel), which is how the aarch64 build is compared with x86-64's under emulation. The
 //! hashing runs inside the timed loop, so time a run without `--digest`. `--f64` or
-//! `--f32` sets `sim.precision`, otherwise the default (f32) runs.
+//! `--f32` sets `sim.precision`, otherwise the default (f32) runs; `--sim-dt=0.02` sets the
+//! physics step (5 ms by default).
 
 use std::time::Instant;
 
@@ -38,10 +39,14 @@ fn main() {
             _ => {}
         }
     }
-    if let Ok(d) = std::env::var("SIMDT") {
-        let d: f64 = d.parse().unwrap();
-        cfg.sim.sim_dt = d;
-        cfg.sim.ctrl_dt = d;
+    // `--sim-dt=<s>` sets the physics (and controller) step: timing 20, 10 and 5 ms apart
+    // separates the cost of a substep from the step's fixed work.
+    for a in std::env::args() {
+        if let Some(v) = a.strip_prefix("--sim-dt=") {
+            let dt: f64 = v.parse().expect("--sim-dt=<seconds>");
+            cfg.sim.sim_dt = dt;
+            cfg.sim.ctrl_dt = dt;
+        }
     }
     let mut b = Batch::new(cfg, fleets, 1, Some(threads), AutoReset::NextStep).unwrap();
     let mut out = OwnedOutputs::new(b.num_fleets(), b.dims());
