@@ -357,8 +357,8 @@ pub fn value_row<V: Lanes>(rows: &[f64], stride: usize, r: usize) -> V {
     V::from_fn(|k| row[k])
 }
 
-/// `f` of up to `V::N` items, transposed: value r of lane k at `[r][k]` (missing lanes repeat
-/// the first item).
+/// `f` of up to [`MAX_LANES`] items, transposed: value r of lane k at `[r][k]` (missing lanes
+/// repeat the first item).
 #[inline(always)]
 pub fn value_rows<T, const M: usize>(
     items: &[&T],
