@@ -280,36 +280,9 @@ pub use dispatch;
 /// or closures over arrays); `-x` is `0 − x`. Shared by every lane type of both precisions.
 macro_rules! lane_ops {
     ($t:ident, $add:expr, $sub:expr, $mul:expr, $div:expr) => {
-        impl Add for $t {
-            type Output = Self;
-            #[inline(always)]
-            fn add(self, o: Self) -> Self {
-                #[allow(unused_unsafe)]
-                unsafe {
-                    $t($add(self.0, o.0))
-                }
-            }
-        }
-        impl Sub for $t {
-            type Output = Self;
-            #[inline(always)]
-            fn sub(self, o: Self) -> Self {
-                #[allow(unused_unsafe)]
-                unsafe {
-                    $t($sub(self.0, o.0))
-                }
-            }
-        }
-        impl Mul for $t {
-            type Output = Self;
-            #[inline(always)]
-            fn mul(self, o: Self) -> Self {
-                #[allow(unused_unsafe)]
-                unsafe {
-                    $t($mul(self.0, o.0))
-                }
-            }
-        }
+        lane_ops!(@op $t, Add, add, AddAssign, add_assign, $add);
+        lane_ops!(@op $t, Sub, sub, SubAssign, sub_assign, $sub);
+        lane_ops!(@op $t, Mul, mul, MulAssign, mul_assign, $mul);
         impl Div for $t {
             type Output = Self;
             #[inline(always)]
@@ -327,22 +300,23 @@ macro_rules! lane_ops {
                 <$t as Lanes>::ZERO - self
             }
         }
-        impl AddAssign for $t {
+    };
+    // One binary operator and its assigning form.
+    (@op $t:ident, $tr:ident, $m:ident, $tra:ident, $ma:ident, $f:expr) => {
+        impl $tr for $t {
+            type Output = Self;
             #[inline(always)]
-            fn add_assign(&mut self, o: Self) {
-                *self = *self + o;
+            fn $m(self, o: Self) -> Self {
+                #[allow(unused_unsafe)]
+                unsafe {
+                    $t($f(self.0, o.0))
+                }
             }
         }
-        impl SubAssign for $t {
+        impl $tra for $t {
             #[inline(always)]
-            fn sub_assign(&mut self, o: Self) {
-                *self = *self - o;
-            }
-        }
-        impl MulAssign for $t {
-            #[inline(always)]
-            fn mul_assign(&mut self, o: Self) {
-                *self = *self * o;
+            fn $ma(&mut self, o: Self) {
+                *self = $tr::$m(*self, o);
             }
         }
     };
