@@ -390,6 +390,36 @@ macro_rules! x86_lanes {
             unsafe { $loadu(a.as_ptr()) }
         }
     };
+    // AVX and AVX-512 compare with one intrinsic and a predicate immediate, into a vector mask
+    // (AVX) or a k-mask (AVX-512): `$m` is the mask type.
+    (@cmp $t:ident, $m:ty, $max:ident, $min:ident, $cmp:ident) => {
+        #[inline(always)]
+        fn max(self, o: Self) -> Self {
+            unsafe {
+                let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
+                Self::blend(nan, self, $t($max(self.0, o.0)))
+            }
+        }
+        #[inline(always)]
+        fn min(self, o: Self) -> Self {
+            unsafe {
+                let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
+                Self::blend(nan, self, $t($min(self.0, o.0)))
+            }
+        }
+        #[inline(always)]
+        fn gt(self, o: Self) -> $m {
+            unsafe { $cmp::<_CMP_GT_OQ>(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn lt(self, o: Self) -> $m {
+            unsafe { $cmp::<_CMP_LT_OQ>(self.0, o.0) }
+        }
+        #[inline(always)]
+        fn le(self, o: Self) -> $m {
+            unsafe { $cmp::<_CMP_LE_OQ>(self.0, o.0) }
+        }
+    };
     (sse $t:ident, $reg:ty, $e:ty, $n:literal, $narrow:literal, $to:path, $ones:expr,
      $set1:ident, $loadu:ident, $storeu:ident, $sqrt:ident, $max:ident, $min:ident,
      $unord:ident, $gt:ident, $lt:ident, $le:ident, $and:ident, $andnot:ident, $or:ident,
@@ -436,32 +466,7 @@ macro_rules! x86_lanes {
             type Mask = $reg;
             x86_lanes!(@common $t, $reg, $e, $n, $narrow, $to, $set1, $loadu, $storeu, $sqrt);
             x86_lanes!(@vector_mask_from $e, $n, $ones, $loadu);
-            #[inline(always)]
-            fn max(self, o: Self) -> Self {
-                unsafe {
-                    let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
-                    Self::blend(nan, self, $t($max(self.0, o.0)))
-                }
-            }
-            #[inline(always)]
-            fn min(self, o: Self) -> Self {
-                unsafe {
-                    let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
-                    Self::blend(nan, self, $t($min(self.0, o.0)))
-                }
-            }
-            #[inline(always)]
-            fn gt(self, o: Self) -> $reg {
-                unsafe { $cmp::<_CMP_GT_OQ>(self.0, o.0) }
-            }
-            #[inline(always)]
-            fn lt(self, o: Self) -> $reg {
-                unsafe { $cmp::<_CMP_LT_OQ>(self.0, o.0) }
-            }
-            #[inline(always)]
-            fn le(self, o: Self) -> $reg {
-                unsafe { $cmp::<_CMP_LE_OQ>(self.0, o.0) }
-            }
+            x86_lanes!(@cmp $t, $reg, $max, $min, $cmp);
             #[inline(always)]
             fn blend(m: $reg, t: Self, f: Self) -> Self {
                 unsafe { $t($blendv(f.0, t.0, m)) }
@@ -478,32 +483,7 @@ macro_rules! x86_lanes {
         impl Lanes for $t {
             type Mask = $mask;
             x86_lanes!(@common $t, $reg, $e, $n, $narrow, $to, $set1, $loadu, $storeu, $sqrt);
-            #[inline(always)]
-            fn max(self, o: Self) -> Self {
-                unsafe {
-                    let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
-                    Self::blend(nan, self, $t($max(self.0, o.0)))
-                }
-            }
-            #[inline(always)]
-            fn min(self, o: Self) -> Self {
-                unsafe {
-                    let nan = $cmp::<_CMP_UNORD_Q>(o.0, o.0);
-                    Self::blend(nan, self, $t($min(self.0, o.0)))
-                }
-            }
-            #[inline(always)]
-            fn gt(self, o: Self) -> $mask {
-                unsafe { $cmp::<_CMP_GT_OQ>(self.0, o.0) }
-            }
-            #[inline(always)]
-            fn lt(self, o: Self) -> $mask {
-                unsafe { $cmp::<_CMP_LT_OQ>(self.0, o.0) }
-            }
-            #[inline(always)]
-            fn le(self, o: Self) -> $mask {
-                unsafe { $cmp::<_CMP_LE_OQ>(self.0, o.0) }
-            }
+            x86_lanes!(@cmp $t, $mask, $max, $min, $cmp);
             #[inline(always)]
             fn blend(m: $mask, t: Self, f: Self) -> Self {
                 // mask_blend(k, a, b) takes b where k is set.
