@@ -98,14 +98,16 @@ impl RigidState {
 }
 
 impl RigidState {
-    /// The inverse of [`RigidState::flat`].
+    /// Column k of states flat as [`RigidState::flat`] and transposed (component i at
+    /// `rows[i][k]`, as [`Pack::rows_into`] writes them).
     #[inline(always)]
-    pub fn from_flat(f: &[f64; 13]) -> Self {
+    pub fn from_column(rows: &[[f64; MAX_LANES]; 13], k: usize) -> Self {
+        let f = |i: usize| rows[i][k];
         Self {
-            p: Vector3::new(f[0], f[1], f[2]),
-            v: Vector3::new(f[3], f[4], f[5]),
-            q: Quaternion::new(f[6], f[7], f[8], f[9]),
-            w: Vector3::new(f[10], f[11], f[12]),
+            p: Vector3::new(f(0), f(1), f(2)),
+            v: Vector3::new(f(3), f(4), f(5)),
+            q: Quaternion::new(f(6), f(7), f(8), f(9)),
+            w: Vector3::new(f(10), f(11), f(12)),
         }
     }
 }
@@ -115,32 +117,33 @@ impl<V: Lanes> Pack<V> {
     /// finite, well-conditioned numbers.
     #[inline(always)]
     pub fn gather(states: &[RigidState]) -> Self {
-        let lane = |k: usize| states.get(k).unwrap_or(&states[0]);
-        let mut flat = [[0.0; 13]; MAX_LANES];
-        for (k, f) in flat.iter_mut().enumerate().take(V::N) {
-            *f = lane(k).flat();
+        let mut rows = [[0.0; MAX_LANES]; 13];
+        for k in 0..V::N {
+            let s = states.get(k).unwrap_or(&states[0]);
+            for (row, x) in rows.iter_mut().zip(s.flat()) {
+                row[k] = x;
+            }
         }
-        Self::from_flat(&flat)
+        let mut pack = Self {
+            x: [V::ZERO; 13],
+            lo: [V::ZERO; 13],
+        };
+        pack.set_rows(&rows);
+        pack
     }
 
-    /// Pack flat states, lane k from `flat[k]` (k < `V::N`); with narrow lanes each value is
-    /// split into its rounded part and the exact f64 remainder.
-    #[inline(always)]
-    pub fn from_flat(flat: &[[f64; 13]]) -> Self {
-        let (x, lo) = split_pairs(|k, i| flat[k][i]);
-        Self { x, lo }
-    }
-
-    /// Set the pack to states given transposed, component i of lane k at `rows[i][k]`: the
-    /// same pack as [`Pack::from_flat`], with each lane vector converted from one contiguous
-    /// row. In place: the kernel's arrays are large enough that a returned one is a memcpy.
+    /// Set the pack to states given transposed, component i of lane k at `rows[i][k]`; with
+    /// narrow lanes each value is split into its rounded part and the exact f64 remainder.
+    /// Each lane vector converts from one contiguous row. In place: the kernel's arrays are
+    /// large enough that a returned one is a memcpy.
     #[inline(always)]
     pub fn set_rows(&mut self, rows: &[[f64; MAX_LANES]; 13]) {
         split_rows_into(rows, &mut self.x, &mut self.lo);
     }
 
-    /// Every lane's state, transposed into `r`: `r[i][k]` is component i of
-    /// [`Pack::lane`]`(k)` (the same sums and the same f64 renormalisation, a row at a time).
+    /// Every lane's state, transposed into `r`: `r[i][k]` is component i of lane k. With narrow
+    /// lanes the f64 sum of each pair, and the quaternion renormalised in f64 (see
+    /// [`rk4_pack`]).
     #[inline(always)]
     pub fn rows_into(&self, r: &mut [[f64; MAX_LANES]; 13]) {
         for (i, row) in r.iter_mut().enumerate() {
@@ -168,8 +171,10 @@ impl<V: Lanes> Pack<V> {
         }
     }
 
-    /// The state in lane `k`. With narrow lanes the f64 sum of each pair, and the quaternion
-    /// renormalised in f64 (see [`rk4_pack`]).
+    /// The state in lane `k`: column k of [`Pack::rows_into`], the same sums and the same
+    /// renormalisation for one lane. Its own code, not a call of `rows_into`: it sits in the
+    /// substep loop (the floor-contact check), where a 1.6 KB array cost the loop 40
+    /// instructions per pack-substep of spills even when no drone touches the floor.
     #[inline(always)]
     pub fn lane(&self, k: usize) -> RigidState {
         let v = |i: usize| {
@@ -232,9 +237,10 @@ impl<V: Lanes> PackPoint<V> {
     }
 }
 
-/// [`split_pairs`] of transposed values, value i of lane k at `rows[i][k]`, into `x` and `lo`:
-/// each row is contiguous, so its conversion is a few vector instructions rather than a loop
-/// of scalar ones. The same pairs (the same roundings and the same exact remainders).
+/// The compensated pairs of [`Pack`] and [`PackPoint`] from transposed values, value i of lane
+/// k at `rows[i][k]`, into `x` and `lo` (with narrow lanes the exact f64 remainder of rounding
+/// each value to the lanes' precision; zeros with f64 lanes). Each row is contiguous, so its
+/// conversion is a few vector instructions.
 #[inline(always)]
 fn split_rows_into<V: Lanes, const M: usize>(
     rows: &[[f64; MAX_LANES]; M],
@@ -253,20 +259,6 @@ fn split_rows_into<V: Lanes, const M: usize>(
             V::ZERO
         };
     }
-}
-
-/// `M` lane vectors of the values `at(lane, i)` and, with narrow lanes, of what rounding each
-/// to the lanes' precision drops (the exact f64 remainder; zeros with f64 lanes): the
-/// compensated pairs of [`Pack`] and [`PackPoint`].
-#[inline(always)]
-fn split_pairs<V: Lanes, const M: usize>(at: impl Fn(usize, usize) -> f64) -> ([V; M], [V; M]) {
-    let x = array(|i| V::from_fn(|k| at(k, i)));
-    let lo = if V::NARROW {
-        array(|i| V::from_fn(|k| at(k, i) - V::round(at(k, i))))
-    } else {
-        [V::ZERO; M]
-    };
-    (x, lo)
 }
 
 impl<V: Lanes> Pack<V> {

@@ -597,7 +597,7 @@ fn integrate_pack<V: Lanes>(
                 drones.motors[i] = Vector4::zeros();
             }
             None => {
-                let s = RigidState::from_flat(&std::array::from_fn(|c| rows[c][k]));
+                let s = RigidState::from_column(&rows, k);
                 let m = Vector4::from_fn(|m, _| motor_rows[m][k]);
                 if finite_state(&s) && m.iter().all(|x| x.is_finite()) {
                     drones.rigid[i] = s;
