@@ -49,7 +49,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, 
 import uav_env
 from uav_env.envs.sb3 import mixed_vec_env, vec_env
 from uav_env.eval.evaluate import comparison_callback
-from uav_env.learn.features import FormationFeatures
+from uav_env.learn.features import BASIS, DEFAULT_BASIS, ErrorBasisPolicy, FormationFeatures
 
 # VecNormalize warns about the unbounded Box observation space; the env is in SI units.
 warnings.filterwarnings("ignore", message=".*infinity.*")
@@ -75,6 +75,7 @@ TUNED: dict[str, Any] = {
     "extractor": "formation",
     "log_std_init": -0.5,
     "lr_schedule": "constant",
+    "head": "free",
 }
 
 
@@ -255,8 +256,18 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         )
     elif hp["extractor"] != "mlp":
         raise ValueError(f"extractor must be 'formation' or 'mlp', got {hp['extractor']!r}")
+    policy: Any = "MlpPolicy"
+    if hp.get("head", "free") == "basis":
+        # The mean action as a learned combination of the cost's error vectors (zero in the
+        # formation at rest); it reads the raw observation, like the formation features.
+        if hp["extractor"] != "formation":
+            raise ValueError("head 'basis' reads raw observations: it needs extractor 'formation'")
+        policy = ErrorBasisPolicy
+        policy_kwargs.update(basis=list(hp["basis"]), basis_init=list(hp["basis_init"]))
+    elif hp.get("head", "free") != "free":
+        raise ValueError(f"head must be 'free' or 'basis', got {hp['head']!r}")
     return PPO(
-        "MlpPolicy",
+        policy,
         env,
         n_steps=hp["n_steps"],
         batch_size=hp["batch_size"],
@@ -478,10 +489,30 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
             p.add_argument(flag, type=int, nargs="+", default=v)
         else:
             p.add_argument(flag, type=type(v), default=v)
+    p.add_argument(
+        "--basis",
+        nargs="+",
+        choices=list(BASIS),
+        default=list(DEFAULT_BASIS),
+        help="with --head basis: the error vectors the mean action combines",
+    )
+    p.add_argument(
+        "--basis-init",
+        type=float,
+        nargs="+",
+        default=None,
+        help="with --head basis: their starting coefficients (default: BASIS's, in order)",
+    )
 
 
 def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
-    return {k: getattr(args, k) for k in TUNED}
+    hp = {k: getattr(args, k) for k in TUNED}
+    if hp["head"] == "basis":
+        hp["basis"] = list(args.basis)
+        hp["basis_init"] = (
+            [BASIS[n] for n in args.basis] if args.basis_init is None else list(args.basis_init)
+        )
+    return hp
 
 
 def main(argv: list[str] | None = None) -> int:

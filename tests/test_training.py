@@ -305,3 +305,91 @@ def test_cli_eval_and_paper_with_the_shipped_policy(
     text = (tmp_path / "p" / "report.md").read_text()
     assert "| pso |" in text and "| ppo |" in text
     capsys.readouterr()
+
+
+def _at_rest_in_formation(obs: np.ndarray) -> np.ndarray:
+    """Observation rows moved onto the formation: the target at d_p, every slot's neighbour
+    at its desired distance (same direction), no motion."""
+    from uav_env.learn.features import _OWN, _SLOT, OWN_DIM, SLOT_DIM, slot_count
+
+    o = obs.astype(np.float64).copy()
+    r = o[:, _OWN["target_offset"]]
+    d_p = o[:, _OWN["target_distance"]]
+    o[:, _OWN["target_offset"]] = r / np.linalg.norm(r, axis=1, keepdims=True) * d_p
+    for f in ("velocity", "angular_velocity", "target_velocity", "last_h"):
+        o[:, _OWN[f]] = 0.0
+    k = slot_count(o.shape[1])
+    s = o[:, OWN_DIM:].reshape(len(o), k, SLOT_DIM)
+    rel = s[..., _SLOT["rel_pos"]]
+    norm = np.linalg.norm(rel, axis=2, keepdims=True)
+    s[..., _SLOT["rel_pos"]] = rel / np.maximum(norm, 1e-9) * s[..., _SLOT["desired"]]
+    s[..., _SLOT["rel_vel"]] = 0.0
+    return o.astype(np.float32)
+
+
+def test_error_basis_policy_is_still_in_the_formation_whatever_its_weights() -> None:
+    import gymnasium as gym
+
+    from uav_env import FleetBatch
+    from uav_env.learn.features import (
+        _SLOT,
+        BASIS,
+        OWN_DIM,
+        SLOT_DIM,
+        ErrorBasisPolicy,
+        FormationFeatures,
+        error_basis,
+    )
+
+    b = FleetBatch(4, "fixed_target", n_agents=4, seed=3, num_threads=1)
+    rows = b.reset(seed=3).reshape(-1, b.obs_dim)
+    obs = torch.as_tensor(rows)
+    space = gym.spaces.Box(-np.inf, np.inf, (b.obs_dim,), np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    names = list(BASIS)  # every vector, the saturated ones too
+    policy = ErrorBasisPolicy(
+        space,
+        act,
+        lambda _: 3e-4,
+        basis=names,
+        features_extractor_class=FormationFeatures,
+        share_features_extractor=False,
+    )
+    torch.manual_seed(0)
+    with torch.no_grad():  # weights far from their small initial ones
+        for p in policy.parameters():
+            p.normal_(0.0, 1.0)
+    rest = torch.as_tensor(_at_rest_in_formation(rows))
+    assert float(error_basis(rest, names).abs().max()) < 1e-4
+    with torch.no_grad():
+        still = policy.get_distribution(rest).distribution.mean
+        assert float(still.abs().max()) < 1e-3
+        moving = policy.get_distribution(obs).distribution.mean
+        assert float(moving.abs().max()) > 0.1
+        # The mean is Σ_k c_k·b_k over the horizontal components.
+        coeff = policy.action_net(
+            policy.mlp_extractor.forward_actor(policy.pi_features_extractor(obs))
+        )
+        assert coeff.shape[1] == len(names)
+        basis = error_basis(obs, names)[..., :2]
+        np.testing.assert_allclose(
+            moving.numpy(), torch.einsum("bk,bkd->bd", coeff, basis).numpy(), rtol=1e-5
+        )
+        # The saturated vectors are unit length where the error is large, and the
+        # tangential ones are across the line to the target.
+        v = error_basis(obs, ["target_direction", "pull_tangential", "target_error"])
+        np.testing.assert_allclose(torch.linalg.vector_norm(v[:, 0], dim=1), 1.0, rtol=1e-5)
+        np.testing.assert_allclose((v[:, 1] * v[:, 2]).sum(1), 0.0, atol=1e-4)
+        # A failed neighbour (alive = 0) moves nothing, wherever it is.
+        slots = obs[:, OWN_DIM:].reshape(len(obs), -1, SLOT_DIM).clone()
+        slots[:, 2, _SLOT["alive"]] = 0.0
+        far = slots.clone()
+        far[:, 2, _SLOT["rel_pos"]] += 2.0
+        own = obs[:, :OWN_DIM]
+        a = error_basis(torch.cat([own, slots.reshape(len(obs), -1)], 1), names)
+        c = error_basis(torch.cat([own, far.reshape(len(obs), -1)], 1), names)
+        np.testing.assert_array_equal(a.numpy(), c.numpy())
+    with pytest.raises(ValueError, match="coefficients"):
+        ErrorBasisPolicy(space, act, lambda _: 3e-4, basis_init=[1.0])
+    with pytest.raises(ValueError, match="unknown basis vectors"):
+        ErrorBasisPolicy(space, act, lambda _: 3e-4, basis=["target_error", "thrust"])

@@ -11,14 +11,29 @@ Needs torch and stable-baselines3 (``pip install -e .[sb3]``).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import gymnasium as gym
 import torch
+from stable_baselines3.common.distributions import DiagGaussianDistribution, Distribution
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from uav_env import _core
 
-__all__ = ["OWN_DIM", "SLOT_DIM", "FormationFeatures", "slot_count"]
+__all__ = [
+    "BASIS",
+    "DEFAULT_BASIS",
+    "OWN_DIM",
+    "SATURATION",
+    "SLOT_DIM",
+    "ErrorBasisPolicy",
+    "FormationFeatures",
+    "error_basis",
+    "slot_count",
+]
 
 # The observation layout, read from the core (``ObsLayout`` in ``rust/observe.rs``) rather
 # than written out again: (start, stop) of each own field, and of each field within a slot.
@@ -96,3 +111,174 @@ class FormationFeatures(BaseFeaturesExtractor):
         )
         pooled = (self.phi(feats) * mask).sum(dim=1)
         return torch.cat([own, pull.sum(dim=1), pooled], dim=1)
+
+
+#: The vectors :func:`error_basis` can return, by name, with the coefficient each starts from
+#: in :class:`ErrorBasisPolicy` (in normalised action units per metre or per m/s: the action
+#: ``a`` moves the reference by 0.4·a m, so 2.5 puts the reference on the ring).
+BASIS: dict[str, float] = {
+    "target_error": 2.5,  # e_T·u_T: towards the ring along the line to the target
+    "pull": 1.25,  # Σ_j e_j·u_j: towards (or away from) each neighbour by its chord error
+    "pull_tangential": 0.0,  # the pull's part across u_T: along the ring, radius unchanged
+    "velocity": 0.0,  # v_i
+    "target_velocity": 0.0,  # the target's velocity (feed-forward on a moving target)
+    "relative_velocity": 0.0,  # Σ_j (v_j − v_i)
+    "proximity": 1.0,  # Σ_j max(0, 1 − d_j / 1 m)²·(−u_j): away from a neighbour too close
+    # The same errors saturated to unit length beyond SATURATION: a coefficient on these is a
+    # speed, not a gain, until the last few centimetres.
+    "target_direction": 0.0,  # e_T·u_T / max(|e_T|, ε)
+    "pull_direction": 0.0,  # Σ_j e_j·u_j / max(|e_j|, ε)
+    "pull_tangential_direction": 0.0,  # its part across u_T
+}
+#: The vectors of :class:`ErrorBasisPolicy` unless told otherwise.
+DEFAULT_BASIS: tuple[str, ...] = (
+    "target_error",
+    "pull",
+    "pull_tangential",
+    "velocity",
+    "target_velocity",
+    "relative_velocity",
+    "proximity",
+)
+#: ε of the saturated vectors, m.
+SATURATION = 0.05
+_PROXIMITY_MARGIN = 1.0
+
+
+def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torch.Tensor:
+    """The named vectors of :data:`BASIS` for each raw observation row:
+    (B, O) → (B, len(names), 3).
+
+    Every one of them is zero when the agent and its live, valid neighbours are at rest in
+    the formation (each distance error zero, each neighbour farther than the 1 m margin),
+    so any combination of them is too."""
+    unknown = [n for n in names if n not in BASIS]
+    if unknown:
+        raise ValueError(f"unknown basis vectors {unknown}; expected names from {list(BASIS)}")
+    o = obs
+    r = o[:, _OWN["target_offset"]]
+    dist = torch.linalg.vector_norm(r, dim=1, keepdim=True).clamp_min(1e-6)
+    u = r / dist
+    e = dist - o[:, _OWN["target_distance"]]
+
+    def across(x: torch.Tensor) -> torch.Tensor:
+        return x - (x * u).sum(dim=1, keepdim=True) * u
+
+    zero = torch.zeros_like(r)
+    v: dict[str, torch.Tensor] = {
+        "target_error": e * u,
+        "target_direction": e * u / e.abs().clamp_min(SATURATION),
+        "velocity": o[:, _OWN["velocity"]],
+        "target_velocity": o[:, _OWN["target_velocity"]],
+    }
+    k = slot_count(int(o.shape[1]))
+    if k:
+        s = o[:, OWN_DIM:].reshape(-1, k, SLOT_DIM)
+        rel = s[..., _SLOT["rel_pos"]]
+        dj = torch.linalg.vector_norm(rel, dim=2, keepdim=True).clamp_min(1e-6)
+        mask = s[..., _SLOT["alive"]] * s[..., _SLOT["valid"]]
+        uj = rel / dj
+        ej = dj - s[..., _SLOT["desired"]]
+        v["pull"] = (ej * uj * mask).sum(dim=1)
+        v["pull_direction"] = (ej / ej.abs().clamp_min(SATURATION) * uj * mask).sum(dim=1)
+        v["relative_velocity"] = (s[..., _SLOT["rel_vel"]] * mask).sum(dim=1)
+        close = (1.0 - dj / _PROXIMITY_MARGIN).clamp_min(0.0) ** 2
+        v["proximity"] = -(close * uj * mask).sum(dim=1)
+    else:
+        for name in ("pull", "pull_direction", "relative_velocity", "proximity"):
+            v[name] = zero
+    v["pull_tangential"] = across(v["pull"])
+    v["pull_tangential_direction"] = across(v["pull_direction"])
+    return torch.stack([v[n] for n in names], dim=1)
+
+
+class ErrorBasisPolicy(ActorCriticPolicy):
+    """An actor-critic whose mean action is a learned, state-dependent combination of the
+    formation's error vectors (:func:`error_basis`), not a free output.
+
+    The actor's last layer gives one coefficient per vector of :data:`BASIS`, and the mean
+    displacement is Σ_k c_k·b_k (its first A components: x, y in 2-D planning). So the action
+    is exactly zero in the formation at rest, whatever the network's weights: a free output
+    head has to learn that zero, and in the fixed-target and mixture policies its residual
+    (a few millimetres of reference) let the two survivors of a member failure drift 0.1 m
+    off the ring over 20 s, and made the last centimetres of the approach slow. The
+    coefficients start at :data:`BASIS`'s values (a plain gradient step on the cost), so
+    training starts from a fleet that already flies towards the formation. Use it with
+    :class:`FormationFeatures`, which reads the same raw observation."""
+
+    def __init__(
+        self,
+        *args: Any,
+        basis: Sequence[str] = DEFAULT_BASIS,
+        basis_init: Sequence[float] | None = None,
+        **kwargs: Any,
+    ):
+        self.basis = tuple(basis)
+        error_basis(torch.zeros(1, OWN_DIM), self.basis)  # names checked before any build
+        self.basis_init = (
+            [BASIS[n] for n in self.basis] if basis_init is None else [float(c) for c in basis_init]
+        )
+        if len(self.basis_init) != len(self.basis):
+            raise ValueError(
+                f"basis_init needs {len(self.basis)} coefficients (one per vector of "
+                f"{list(self.basis)}), got {list(basis_init or [])}"
+            )
+        super().__init__(*args, **kwargs)
+
+    def _build(self, lr_schedule: Any) -> None:
+        super()._build(lr_schedule)
+        if not isinstance(self.action_dist, DiagGaussianDistribution):
+            raise ValueError("ErrorBasisPolicy needs a continuous (Box) action space")
+        self.action_dim = int(self.action_space.shape[0])  # type: ignore[index]
+        if not 1 <= self.action_dim <= 3:
+            raise ValueError(f"ErrorBasisPolicy acts in 1–3 dimensions, not {self.action_dim}")
+        self.action_net = nn.Linear(self.mlp_extractor.latent_dim_pi, len(self.basis))
+        nn.init.orthogonal_(self.action_net.weight, gain=0.01)
+        with torch.no_grad():
+            self.action_net.bias.copy_(torch.tensor(self.basis_init))
+        # The optimiser was made over the replaced head: make it again over the new one.
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["basis"] = self.basis
+        data["basis_init"] = self.basis_init
+        return data
+
+    def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
+        coeff = self.action_net(latent_pi)
+        basis = error_basis(obs.float(), self.basis)[..., : self.action_dim]
+        mean = torch.einsum("bk,bkd->bd", coeff, basis)
+        return self.action_dist.proba_distribution(mean, self.log_std)
+
+    def _latents(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.extract_features(obs)
+        if self.share_features_extractor:
+            return self.mlp_extractor(features)
+        pi_features, vf_features = features
+        return (
+            self.mlp_extractor.forward_actor(pi_features),
+            self.mlp_extractor.forward_critic(vf_features),
+        )
+
+    def forward(
+        self, obs: torch.Tensor, deterministic: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        latent_pi, latent_vf = self._latents(obs)
+        distribution = self._distribution(obs, latent_pi)
+        actions = distribution.get_actions(deterministic=deterministic)
+        log_prob = distribution.log_prob(actions)
+        return actions.reshape((-1, *self.action_space.shape)), self.value_net(latent_vf), log_prob  # type: ignore[misc]
+
+    def evaluate_actions(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        latent_pi, latent_vf = self._latents(obs)
+        distribution = self._distribution(obs, latent_pi)
+        return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
+
+    def get_distribution(self, obs: torch.Tensor) -> Distribution:
+        features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
+        return self._distribution(obs, self.mlp_extractor.forward_actor(features))
