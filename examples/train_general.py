@@ -123,6 +123,9 @@ class BandBonus(VecEnvWrapper):
     - ``band_speed`` · ‖v_i‖ (m/s) for an agent inside the band: arriving fast overshoots
       the ring (the policy commands several times the remaining error to beat the
       controller's lag), and the overshoot inside the band is the oscillation after t_c.
+    - ``fleet_bonus`` for every live agent of a fleet whose live agents are all inside the
+      band: t_c is a property of the fleet, and this pays each agent for the fleet's
+      convergence, not only its own (``fleets``: the fleet index of every slot).
     """
 
     def __init__(
@@ -136,8 +139,14 @@ class BandBonus(VecEnvWrapper):
         proximity: float = 0.0,
         margin: float = 0.8,
         band_speed: float = 0.0,
+        fleet_bonus: float = 0.0,
+        fleets: np.ndarray | None = None,
     ) -> None:
         super().__init__(venv)
+        if fleet_bonus and (fleets is None or len(fleets) != venv.num_envs):
+            raise ValueError("fleet_bonus needs the fleet index of every slot")
+        self.fleet_bonus = float(fleet_bonus)
+        self.fleets = None if fleets is None else np.asarray(fleets, np.int64)
         self.bonus = float(bonus)
         self.tol = float(tol)
         self.precise_bonus = float(precise_bonus)
@@ -169,6 +178,10 @@ class BandBonus(VecEnvWrapper):
             shaped -= self.band_speed * speed * band
         if self.precise_bonus:
             shaped += self.precise_bonus * _within(e_t, e_j, mask, self.precise_tol)
+        if self.fleet_bonus and self.fleets is not None:
+            # A fleet is in when none of its live agents is out (the dead are not counted).
+            out = np.bincount(self.fleets, weights=(active & ~band).astype(float))
+            shaped += self.fleet_bonus * (out[self.fleets] == 0)
         if self.proximity:
             near = np.clip(1.0 - dist / self.margin, 0.0, None) * mask
             shaped -= self.proximity * near.sum(axis=1)
@@ -178,7 +191,13 @@ class BandBonus(VecEnvWrapper):
 
 def check_shaping(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Refuse shaping values that would make the reward non-finite or flip a term's sign."""
-    for flag in ("band_bonus", "precise_bonus", "proximity_penalty", "band_speed_penalty"):
+    for flag in (
+        "band_bonus",
+        "precise_bonus",
+        "proximity_penalty",
+        "band_speed_penalty",
+        "fleet_band_bonus",
+    ):
         v = getattr(args, flag)
         if not (np.isfinite(v) and v >= 0):
             p.error(f"--{flag.replace('_', '-')} must be a finite number >= 0; got {v}")
@@ -234,7 +253,18 @@ def build_general_env(
     timer = EnvTimer(raw)
     norm_obs = hp["extractor"] != "formation"
     shaping = (
-        args.band_bonus or args.precise_bonus or args.proximity_penalty or args.band_speed_penalty
+        args.band_bonus
+        or args.precise_bonus
+        or args.proximity_penalty
+        or args.band_speed_penalty
+        or args.fleet_band_bonus
+    )
+    # The fleet of every slot: each part's slots are its fleets' agents, fleet-major.
+    fleets = np.concatenate(
+        [
+            np.repeat(np.arange(p["fleets"]) + sum(q["fleets"] for q in parts[:k]), p["n_agents"])
+            for k, p in enumerate(parts)
+        ]
     )
     shaped: Any = (
         BandBonus(
@@ -245,6 +275,8 @@ def build_general_env(
             proximity=args.proximity_penalty,
             margin=args.proximity_margin,
             band_speed=args.band_speed_penalty,
+            fleet_bonus=args.fleet_band_bonus,
+            fleets=fleets,
         )
         if shaping
         else timer
@@ -343,6 +375,13 @@ def main(argv: list[str] | None = None) -> int:
         help="per step and m/s of speed, for an agent whose errors are all within 0.1 m",
     )
     p.add_argument(
+        "--fleet-band-bonus",
+        type=float,
+        default=0.0,
+        help="reward per step for every live agent of a fleet whose live agents are all within "
+        "0.1 m (the fleet-level convergence t_c counts)",
+    )
+    p.add_argument(
         "--warmup-timesteps",
         type=int,
         default=0,
@@ -391,6 +430,7 @@ def main(argv: list[str] | None = None) -> int:
             "proximity_penalty": args.proximity_penalty,
             "proximity_margin": args.proximity_margin,
             "band_speed_penalty": args.band_speed_penalty,
+            "fleet_band_bonus": args.fleet_band_bonus,
         },
         "config": parse_config(args.config),
         "warmup": None

@@ -307,30 +307,36 @@ def test_cli_eval_and_paper_with_the_shipped_policy(
     capsys.readouterr()
 
 
-def _at_rest_in_formation(obs: np.ndarray) -> np.ndarray:
-    """Observation rows moved onto the formation: the target at d_p, every slot's neighbour
-    at its desired distance (same direction), no motion."""
-    from uav_env.learn.features import _OWN, _SLOT, OWN_DIM, SLOT_DIM, slot_count
+def _rows(pos: np.ndarray, d_p: float, vel: np.ndarray | None = None) -> torch.Tensor:
+    """Raw observation rows of agents at `pos` (n, 3) around a target at the origin on a
+    ring of radius `d_p`, every other agent a valid neighbour with the regular n-gon's chord
+    as its desired distance (SPEC §10), velocities `vel` (n, 3) or none."""
+    from uav_env.learn.features import _OWN, _SLOT, OWN_DIM, SLOT_DIM
 
-    o = obs.astype(np.float64).copy()
-    r = o[:, _OWN["target_offset"]]
-    d_p = o[:, _OWN["target_distance"]]
-    o[:, _OWN["target_offset"]] = r / np.linalg.norm(r, axis=1, keepdims=True) * d_p
-    for f in ("velocity", "angular_velocity", "target_velocity", "last_h"):
-        o[:, _OWN[f]] = 0.0
-    k = slot_count(o.shape[1])
-    s = o[:, OWN_DIM:].reshape(len(o), k, SLOT_DIM)
-    rel = s[..., _SLOT["rel_pos"]]
-    norm = np.linalg.norm(rel, axis=2, keepdims=True)
-    s[..., _SLOT["rel_pos"]] = rel / np.maximum(norm, 1e-9) * s[..., _SLOT["desired"]]
-    s[..., _SLOT["rel_vel"]] = 0.0
-    return o.astype(np.float32)
+    n = len(pos)
+    vel = np.zeros_like(pos) if vel is None else vel
+    out = np.zeros((n, OWN_DIM + SLOT_DIM * (n - 1)), np.float32)
+    for i in range(n):
+        out[i, _OWN["target_offset"]] = -pos[i]
+        out[i, _OWN["velocity"]] = vel[i]
+        out[i, _OWN["target_distance"]] = d_p
+        for k, j in enumerate(j for j in range(n) if j != i):
+            slot = out[i, OWN_DIM + k * SLOT_DIM : OWN_DIM + (k + 1) * SLOT_DIM]
+            slot[_SLOT["rel_pos"]] = pos[j] - pos[i]
+            slot[_SLOT["rel_vel"]] = vel[j] - vel[i]
+            slot[_SLOT["desired"]] = 2 * d_p * np.sin(np.pi * abs(i - j) / n)
+            slot[_SLOT["alive"]] = slot[_SLOT["valid"]] = 1.0
+    return torch.as_tensor(out)
+
+
+def _ring(angles_deg: list[float], radius: float) -> np.ndarray:
+    a = np.radians(angles_deg)
+    return radius * np.stack([np.cos(a), np.sin(a), np.zeros(len(a))], 1)
 
 
 def test_error_basis_policy_is_still_in_the_formation_whatever_its_weights() -> None:
     import gymnasium as gym
 
-    from uav_env import FleetBatch
     from uav_env.learn.features import (
         _SLOT,
         BASIS,
@@ -341,10 +347,15 @@ def test_error_basis_policy_is_still_in_the_formation_whatever_its_weights() -> 
         error_basis,
     )
 
-    b = FleetBatch(4, "fixed_target", n_agents=4, seed=3, num_threads=1)
-    rows = b.reset(seed=3).reshape(-1, b.obs_dim)
-    obs = torch.as_tensor(rows)
-    space = gym.spaces.Box(-np.inf, np.inf, (b.obs_dim,), np.float32)
+    # A square around the target (d_p = 1.9 m, the 4-gon's chords), at rest: the formation.
+    square = _ring([0.0, 90.0, 180.0, 270.0], 1.9)
+    rest = _rows(square, 1.9)
+    # The same fleet scattered and moving.
+    rng = np.random.default_rng(0)
+    obs = _rows(
+        square * 1.7 + rng.normal(0, 0.5, (4, 3)) * [1, 1, 0], 1.9, rng.normal(0, 0.3, (4, 3))
+    )
+    space = gym.spaces.Box(-np.inf, np.inf, (obs.shape[1],), np.float32)
     act = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
     names = list(BASIS)  # every vector, the saturated ones too
     policy = ErrorBasisPolicy(
@@ -359,7 +370,6 @@ def test_error_basis_policy_is_still_in_the_formation_whatever_its_weights() -> 
     with torch.no_grad():  # weights far from their small initial ones
         for p in policy.parameters():
             p.normal_(0.0, 1.0)
-    rest = torch.as_tensor(_at_rest_in_formation(rows))
     assert float(error_basis(rest, names).abs().max()) < 1e-4
     with torch.no_grad():
         still = policy.get_distribution(rest).distribution.mean
@@ -393,3 +403,23 @@ def test_error_basis_policy_is_still_in_the_formation_whatever_its_weights() -> 
         ErrorBasisPolicy(space, act, lambda _: 3e-4, basis_init=[1.0])
     with pytest.raises(ValueError, match="unknown basis vectors"):
         ErrorBasisPolicy(space, act, lambda _: 3e-4, basis=["target_error", "thrust"])
+
+
+def test_ring_angle_vector_is_the_angle_error_along_the_ring() -> None:
+    import math
+
+    from uav_env.learn.features import error_basis
+
+    # Three agents around the target at 0°, 100° and 240°; the triangle wants 120° apart.
+    err = 1.9 * math.radians(20.0)
+    for radius in (1.9, 3.8):  # on the ring and twice as far out: the same angles
+        v = error_basis(_rows(_ring([0.0, 100.0, 240.0], radius), 1.9), ["ring_angle"])[:, 0]
+        # Agent 0: its 100° neighbour is 20° too close, its 240° one right: away from the
+        # first, clockwise. Agent 1: too close to 0 and too far from 2, both anticlockwise.
+        np.testing.assert_allclose(v[0].numpy(), [0.0, -err, 0.0], atol=1e-5)
+        t1 = np.array([-math.sin(math.radians(100)), math.cos(math.radians(100)), 0.0])
+        np.testing.assert_allclose(v[1].numpy(), 2 * err * t1, atol=1e-5)
+    # In the formation (any n-gon) it is zero.
+    for n in (2, 3, 5):
+        v = error_basis(_rows(_ring([360.0 * k / n for k in range(n)], 1.9), 1.9), ["ring_angle"])
+        assert float(v.abs().max()) < 1e-5

@@ -124,6 +124,11 @@ BASIS: dict[str, float] = {
     "target_velocity": 0.0,  # the target's velocity (feed-forward on a moving target)
     "relative_velocity": 0.0,  # Σ_j (v_j − v_i)
     "proximity": 1.0,  # Σ_j max(0, 1 − d_j / 1 m)²·(−u_j): away from a neighbour too close
+    # Σ_j d_p·(θ_j − α_j)·t_j: along the ring towards (or away from) each neighbour by the
+    # error of its angle θ_j around the target against the formation's α_j (the chord d_ij
+    # seen from the ring). On the way in, the chord errors mislead (far out, every pair is
+    # too far apart); the angles are right at any radius.
+    "ring_angle": 0.0,
     # The same errors saturated to unit length beyond SATURATION: a coefficient on these is a
     # speed, not a gain, until the last few centimetres.
     "target_direction": 0.0,  # e_T·u_T / max(|e_T|, ε)
@@ -143,6 +148,29 @@ DEFAULT_BASIS: tuple[str, ...] = (
 #: ε of the saturated vectors, m.
 SATURATION = 0.05
 _PROXIMITY_MARGIN = 1.0
+
+
+def _ring_angle(
+    r: torch.Tensor,
+    dist: torch.Tensor,
+    d_p: torch.Tensor,
+    rel: torch.Tensor,
+    s: torch.Tensor,
+    mask: torch.Tensor,
+) -> torch.Tensor:
+    """Σ_j d_p·(θ_j − α_j)·t_j (see :data:`BASIS`): θ_j the angle between x_i and x_j seen
+    from the target, α_j = 2·asin(d_ij / 2·d_p), t_j the unit vector across x_i − P_d towards
+    x_j."""
+    a = (-r / dist).unsqueeze(1)  # (B, 1, 3): the target to x_i, unit
+    b = rel - r.unsqueeze(1)  # (B, K, 3): the target to x_j
+    along = (b * a).sum(dim=2, keepdim=True)
+    across = b - along * a
+    width = torch.linalg.vector_norm(across, dim=2, keepdim=True)
+    theta = torch.atan2(width, along)
+    ring = d_p.unsqueeze(1).clamp_min(1e-6)
+    alpha = 2.0 * torch.asin((s[..., _SLOT["desired"]] / (2.0 * ring)).clamp(0.0, 1.0))
+    t = across / width.clamp_min(1e-6)
+    return (ring * (theta - alpha) * t * mask).sum(dim=1)
 
 
 def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torch.Tensor:
@@ -184,8 +212,9 @@ def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torc
         v["relative_velocity"] = (s[..., _SLOT["rel_vel"]] * mask).sum(dim=1)
         close = (1.0 - dj / _PROXIMITY_MARGIN).clamp_min(0.0) ** 2
         v["proximity"] = -(close * uj * mask).sum(dim=1)
+        v["ring_angle"] = _ring_angle(r, dist, o[:, _OWN["target_distance"]], rel, s, mask)
     else:
-        for name in ("pull", "pull_direction", "relative_velocity", "proximity"):
+        for name in ("pull", "pull_direction", "relative_velocity", "proximity", "ring_angle"):
             v[name] = zero
     v["pull_tangential"] = across(v["pull"])
     v["pull_tangential_direction"] = across(v["pull_direction"])
