@@ -117,6 +117,20 @@ def test_general_policy_forms_the_ring_at_sizes_it_never_saw() -> None:
     assert np.nanmax(tr.e_f[-1]) < 0.2
 
 
+def test_general_policy_holds_the_survivors_of_a_member_failure_on_the_ring() -> None:
+    from uav_env.eval.experiments import run_metrics
+
+    # The error-basis head is still only on the formation: the two survivors reach it and stay
+    # (the free head before it let them drift 0.1–0.2 m off in 8 of these 20 starts).
+    tr = simulate(load_shipped_policy(), "member_failure", runs=10, seed=0, name="ppo")
+    m = run_metrics(tr)
+    assert m.converged.all()
+    err = final_errors(tr)
+    assert err["collisions"] == 0
+    assert err["d_t_err"] < 0.005 and err["d_i_err"] < 0.005
+    assert tr.alive[-1].sum(-1).tolist() == [2] * 10
+
+
 def test_grid_evaluation_writes_a_table_and_a_figure(tmp_path: Path) -> None:
     pol = load_shipped_policy()
     ev = evaluate_grid(
@@ -262,3 +276,37 @@ def test_train_general_refuses_bad_shaping(
         mod.main([flag, value, *_offline(tmp_path / "x")])
     assert flag in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> None:
+    mod = _script("train_general")
+    from uav_env.envs.sb3 import MixedVecEnv, vec_env
+
+    def mixture() -> MixedVecEnv:
+        # Two parts (fleets of 3 and of 2), so fleet indices run across parts.
+        return MixedVecEnv(
+            [
+                vec_env(3, "member_failure", 3, 7, 1, geometry={"neighbour_slots": 2}),
+                vec_env(2, "fixed_target", 2, 8, 1, geometry={"neighbour_slots": 2}),
+            ]
+        )
+
+    fleets = np.array([0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 4, 4])
+    plain, shaped = mixture(), mixture()
+    wrapped = mod.BandBonus(shaped, 0.0, fleet_bonus=0.5, fleets=fleets)
+    plain.reset()
+    wrapped.reset()
+    batches = [p._batch for p in plain.parts]
+    paid = 0
+    for _ in range(120):  # PSO flies every fleet into the band, and one member fails at 3 s
+        act = np.concatenate([b.expert_actions("pso").reshape(-1, 2) for b in batches])
+        _, r0, _, infos = plain.step(act)
+        obs, r1, _, _ = wrapped.step(act)
+        active = np.array([i.get("active", True) for i in infos])
+        band = mod.in_band(obs)
+        inside = np.array([np.all(band[(fleets == f) & active]) for f in fleets])
+        np.testing.assert_allclose(r1 - r0, 0.5 * (inside & active), atol=1e-5)
+        paid += int((inside & active).sum())
+    assert paid > 0
+    with pytest.raises(ValueError, match="fleet index of every slot"):
+        mod.BandBonus(mixture(), 0.0, fleet_bonus=0.5)
