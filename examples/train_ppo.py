@@ -263,7 +263,11 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         if hp["extractor"] != "formation":
             raise ValueError("head 'basis' reads raw observations: it needs extractor 'formation'")
         policy = ErrorBasisPolicy
-        policy_kwargs.update(basis=list(hp["basis"]), basis_init=list(hp["basis_init"]))
+        policy_kwargs.update(
+            basis=list(hp["basis"]),
+            basis_init=list(hp["basis_init"]),
+            squash=bool(hp.get("squash", False)),
+        )
     elif hp.get("head", "free") != "free":
         raise ValueError(f"head must be 'free' or 'basis', got {hp['head']!r}")
     return PPO(
@@ -503,6 +507,12 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="with --head basis: their starting coefficients (default: BASIS's, in order)",
     )
+    p.add_argument(
+        "--squash",
+        action="store_true",
+        help="with --head basis: scale the mean action into the box along its direction "
+        "instead of clipping each axis",
+    )
 
 
 def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
@@ -512,6 +522,8 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
         hp["basis_init"] = (
             [BASIS[n] for n in args.basis] if args.basis_init is None else list(args.basis_init)
         )
+        if args.squash:
+            hp["squash"] = True
     return hp
 
 

@@ -423,3 +423,28 @@ def test_ring_angle_vector_is_the_angle_error_along_the_ring() -> None:
     for n in (2, 3, 5):
         v = error_basis(_rows(_ring([360.0 * k / n for k in range(n)], 1.9), 1.9), ["ring_angle"])
         assert float(v.abs().max()) < 1e-5
+
+
+def test_error_basis_squash_keeps_the_direction_inside_the_box() -> None:
+    import gymnasium as gym
+
+    from uav_env.learn.features import ErrorBasisPolicy, FormationFeatures
+
+    rng = np.random.default_rng(1)
+    obs = _rows(_ring([0.0, 90.0, 180.0, 270.0], 1.9) * 2.5 + rng.normal(0, 0.4, (4, 3)), 1.9)
+    space = gym.spaces.Box(-np.inf, np.inf, (obs.shape[1],), np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    kw = {"features_extractor_class": FormationFeatures, "share_features_extractor": False}
+    torch.manual_seed(0)
+    plain = ErrorBasisPolicy(space, act, lambda _: 3e-4, **kw)
+    squashed = ErrorBasisPolicy(space, act, lambda _: 3e-4, squash=True, **kw)
+    squashed.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        a = plain.get_distribution(obs).distribution.mean
+        b = squashed.get_distribution(obs).distribution.mean
+    assert float(a.abs().max()) > 1.5  # far out: the plain mean leaves the box
+    assert float(b.abs().max()) <= 1.0 + 1e-6
+    cos = (a * b).sum(1) / (a.norm(dim=1) * b.norm(dim=1))
+    np.testing.assert_allclose(cos.numpy(), 1.0, atol=1e-6)
+    inside = a.abs().amax(dim=1) <= 1.0
+    np.testing.assert_array_equal(a[inside].numpy(), b[inside].numpy())

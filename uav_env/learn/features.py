@@ -240,9 +240,11 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         *args: Any,
         basis: Sequence[str] = DEFAULT_BASIS,
         basis_init: Sequence[float] | None = None,
+        squash: bool = False,
         **kwargs: Any,
     ):
         self.basis = tuple(basis)
+        self.squash = bool(squash)
         error_basis(torch.zeros(1, OWN_DIM), self.basis)  # names checked before any build
         self.basis_init = (
             [BASIS[n] for n in self.basis] if basis_init is None else [float(c) for c in basis_init]
@@ -274,12 +276,17 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         data = super()._get_constructor_parameters()
         data["basis"] = self.basis
         data["basis_init"] = self.basis_init
+        data["squash"] = self.squash
         return data
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
         coeff = self.action_net(latent_pi)
         basis = error_basis(obs.float(), self.basis)[..., : self.action_dim]
         mean = torch.einsum("bk,bkd->bd", coeff, basis)
+        if self.squash:
+            # Into the action box along its own direction: clipping each axis on its own
+            # turns a long radial step plus a small tangential one into a diagonal.
+            mean = mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
         return self.action_dist.proba_distribution(mean, self.log_std)
 
     def _latents(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
