@@ -227,13 +227,16 @@ class ErrorBasisPolicy(ActorCriticPolicy):
 
     The actor's last layer gives one coefficient per vector of :data:`BASIS`, and the mean
     displacement is Σ_k c_k·b_k (its first A components: x, y in 2-D planning). So the action
-    is exactly zero in the formation at rest, whatever the network's weights: a free output
-    head has to learn that zero, and in the fixed-target and mixture policies its residual
-    (a few millimetres of reference) let the two survivors of a member failure drift 0.1 m
-    off the ring over 20 s, and made the last centimetres of the approach slow. The
-    coefficients start at :data:`BASIS`'s values (a plain gradient step on the cost), so
-    training starts from a fleet that already flies towards the formation. Use it with
-    :class:`FormationFeatures`, which reads the same raw observation."""
+    is exactly zero in the formation at rest, whatever the network's weights. A free output
+    head has to learn that zero: in the earlier general policy its residual (a few
+    millimetres of reference) let the two survivors of a member failure drift 0.1–0.2 m off
+    the ring over 20 s, and made the last centimetres of the approach slow
+    (docs/TRAINING.md, "The error-basis head"). The coefficients start at `basis_init`
+    (default :data:`BASIS`'s values, a plain gradient step on the cost), so training starts
+    from a fleet that already flies towards the formation. With `squash`, a mean outside the
+    [−1, 1] action box is scaled back into it along its own direction instead of being
+    clipped per axis by the env. Use it with :class:`FormationFeatures`, which reads the
+    same raw observation."""
 
     def __init__(
         self,
