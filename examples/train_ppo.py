@@ -491,6 +491,8 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         flag = "--" + k.replace("_", "-")
         if isinstance(v, list):
             p.add_argument(flag, type=int, nargs="+", default=v)
+        elif k == "head":
+            p.add_argument(flag, choices=("free", "basis"), default=v)
         else:
             p.add_argument(flag, type=type(v), default=v)
     p.add_argument(
@@ -517,6 +519,15 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
 
 def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     hp = {k: getattr(args, k) for k in TUNED}
+    if hp["head"] != "basis":
+        if args.basis != list(DEFAULT_BASIS) or args.basis_init is not None or args.squash:
+            raise SystemExit("--basis, --basis-init and --squash need --head basis")
+        return hp
+    if args.basis_init is not None and len(args.basis_init) != len(args.basis):
+        raise SystemExit(
+            f"--basis-init needs one coefficient per --basis vector ({len(args.basis)}: "
+            f"{' '.join(args.basis)}), got {len(args.basis_init)}"
+        )
     if hp["head"] == "basis":
         hp["basis"] = list(args.basis)
         hp["basis_init"] = (

@@ -310,3 +310,21 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
     assert paid > 0
     with pytest.raises(ValueError, match="fleet index of every slot"):
         mod.BandBonus(mixture(), 0.0, fleet_bonus=0.5)
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--basis-init", "1", "2"], "one coefficient per --basis vector"),
+        (["--head", "free", "--squash"], "need --head basis"),
+    ],
+)
+def test_train_general_refuses_a_bad_basis(
+    flags: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mod = _script("train_general")
+    with pytest.raises(SystemExit, match=message):
+        mod.main([*flags, *_offline(tmp_path / "x")])
+    with pytest.raises(SystemExit):
+        mod.main(["--head", "wide", *_offline(tmp_path / "y")])
+    assert "invalid choice: 'wide'" in capsys.readouterr().err
