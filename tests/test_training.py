@@ -419,6 +419,16 @@ def test_ring_angle_vector_is_the_angle_error_along_the_ring() -> None:
         np.testing.assert_allclose(v[0].numpy(), [0.0, -err, 0.0], atol=1e-5)
         t1 = np.array([-math.sin(math.radians(100)), math.cos(math.radians(100)), 0.0])
         np.testing.assert_allclose(v[1].numpy(), 2 * err * t1, atol=1e-5)
+    # The single-neighbour form: zero with two neighbours; with the 240° one failed
+    # (alive = 0), agent 0 spreads away from the 100° one alone, by the same 20°.
+    from uav_env.learn.features import _SLOT, OWN_DIM, SLOT_DIM
+
+    rows = _rows(_ring([0.0, 100.0, 240.0], 1.9), 1.9)
+    assert float(error_basis(rows, ["ring_angle_single"]).abs().max()) == 0.0
+    rows[0, OWN_DIM + SLOT_DIM + _SLOT["alive"].start] = 0.0
+    v = error_basis(rows, ["ring_angle_single", "ring_angle"])
+    np.testing.assert_allclose(v[0, 0].numpy(), [0.0, -err, 0.0], atol=1e-5)
+    np.testing.assert_allclose(v[0, 0].numpy(), v[0, 1].numpy())
     # In the formation (any n-gon) it is zero.
     for n in (2, 3, 5):
         v = error_basis(_rows(_ring([360.0 * k / n for k in range(n)], 1.9), 1.9), ["ring_angle"])

@@ -129,6 +129,9 @@ BASIS: dict[str, float] = {
     # seen from the ring). On the way in, the chord errors mislead (far out, every pair is
     # too far apart); the angles are right at any radius.
     "ring_angle": 0.0,
+    # The same for an agent with exactly one live, valid neighbour (zero otherwise): the
+    # survivors of a failure can only spread by angle, an intact ring by its chords.
+    "ring_angle_single": 0.0,
     # The same errors saturated to unit length beyond SATURATION: a coefficient on these is a
     # speed, not a gain, until the last few centimetres.
     "target_direction": 0.0,  # e_T·u_T / max(|e_T|, ε)
@@ -213,8 +216,16 @@ def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torc
         close = (1.0 - dj / _PROXIMITY_MARGIN).clamp_min(0.0) ** 2
         v["proximity"] = -(close * uj * mask).sum(dim=1)
         v["ring_angle"] = _ring_angle(r, dist, o[:, _OWN["target_distance"]], rel, s, mask)
+        v["ring_angle_single"] = v["ring_angle"] * (mask.sum(dim=1) == 1)
     else:
-        for name in ("pull", "pull_direction", "relative_velocity", "proximity", "ring_angle"):
+        for name in (
+            "pull",
+            "pull_direction",
+            "relative_velocity",
+            "proximity",
+            "ring_angle",
+            "ring_angle_single",
+        ):
             v[name] = zero
     v["pull_tangential"] = across(v["pull"])
     v["pull_tangential_direction"] = across(v["pull_direction"])
