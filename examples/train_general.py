@@ -260,11 +260,9 @@ def build_general_env(
         or args.fleet_band_bonus
     )
     # The fleet of every slot: each part's slots are its fleets' agents, fleet-major.
+    first = np.cumsum([0] + [p["fleets"] for p in parts])
     fleets = np.concatenate(
-        [
-            np.repeat(np.arange(p["fleets"]) + sum(q["fleets"] for q in parts[:k]), p["n_agents"])
-            for k, p in enumerate(parts)
-        ]
+        [np.repeat(first[k] + np.arange(p["fleets"]), p["n_agents"]) for k, p in enumerate(parts)]
     )
     shaped: Any = (
         BandBonus(

@@ -246,6 +246,10 @@ def _train_tiny(out: Path, seed: int) -> dict[str, np.ndarray]:
         "0.05",
         "--proximity-penalty",
         "0.5",
+        "--fleet-band-bonus",
+        "0.1",
+        "--band-speed-penalty",
+        "0.1",
         *_offline(out),
     ]
     assert mod.main(args) == 0

@@ -176,6 +176,12 @@ def _ring_angle(
     return (ring * (theta - alpha) * t * mask).sum(dim=1)
 
 
+def _check_basis(names: Sequence[str]) -> None:
+    unknown = [n for n in names if n not in BASIS]
+    if unknown:
+        raise ValueError(f"unknown basis vectors {unknown}; expected names from {list(BASIS)}")
+
+
 def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torch.Tensor:
     """The named vectors of :data:`BASIS` for each raw observation row:
     (B, O) → (B, len(names), 3).
@@ -183,9 +189,7 @@ def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torc
     Every one of them is zero when the agent and its live, valid neighbours are at rest in
     the formation (each distance error zero, each neighbour farther than the 1 m margin),
     so any combination of them is too."""
-    unknown = [n for n in names if n not in BASIS]
-    if unknown:
-        raise ValueError(f"unknown basis vectors {unknown}; expected names from {list(BASIS)}")
+    _check_basis(names)
     o = obs
     r = o[:, _OWN["target_offset"]]
     dist = torch.linalg.vector_norm(r, dim=1, keepdim=True).clamp_min(1e-6)
@@ -259,7 +263,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     ):
         self.basis = tuple(basis)
         self.squash = bool(squash)
-        error_basis(torch.zeros(1, OWN_DIM), self.basis)  # names checked before any build
+        _check_basis(self.basis)
         self.basis_init = (
             [BASIS[n] for n in self.basis] if basis_init is None else [float(c) for c in basis_init]
         )
