@@ -523,18 +523,20 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
         if args.basis != list(DEFAULT_BASIS) or args.basis_init is not None or args.squash:
             raise SystemExit("--basis, --basis-init and --squash need --head basis")
         return hp
-    if args.basis_init is not None and len(args.basis_init) != len(args.basis):
-        raise SystemExit(
-            f"--basis-init needs one coefficient per --basis vector ({len(args.basis)}: "
-            f"{' '.join(args.basis)}), got {len(args.basis_init)}"
-        )
-    if hp["head"] == "basis":
-        hp["basis"] = list(args.basis)
-        hp["basis_init"] = (
-            [BASIS[n] for n in args.basis] if args.basis_init is None else list(args.basis_init)
-        )
-        if args.squash:
-            hp["squash"] = True
+    if args.basis_init is not None:
+        if len(args.basis_init) != len(args.basis):
+            raise SystemExit(
+                f"--basis-init needs one coefficient per --basis vector ({len(args.basis)}: "
+                f"{' '.join(args.basis)}), got {len(args.basis_init)}"
+            )
+        if not np.isfinite(args.basis_init).all():
+            raise SystemExit(f"--basis-init must be finite numbers; got {args.basis_init}")
+    hp["basis"] = list(args.basis)
+    hp["basis_init"] = (
+        [BASIS[n] for n in args.basis] if args.basis_init is None else list(args.basis_init)
+    )
+    if args.squash:
+        hp["squash"] = True
     return hp
 
 

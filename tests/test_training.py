@@ -401,6 +401,8 @@ def test_error_basis_policy_is_still_in_the_formation_whatever_its_weights() -> 
         np.testing.assert_array_equal(a.numpy(), c.numpy())
     with pytest.raises(ValueError, match="coefficients"):
         ErrorBasisPolicy(space, act, lambda _: 3e-4, basis_init=[1.0])
+    with pytest.raises(ValueError, match="must be finite"):
+        ErrorBasisPolicy(space, act, lambda _: 3e-4, basis_init=[float("inf")] * 7)
     with pytest.raises(ValueError, match="unknown basis vectors"):
         ErrorBasisPolicy(space, act, lambda _: 3e-4, basis=["target_error", "thrust"])
 

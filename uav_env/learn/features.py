@@ -11,6 +11,7 @@ Needs torch and stable-baselines3 (``pip install -e .[sb3]``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -60,6 +61,26 @@ def slot_count(obs_dim: int) -> int:
     return k
 
 
+class _Errors:
+    """The cost's distance errors of raw observation rows (B, O), shared by the features and
+    the error basis: r = P_d − x_i, its norm, u_T and e_T; with K > 0 slots also the slot
+    block s (B, K, SLOT_DIM), x_j − x_i, its norm d_j, u_j, e_j and the alive·valid mask."""
+
+    def __init__(self, o: torch.Tensor) -> None:
+        self.r = o[:, _OWN["target_offset"]]
+        self.dist = torch.linalg.vector_norm(self.r, dim=1, keepdim=True).clamp_min(1e-6)
+        self.u = self.r / self.dist
+        self.e = self.dist - o[:, _OWN["target_distance"]]
+        self.k = slot_count(int(o.shape[1]))
+        if self.k:
+            self.s = o[:, OWN_DIM:].reshape(-1, self.k, SLOT_DIM)
+            self.rel = self.s[..., _SLOT["rel_pos"]]
+            self.dj = torch.linalg.vector_norm(self.rel, dim=2, keepdim=True).clamp_min(1e-6)
+            self.mask = self.s[..., _SLOT["alive"]] * self.s[..., _SLOT["valid"]]
+            self.uj = self.rel / self.dj
+            self.ej = self.dj - self.s[..., _SLOT["desired"]]
+
+
 class FormationFeatures(BaseFeaturesExtractor):
     """Formation-error features of a raw (SI-unit, unnormalised) observation, slot-symmetric.
 
@@ -90,26 +111,25 @@ class FormationFeatures(BaseFeaturesExtractor):
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         o = observations
-        r = o[:, _OWN["target_offset"]]
-        dist = torch.linalg.vector_norm(r, dim=1, keepdim=True).clamp_min(1e-6)
-        u = r / dist
-        e = dist - o[:, _OWN["target_distance"]]
+        x = _Errors(o)
         # v_i, q_i, ω_i and the target velocity are contiguous in the row.
         motion = slice(_OWN["velocity"].start, _OWN["target_velocity"].stop)
-        own = torch.cat([e * u, e, u, o[:, motion], o[:, _OWN["last_h"]]], dim=1)
-        if self.k == 0:
+        own = torch.cat([x.e * x.u, x.e, x.u, o[:, motion], o[:, _OWN["last_h"]]], dim=1)
+        if x.k == 0:
             return own
-        s = o[:, OWN_DIM:].reshape(-1, self.k, SLOT_DIM)
-        rel = s[..., _SLOT["rel_pos"]]
-        dj = torch.linalg.vector_norm(rel, dim=2, keepdim=True).clamp_min(1e-6)
-        mask = s[..., _SLOT["alive"]] * s[..., _SLOT["valid"]]
-        uj = rel / dj
-        ej = dj - s[..., _SLOT["desired"]]
-        pull = ej * uj * mask
+        pull = x.ej * x.uj * x.mask
         feats = torch.cat(
-            [pull, uj * mask, ej * mask, s[..., _SLOT["rel_vel"]], torch.exp(-dj) * mask, mask], 2
+            [
+                pull,
+                x.uj * x.mask,
+                x.ej * x.mask,
+                x.s[..., _SLOT["rel_vel"]],
+                torch.exp(-x.dj) * x.mask,
+                x.mask,
+            ],
+            2,
         )
-        pooled = (self.phi(feats) * mask).sum(dim=1)
+        pooled = (self.phi(feats) * x.mask).sum(dim=1)
         return torch.cat([own, pull.sum(dim=1), pooled], dim=1)
 
 
@@ -191,48 +211,50 @@ def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torc
     so any combination of them is too."""
     _check_basis(names)
     o = obs
-    r = o[:, _OWN["target_offset"]]
-    dist = torch.linalg.vector_norm(r, dim=1, keepdim=True).clamp_min(1e-6)
-    u = r / dist
-    e = dist - o[:, _OWN["target_distance"]]
+    x = _Errors(o)
+    need = set(names)
+    # The vectors some others are made from.
+    for derived, base in (
+        ("pull_tangential", "pull"),
+        ("pull_tangential_direction", "pull_direction"),
+        ("ring_angle_single", "ring_angle"),
+    ):
+        if derived in need:
+            need.add(base)
 
-    def across(x: torch.Tensor) -> torch.Tensor:
-        return x - (x * u).sum(dim=1, keepdim=True) * u
+    def across(w: torch.Tensor) -> torch.Tensor:
+        return w - (w * x.u).sum(dim=1, keepdim=True) * x.u
 
-    zero = torch.zeros_like(r)
     v: dict[str, torch.Tensor] = {
-        "target_error": e * u,
-        "target_direction": e * u / e.abs().clamp_min(SATURATION),
+        "target_error": x.e * x.u,
+        "target_direction": x.e * x.u / x.e.abs().clamp_min(SATURATION),
         "velocity": o[:, _OWN["velocity"]],
         "target_velocity": o[:, _OWN["target_velocity"]],
     }
-    k = slot_count(int(o.shape[1]))
-    if k:
-        s = o[:, OWN_DIM:].reshape(-1, k, SLOT_DIM)
-        rel = s[..., _SLOT["rel_pos"]]
-        dj = torch.linalg.vector_norm(rel, dim=2, keepdim=True).clamp_min(1e-6)
-        mask = s[..., _SLOT["alive"]] * s[..., _SLOT["valid"]]
-        uj = rel / dj
-        ej = dj - s[..., _SLOT["desired"]]
-        v["pull"] = (ej * uj * mask).sum(dim=1)
-        v["pull_direction"] = (ej / ej.abs().clamp_min(SATURATION) * uj * mask).sum(dim=1)
-        v["relative_velocity"] = (s[..., _SLOT["rel_vel"]] * mask).sum(dim=1)
-        close = (1.0 - dj / _PROXIMITY_MARGIN).clamp_min(0.0) ** 2
-        v["proximity"] = -(close * uj * mask).sum(dim=1)
-        v["ring_angle"] = _ring_angle(r, dist, o[:, _OWN["target_distance"]], rel, s, mask)
-        v["ring_angle_single"] = v["ring_angle"] * (mask.sum(dim=1) == 1)
+    if x.k:
+        # Only what is asked for: the basis is evaluated on every PPO minibatch.
+        if "pull" in need:
+            v["pull"] = (x.ej * x.uj * x.mask).sum(dim=1)
+        if "pull_direction" in need:
+            sat = x.ej / x.ej.abs().clamp_min(SATURATION)
+            v["pull_direction"] = (sat * x.uj * x.mask).sum(dim=1)
+        if "relative_velocity" in need:
+            v["relative_velocity"] = (x.s[..., _SLOT["rel_vel"]] * x.mask).sum(dim=1)
+        if "proximity" in need:
+            close = (1.0 - x.dj / _PROXIMITY_MARGIN).clamp_min(0.0) ** 2
+            v["proximity"] = -(close * x.uj * x.mask).sum(dim=1)
+        if "ring_angle" in need:
+            d_p = o[:, _OWN["target_distance"]]
+            v["ring_angle"] = _ring_angle(x.r, x.dist, d_p, x.rel, x.s, x.mask)
+        if "ring_angle_single" in need:
+            v["ring_angle_single"] = v["ring_angle"] * (x.mask.sum(dim=1) == 1)
     else:
-        for name in (
-            "pull",
-            "pull_direction",
-            "relative_velocity",
-            "proximity",
-            "ring_angle",
-            "ring_angle_single",
-        ):
-            v[name] = zero
-    v["pull_tangential"] = across(v["pull"])
-    v["pull_tangential_direction"] = across(v["pull_direction"])
+        # No slots: every neighbour term is zero.
+        v.update(dict.fromkeys(set(BASIS) - set(v), torch.zeros_like(x.r)))
+    if "pull_tangential" in need:
+        v["pull_tangential"] = across(v["pull"])
+    if "pull_tangential_direction" in need:
+        v["pull_tangential_direction"] = across(v["pull_direction"])
     return torch.stack([v[n] for n in names], dim=1)
 
 
@@ -272,6 +294,8 @@ class ErrorBasisPolicy(ActorCriticPolicy):
                 f"basis_init needs {len(self.basis)} coefficients (one per vector of "
                 f"{list(self.basis)}), got {list(basis_init or [])}"
             )
+        if not all(math.isfinite(c) for c in self.basis_init):
+            raise ValueError(f"basis_init must be finite numbers; got {self.basis_init}")
         super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule: Any) -> None:
