@@ -431,6 +431,16 @@ def test_ring_angle_vector_is_the_angle_error_along_the_ring() -> None:
     v = error_basis(rows, ["ring_angle_single", "ring_angle"])
     np.testing.assert_allclose(v[0, 0].numpy(), [0.0, -err, 0.0], atol=1e-5)
     np.testing.assert_allclose(v[0, 0].numpy(), v[0, 1].numpy())
+    # The survivors' form: zero for an intact fleet, even with a neighbour out of range
+    # (valid = 0, an empty slot); with the failed neighbour in view, the same spread.
+    intact = _rows(_ring([0.0, 100.0, 240.0], 1.9), 1.9)
+    out_of_range = intact.clone()
+    out_of_range[0, OWN_DIM + SLOT_DIM : OWN_DIM + 2 * SLOT_DIM] = 0.0
+    assert float(error_basis(intact, ["ring_angle_failure"]).abs().max()) == 0.0
+    assert float(error_basis(out_of_range, ["ring_angle_failure"]).abs().max()) == 0.0
+    assert float(error_basis(out_of_range, ["ring_angle_single"])[0].abs().max()) > 0.5
+    v = error_basis(rows, ["ring_angle_failure"])
+    np.testing.assert_allclose(v[0, 0].numpy(), [0.0, -err, 0.0], atol=1e-5)
     # In the formation (any n-gon) it is zero.
     for n in (2, 3, 5):
         v = error_basis(_rows(_ring([360.0 * k / n for k in range(n)], 1.9), 1.9), ["ring_angle"])

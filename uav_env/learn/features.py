@@ -152,6 +152,10 @@ BASIS: dict[str, float] = {
     # The same for an agent with exactly one live, valid neighbour (zero otherwise): the
     # survivors of a failure can only spread by angle, an intact ring by its chords.
     "ring_angle_single": 0.0,
+    # The same for an agent that sees a failed member in one of its slots (zero otherwise):
+    # only the survivors of a failure spread by angle, and an intact fleet whose far members
+    # are still out of range flies in by its chords as before.
+    "ring_angle_failure": 0.0,
     # The same errors saturated to unit length beyond SATURATION: a coefficient on these is a
     # speed, not a gain, until the last few centimetres.
     "target_direction": 0.0,  # e_T·u_T / max(|e_T|, ε)
@@ -218,6 +222,7 @@ def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torc
         ("pull_tangential", "pull"),
         ("pull_tangential_direction", "pull_direction"),
         ("ring_angle_single", "ring_angle"),
+        ("ring_angle_failure", "ring_angle"),
     ):
         if derived in need:
             need.add(base)
@@ -248,6 +253,9 @@ def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torc
             v["ring_angle"] = _ring_angle(x.r, x.dist, d_p, x.rel, x.s, x.mask)
         if "ring_angle_single" in need:
             v["ring_angle_single"] = v["ring_angle"] * (x.mask.sum(dim=1) == 1)
+        if "ring_angle_failure" in need:
+            failed = x.s[..., _SLOT["valid"]] * (1.0 - x.s[..., _SLOT["alive"]])
+            v["ring_angle_failure"] = v["ring_angle"] * (failed.sum(dim=1) > 0)
     else:
         # No slots: every neighbour term is zero.
         v.update(dict.fromkeys(set(BASIS) - set(v), torch.zeros_like(x.r)))
