@@ -46,10 +46,23 @@ from train_ppo import (
 
 import uav_env
 from uav_env.envs.sb3 import MixedVecEnv, _part_seed, vec_env
-from uav_env.learn.features import _OWN, _SLOT, OWN_DIM, SLOT_DIM
+from uav_env.learn.features import _OWN, _SLOT, DEFAULT_BASIS, OWN_DIM, SLOT_DIM
 
 #: The general policy's training reward overrides: the |e| form of the cost only.
 GENERAL_REWARD = ('cost={"phi": "abs"}',)
+
+#: The general policy's error vectors (``uav_env.learn.features.BASIS``): the defaults plus
+#: the survivors' angle spread, which brings the failed member's t_c to PSO's.
+GENERAL_BASIS = (*DEFAULT_BASIS, "ring_angle_failure")
+#: Their starting coefficients. Training hardly moves the radial gain from where it starts
+#: (docs/TRAINING.md, "The error-basis head"), so it is a choice: 8 settles the radius fast,
+#: which keeps the oscillation after t_c below PSO's; the chord pull along the ring (4) sets
+#: how fast the spacing, which decides t_c, converges.
+GENERAL_BASIS_INIT = (8.0, 1.25, 4.0, 0.0, 0.0, 0.0, 4.0, 2.5)
+#: The policy's guard distance, m: no part of the mean action towards a neighbour nearer than
+#: this. With a radial gain of 8 a drone 1 m behind another on the way in otherwise runs into
+#: it (n = 10); the formation's spacing is at least 1.9 m, so the guard never acts there.
+GENERAL_GUARD = 1.0
 
 #: Default fleet sizes of the mixture: 2 … 8 (n = 10 stays unseen, for evaluation).
 N_AGENTS = (2, 3, 4, 5, 6, 7, 8)
@@ -391,7 +404,14 @@ def main(argv: list[str] | None = None) -> int:
     # The actor's mean action is a learned combination of the cost's error vectors
     # (uav_env.learn.features.ErrorBasisPolicy): exactly still in the formation, which took
     # the member failure from 12/20 to 20/20 and every final error to under a millimetre.
-    p.set_defaults(lr_schedule="linear", reward_config=list(GENERAL_REWARD), head="basis")
+    p.set_defaults(
+        lr_schedule="linear",
+        reward_config=list(GENERAL_REWARD),
+        head="basis",
+        recipe_basis=list(GENERAL_BASIS),
+        recipe_basis_init=list(GENERAL_BASIS_INIT),
+        recipe_guard=GENERAL_GUARD,
+    )
     args = p.parse_args(argv)
     check_shaping(p, args)
     torch.set_num_threads(args.torch_threads)

@@ -267,6 +267,7 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
             basis=list(hp["basis"]),
             basis_init=list(hp["basis_init"]),
             squash=bool(hp.get("squash", False)),
+            guard=float(hp.get("guard", 0.0)),
         )
     elif hp.get("head", "free") != "free":
         raise ValueError(f"head must be 'free' or 'basis', got {hp['head']!r}")
@@ -499,16 +500,27 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         "--basis",
         nargs="+",
         choices=list(BASIS),
-        default=list(DEFAULT_BASIS),
-        help="with --head basis: the error vectors the mean action combines",
+        default=None,
+        help="with --head basis: the error vectors the mean action combines (default: the "
+        "script's recipe, DEFAULT_BASIS in train_ppo.py)",
     )
     p.add_argument(
         "--basis-init",
         type=float,
         nargs="+",
         default=None,
-        help="with --head basis: their starting coefficients (default: BASIS's, in order)",
+        help="with --head basis: their starting coefficients (default: the recipe's for its "
+        "own vectors, BASIS's for a --basis given here)",
     )
+    p.add_argument(
+        "--guard",
+        type=float,
+        default=None,
+        help="with --head basis: drop the part of the mean action towards a neighbour closer "
+        "than this, m (0: off; default: the script's recipe)",
+    )
+    # A script's own recipe (train_general.py sets its own with set_defaults).
+    p.set_defaults(recipe_basis=list(DEFAULT_BASIS), recipe_basis_init=None, recipe_guard=0.0)
     p.add_argument(
         "--squash",
         action="store_true",
@@ -520,21 +532,30 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
 def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     hp = {k: getattr(args, k) for k in TUNED}
     if hp["head"] != "basis":
-        if args.basis != list(DEFAULT_BASIS) or args.basis_init is not None or args.squash:
-            raise SystemExit("--basis, --basis-init and --squash need --head basis")
+        if args.basis is not None or args.basis_init is not None or args.squash or args.guard:
+            raise SystemExit("--basis, --basis-init, --squash and --guard need --head basis")
         return hp
+    basis = list(args.recipe_basis) if args.basis is None else list(args.basis)
     if args.basis_init is not None:
-        if len(args.basis_init) != len(args.basis):
+        if len(args.basis_init) != len(basis):
             raise SystemExit(
-                f"--basis-init needs one coefficient per --basis vector ({len(args.basis)}: "
-                f"{' '.join(args.basis)}), got {len(args.basis_init)}"
+                f"--basis-init needs one coefficient per --basis vector ({len(basis)}: "
+                f"{' '.join(basis)}), got {len(args.basis_init)}"
             )
         if not np.isfinite(args.basis_init).all():
             raise SystemExit(f"--basis-init must be finite numbers; got {args.basis_init}")
-    hp["basis"] = list(args.basis)
-    hp["basis_init"] = (
-        [BASIS[n] for n in args.basis] if args.basis_init is None else list(args.basis_init)
-    )
+        init = list(args.basis_init)
+    elif args.basis is None and args.recipe_basis_init is not None:
+        init = list(args.recipe_basis_init)
+    else:
+        init = [BASIS[n] for n in basis]
+    guard = args.recipe_guard if args.guard is None else args.guard
+    if not (np.isfinite(guard) and guard >= 0.0):
+        raise SystemExit(f"--guard must be a distance ≥ 0 m; got {guard}")
+    hp["basis"] = basis
+    hp["basis_init"] = init
+    if guard > 0.0:
+        hp["guard"] = float(guard)
     if args.squash:
         hp["squash"] = True
     return hp

@@ -321,7 +321,11 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
     [
         (["--basis-init", "1", "2"], "one coefficient per --basis vector"),
         (["--head", "free", "--squash"], "need --head basis"),
-        (["--basis-init", "nan", "1.25", "0", "0", "0", "0", "1"], "must be finite"),
+        (["--basis-init", "nan", "1.25", "0", "0", "0", "0", "1", "1"], "must be finite"),
+        (["--basis", "pull", "--basis-init", "1", "2"], "one coefficient per --basis vector"),
+        (["--guard", "-1"], "must be a distance"),
+        (["--guard", "nan"], "must be a distance"),
+        (["--head", "free", "--guard", "1"], "need --head basis"),
     ],
 )
 def test_train_general_refuses_a_bad_basis(

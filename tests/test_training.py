@@ -470,3 +470,35 @@ def test_error_basis_squash_keeps_the_direction_inside_the_box() -> None:
     np.testing.assert_allclose(cos.numpy(), 1.0, atol=1e-6)
     inside = a.abs().amax(dim=1) <= 1.0
     np.testing.assert_array_equal(a[inside].numpy(), b[inside].numpy())
+
+
+def test_error_basis_guard_never_closes_in_on_a_near_neighbour() -> None:
+    import gymnasium as gym
+
+    from uav_env.learn.features import ErrorBasisPolicy, FormationFeatures
+
+    # The failure the guard is for (n = 10, seed 0, run 14 of the grid): one drone 1 m
+    # straight behind another on the way in, where a radial gain of 8 outweighs proximity.
+    pos = np.array([[1.57, 3.27, 0.0], [2.04, 4.17, 0.0], [-3.0, 0.5, 0.0], [0.5, -3.5, 0.0]])
+    rng = np.random.default_rng(2)
+    obs = _rows(pos * [1, 1, 0] + [0, 0, 1.0], 1.9, rng.normal(0, 0.3, (4, 3)))
+    space = gym.spaces.Box(-np.inf, np.inf, (obs.shape[1],), np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    kw = {"features_extractor_class": FormationFeatures, "share_features_extractor": False}
+    init = [8.0, 1.25, 4.0, 0.0, 0.0, 0.0, 4.0]
+    torch.manual_seed(0)
+    plain = ErrorBasisPolicy(space, act, lambda _: 3e-4, basis_init=init, **kw)
+    guarded = ErrorBasisPolicy(space, act, lambda _: 3e-4, basis_init=init, guard=1.2, **kw)
+    guarded.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        a = plain.get_distribution(obs).distribution.mean.numpy()
+        b = guarded.get_distribution(obs).distribution.mean.numpy()
+    toward = (pos[0] - pos[1])[:2] / np.linalg.norm(pos[0] - pos[1])
+    assert a[1] @ toward > 0.5  # unguarded, the rear drone flies at the front one
+    np.testing.assert_allclose(b[1] @ toward, 0.0, atol=1e-5)
+    np.testing.assert_allclose(b[1], a[1] - (a[1] @ toward) * toward, atol=1e-5)
+    # The front drone, heading away from the rear one, and the far drones are untouched.
+    assert a[0] @ -toward <= 0
+    np.testing.assert_array_equal(a[[0, 2, 3]], b[[0, 2, 3]])
+    with pytest.raises(ValueError, match="guard must be a distance"):
+        ErrorBasisPolicy(space, act, lambda _: 3e-4, guard=-1.0, **kw)

@@ -33,6 +33,7 @@ __all__ = [
     "ErrorBasisPolicy",
     "FormationFeatures",
     "error_basis",
+    "guard_mean",
     "slot_count",
 ]
 
@@ -266,6 +267,22 @@ def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torc
     return torch.stack([v[n] for n in names], dim=1)
 
 
+def guard_mean(obs: torch.Tensor, mean: torch.Tensor, guard: float) -> torch.Tensor:
+    """`mean` (B, A) without its part towards each live, valid neighbour closer than `guard`
+    m, slot by slot (nearest first): see :class:`ErrorBasisPolicy`."""
+    x = _Errors(obs)
+    if not x.k:
+        return mean
+    a = mean.shape[1]
+    near = x.mask * (x.dj < guard)  # (B, K, 1)
+    for j in range(x.k):
+        u = x.uj[:, j, :a]
+        u = u / torch.linalg.vector_norm(u, dim=1, keepdim=True).clamp_min(1e-6)
+        toward = (mean * u).sum(dim=1, keepdim=True).clamp_min(0.0)
+        mean = mean - near[:, j] * toward * u
+    return mean
+
+
 class ErrorBasisPolicy(ActorCriticPolicy):
     """An actor-critic whose mean action is a learned, state-dependent combination of the
     formation's error vectors (:func:`error_basis`), not a free output.
@@ -280,8 +297,13 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     (default :data:`BASIS`'s values, a plain gradient step on the cost), so training starts
     from a fleet that already flies towards the formation. With `squash`, a mean outside the
     [−1, 1] action box is scaled back into it along its own direction instead of being
-    clipped per axis by the env. Use it with :class:`FormationFeatures`, which reads the
-    same raw observation."""
+    clipped per axis by the env. With `guard` g > 0 (m), the part of the mean that points
+    towards a live, valid neighbour closer than g is removed: a drone never asks to close in
+    on one that is already near, however strongly the other vectors pull it (a gain on the
+    proximity vector cannot guarantee that: it competes with the radial error, which is
+    large far out). Nothing changes while every neighbour is farther than g, so the policy
+    is still exactly still in the formation. Use it with :class:`FormationFeatures`, which
+    reads the same raw observation."""
 
     def __init__(
         self,
@@ -289,10 +311,14 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         basis: Sequence[str] = DEFAULT_BASIS,
         basis_init: Sequence[float] | None = None,
         squash: bool = False,
+        guard: float = 0.0,
         **kwargs: Any,
     ):
         self.basis = tuple(basis)
         self.squash = bool(squash)
+        self.guard = float(guard)
+        if not (math.isfinite(self.guard) and self.guard >= 0.0):
+            raise ValueError(f"guard must be a distance ≥ 0 m; got {guard!r}")
         _check_basis(self.basis)
         self.basis_init = (
             [BASIS[n] for n in self.basis] if basis_init is None else [float(c) for c in basis_init]
@@ -327,6 +353,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         data["basis"] = self.basis
         data["basis_init"] = self.basis_init
         data["squash"] = self.squash
+        data["guard"] = self.guard
         return data
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
@@ -337,6 +364,8 @@ class ErrorBasisPolicy(ActorCriticPolicy):
             # Into the action box along its own direction: clipping each axis on its own
             # turns a long radial step plus a small tangential one into a diagonal.
             mean = mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
+        if self.guard > 0.0:
+            mean = guard_mean(obs.float(), mean, self.guard)
         return self.action_dist.proba_distribution(mean, self.log_std)
 
     def _latents(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
