@@ -207,16 +207,19 @@ def _check_basis(names: Sequence[str]) -> None:
         raise ValueError(f"unknown basis vectors {unknown}; expected names from {list(BASIS)}")
 
 
-def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torch.Tensor:
+def error_basis(
+    obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS, errors: _Errors | None = None
+) -> torch.Tensor:
     """The named vectors of :data:`BASIS` for each raw observation row:
     (B, O) → (B, len(names), 3).
 
     Every one of them is zero when the agent and its live, valid neighbours are at rest in
     the formation (each distance error zero, each neighbour farther than the 1 m margin),
-    so any combination of them is too."""
+    so any combination of them is too. `errors`: the rows' :class:`_Errors`, if the caller
+    has them already."""
     _check_basis(names)
     o = obs
-    x = _Errors(o)
+    x = _Errors(o) if errors is None else errors
     need = set(names)
     # The vectors some others are made from.
     for derived, base in (
@@ -267,10 +270,13 @@ def error_basis(obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS) -> torc
     return torch.stack([v[n] for n in names], dim=1)
 
 
-def guard_mean(obs: torch.Tensor, mean: torch.Tensor, guard: float) -> torch.Tensor:
+def guard_mean(
+    obs: torch.Tensor, mean: torch.Tensor, guard: float, errors: _Errors | None = None
+) -> torch.Tensor:
     """`mean` (B, A) without its part towards each live, valid neighbour closer than `guard`
-    m, slot by slot (nearest first): see :class:`ErrorBasisPolicy`."""
-    x = _Errors(obs)
+    m, slot by slot (nearest first): see :class:`ErrorBasisPolicy`. `errors` as in
+    :func:`error_basis`."""
+    x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
     a = mean.shape[1]
@@ -358,14 +364,17 @@ class ErrorBasisPolicy(ActorCriticPolicy):
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
         coeff = self.action_net(latent_pi)
-        basis = error_basis(obs.float(), self.basis)[..., : self.action_dim]
+        obs = obs.float()
+        # One error computation for the basis and the guard.
+        errors = _Errors(obs)
+        basis = error_basis(obs, self.basis, errors)[..., : self.action_dim]
         mean = torch.einsum("bk,bkd->bd", coeff, basis)
         if self.squash:
             # Into the action box along its own direction: clipping each axis on its own
             # turns a long radial step plus a small tangential one into a diagonal.
             mean = mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
         if self.guard > 0.0:
-            mean = guard_mean(obs.float(), mean, self.guard)
+            mean = guard_mean(obs, mean, self.guard, errors)
         return self.action_dist.proba_distribution(mean, self.log_std)
 
     def _latents(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
