@@ -500,5 +500,22 @@ def test_error_basis_guard_never_closes_in_on_a_near_neighbour() -> None:
     # The front drone, heading away from the rear one, and the far drones are untouched.
     assert a[0] @ -toward <= 0
     np.testing.assert_array_equal(a[[0, 2, 3]], b[[0, 2, 3]])
+    # A failed front drone (alive = 0, valid = 1) is still kept off: it falls through the
+    # fleet's airspace (the n = 6 member-failure collisions of the grid). An invalid slot,
+    # whatever it holds, is not a neighbour at all.
+    from uav_env.learn.features import _SLOT, OWN_DIM
+
+    alive = OWN_DIM + _SLOT["alive"].start
+    for flag, guards in ((alive, True), (OWN_DIM + _SLOT["valid"].start, False)):
+        o = obs.clone()
+        o[1, flag : flag + 1] = 0.0  # drone 1's slot 0 is drone 0
+        with torch.no_grad():
+            a = plain.get_distribution(o).distribution.mean.numpy()
+            b = guarded.get_distribution(o).distribution.mean.numpy()
+        assert abs(a[1] @ toward) > 0.05  # something for the guard to remove
+        if guards:
+            np.testing.assert_allclose(b[1] @ toward, min(a[1] @ toward, 0.0), atol=1e-5)
+        else:
+            np.testing.assert_array_equal(b[1], a[1])
     with pytest.raises(ValueError, match="guard must be a distance"):
         ErrorBasisPolicy(space, act, lambda _: 3e-4, guard=-1.0, **kw)

@@ -273,14 +273,16 @@ def error_basis(
 def guard_mean(
     obs: torch.Tensor, mean: torch.Tensor, guard: float, errors: _Errors | None = None
 ) -> torch.Tensor:
-    """`mean` (B, A) without its part towards each live, valid neighbour closer than `guard`
-    m, slot by slot (nearest first): see :class:`ErrorBasisPolicy`. `errors` as in
-    :func:`error_basis`."""
+    """`mean` (B, A) without its part towards each valid neighbour, live or failed, closer
+    than `guard` m, slot by slot (nearest first): see :class:`ErrorBasisPolicy`. `errors` as
+    in :func:`error_basis`."""
     x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
     a = mean.shape[1]
-    near = x.mask * (x.dj < guard)  # (B, K, 1)
+    # Valid, not alive·valid: a failed member still falls through the fleet's airspace, and
+    # no cost term keeps a survivor off it (`cost.failed_as_obstacle` is off by default).
+    near = x.s[..., _SLOT["valid"]] * (x.dj < guard)  # (B, K, 1)
     for j in range(x.k):
         u = x.uj[:, j, :a]
         u = u / torch.linalg.vector_norm(u, dim=1, keepdim=True).clamp_min(1e-6)
@@ -304,12 +306,12 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     from a fleet that already flies towards the formation. With `squash`, a mean outside the
     [−1, 1] action box is scaled back into it along its own direction instead of being
     clipped per axis by the env. With `guard` g > 0 (m), the part of the mean that points
-    towards a live, valid neighbour closer than g is removed: a drone never asks to close in
-    on one that is already near, however strongly the other vectors pull it (a gain on the
-    proximity vector cannot guarantee that: it competes with the radial error, which is
-    large far out). Nothing changes while every neighbour is farther than g, so the policy
-    is still exactly still in the formation. Use it with :class:`FormationFeatures`, which
-    reads the same raw observation."""
+    towards a valid neighbour closer than g is removed, a failed one included: a drone never
+    asks to close in on one that is already near, however strongly the other vectors pull it
+    (a gain on the proximity vector cannot guarantee that: it competes with the radial
+    error, which is large far out). Nothing changes while every neighbour is farther than g,
+    so the policy is still exactly still in the formation. Use it with
+    :class:`FormationFeatures`, which reads the same raw observation."""
 
     def __init__(
         self,
