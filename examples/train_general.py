@@ -63,6 +63,9 @@ GENERAL_BASIS_INIT = (8.0, 1.25, 4.0, 0.0, 0.0, 0.0, 4.0, 2.5)
 #: this. With a radial gain of 8 a drone 1 m behind another on the way in otherwise runs into
 #: it (n = 10); the formation's spacing is at least 1.9 m, so the guard never acts there.
 GENERAL_GUARD = 1.0
+#: Ring neighbours may not pass each other (fleets of more than three; ``order_mean``): the
+#: policy's misses at n = 6 were rings settled with two neighbours swapped.
+GENERAL_ORDER_GUARD = True
 
 #: Default fleet sizes of the mixture: 2 … 8 (n = 10 stays unseen, for evaluation).
 N_AGENTS = (2, 3, 4, 5, 6, 7, 8)
@@ -411,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         recipe_basis=list(GENERAL_BASIS),
         recipe_basis_init=list(GENERAL_BASIS_INIT),
         recipe_guard=GENERAL_GUARD,
+        recipe_order_guard=GENERAL_ORDER_GUARD,
     )
     args = p.parse_args(argv)
     check_shaping(p, args)

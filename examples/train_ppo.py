@@ -271,7 +271,7 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         )
     elif hp.get("head", "free") != "free":
         raise ValueError(f"head must be 'free' or 'basis', got {hp['head']!r}")
-    return PPO(
+    model = PPO(
         policy,
         env,
         n_steps=hp["n_steps"],
@@ -288,6 +288,24 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         device="cpu",
         verbose=verbose,
     )
+    # Saved with the order guard on, trained with it off (see deploy_guards).
+    deploy_guards(model, hp, now=False)
+    return model
+
+
+def deploy_guards(model: Any, hp: dict[str, Any], now: bool = True) -> None:
+    """With ``hp["order_guard"]``: the error-basis policy's order guard
+    (``ErrorBasisPolicy(order_guard=True)``) on in every model file saved from here on (the
+    policy arguments a file is loaded with) and, with `now`, in the live policy too.
+
+    Training runs with it off (`now` False until it is done): its bounds (an angle per slot
+    and the nearest ring neighbours) cost as much per forward pass as the error basis itself,
+    13 % of the training time, and training with it came out no different (docs/TRAINING.md,
+    "The order guard"). Checkpoints and ``best_model.zip`` load with it on all the same."""
+    if hp.get("order_guard"):
+        model.policy_kwargs["order_guard"] = True
+        if now:
+            model.policy.order_guard = True
 
 
 def train(
@@ -345,6 +363,7 @@ def train(
     # Evaluation time inside the training wall time; read before the final evaluation, which
     # runs after `wall` was taken.
     eval_time = cmp_cb.eval_time if cmp_cb is not None else 0.0
+    deploy_guards(model, (extra or {}).get("hyperparameters", {}))
     final = cmp_cb.run() if cmp_cb is not None else None
     model.save(out / "final_model.zip")
     env.save(str(out / "vecnormalize.pkl"))
@@ -519,8 +538,20 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         help="with --head basis: drop the part of the mean action towards a neighbour closer "
         "than this, m (0: off; default: the script's recipe)",
     )
+    p.add_argument(
+        "--order-guard",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --head basis: ring neighbours of fleets of more than three may not pass "
+        "each other round the target (pso.keep_order's rule; default: the script's recipe)",
+    )
     # A script's own recipe (train_general.py sets its own with set_defaults).
-    p.set_defaults(recipe_basis=list(DEFAULT_BASIS), recipe_basis_init=None, recipe_guard=0.0)
+    p.set_defaults(
+        recipe_basis=list(DEFAULT_BASIS),
+        recipe_basis_init=None,
+        recipe_guard=0.0,
+        recipe_order_guard=False,
+    )
     p.add_argument(
         "--squash",
         action="store_true",
@@ -532,8 +563,16 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
 def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     hp = {k: getattr(args, k) for k in TUNED}
     if hp["head"] != "basis":
-        if args.basis is not None or args.basis_init is not None or args.squash or args.guard:
-            raise SystemExit("--basis, --basis-init, --squash and --guard need --head basis")
+        if (
+            args.basis is not None
+            or args.basis_init is not None
+            or args.squash
+            or args.guard
+            or args.order_guard
+        ):
+            raise SystemExit(
+                "--basis, --basis-init, --squash, --guard and --order-guard need --head basis"
+            )
         return hp
     basis = list(args.recipe_basis) if args.basis is None else list(args.basis)
     if args.basis_init is not None:
@@ -556,6 +595,8 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     hp["basis_init"] = init
     if guard > 0.0:
         hp["guard"] = float(guard)
+    if args.recipe_order_guard if args.order_guard is None else args.order_guard:
+        hp["order_guard"] = True
     if args.squash:
         hp["squash"] = True
     return hp

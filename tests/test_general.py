@@ -202,6 +202,23 @@ def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
     pol = load_policy(out / "final_model.zip")
     assert pol.slot_invariant
     assert pol(uav_env.FleetBatch(1, n_agents=9, num_threads=1).obs).shape == (1, 9, 2)
+    # The recipe trains without the order guard and saves the policy with it on.
+    assert run["hyperparameters"]["order_guard"] is True
+    assert pol.policy.order_guard and pol.policy.guard == 1.0
+
+
+def test_shipped_policy_keeps_the_ring_order_of_a_hexagon() -> None:
+    from uav_env.eval.experiments import run_metrics
+
+    # Seed 1, run 18 of the n = 6 fixed target: without the order guard two ring neighbours
+    # pass each other on the way in and the hexagon settles with them swapped.
+    pol = load_shipped_policy()
+    assert pol.policy.order_guard
+    guarded = run_metrics(simulate(pol, "fixed_target", 20, 1, 6))
+    pol.policy.order_guard = False
+    plain = simulate(pol, "fixed_target", 20, 1, 6)
+    assert plain.e_f[-1, 18] > 0.4
+    assert guarded.converged.all() and guarded.collisions.sum() == 0
 
 
 def test_paper_flies_the_shipped_policy_at_any_n(
@@ -326,6 +343,7 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
         (["--guard", "-1"], "must be a distance"),
         (["--guard", "nan"], "must be a distance"),
         (["--head", "free", "--guard", "1"], "need --head basis"),
+        (["--head", "free", "--order-guard"], "need --head basis"),
     ],
 )
 def test_train_general_refuses_a_bad_basis(

@@ -519,3 +519,48 @@ def test_error_basis_guard_never_closes_in_on_a_near_neighbour() -> None:
             np.testing.assert_array_equal(b[1], a[1])
     with pytest.raises(ValueError, match="guard must be a distance"):
         ErrorBasisPolicy(space, act, lambda _: 3e-4, guard=-1.0, **kw)
+
+
+def test_order_guard_keeps_ring_neighbours_from_passing_each_other() -> None:
+    from uav_env.learn.features import order_mean
+
+    d_p, r = 1.9, 1.9
+    margin = 0.1 / r
+
+    def across(rows: torch.Tensor, mean: torch.Tensor) -> float:
+        """Agent 0's step across its radius after the guard, m (it sits on the +x axis)."""
+        return float(order_mean(rows, mean)[0, 1]) * 0.4
+
+    push = torch.zeros(6, 2)
+    push[0] = torch.tensor([0.0, 1.0])  # agent 0: a full step anticlockwise, 0.4 m
+    # A hexagon with agent 1 only 10° ahead of agent 0: 0 may go half-way to 1's ray, less
+    # half the 0.1 m margin, and no further.
+    ring = _rows(_ring([0.0, 10.0, 120.0, 180.0, 240.0, 300.0], r), d_p)
+    limit = r * np.tan(0.5 * (np.radians(10.0) - margin))
+    np.testing.assert_allclose(across(ring, push), limit, rtol=1e-4)
+    assert limit < 0.2  # so the guard did act on the 0.4 m step
+    # Towards agent 5, 60° behind, the same step is far inside the sector: untouched; and so
+    # is every radial step.
+    back = -push
+    np.testing.assert_array_equal(order_mean(ring, back).numpy(), back.numpy())
+    radial = torch.zeros(6, 2)
+    radial[0] = torch.tensor([-1.0, 0.0])
+    np.testing.assert_array_equal(order_mean(ring, radial).numpy(), radial.numpy())
+    # Scrambled: another drone (3) on the arc between 0's ring neighbours, so the order there
+    # is not the ring's and 0 is free to sort it out.
+    scrambled = _rows(_ring([0.0, 10.0, 120.0, -30.0, 240.0, 300.0], r), d_p)
+    np.testing.assert_array_equal(order_mean(scrambled, push).numpy(), push.numpy())
+    # Closer in angle than the margin: sent back out, even with no step asked for; squeezed
+    # between two such neighbours: to the middle.
+    close = _rows(_ring([0.0, 2.0, 120.0, 180.0, 240.0, 300.0], r), d_p)
+    assert across(close, torch.zeros(6, 2)) < 0.0
+    squeezed = _rows(_ring([0.0, 2.0, 120.0, 180.0, 240.0, -2.0], r), d_p)
+    np.testing.assert_allclose(across(squeezed, push), 0.0, atol=1e-6)
+    # Three drones are in ring order whichever way round: never guarded.
+    trio = _rows(_ring([0.0, 10.0, 200.0], r), d_p)
+    np.testing.assert_array_equal(order_mean(trio, push[:3]).numpy(), push[:3].numpy())
+    # A vertical component is kept.
+    push3 = torch.cat([push, torch.full((6, 1), 0.5)], dim=1)
+    out3 = order_mean(ring, push3)
+    np.testing.assert_array_equal(out3[:, 2].numpy(), push3[:, 2].numpy())
+    np.testing.assert_allclose(float(out3[0, 1]) * 0.4, limit, rtol=1e-4)

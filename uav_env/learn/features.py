@@ -34,6 +34,7 @@ __all__ = [
     "FormationFeatures",
     "error_basis",
     "guard_mean",
+    "order_mean",
     "slot_count",
 ]
 
@@ -291,6 +292,93 @@ def guard_mean(
     return mean
 
 
+#: The displacement bound (m) an action of 1 stands for: the env's `cost.h_box` default
+#: (SPEC §4, eq. 6). :func:`order_mean` needs the step in metres to know how far round the
+#: target it goes; with another `h_box` the policy's own scale is off by as much.
+_H_BOX = 0.4
+#: The least arc (m) :func:`order_mean` keeps to a neighbour's ray: `pso.keep_order`'s.
+_ORDER_MIN_ARC = 0.1
+#: Ring neighbours' chord over d_p below which the ring has more than three members:
+#: 2·sin(π/n) is 1.73 for n = 3 and at most 1.41 from n = 4. Three drones are in ring order
+#: whichever way round, so, as `pso.keep_order` defaults to n > 3, the guard is for swarms.
+_SWARM_CHORD = 1.6
+
+
+def order_mean(
+    obs: torch.Tensor, mean: torch.Tensor, errors: _Errors | None = None
+) -> torch.Tensor:
+    """`mean` (B, A) with its step round the target limited so that ring neighbours do not
+    pass each other: the rule of `pso.keep_order` (``OrderGuard`` in ``rust/planner/cost.rs``)
+    applied to one mean action. See :class:`ErrorBasisPolicy`.
+
+    Seen from the target (in the plane), agent i may go at most half-way, less a 0.1 m arc,
+    to the ray of each neighbour that bounds it, so two agents that both keep to their half
+    of a gap cannot cross; one squeezed between two is sent to the middle. What bounds it:
+
+    - with its two ring neighbours in view (the live ones of least desired distance): those
+      two, if i lies between them on the shorter arc **and no other live neighbour lies on
+      that arc** — the order there is the ring's. Otherwise i is free, so a fleet whose order
+      a jump of the target has scrambled can sort itself out (holding a wrong order is what
+      made a guard without that test settle the n = 6 switching target tangled in 20/20);
+    - otherwise: the nearest live neighbour on each side.
+
+    Only the part of the step across the radius changes (its radial part and any vertical
+    one are kept), and only for rings of more than three members. `errors` as in
+    :func:`error_basis`."""
+    x = _Errors(obs) if errors is None else errors
+    if not x.k:
+        return mean
+    frm = -x.r[:, :2]  # x_i − P_d
+    rad = torch.linalg.vector_norm(frm, dim=1).clamp_min(1e-6)
+    rhat = frm / rad.unsqueeze(1)
+    that = torch.stack([-rhat[:, 1], rhat[:, 0]], dim=1)  # anticlockwise
+    b = (x.rel - x.r.unsqueeze(1))[..., :2]  # x_j − P_d
+    cross = frm[:, None, 0] * b[..., 1] - frm[:, None, 1] * b[..., 0]
+    phi = torch.atan2(cross, (frm.unsqueeze(1) * b).sum(dim=2))  # (B, K), anticlockwise
+    live = x.mask[..., 0] > 0.5
+    desired = x.s[..., _SLOT["desired"]][..., 0]
+    inf = torch.full_like(phi, math.inf)
+    least = torch.where(live, desired, inf).amin(dim=1)
+    d_p = obs[:, _OWN["target_distance"]][:, 0]
+    ring = live & (desired <= (least * (1.0 + 1e-4)).unsqueeze(1))
+    two = ring.sum(dim=1) == 2
+
+    def nearest(sel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ahead = torch.where(sel & (phi > 0), phi, inf).amin(dim=1)
+        behind = torch.where(sel & (phi < 0), -phi, inf).amin(dim=1)
+        return ahead, behind
+
+    r_ahead, r_behind = nearest(ring)
+    # 0.2 rad of slack for n = 4, whose ring neighbours are half a turn apart.
+    between = two & (r_ahead + r_behind < math.pi + 0.2)
+    on_arc = live & ~ring & (phi < r_ahead.unsqueeze(1)) & (phi > -r_behind.unsqueeze(1))
+    between &= on_arc.sum(dim=1) == 0
+    n_ahead, n_behind = nearest(live)
+    ahead = torch.where(between, r_ahead, torch.where(two, inf[:, 0], n_ahead))
+    behind = torch.where(between, r_behind, torch.where(two, inf[:, 0], n_behind))
+    margin = (_ORDER_MIN_ARC / torch.minimum(rad, d_p).clamp_min(1e-3)).clamp(max=math.pi / 2)
+    # The sector [lo, hi] of angles (from i's ray) the step may end in (1.4 rad: tan finite);
+    # a side with no neighbour is open.
+    hi = (0.5 * (ahead - margin)).clamp(max=1.4)
+    lo = (-0.5 * (behind - margin)).clamp(min=-1.4)
+    squeezed = lo > hi
+    mid = 0.5 * (lo + hi)
+    hi, lo = torch.where(squeezed, mid, hi), torch.where(squeezed, mid, lo)
+    step = _H_BOX * mean[:, :2]
+    out_r = (rad + (step * rhat).sum(dim=1)).clamp_min(0.1)  # the step's end, from the target
+    across = (step * that).sum(dim=1)
+    no_limit = torch.full_like(across, math.inf)
+    bounded = across.clamp(
+        torch.where(behind.isfinite(), out_r * torch.tan(lo), -no_limit),
+        torch.where(ahead.isfinite(), out_r * torch.tan(hi), no_limit),
+    )
+    swarm = least < _SWARM_CHORD * d_p
+    bounded = torch.where(swarm, bounded, across)
+    out = mean.clone()
+    out[:, :2] = mean[:, :2] + ((bounded - across) / _H_BOX).unsqueeze(1) * that
+    return out
+
+
 class ErrorBasisPolicy(ActorCriticPolicy):
     """An actor-critic whose mean action is a learned, state-dependent combination of the
     formation's error vectors (:func:`error_basis`), not a free output.
@@ -310,7 +398,11 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     asks to close in on one that is already near, however strongly the other vectors pull it
     (a gain on the proximity vector cannot guarantee that: it competes with the radial
     error, which is large far out). Nothing changes while every neighbour is farther than g,
-    so the policy is still exactly still in the formation. Use it with
+    so the policy is still exactly still in the formation. With `order_guard`, ring
+    neighbours of a fleet of more than three may not pass each other round the target
+    (:func:`order_mean`, the rule of `pso.keep_order`): the one structural miss of the
+    unguarded policy at n = 6 was a ring settled with two neighbours swapped. In the
+    formation every step is zero, so that is unchanged too. Use it with
     :class:`FormationFeatures`, which reads the same raw observation."""
 
     def __init__(
@@ -320,11 +412,13 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         basis_init: Sequence[float] | None = None,
         squash: bool = False,
         guard: float = 0.0,
+        order_guard: bool = False,
         **kwargs: Any,
     ):
         self.basis = tuple(basis)
         self.squash = bool(squash)
         self.guard = float(guard)
+        self.order_guard = bool(order_guard)
         if not (math.isfinite(self.guard) and self.guard >= 0.0):
             raise ValueError(f"guard must be a distance ≥ 0 m; got {guard!r}")
         _check_basis(self.basis)
@@ -362,6 +456,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         data["basis_init"] = self.basis_init
         data["squash"] = self.squash
         data["guard"] = self.guard
+        data["order_guard"] = self.order_guard
         return data
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
@@ -375,7 +470,10 @@ class ErrorBasisPolicy(ActorCriticPolicy):
             # Into the action box along its own direction: clipping each axis on its own
             # turns a long radial step plus a small tangential one into a diagonal.
             mean = mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
+        if self.order_guard:
+            mean = order_mean(obs, mean, errors)
         if self.guard > 0.0:
+            # Last: keeping off a near neighbour outranks keeping the order.
             mean = guard_mean(obs, mean, self.guard, errors)
         return self.action_dist.proba_distribution(mean, self.log_std)
 
