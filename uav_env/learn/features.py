@@ -318,8 +318,8 @@ def order_mean(
     - with its two ring neighbours in view (the live ones of least desired distance): those
       two, if i lies between them on the shorter arc **and no other live neighbour lies on
       that arc** — the order there is the ring's. Otherwise i is free, so a fleet whose order
-      a jump of the target has scrambled can sort itself out (holding a wrong order is what
-      made a guard without that test settle the n = 6 switching target tangled in 20/20);
+      a jump of the target has scrambled can sort itself out (a guard without that test held
+      the scrambled order, and the n = 6 switching target converged in none of 20 runs);
     - otherwise: the nearest live neighbour on each side.
 
     Only the part of the step across the radius changes (its radial part and any vertical
@@ -402,7 +402,8 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     neighbours of a fleet of more than three may not pass each other round the target
     (:func:`order_mean`, the rule of `pso.keep_order`): the one structural miss of the
     unguarded policy at n = 6 was a ring settled with two neighbours swapped. In the
-    formation every step is zero, so that is unchanged too. Use it with
+    formation every gap is wider than the guard's margin, so a zero step stays zero there
+    too. Use it with
     :class:`FormationFeatures`, which reads the same raw observation."""
 
     def __init__(
