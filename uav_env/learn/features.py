@@ -328,6 +328,13 @@ def order_mean(
     x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
+    live = x.mask[..., 0] > 0.5
+    desired = x.s[..., _SLOT["desired"]][..., 0]
+    least = torch.where(live, desired, torch.full_like(desired, math.inf)).amin(dim=1)
+    d_p = obs[:, _OWN["target_distance"]][:, 0]
+    swarm = least < _SWARM_CHORD * d_p
+    if not bool(swarm.any()):
+        return mean  # trios only (a batch at n = 3): nothing to guard, no cost
     frm = -x.r[:, :2]  # x_i − P_d
     rad = torch.linalg.vector_norm(frm, dim=1).clamp_min(1e-6)
     rhat = frm / rad.unsqueeze(1)
@@ -335,11 +342,7 @@ def order_mean(
     b = (x.rel - x.r.unsqueeze(1))[..., :2]  # x_j − P_d
     cross = frm[:, None, 0] * b[..., 1] - frm[:, None, 1] * b[..., 0]
     phi = torch.atan2(cross, (frm.unsqueeze(1) * b).sum(dim=2))  # (B, K), anticlockwise
-    live = x.mask[..., 0] > 0.5
-    desired = x.s[..., _SLOT["desired"]][..., 0]
     inf = torch.full_like(phi, math.inf)
-    least = torch.where(live, desired, inf).amin(dim=1)
-    d_p = obs[:, _OWN["target_distance"]][:, 0]
     ring = live & (desired <= (least * (1.0 + 1e-4)).unsqueeze(1))
     two = ring.sum(dim=1) == 2
 
@@ -372,7 +375,6 @@ def order_mean(
         torch.where(behind.isfinite(), out_r * torch.tan(lo), -no_limit),
         torch.where(ahead.isfinite(), out_r * torch.tan(hi), no_limit),
     )
-    swarm = least < _SWARM_CHORD * d_p
     bounded = torch.where(swarm, bounded, across)
     out = mean.clone()
     out[:, :2] = mean[:, :2] + ((bounded - across) / _H_BOX).unsqueeze(1) * that
