@@ -11,6 +11,7 @@ Needs torch and stable-baselines3 (``pip install -e .[sb3]``).
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -293,9 +294,10 @@ def guard_mean(
 
 
 #: The displacement bound (m) an action of 1 stands for: the env's `cost.h_box` default
-#: (SPEC §4, eq. 6). :func:`order_mean` needs the step in metres to know how far round the
-#: target it goes; with another `h_box` the policy's own scale is off by as much.
-_H_BOX = 0.4
+#: (SPEC §4, eq. 6), read from the core. :func:`order_mean` needs the step in metres to know
+#: how far round the target it goes; with another `h_box` the policy's own scale is off by as
+#: much.
+_H_BOX = float(json.loads(_core.resolved_config("fixed_target", 3, "{}"))["cost"]["h_box"])
 #: The least arc (m) :func:`order_mean` keeps to a neighbour's ray: `pso.keep_order`'s.
 _ORDER_MIN_ARC = 0.1
 #: Ring neighbours' chord over d_p below which the ring has more than three members:
