@@ -221,6 +221,33 @@ def test_shipped_policy_keeps_the_ring_order_of_a_hexagon() -> None:
     assert guarded.converged.all() and guarded.collisions.sum() == 0
 
 
+def test_shipped_policy_keeps_off_near_neighbours_after_the_clip() -> None:
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    # Seed 1, run 11 of the n = 6 member failure: two survivors 0.85 m apart fly at each
+    # other when only the unclipped mean is guarded, and come within 0.31 m.
+    pol = load_shipped_policy()
+    closest = {}
+    for deployed in (True, False):
+        if not deployed:
+            pol.policy._predict = lambda o, deterministic=False: ActorCriticPolicy._predict(
+                pol.policy, o, deterministic
+            )
+        b = uav_env.FleetBatch(20, "member_failure", 6, 1, autoreset="disabled")
+        near, collisions = np.inf, 0.0
+        for _ in range(60):
+            b.step(pol(b.obs))
+            collisions += float(b.metrics[11, 3])
+            p, live = b.position[11], b.alive[11]
+            d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+            d[~(live[:, None] & live[None])] = np.inf
+            np.fill_diagonal(d, np.inf)
+            near = min(near, float(d.min()))
+        closest[deployed] = (near, collisions)
+    assert closest[False][0] < 0.35 and closest[False][1] > 0  # the failure is there to fix
+    assert closest[True][0] > 0.6 and closest[True][1] == 0.0
+
+
 def test_paper_flies_the_shipped_policy_at_any_n(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

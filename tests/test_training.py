@@ -521,6 +521,49 @@ def test_error_basis_guard_never_closes_in_on_a_near_neighbour() -> None:
         ErrorBasisPolicy(space, act, lambda _: 3e-4, guard=-1.0, **kw)
 
 
+def test_error_basis_guard_holds_for_the_action_the_env_takes() -> None:
+    import gymnasium as gym
+
+    from uav_env.learn.features import ErrorBasisPolicy, FormationFeatures
+
+    # Scattered, moving fleets of six with high gains: most means are far outside the box,
+    # and many drones have a neighbour within the guard distance.
+    rng = np.random.default_rng(5)
+    rows, pos = [], []
+    for _ in range(40):
+        p = rng.uniform(-3.0, 3.0, (6, 3)) * [1, 1, 0] + [0, 0, 1.0]
+        rows.append(_rows(p, 1.9, rng.normal(0, 0.4, (6, 3))))
+        pos.append(p)
+    obs = torch.cat(rows)
+    pos = np.concatenate(pos).reshape(40, 6, 3)
+    space = gym.spaces.Box(-np.inf, np.inf, (obs.shape[1],), np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    kw = {"features_extractor_class": FormationFeatures, "share_features_extractor": False}
+    torch.manual_seed(3)
+    init = [8.0, 1.25, 4.0, -1.0, 0.0, 0.0, 4.0]
+    policy = ErrorBasisPolicy(space, act, lambda _: 3e-4, basis_init=init, guard=1.0, **kw)
+    with torch.no_grad():
+        mean = policy.get_distribution(obs).distribution.mean.numpy().reshape(40, 6, 2)
+        action = policy._predict(obs, deterministic=True).numpy().reshape(40, 6, 2)
+    predicted, _ = policy.predict(obs.numpy(), deterministic=True)
+    np.testing.assert_array_equal(predicted.reshape(40, 6, 2), action)
+    assert np.abs(mean).max() > 5.0 and np.abs(action).max() <= 1.0 + 1e-6
+    rel = pos[:, None, :, :2] - pos[:, :, None, :2]  # (E, i, j, 2): x_j − x_i
+    dist = np.linalg.norm(rel, axis=-1) + 10.0 * np.eye(6)
+    near = dist < 1.0
+    u = rel / dist[..., None]
+    assert near.sum() >= 20
+    # The guarded mean, clipped per axis as the env clips it, steps towards near neighbours
+    # again; the action the policy gives never does.
+    clipped = np.einsum("eid,eijd->eij", np.clip(mean, -1.0, 1.0), u)[near]
+    assert clipped.max() > 0.05
+    assert np.einsum("eid,eijd->eij", action, u)[near].max() <= 1e-5
+    # Where no neighbour is near, the action is the clipped mean.
+    free = ~near.any(axis=2)
+    assert free.sum() >= 20
+    np.testing.assert_allclose(action[free], np.clip(mean, -1.0, 1.0)[free], atol=1e-6)
+
+
 def test_order_guard_keeps_ring_neighbours_from_passing_each_other() -> None:
     from uav_env.learn.features import order_mean
 

@@ -35,6 +35,7 @@ __all__ = [
     "FormationFeatures",
     "error_basis",
     "guard_mean",
+    "keep_off",
     "order_mean",
     "slot_count",
 ]
@@ -281,16 +282,53 @@ def guard_mean(
     x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
-    a = mean.shape[1]
+    near, u = _near(x, mean.shape[1], guard)
+    for j in range(x.k):
+        toward = (mean * u[:, j]).sum(dim=1, keepdim=True).clamp_min(0.0)
+        mean = mean - near[:, j, None] * toward * u[:, j]
+    return mean
+
+
+def _near(x: _Errors, a: int, guard: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which slots hold a valid neighbour closer than `guard` m, (B, K) as 0/1, and the unit
+    directions to them in the first `a` action axes, (B, K, a)."""
     # Valid, not alive·valid: a failed member still falls through the fleet's airspace, and
     # no cost term keeps a survivor off it (`cost.failed_as_obstacle` is off by default).
-    near = x.s[..., _SLOT["valid"]] * (x.dj < guard)  # (B, K, 1)
-    for j in range(x.k):
-        u = x.uj[:, j, :a]
-        u = u / torch.linalg.vector_norm(u, dim=1, keepdim=True).clamp_min(1e-6)
-        toward = (mean * u).sum(dim=1, keepdim=True).clamp_min(0.0)
-        mean = mean - near[:, j] * toward * u
-    return mean
+    near = (x.s[..., _SLOT["valid"]] * (x.dj < guard))[..., 0]
+    u = x.uj[..., :a]
+    return near, u / torch.linalg.vector_norm(u, dim=2, keepdim=True).clamp_min(1e-6)
+
+
+def keep_off(
+    obs: torch.Tensor, action: torch.Tensor, guard: float, errors: _Errors | None = None
+) -> torch.Tensor:
+    """The action (B, A) nearest to `action` that steps towards no valid neighbour closer
+    than `guard` m: its Euclidean projection onto the cone {a : a·u_j ≤ 0 for each such j}.
+
+    :func:`guard_mean` removes the part towards each near neighbour in turn, which with two
+    near neighbours can bring back part of the first; this is exact. The projection is
+    `action` itself if it is in the cone, else on a face of it (one constraint active), on
+    an edge (two, in 3-D), or zero, so the nearest admissible of those candidates is it."""
+    x = _Errors(obs) if errors is None else errors
+    if not x.k:
+        return action
+    near, u = _near(x, action.shape[1], guard)
+    if not bool(near.any()):
+        return action
+    cands = [action.unsqueeze(1)]
+    cands.append(action.unsqueeze(1) - (action.unsqueeze(1) * u).sum(2, keepdim=True) * u)
+    if action.shape[1] == 3:
+        j, k = torch.triu_indices(x.k, x.k, 1)
+        w = torch.linalg.cross(u[:, j], u[:, k], dim=2)
+        w = w / torch.linalg.vector_norm(w, dim=2, keepdim=True).clamp_min(1e-9)
+        cands.append((action.unsqueeze(1) * w).sum(2, keepdim=True) * w)
+    cands.append(torch.zeros_like(action).unsqueeze(1))
+    c = torch.cat(cands, dim=1)  # (B, C, A)
+    toward = torch.einsum("bca,bka->bck", c, u)
+    ok = ~((toward > 1e-6) & (near[:, None, :] > 0.5)).any(dim=2)
+    gap = torch.linalg.vector_norm(c - action.unsqueeze(1), dim=2)
+    best = torch.where(ok, gap, torch.full_like(gap, math.inf)).argmin(dim=1)
+    return c[torch.arange(len(c)), best]
 
 
 #: The displacement bound (m) an action of 1 stands for: the env's `cost.h_box` default
@@ -401,8 +439,10 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     towards a valid neighbour closer than g is removed, a failed one included: a drone never
     asks to close in on one that is already near, however strongly the other vectors pull it
     (a gain on the proximity vector cannot guarantee that: it competes with the radial
-    error, which is large far out). Nothing changes while every neighbour is farther than g,
-    so the policy is still exactly still in the formation. With `order_guard`, ring
+    error, which is large far out). The deterministic action keeps that promise after the
+    env's clip too (:meth:`_predict`, :func:`keep_off`). Nothing changes while every
+    neighbour is farther than g, so the policy is still exactly still in the formation.
+    With `order_guard`, ring
     neighbours of a fleet of more than three may not pass each other round the target
     (:func:`order_mean`, the rule of `pso.keep_order`): the one structural miss of the
     unguarded policy at n = 6 was a ring settled with two neighbours swapped. In the
@@ -465,22 +505,57 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         return data
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
-        coeff = self.action_net(latent_pi)
         obs = obs.float()
-        # One error computation for the basis and the guard.
+        # One error computation for the basis and the guards.
         errors = _Errors(obs)
+        mean = self._guarded(obs, self._basis_mean(obs, latent_pi, errors), errors)
+        return self.action_dist.proba_distribution(mean, self.log_std)
+
+    def _predict(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """The action. Deterministic with the proximity guard on, it keeps off near
+        neighbours in the step the drone will take, not only in the mean.
+
+        The env clips each axis of an action into [−1, 1], and a mean far outside the box is
+        usual on the way in. The clip turns a guarded mean and can bring back part of what
+        the guard removed: in the n = 6 member failure (seed 1, run 11) two survivors 0.85 m
+        apart each stepped 1.0 action units towards the other although their guarded means
+        had nothing towards it, and they came within 0.31 m. So the distribution's mean is
+        clipped as the env would clip it, then projected onto the actions that step towards
+        no near neighbour (:func:`keep_off`), then scaled back into the box along its own
+        direction (which keeps it admissible). Where no neighbour is near, this is the
+        clipped mean, the action the env would take anyway. Training samples around the
+        unclipped mean of :meth:`_distribution`, so the recipe's gradients are unchanged."""
+        if not deterministic or self.guard <= 0.0:
+            return super()._predict(observation, deterministic)
+        features = super(ActorCriticPolicy, self).extract_features(
+            observation, self.pi_features_extractor
+        )
+        obs = observation.float()
+        errors = _Errors(obs)
+        latent_pi = self.mlp_extractor.forward_actor(features)
+        mean = self._guarded(obs, self._basis_mean(obs, latent_pi, errors), errors)
+        mean = keep_off(obs, mean.clamp(-1.0, 1.0), self.guard, errors)
+        return mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
+
+    def _basis_mean(
+        self, obs: torch.Tensor, latent_pi: torch.Tensor, errors: _Errors
+    ) -> torch.Tensor:
+        coeff = self.action_net(latent_pi)
         basis = error_basis(obs, self.basis, errors)[..., : self.action_dim]
         mean = torch.einsum("bk,bkd->bd", coeff, basis)
         if self.squash:
             # Into the action box along its own direction: clipping each axis on its own
             # turns a long radial step plus a small tangential one into a diagonal.
             mean = mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
+        return mean
+
+    def _guarded(self, obs: torch.Tensor, mean: torch.Tensor, errors: _Errors) -> torch.Tensor:
         if self.order_guard:
             mean = order_mean(obs, mean, errors)
         if self.guard > 0.0:
             # Last: keeping off a near neighbour outranks keeping the order.
             mean = guard_mean(obs, mean, self.guard, errors)
-        return self.action_dist.proba_distribution(mean, self.log_std)
+        return mean
 
     def _latents(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         features = self.extract_features(obs)
