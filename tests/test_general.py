@@ -382,3 +382,24 @@ def test_train_general_refuses_a_bad_basis(
     with pytest.raises(SystemExit):
         mod.main(["--head", "wide", *_offline(tmp_path / "y")])
     assert "invalid choice: 'wide'" in capsys.readouterr().err
+
+
+def test_oscillation_legs_splits_every_converged_leg(capsys: pytest.CaptureFixture[str]) -> None:
+    mod = _script("oscillation_legs")
+    runs = 3
+    assert mod.main(["--scenario", "switching_target", "--runs", str(runs), "--seed", "1"]) == 0
+    lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("| p")]
+    assert [x.split(" | ")[1] for x in lines[1:]] == [
+        "radius last",
+        "formation last",
+        "radius last",
+        "formation last",
+    ]
+    # Each planner's two kinds share out all its converged legs (four per run here).
+    for pair in (lines[1:3], lines[3:5]):
+        counts = [x.split(" | ")[2] for x in pair]
+        parts = [tuple(int(v) for v in c.split(" / ")) for c in counts]
+        assert parts[0][1] == parts[1][1] == 4 * runs
+        assert parts[0][0] + parts[1][0] == 4 * runs
+    with pytest.raises(SystemExit):
+        mod.main(["--runs", "0"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import uav_env
-from uav_env.eval.experiments import run_metrics, simulate
+from uav_env.eval.experiments import leg_metrics, run_metrics, simulate
 from uav_env.experts import APFExpert, MPCExpert, PSOExpert, make_expert
 
 D_P = 1.9
@@ -62,6 +62,29 @@ def test_switching_target_reforms_after_every_switch() -> None:
         assert (np.abs(tr.d_i[end] - D_IJ) <= 0.2).all(), (leg, tr.d_i[end])
     assert len(np.unique(tr.legs)) == 4
     assert (tr.d_min > 0.5).all()
+
+
+def test_leg_metrics_make_up_the_convergence_time_and_the_oscillation(pso_fixed) -> None:
+    tr = simulate("pso", "switching_target", runs=8, seed=1)
+    m, legs = run_metrics(tr), leg_metrics(tr)
+    assert legs.t_c.shape == (8, 4) and m.converged.all()
+    np.testing.assert_allclose(legs.t_c.mean(axis=1), m.t_c, rtol=1e-12)
+    # A run's oscillation is the std of its legs' settled samples put together.
+    n, mu, var = legs.samples, legs.mean, legs.std**2
+    total = n.sum(axis=1)
+    mean = (n * mu).sum(axis=1) / total
+    pooled = np.sqrt((n * (var + mu**2)).sum(axis=1) / total - mean**2)
+    np.testing.assert_allclose(pooled, m.oscillation, rtol=1e-9)
+    # Each leg converges when the last of its two conditions enters the band (after a
+    # switch both are out); a radius entering last is still near the band's edge.
+    assert (legs.radius_last | legs.formation_last)[:, 1:].all()
+    assert (np.abs(legs.d_t_at_t_c) <= 0.1 + 1e-12).all()
+    assert (legs.d_t_at_t_c[legs.radius_last] > 0.03).all()
+    # One leg: the leg's figures are the run's.
+    one = leg_metrics(pso_fixed)
+    fixed = run_metrics(pso_fixed)
+    np.testing.assert_allclose(one.std[:, 0], fixed.oscillation, rtol=1e-9)
+    np.testing.assert_allclose(one.t_c[:, 0], fixed.t_c, rtol=1e-12)
 
 
 @pytest.mark.parametrize("scenario", ["disturbance", "moving_target"])

@@ -21,8 +21,10 @@ from uav_env.batch import FleetBatch
 
 __all__ = [
     "PAPER_FIGURES",
+    "LegMetrics",
     "RunMetrics",
     "Trace",
+    "leg_metrics",
     "markdown_table",
     "plot_scenario",
     "run_metrics",
@@ -193,11 +195,10 @@ def _convergence(t: NDArray, ok: NDArray) -> float:
     return float(t[0] if len(bad) == 0 else t[bad[-1] + 1])
 
 
-def run_metrics(tr: Trace) -> RunMetrics:
-    """Compute the SPEC §7 metrics of each run."""
-    e = tr.d_t.shape[1]
-    dp = tr.target_distance
-    ok_t = np.abs(tr.d_t - dp) <= TOLERANCE
+def _in_band(tr: Trace) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(T+1, E) masks of the two convergence conditions (SPEC §7): the radius, D_T within
+    the band of d_p, and the formation (D_I for three agents, E_F beyond)."""
+    ok_t = np.abs(tr.d_t - tr.target_distance) <= TOLERANCE
     with np.errstate(invalid="ignore"):
         if tr.alive.shape[-1] > 3:
             # SPEC §10: beyond three agents the mean pairwise distance says little; the ring
@@ -205,6 +206,14 @@ def run_metrics(tr: Trace) -> RunMetrics:
             ok_i = np.isnan(tr.e_f) | (tr.e_f <= TOLERANCE)
         else:
             ok_i = np.isnan(tr.d_i) | (np.abs(tr.d_i - tr.desired_d_i) <= TOLERANCE)
+    return ok_t, ok_i
+
+
+def run_metrics(tr: Trace) -> RunMetrics:
+    """Compute the SPEC §7 metrics of each run."""
+    e = tr.d_t.shape[1]
+    dp = tr.target_distance
+    ok_t, ok_i = _in_band(tr)
     ok = ok_t & ok_i
     t_c = np.full(e, math.nan)
     osc = np.full(e, math.nan)
@@ -245,6 +254,63 @@ def run_metrics(tr: Trace) -> RunMetrics:
         effort=tr.effort.mean(0),
         in_dead_band=band.sum(-1) / np.maximum(alive_end.sum(-1), 1),
     )
+
+
+@dataclass
+class LegMetrics:
+    """Convergence of every leg of every run (arrays (E, L); one leg but for the switching
+    target): what the oscillation of :class:`RunMetrics` is made of.
+
+    A run's oscillation is the std of D_T over the samples from t_c to the end of each
+    converged leg, put together, so it is fixed by each leg's samples, mean and std here.
+    A leg whose radius entered the band last starts its settled part with D_T near the edge
+    of the band and the fleet's last drone still arriving; one whose formation entered last
+    starts it with the radius already settled. Which of the two a planner's legs are decides
+    most of its oscillation (docs/TRAINING.md, "Why the oscillation bar is met on seed 0
+    only")."""
+
+    t_c: NDArray[np.float64]  # from the leg's start, s; NaN if the leg did not converge
+    samples: NDArray[np.int64]  # D_T samples from t_c to the leg's end (0: not converged)
+    mean: NDArray[np.float64]  # mean of D_T − d_p over them, m
+    std: NDArray[np.float64]  # their std, m
+    d_t_at_t_c: NDArray[np.float64]  # D_T − d_p at t_c, m
+    radius_last: NDArray[np.bool_]  # D_T was out of the band on the sample before t_c
+    formation_last: NDArray[np.bool_]  # D_I (n = 3) or E_F was out of it then
+
+
+def leg_metrics(tr: Trace) -> LegMetrics:
+    """Per-leg convergence of each run of a trace (see :class:`LegMetrics`)."""
+    e = tr.d_t.shape[1]
+    legs = np.unique(tr.legs)
+    ok_t, ok_i = _in_band(tr)
+    ok = ok_t & ok_i
+    shape = (e, len(legs))
+    out = LegMetrics(
+        t_c=np.full(shape, math.nan),
+        samples=np.zeros(shape, np.int64),
+        mean=np.full(shape, math.nan),
+        std=np.full(shape, math.nan),
+        d_t_at_t_c=np.full(shape, math.nan),
+        radius_last=np.zeros(shape, bool),
+        formation_last=np.zeros(shape, bool),
+    )
+    for k in range(e):
+        for m, leg in enumerate(legs):
+            sel = np.flatnonzero(tr.legs == leg)
+            c = _convergence(tr.time[sel], ok[sel, k])
+            if math.isnan(c):
+                continue
+            first = int(np.searchsorted(tr.time[sel], c))
+            settled = tr.d_t[sel[first:], k] - tr.target_distance
+            out.t_c[k, m] = c - tr.time[sel[0]]
+            out.samples[k, m] = len(settled)
+            out.mean[k, m] = float(np.mean(settled))
+            out.std[k, m] = float(np.std(settled))
+            out.d_t_at_t_c[k, m] = float(settled[0])
+            if first > 0:
+                out.radius_last[k, m] = not ok_t[sel[first - 1], k]
+                out.formation_last[k, m] = not ok_i[sel[first - 1], k]
+    return out
 
 
 def _ms(x: NDArray[np.float64], digits: int = 2) -> str:
