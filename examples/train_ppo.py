@@ -289,23 +289,24 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         verbose=verbose,
     )
     # Saved with the order guard on, trained with it off (see deploy_guards).
-    deploy_guards(model, hp, now=False)
+    if hp.get("order_guard"):
+        model.policy_kwargs["order_guard"] = True
     return model
 
 
-def deploy_guards(model: Any, hp: dict[str, Any], now: bool = True) -> None:
-    """With ``hp["order_guard"]``: the error-basis policy's order guard
-    (``ErrorBasisPolicy(order_guard=True)``) on in every model file saved from here on (the
-    policy arguments a file is loaded with) and, with `now`, in the live policy too.
+def deploy_guards(model: Any) -> None:
+    """The live policy takes the guards its model files are saved with: the error-basis
+    policy's order guard (``ErrorBasisPolicy(order_guard=True)``), which :func:`make_ppo`
+    writes into ``model.policy_kwargs`` (the policy arguments a file is loaded with) with
+    ``--order-guard``, so that every file saved loads with it on.
 
-    Training runs with it off (`now` False until it is done): its bounds (an angle per slot
-    and the nearest ring neighbours) cost as much per forward pass as the error basis itself,
-    13 % of the training time, and training with it came out no different (docs/TRAINING.md,
-    "The order guard"). Checkpoints and ``best_model.zip`` load with it on all the same."""
-    if hp.get("order_guard"):
-        model.policy_kwargs["order_guard"] = True
-        if now:
-            model.policy.order_guard = True
+    Training runs with it off until this is called, when learning is done: its bounds (an
+    angle per slot and the nearest ring neighbours) cost as much per forward pass as the
+    error basis itself, 13 % of the training time, and training with it came out no
+    different (docs/TRAINING.md, "The order guard"). Checkpoints and ``best_model.zip`` load
+    with it on all the same."""
+    if model.policy_kwargs.get("order_guard"):
+        model.policy.order_guard = True
 
 
 def train(
@@ -363,7 +364,7 @@ def train(
     # Evaluation time inside the training wall time; read before the final evaluation, which
     # runs after `wall` was taken.
     eval_time = cmp_cb.eval_time if cmp_cb is not None else 0.0
-    deploy_guards(model, (extra or {}).get("hyperparameters", {}))
+    deploy_guards(model)
     final = cmp_cb.run() if cmp_cb is not None else None
     model.save(out / "final_model.zip")
     env.save(str(out / "vecnormalize.pkl"))
