@@ -1,5 +1,6 @@
-"""Inference cost of the shipped general policy, with and without its order guard, against a
-core step and the PSO expert on the same batch, in the same run. Median of 7 interleaved runs
+"""Inference cost of the shipped general policy, with and without its order guard and its
+guard after the env's clip (``keep_off``), against a core step and the PSO expert on the
+same batch, in the same run. Median of 7 interleaved runs
 of 50 calls each after a warm-up; one torch thread, one rayon thread.
 
     RAYON_NUM_THREADS=1 python benches/bench_policy.py
@@ -15,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3.common.policies import ActorCriticPolicy
 
 import uav_env
 from uav_env.learn.policies import load_shipped_policy
@@ -30,8 +32,13 @@ def rate(f: Callable[[], object], calls: int = 50) -> float:
     return calls / (time.perf_counter() - t0)
 
 
-def act(pol: Any, obs: np.ndarray, order_guard: bool) -> object:
+def act(pol: Any, obs: np.ndarray, order_guard: bool, after_clip: bool = True) -> object:
     pol.policy.order_guard = order_guard
+    if after_clip:
+        pol.policy.__dict__.pop("_predict", None)  # the class's: guarded after the clip
+    else:
+        # SB3's own: the distribution's mean, guarded before the env's clip only.
+        pol.policy._predict = partial(ActorCriticPolicy._predict, pol.policy)
     return pol(obs)
 
 
@@ -46,6 +53,7 @@ def main() -> None:
         ways = {
             "policy, order guard on (shipped)": partial(act, pol, obs, True),
             "policy, order guard off": partial(act, pol, obs, False),
+            "policy, guarded before the clip only": partial(act, pol, obs, True, False),
             "PSO expert actions": lambda b=b: b.expert_actions("pso"),
             "core step": lambda b=b, z=zero: b.step(z),
         }
@@ -53,13 +61,15 @@ def main() -> None:
         for _ in range(7):  # interleaved, so drift hits every variant alike
             for k, f in ways.items():
                 runs[k].append(rate(f))
-        pol.policy.order_guard = True
+        act(pol, obs, True)  # leave it as shipped
         med = {k: statistics.median(v) for k, v in runs.items()}
         base = med["policy, order guard off"]
         print(f"E = {e} fleets of n = {n} ({e * n} agent rows per call):")
         for k, v in med.items():
             rel = base / v
-            print(f"  {k:34s} {v * e * n:12,.0f} agent-steps/s ({rel:5.2f}x the unguarded time)")
+            print(
+                f"  {k:38s} {v * e * n:12,.0f} agent-steps/s ({rel:5.2f}x without the order guard)"
+            )
 
 
 if __name__ == "__main__":

@@ -442,12 +442,11 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     error, which is large far out). The deterministic action keeps that promise after the
     env's clip too (:meth:`_predict`, :func:`keep_off`). Nothing changes while every
     neighbour is farther than g, so the policy is still exactly still in the formation.
-    With `order_guard`, ring
-    neighbours of a fleet of more than three may not pass each other round the target
-    (:func:`order_mean`, the rule of `pso.keep_order`): the one structural miss of the
-    unguarded policy at n = 6 was a ring settled with two neighbours swapped. In the
-    formation every gap is wider than the guard's margin, so a zero step stays zero there
-    too. Use it with
+    With `order_guard`, ring neighbours of a fleet of more than three may not pass each
+    other round the target (:func:`order_mean`, the rule of `pso.keep_order`): the one
+    structural miss of the unguarded policy at n = 6 was a ring settled with two neighbours
+    swapped. In the formation every gap is wider than the guard's margin, so a zero step
+    stays zero there too. Use it with
     :class:`FormationFeatures`, which reads the same raw observation."""
 
     def __init__(
