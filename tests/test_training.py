@@ -564,6 +564,39 @@ def test_error_basis_guard_holds_for_the_action_the_env_takes() -> None:
     np.testing.assert_allclose(action[free], np.clip(mean, -1.0, 1.0)[free], atol=1e-6)
 
 
+@pytest.mark.parametrize("dims", [2, 3])
+def test_keep_off_is_the_nearest_action_that_closes_in_on_no_near_neighbour(dims: int) -> None:
+    from uav_env.learn.features import keep_off
+
+    rng = np.random.default_rng(dims)
+    rows, pos = [], []
+    for _ in range(30):
+        p = rng.uniform(-1.2, 1.2, (5, 3)) * [1, 1, 0.5] + [0, 0, 1.0]
+        rows.append(_rows(p, 1.9))
+        pos.append(p)
+    obs = torch.cat(rows)
+    pos = np.concatenate(pos).reshape(30, 5, 3)
+    action = torch.as_tensor(rng.normal(0, 1.0, (150, dims)), dtype=torch.float32)
+    out = keep_off(obs, action, 1.0).numpy()
+    rel = (pos[:, None] - pos[:, :, None])[..., :dims].reshape(150, 5, dims)
+    dist = np.linalg.norm((pos[:, None] - pos[:, :, None]).reshape(150, 5, 3), axis=-1)
+    near = (dist < 1.0) & (dist > 0)
+    u = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
+    toward = np.einsum("bd,bkd->bk", out, u)
+    assert near.any(axis=1).sum() > 60
+    assert toward[near].max() <= 1e-5
+    # Nothing to keep off: unchanged.
+    free = ~near.any(axis=1)
+    np.testing.assert_array_equal(out[free], action.numpy()[free])
+    # Nearest: no admissible action sampled around it is closer to the asked one.
+    a = action.numpy()
+    gap = np.linalg.norm(out - a, axis=1)
+    for _ in range(200):
+        trial = out + rng.normal(0, 0.3, out.shape)
+        ok = ~((np.einsum("bd,bkd->bk", trial, u) > 1e-9) & near).any(axis=1)
+        assert (np.linalg.norm(trial - a, axis=1)[ok] >= gap[ok] - 1e-5).all()
+
+
 def test_order_guard_keeps_ring_neighbours_from_passing_each_other() -> None:
     from uav_env.learn.features import order_mean
 
