@@ -9,7 +9,7 @@ with the same seed, whatever the planner.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -209,6 +209,17 @@ def _in_band(tr: Trace) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     return ok_t, ok_i
 
 
+def _legs(
+    tr: Trace, ok: NDArray[np.bool_], k: int
+) -> Iterator[tuple[NDArray[np.intp], float, int]]:
+    """Each leg of run k, in order: its sample indices, its convergence time under `ok`
+    (NaN if it does not converge) and the index in the leg of its first settled sample."""
+    for leg in np.unique(tr.legs):
+        sel = np.flatnonzero(tr.legs == leg)
+        c = _convergence(tr.time[sel], ok[sel, k])
+        yield sel, c, len(sel) if math.isnan(c) else int(np.searchsorted(tr.time[sel], c))
+
+
 def run_metrics(tr: Trace) -> RunMetrics:
     """Compute the SPEC §7 metrics of each run."""
     e = tr.d_t.shape[1]
@@ -220,13 +231,10 @@ def run_metrics(tr: Trace) -> RunMetrics:
     over = np.zeros(e)
     for k in range(e):
         per_leg, settled = [], []
-        for leg in np.unique(tr.legs):
-            sel = np.flatnonzero(tr.legs == leg)
-            tl = tr.time[sel]
-            c = _convergence(tl, ok[sel, k])
-            per_leg.append(c - tl[0])
+        for sel, c, first in _legs(tr, ok, k):
+            per_leg.append(c - tr.time[sel[0]])
             if not math.isnan(c):
-                settled.append(tr.d_t[sel[tl >= c], k])
+                settled.append(tr.d_t[sel[first:], k])
         t_c[k] = float(np.mean(per_leg))
         if settled and not math.isnan(t_c[k]):
             osc[k] = float(np.nanstd(np.concatenate(settled)))
@@ -281,10 +289,9 @@ class LegMetrics:
 def leg_metrics(tr: Trace) -> LegMetrics:
     """Per-leg convergence of each run of a trace (see :class:`LegMetrics`)."""
     e = tr.d_t.shape[1]
-    legs = np.unique(tr.legs)
     ok_t, ok_i = _in_band(tr)
     ok = ok_t & ok_i
-    shape = (e, len(legs))
+    shape = (e, len(np.unique(tr.legs)))
     out = LegMetrics(
         t_c=np.full(shape, math.nan),
         samples=np.zeros(shape, np.int64),
@@ -295,12 +302,9 @@ def leg_metrics(tr: Trace) -> LegMetrics:
         formation_last=np.zeros(shape, bool),
     )
     for k in range(e):
-        for m, leg in enumerate(legs):
-            sel = np.flatnonzero(tr.legs == leg)
-            c = _convergence(tr.time[sel], ok[sel, k])
+        for m, (sel, c, first) in enumerate(_legs(tr, ok, k)):
             if math.isnan(c):
                 continue
-            first = int(np.searchsorted(tr.time[sel], c))
             settled = tr.d_t[sel[first:], k] - tr.target_distance
             out.t_c[k, m] = c - tr.time[sel[0]]
             out.samples[k, m] = len(settled)

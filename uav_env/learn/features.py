@@ -505,10 +505,25 @@ class ErrorBasisPolicy(ActorCriticPolicy):
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
         obs = obs.float()
-        # One error computation for the basis and the guards.
-        errors = _Errors(obs)
-        mean = self._guarded(obs, self._basis_mean(obs, latent_pi, errors), errors)
+        mean = self._mean(obs, latent_pi, _Errors(obs))
         return self.action_dist.proba_distribution(mean, self.log_std)
+
+    def _mean(self, obs: torch.Tensor, latent_pi: torch.Tensor, errors: _Errors) -> torch.Tensor:
+        """The distribution's mean; `errors` (one computation for the basis and the guards)
+        of the float rows `obs`."""
+        coeff = self.action_net(latent_pi)
+        basis = error_basis(obs, self.basis, errors)[..., : self.action_dim]
+        mean = torch.einsum("bk,bkd->bd", coeff, basis)
+        if self.squash:
+            # Into the action box along its own direction: clipping each axis on its own
+            # turns a long radial step plus a small tangential one into a diagonal.
+            mean = mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
+        if self.order_guard:
+            mean = order_mean(obs, mean, errors)
+        if self.guard > 0.0:
+            # Last: keeping off a near neighbour outranks keeping the order.
+            mean = guard_mean(obs, mean, self.guard, errors)
+        return mean
 
     def _predict(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         """The action. Deterministic with the proximity guard on, it keeps off near
@@ -531,30 +546,9 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         )
         obs = observation.float()
         errors = _Errors(obs)
-        latent_pi = self.mlp_extractor.forward_actor(features)
-        mean = self._guarded(obs, self._basis_mean(obs, latent_pi, errors), errors)
+        mean = self._mean(obs, self.mlp_extractor.forward_actor(features), errors)
         mean = keep_off(obs, mean.clamp(-1.0, 1.0), self.guard, errors)
         return mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
-
-    def _basis_mean(
-        self, obs: torch.Tensor, latent_pi: torch.Tensor, errors: _Errors
-    ) -> torch.Tensor:
-        coeff = self.action_net(latent_pi)
-        basis = error_basis(obs, self.basis, errors)[..., : self.action_dim]
-        mean = torch.einsum("bk,bkd->bd", coeff, basis)
-        if self.squash:
-            # Into the action box along its own direction: clipping each axis on its own
-            # turns a long radial step plus a small tangential one into a diagonal.
-            mean = mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
-        return mean
-
-    def _guarded(self, obs: torch.Tensor, mean: torch.Tensor, errors: _Errors) -> torch.Tensor:
-        if self.order_guard:
-            mean = order_mean(obs, mean, errors)
-        if self.guard > 0.0:
-            # Last: keeping off a near neighbour outranks keeping the order.
-            mean = guard_mean(obs, mean, self.guard, errors)
-        return mean
 
     def _latents(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         features = self.extract_features(obs)
