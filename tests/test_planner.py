@@ -87,6 +87,86 @@ def test_leg_metrics_make_up_the_convergence_time_and_the_oscillation(pso_fixed)
     np.testing.assert_allclose(one.t_c[:, 0], fixed.t_c, rtol=1e-12)
 
 
+def test_paired_difference_interval_covers_the_true_mean() -> None:
+    from uav_env.eval.evaluate import CONFIDENCE, paired_difference
+
+    rng = np.random.default_rng(3)
+    # Exact differences: the interval is the point itself; runs with a NaN on either side
+    # (a planner that did not converge there) are left out.
+    a = np.array([1.0, 2.0, np.nan, 4.0, 5.0])
+    b = np.array([0.0, 1.0, 0.0, np.nan, 4.0])
+    assert paired_difference(a, b, rng) == (1.0, 1.0, 1.0, 3)
+    assert paired_difference(a[2:4], b[2:4], rng)[3] == 0
+    # 120 draws of 40 noisy differences around 0.3: the 95 % interval holds 0.3 about 95 %
+    # of the time, narrows as 1/√runs, and a difference of 0.3 ± 1 over 40 runs is not
+    # always told from zero.
+    hits, widths, zero_out = 0, [], 0
+    for _ in range(120):
+        d = 0.3 + rng.standard_normal(40)
+        mean, lo, hi, k = paired_difference(d, np.zeros(40), rng)
+        assert k == 40 and lo < mean < hi
+        hits += lo <= 0.3 <= hi
+        widths.append(hi - lo)
+        zero_out += not lo <= 0 <= hi
+    assert 0.85 <= hits / 120 <= 1.0, hits
+    expected = 2 * 1.96 / np.sqrt(40)  # the normal interval's width for a unit std
+    assert abs(np.mean(widths) / expected - 1) < 0.15, np.mean(widths)
+    assert 0.2 < zero_out / 120 < 0.9, zero_out
+    assert CONFIDENCE == 0.95
+
+
+def test_evaluation_over_seeds_compares_on_the_same_starts(tmp_path) -> None:
+    from uav_env.eval.evaluate import evaluate_seeds
+
+    ev = evaluate_seeds(
+        {"pso": "pso", "apf": "apf"},
+        ["fixed_target"],
+        seeds=[0, 4],
+        runs=4,
+        out=tmp_path,
+        num_threads=1,
+    )
+    pso0, pso4 = ev.metrics[("fixed_target", "pso", 0)], ev.metrics[("fixed_target", "pso", 4)]
+    # Each seed is its own set of starts, and a seed's first runs are the same starts
+    # whatever the number of runs.
+    assert not np.allclose(pso0.t_c, pso4.t_c)
+    np.testing.assert_array_equal(
+        run_metrics(simulate("pso", "fixed_target", 2, 4)).t_c, pso4.t_c[:2]
+    )
+    pso, apf = ev.rows["fixed_target"]
+    assert pso["planner"] == "pso" and pso["Δ t_c (s)"] == "—"
+    assert apf["converged"] == "8/8" and pso["converged"] == "8/8"
+    # APF converges about twice as slowly as PSO (SPEC §9) on every seed and every run, so
+    # its paired difference and the whole interval are positive.
+    assert apf["seeds t_c <"] == "0/2" and apf["seeds converged ≥"] == "2/2"
+    mean, interval, runs = apf["Δ t_c (s)"].replace("[", "|").replace("] (", "|").split("|")
+    lo, hi = (float(x) for x in interval.split(","))
+    assert runs == "8)" and 0 < lo <= float(mean) <= hi
+    assert "| apf | 8/8 |" in (tmp_path / "seeds.md").read_text()
+
+
+def test_evaluation_over_seeds_refuses_bad_input(tmp_path, capsys) -> None:
+    from uav_env.errors import ConfigError
+    from uav_env.eval.cli import main
+    from uav_env.eval.evaluate import evaluate_seeds
+
+    with pytest.raises(ConfigError, match="reference 'mpc' is not one of the planners"):
+        evaluate_seeds({"pso": "pso"}, ["fixed_target"], [0], runs=1, reference="mpc")
+    for seeds in ([], [1, 1], [-1]):
+        with pytest.raises(ConfigError, match="distinct non-negative integers"):
+            evaluate_seeds({"pso": "pso"}, ["fixed_target"], seeds, runs=1)
+    with pytest.raises(ConfigError, match="runs must be at least 1"):
+        evaluate_seeds({"pso": "pso"}, ["fixed_target"], [0], runs=0)
+    args = ["eval", "--experts", "pso", "--runs", "1", "--quiet", "--out", str(tmp_path)]
+    assert main([*args, "--seeds", "0", "1", "--grid"]) == 2
+    assert "--seeds and --grid cannot be combined" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*args, "--seeds", "0", "--seed", "1"])
+    assert "not allowed with argument" in capsys.readouterr().err
+    assert main([*args, "--seeds", "2", "3", "--scenarios", "member_failure"]) == 0
+    assert "## member_failure" in (tmp_path / "seeds.md").read_text()
+
+
 @pytest.mark.parametrize("scenario", ["disturbance", "moving_target"])
 def test_tracking_error_is_bounded_under_disturbances(scenario: str) -> None:
     tr = simulate("pso", scenario, runs=10, seed=2)

@@ -25,11 +25,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from uav_env.batch import SCENARIOS
 from uav_env.eval.experiments import (
     PAPER_FIGURES,
     Policy,
+    RunMetrics,
     Trace,
     _ms,
     markdown_table,
@@ -41,14 +43,17 @@ from uav_env.eval.experiments import (
 
 __all__ = [
     "Evaluation",
+    "SeedsEvaluation",
     "add_arguments",
     "available_experts",
     "comparison_callback",
     "evaluate",
     "evaluate_grid",
+    "evaluate_seeds",
     "final_errors",
     "grid_row",
     "main",
+    "paired_difference",
     "run_cli",
     "summary_row",
 ]
@@ -273,6 +278,171 @@ def evaluate_grid(
     return GridEvaluation(traces, rows, text, files, wall)
 
 
+#: Confidence level and resamples of the bootstrap intervals in :func:`evaluate_seeds`.
+CONFIDENCE = 0.95
+BOOTSTRAP = 4000
+
+
+def paired_difference(
+    a: NDArray[np.float64], b: NDArray[np.float64], rng: np.random.Generator
+) -> tuple[float, float, float, int]:
+    """Mean of a − b over the runs where both are finite (the same starts flown by two
+    planners), with a percentile bootstrap interval at :data:`CONFIDENCE`: (mean, low, high,
+    runs). NaNs when no run has both."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    d = d[np.isfinite(d)]
+    if len(d) == 0:
+        return math.nan, math.nan, math.nan, 0
+    # Runs are independent starts, so resampling them estimates the spread of the mean.
+    means = d[rng.integers(0, len(d), (BOOTSTRAP, len(d)))].mean(axis=1)
+    tail = 50 * (1 - CONFIDENCE)
+    lo, hi = np.percentile(means, [tail, 100 - tail])
+    return float(d.mean()), float(lo), float(hi), len(d)
+
+
+def _interval(diff: tuple[float, float, float, int], scale: float, digits: int) -> str:
+    mean, lo, hi, k = diff
+    if k == 0:
+        return "—"
+    return f"{scale * mean:+.{digits}f} [{scale * lo:+.{digits}f}, {scale * hi:+.{digits}f}] ({k})"
+
+
+#: The columns of :func:`evaluate_seeds` that compare a planner with the reference.
+_COMPARED = ("seeds converged ≥", "seeds t_c <", "seeds osc. ≤", "Δ t_c (s)", "Δ osc. std (mm)")
+
+
+def _seed_mean(x: NDArray[np.float64]) -> float:
+    return float(np.nanmean(x)) if np.isfinite(x).any() else math.nan
+
+
+def _pooled(ms: Sequence[RunMetrics], name: str) -> NDArray[np.float64]:
+    """One RunMetrics field of every run of every seed, in seed order."""
+    return np.concatenate([getattr(m, name) for m in ms])
+
+
+@dataclass
+class SeedsEvaluation:
+    """Result of :func:`evaluate_seeds`: metrics[(scenario, label, seed)], the rows per
+    scenario (in policy order) and the report."""
+
+    metrics: dict[tuple[str, str, int], RunMetrics]
+    rows: dict[str, list[dict[str, str]]]
+    markdown: str
+    files: list[Path] = field(default_factory=list)
+    wall_time: float = 0.0
+
+
+def evaluate_seeds(
+    policies: Mapping[str, str | Policy],
+    scenarios: Sequence[str] = SCENARIOS,
+    seeds: Sequence[int] = tuple(range(10)),
+    runs: int = 20,
+    n_agents: int = 3,
+    reference: str = "pso",
+    out: str | Path | None = None,
+    num_threads: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    **config: Any,
+) -> SeedsEvaluation:
+    """Repeat the evaluation of :func:`evaluate` on several seeds and compare every planner
+    with `reference` on the same starts.
+
+    One seed's 20 runs decide a comparison of means only when the planners are far apart:
+    where both fly at the limit the action box sets, which of two means is lower changes
+    from seed to seed. So for each planner and scenario the table gives, besides the pooled
+    figures, on how many seeds its mean is no worse than the reference's, and the paired
+    difference over every run both converged in, with a bootstrap interval
+    (:func:`paired_difference`; runs as the resampled unit, a fixed seed for the resampling).
+
+    Writes ``seeds.md`` to `out`. `reference` must be one of the labels of `policies`."""
+    from uav_env.errors import ConfigError
+
+    if reference not in policies:
+        raise ConfigError(
+            f"reference {reference!r} is not one of the planners evaluated: {list(policies)}"
+        )
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(f"seeds must be distinct non-negative integers, got {seeds}")
+    if runs < 1:
+        raise ConfigError(f"runs must be at least 1, got {runs}")
+    t0 = time.perf_counter()
+    metrics: dict[tuple[str, str, int], RunMetrics] = {}
+    rows: dict[str, list[dict[str, str]]] = {}
+    labels = list(policies)
+    rng = np.random.default_rng(0)
+    report = [
+        "# Planners over several seeds",
+        "",
+        f"Seeds {', '.join(map(str, seeds))}: {runs} runs each, the same starts for every "
+        f"planner; {n_agents} agents; deterministic actions for learned policies. "
+        "Converged: runs over every seed. t_c and osc. std (of D_T after t_c): the mean of "
+        "the seeds' means ± their std. Seeds ≥ / < / ≤: on how many seeds the planner's "
+        f"mean beats or ties {reference}'s (converged runs ≥, t_c <, osc. ≤). Δ: the paired "
+        f"difference to {reference} over the runs both converged in (their number in "
+        f"brackets), mean [{100 * CONFIDENCE:.0f} % bootstrap interval].",
+    ]
+    for s in scenarios:
+        for seed in seeds:
+            for label, p in policies.items():
+                tr = simulate(
+                    p,
+                    s,
+                    runs=runs,
+                    seed=seed,
+                    n_agents=n_agents,
+                    name=label,
+                    num_threads=num_threads,
+                    progress=progress,
+                    **config,
+                )
+                metrics[(s, label, seed)] = run_metrics(tr)
+        ref = [metrics[(s, reference, seed)] for seed in seeds]
+        rows[s] = []
+        for label in labels:
+            ms = [metrics[(s, label, seed)] for seed in seeds]
+            tc = np.array([_seed_mean(m.t_c) for m in ms])
+            osc = np.array([_seed_mean(m.oscillation) for m in ms])
+            row = {
+                "planner": label,
+                "converged": f"{sum(int(m.converged.sum()) for m in ms)}/{runs * len(seeds)}",
+                "t_c (s)": _ms(tc),
+                "osc. std (mm)": _ms(1e3 * osc, 1),
+                "collisions": f"{int(sum(m.collisions.sum() for m in ms))}",
+            }
+            if label == reference:
+                row |= dict.fromkeys(_COMPARED, "—")
+            else:
+                rtc = np.array([_seed_mean(m.t_c) for m in ref])
+                rosc = np.array([_seed_mean(m.oscillation) for m in ref])
+                k = len(seeds)
+                n_conv = [int(m.converged.sum()) for m in ms]
+                conv = sum(c >= int(r.converged.sum()) for c, r in zip(n_conv, ref, strict=True))
+                d_tc = paired_difference(_pooled(ms, "t_c"), _pooled(ref, "t_c"), rng)
+                d_osc = paired_difference(
+                    _pooled(ms, "oscillation"), _pooled(ref, "oscillation"), rng
+                )
+                row |= {
+                    "seeds converged ≥": f"{conv}/{k}",
+                    "seeds t_c <": f"{int((tc < rtc).sum())}/{k}",
+                    "seeds osc. ≤": f"{int((osc <= rosc).sum())}/{k}",
+                    "Δ t_c (s)": _interval(d_tc, 1.0, 2),
+                    "Δ osc. std (mm)": _interval(d_osc, 1e3, 1),
+                }
+            rows[s].append(row)
+        report += ["", f"## {s}", "", markdown_table(rows[s])]
+    files: list[Path] = []
+    wall = time.perf_counter() - t0
+    report += ["", f"Wall time: {wall:.1f} s."]
+    text = "\n".join(report)
+    if out is not None:
+        outdir = Path(out)
+        outdir.mkdir(parents=True, exist_ok=True)
+        (outdir / "seeds.md").write_text(text + "\n")
+        files.append(outdir / "seeds.md")
+    return SeedsEvaluation(metrics, rows, text, files, wall)
+
+
 def plot_grid(
     traces: Mapping[tuple[str, int], Sequence[Trace]],
     labels: Sequence[str],
@@ -445,7 +615,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--experts", nargs="*", choices=EXPERTS, default=list(EXPERTS))
     p.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
     p.add_argument("--runs", type=int, default=20)
-    p.add_argument("--seed", type=int, default=0)
+    seed = p.add_mutually_exclusive_group()
+    seed.add_argument("--seed", type=int, default=0)
+    seed.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="S",
+        help="repeat on these seeds and compare every planner with --reference on the same "
+        "starts (paired differences, bootstrap intervals); writes seeds.md",
+    )
+    p.add_argument(
+        "--reference",
+        default="pso",
+        help="the planner --seeds compares the others with (a label: pso, ppo, a --model's)",
+    )
     p.add_argument("--n-agents", type=int, default=3)
     p.add_argument(
         "--grid",
@@ -503,8 +688,30 @@ def run_cli(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from uav_env.batch import FleetBatch
+    from uav_env.errors import ConfigError
 
+    if args.seeds is not None and args.grid is not None:
+        raise ConfigError("--seeds and --grid cannot be combined: give one of them")
     pols = policies_from_args(args)
+    if args.seeds is not None:
+        steps = sum(
+            FleetBatch(1, s, args.n_agents, 0, num_threads=1).max_steps for s in args.scenarios
+        )
+        total = steps * len(pols) * len(args.seeds)
+        with tqdm(total=total, unit="step", desc="seeds", disable=args.quiet) as bar:
+            sev = evaluate_seeds(
+                pols,
+                args.scenarios,
+                args.seeds,
+                args.runs,
+                args.n_agents,
+                args.reference,
+                args.out,
+                progress=bar.update,
+            )
+        print(sev.markdown)
+        print(f"\nwrote {Path(args.out) / 'seeds.md'}")
+        return 0
     if args.grid is not None:
         n_values = args.grid or list(GRID_N)
         steps = sum(
