@@ -66,6 +66,15 @@ GENERAL_GUARD = 1.0
 #: Ring neighbours may not pass each other (fleets of more than three; ``order_mean``): the
 #: policy's misses at n = 6 were rings settled with two neighbours swapped.
 GENERAL_ORDER_GUARD = True
+#: Factors on the learned coefficients in the saved policy (training runs without): the
+#: velocity damping ×1.75. Training brings that coefficient from 0 to −1.1, where the far
+#: drone of a 3 m target jump still arrives after the triangle has closed, so the switching
+#: target's legs converge on the radius with D_T at the band's edge and its oscillation after
+#: t_c is 1.4–1.8 mm above PSO's on every seed. At ×1.75 (chosen on seeds 10–19, checked on
+#: 0–9) it is below PSO's on every held-out seed and t_c still better. The threshold is the
+#: shipped weights': a policy re-trained on another torch build needs its own probe
+#: (docs/TRAINING.md, "The deployed damping").
+GENERAL_DEPLOY_GAIN = {"velocity": 1.75}
 
 #: Default fleet sizes of the mixture: 2 … 8 (n = 10 stays unseen, for evaluation).
 N_AGENTS = (2, 3, 4, 5, 6, 7, 8)
@@ -415,6 +424,7 @@ def main(argv: list[str] | None = None) -> int:
         recipe_basis_init=list(GENERAL_BASIS_INIT),
         recipe_guard=GENERAL_GUARD,
         recipe_order_guard=GENERAL_ORDER_GUARD,
+        recipe_deploy_gain=dict(GENERAL_DEPLOY_GAIN),
     )
     args = p.parse_args(argv)
     check_shaping(p, args)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import shlex
 import sys
 import time
@@ -288,9 +289,11 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         device="cpu",
         verbose=verbose,
     )
-    # Saved with the order guard on, trained with it off (see deploy_guards).
+    # Saved with the order guard and the deployed gains, trained without (see deploy_guards).
     if hp.get("order_guard"):
         model.policy_kwargs["order_guard"] = True
+    if hp.get("deploy_gains"):
+        model.policy_kwargs["gains"] = dict(hp["deploy_gains"])
     return model
 
 
@@ -304,9 +307,15 @@ def deploy_guards(model: Any) -> None:
     angle per slot and the nearest ring neighbours) cost as much per forward pass as the
     error basis itself, 13 % of the training time, and training with it came out no
     different (docs/TRAINING.md, "The order guard"). Checkpoints and ``best_model.zip`` load
-    with it on all the same."""
+    with it on all the same.
+
+    The same holds for ``--deploy-gain`` (``ErrorBasisPolicy(gains=...)``): factors on the
+    learned coefficients, a calibration of the trained policy that training itself never
+    sees (docs/TRAINING.md, "The deployed damping")."""
     if model.policy_kwargs.get("order_guard"):
         model.policy.order_guard = True
+    if model.policy_kwargs.get("gains"):
+        model.policy.set_gains(model.policy_kwargs["gains"])
 
 
 def train(
@@ -377,6 +386,9 @@ def train(
         "config": config,
         "reward_config": parse_config(reward_items(args)),
         "uav_env": uav_env.__version__,
+        # A re-run is bit for bit on one torch build and machine; on another the weights may
+        # differ (docs/TRAINING.md, "The deployed damping").
+        "torch": torch.__version__,
         "timesteps": int(timer.samples),
         "wall_seconds": round(wall, 1),
         "samples_per_second": round(timer.samples / max(wall - eval_time, 1e-9)),
@@ -546,12 +558,22 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         help="with --head basis: ring neighbours of fleets of more than three may not pass "
         "each other round the target (pso.keep_order's rule; default: the script's recipe)",
     )
+    p.add_argument(
+        "--deploy-gain",
+        nargs="*",
+        default=None,
+        metavar="VECTOR=FACTOR",
+        help="with --head basis: multiply the learned coefficients of these --basis vectors "
+        "by these factors in the saved policy (training runs without; none given: no gains; "
+        "default: the script's recipe)",
+    )
     # A script's own recipe (train_general.py sets its own with set_defaults).
     p.set_defaults(
         recipe_basis=list(DEFAULT_BASIS),
         recipe_basis_init=None,
         recipe_guard=0.0,
         recipe_order_guard=False,
+        recipe_deploy_gain={},
     )
     p.add_argument(
         "--squash",
@@ -570,9 +592,11 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
             or args.squash
             or args.guard
             or args.order_guard
+            or args.deploy_gain
         ):
             raise SystemExit(
-                "--basis, --basis-init, --squash, --guard and --order-guard need --head basis"
+                "--basis, --basis-init, --squash, --guard, --order-guard and --deploy-gain "
+                "need --head basis"
             )
         return hp
     basis = list(args.recipe_basis) if args.basis is None else list(args.basis)
@@ -600,7 +624,30 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
         hp["order_guard"] = True
     if args.squash:
         hp["squash"] = True
+    gains = (
+        dict(args.recipe_deploy_gain) if args.deploy_gain is None else parse_gains(args.deploy_gain)
+    )
+    unknown = [n for n in gains if n not in basis]
+    if unknown:
+        raise SystemExit(f"--deploy-gain names {unknown}, not --basis vectors ({' '.join(basis)})")
+    if gains:
+        hp["deploy_gains"] = gains
     return hp
+
+
+def parse_gains(items: list[str]) -> dict[str, float]:
+    """``VECTOR=FACTOR`` items → {vector: factor}, each factor finite and ≥ 0."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, f = item.partition("=")
+        try:
+            factor = float(f)
+        except ValueError:
+            factor = math.nan
+        if not sep or not (math.isfinite(factor) and factor >= 0.0):
+            raise SystemExit(f"--deploy-gain takes VECTOR=FACTOR items (factor ≥ 0), got {item!r}")
+        out[name] = factor
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -205,6 +205,9 @@ def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
     # The recipe trains without the order guard and saves the policy with it on.
     assert run["hyperparameters"]["order_guard"] is True
     assert pol.policy.order_guard and pol.policy.guard == 1.0
+    # ... and with the velocity damping of the recipe's deployed gains.
+    assert run["hyperparameters"]["deploy_gains"] == {"velocity": 1.75}
+    assert pol.policy.gains == {"velocity": 1.75}
 
 
 def test_shipped_policy_keeps_the_ring_order_of_a_hexagon() -> None:
@@ -219,6 +222,28 @@ def test_shipped_policy_keeps_the_ring_order_of_a_hexagon() -> None:
     plain = simulate(pol, "fixed_target", 20, 1, 6)
     assert plain.e_f[-1, 18] > 0.4
     assert guarded.converged.all() and guarded.collisions.sum() == 0
+
+
+def test_shipped_policy_is_deployed_with_the_damping_that_beats_pso_on_the_switching_target() -> (
+    None
+):
+    from uav_env.eval.experiments import run_metrics
+
+    # Seed 14 (one of the ten held-out seeds the gain was chosen on, where all ten agree):
+    # with the learned damping the policy is faster than PSO but settles less smoothly; with
+    # the deployed ×1.75 it is better on both.
+    pol = load_shipped_policy()
+    assert pol.policy.gains == {"velocity": 1.75}
+    pso = run_metrics(simulate("pso", "switching_target", 20, 14))
+    deployed = run_metrics(simulate(pol, "switching_target", 20, 14))
+    pol.policy.set_gains(None)
+    learned = run_metrics(simulate(pol, "switching_target", 20, 14))
+    for m in (pso, deployed, learned):
+        assert m.converged.all() and m.collisions.sum() == 0
+    assert deployed.t_c.mean() < pso.t_c.mean()
+    assert deployed.oscillation.mean() < pso.oscillation.mean()
+    assert learned.t_c.mean() < deployed.t_c.mean()
+    assert learned.oscillation.mean() > pso.oscillation.mean() + 1e-3
 
 
 def test_shipped_policy_keeps_off_near_neighbours_after_the_clip() -> None:
@@ -371,6 +396,11 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
         (["--guard", "nan"], "must be a distance"),
         (["--head", "free", "--guard", "1"], "need --head basis"),
         (["--head", "free", "--order-guard"], "need --head basis"),
+        (["--head", "free", "--deploy-gain", "velocity=2"], "need --head basis"),
+        (["--deploy-gain", "thrust=2"], "not --basis vectors"),
+        (["--deploy-gain", "velocity=-1"], "VECTOR=FACTOR"),
+        (["--deploy-gain", "velocity"], "VECTOR=FACTOR"),
+        (["--deploy-gain", "velocity=fast"], "VECTOR=FACTOR"),
     ],
 )
 def test_train_general_refuses_a_bad_basis(

@@ -472,6 +472,64 @@ def test_error_basis_squash_keeps_the_direction_inside_the_box() -> None:
     np.testing.assert_array_equal(a[inside].numpy(), b[inside].numpy())
 
 
+def test_error_basis_gains_scale_the_learned_coefficients() -> None:
+    import gymnasium as gym
+
+    from uav_env.learn.features import (
+        DEFAULT_BASIS,
+        ErrorBasisPolicy,
+        FormationFeatures,
+        error_basis,
+    )
+
+    rng = np.random.default_rng(2)
+    square = _ring([0.0, 90.0, 180.0, 270.0], 1.9)
+    obs = _rows(
+        square * 1.6 + rng.normal(0, 0.4, (4, 3)) * [1, 1, 0], 1.9, rng.normal(0, 0.3, (4, 3))
+    )
+    space = gym.spaces.Box(-np.inf, np.inf, (obs.shape[1],), np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    kw = {"features_extractor_class": FormationFeatures, "share_features_extractor": False}
+    torch.manual_seed(0)
+    plain = ErrorBasisPolicy(space, act, lambda _: 3e-4, **kw)
+    with torch.no_grad():
+        for p in plain.parameters():
+            p.normal_(0.0, 1.0)
+    gained = ErrorBasisPolicy(space, act, lambda _: 3e-4, gains={"velocity": 1.75, "pull": 0}, **kw)
+    gained.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        a = plain.get_distribution(obs).distribution.mean
+        b = gained.get_distribution(obs).distribution.mean
+        coeff = plain.action_net(
+            plain.mlp_extractor.forward_actor(plain.pi_features_extractor(obs))
+        )
+        basis = error_basis(obs, DEFAULT_BASIS)[..., :2]
+        v, pull = DEFAULT_BASIS.index("velocity"), DEFAULT_BASIS.index("pull")
+        # Σ_k g_k·c_k·b_k: 0.75 more of the velocity vector, none of the pull.
+        expected = (
+            a + 0.75 * coeff[:, v, None] * basis[:, v] - coeff[:, pull, None] * basis[:, pull]
+        )
+        np.testing.assert_allclose(b.numpy(), expected.numpy(), rtol=1e-4, atol=1e-5)
+        assert float((a - b).abs().max()) > 0.05
+        # Still exactly still in the formation at rest.
+        assert (
+            float(gained.get_distribution(_rows(square, 1.9)).distribution.mean.abs().max()) < 1e-3
+        )
+    # Saved with the policy; none is none.
+    assert gained._get_constructor_parameters()["gains"] == {"velocity": 1.75, "pull": 0.0}
+    gained.set_gains(None)
+    with torch.no_grad():
+        np.testing.assert_array_equal(
+            gained.get_distribution(obs).distribution.mean.numpy(), a.numpy()
+        )
+    with pytest.raises(ValueError, match="not in this policy's basis"):
+        gained.set_gains({"thrust": 2.0})
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="finite factors"):
+            ErrorBasisPolicy(space, act, lambda _: 3e-4, gains={"velocity": bad}, **kw)
+    assert gained.gains == {}  # a refused setting leaves the policy as it was
+
+
 def test_error_basis_guard_never_closes_in_on_a_near_neighbour() -> None:
     import gymnasium as gym
 

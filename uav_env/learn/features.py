@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -446,7 +446,11 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     other round the target (:func:`order_mean`, the rule of `pso.keep_order`): the one
     structural miss of the unguarded policy at n = 6 was a ring settled with two neighbours
     swapped. In the formation every gap is wider than the guard's margin, so a zero step
-    stays zero there too. Use it with
+    stays zero there too. `gains` (by vector name; 1 for any not named) multiply the learned
+    coefficients before they combine the vectors: a calibration of a trained policy, set at
+    deployment (:meth:`set_gains`; ``train_ppo.deploy_guards``) and saved with it, which keeps
+    the action zero in the formation at rest. The general policy is trained without and
+    deployed with 1.75 on ``velocity`` (docs/TRAINING.md, "The deployed damping"). Use it with
     :class:`FormationFeatures`, which reads the same raw observation."""
 
     def __init__(
@@ -457,6 +461,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         squash: bool = False,
         guard: float = 0.0,
         order_guard: bool = False,
+        gains: Mapping[str, float] | None = None,
         **kwargs: Any,
     ):
         self.basis = tuple(basis)
@@ -476,7 +481,27 @@ class ErrorBasisPolicy(ActorCriticPolicy):
             )
         if not all(math.isfinite(c) for c in self.basis_init):
             raise ValueError(f"basis_init must be finite numbers; got {self.basis_init}")
+        self.set_gains(gains)
         super().__init__(*args, **kwargs)
+
+    def set_gains(self, gains: Mapping[str, float] | None) -> None:
+        """Multiply the learned coefficients of the named vectors by these factors from now
+        on (finite, ≥ 0; the vectors not named keep theirs; None or {} for none)."""
+        gains = dict(gains or {})
+        unknown = [n for n in gains if n not in self.basis]
+        if unknown:
+            raise ValueError(
+                f"gains name vectors {unknown} that are not in this policy's basis "
+                f"{list(self.basis)}"
+            )
+        bad = {n: g for n, g in gains.items() if not (math.isfinite(float(g)) and g >= 0.0)}
+        if bad:
+            raise ValueError(f"gains must be finite factors ≥ 0; got {bad}")
+        self.gains = {n: float(g) for n, g in gains.items()}
+        # One factor per coefficient, or None: a policy without gains computes nothing more.
+        self._gain = (
+            torch.tensor([self.gains.get(n, 1.0) for n in self.basis]) if self.gains else None
+        )
 
     def _build(self, lr_schedule: Any) -> None:
         super()._build(lr_schedule)
@@ -501,6 +526,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         data["squash"] = self.squash
         data["guard"] = self.guard
         data["order_guard"] = self.order_guard
+        data["gains"] = dict(self.gains)
         return data
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
@@ -512,6 +538,8 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         """The distribution's mean; `errors` (one computation for the basis and the guards)
         of the float rows `obs`."""
         coeff = self.action_net(latent_pi)
+        if self._gain is not None:
+            coeff = coeff * self._gain.to(coeff)
         basis = error_basis(obs, self.basis, errors)[..., : self.action_dim]
         mean = torch.einsum("bk,bkd->bd", coeff, basis)
         if self.squash:
