@@ -46,7 +46,15 @@ from train_ppo import (
 
 import uav_env
 from uav_env.envs.sb3 import MixedVecEnv, _part_seed, vec_env
+from uav_env.eval.evaluate import (
+    CALIBRATION_BLOCK,
+    CALIBRATION_FACTORS,
+    CALIBRATION_RUNS,
+    CALIBRATION_SEED,
+    calibrate_gain,
+)
 from uav_env.learn.features import _OWN, _SLOT, DEFAULT_BASIS, OWN_DIM, SLOT_DIM
+from uav_env.learn.policies import load_policy
 
 #: The general policy's training reward overrides: the |e| form of the cost only.
 GENERAL_REWARD = ('cost={"phi": "abs"}',)
@@ -66,15 +74,15 @@ GENERAL_GUARD = 1.0
 #: Ring neighbours may not pass each other (fleets of more than three; ``order_mean``): the
 #: policy's misses at n = 6 were rings settled with two neighbours swapped.
 GENERAL_ORDER_GUARD = True
-#: Factors on the learned coefficients in the saved policy (training runs without): the
-#: velocity damping ×1.75. Training brings that coefficient from 0 to −1.1, where the far
-#: drone of a 3 m target jump still arrives after the triangle has closed, so the switching
-#: target's legs converge on the radius with D_T at the band's edge and its oscillation after
-#: t_c is 1.4–1.8 mm above PSO's on every seed. At ×1.75 (chosen on seeds 10–19, checked on
-#: 0–9) it is below PSO's on every held-out seed and t_c still better. The threshold is the
-#: shipped weights': a policy re-trained on another torch build needs its own probe
-#: (docs/TRAINING.md, "The deployed damping").
-GENERAL_DEPLOY_GAIN = {"velocity": 1.75}
+#: The vector whose learned coefficient the recipe calibrates after training
+#: (``uav_env.eval.evaluate.calibrate_gain``), and the saved policy multiplies: the velocity
+#: damping. Training brings it from 0 to about −1.1, where on the switching target's 3 m
+#: jumps the drones overrun the ring, a quarter of the legs converge on the radius with D_T
+#: at the band's edge, and the oscillation after t_c is 1.4–1.8 mm above PSO's on every seed.
+#: A factor of 1.75–2 removes that and keeps t_c better than PSO's; where exactly differs
+#: between two trainings, so the recipe probes it on 200 held-out runs (docs/TRAINING.md,
+#: "The deployed damping").
+GENERAL_CALIBRATE = "velocity"
 
 #: Default fleet sizes of the mixture: 2 … 8 (n = 10 stays unseen, for evaluation).
 N_AGENTS = (2, 3, 4, 5, 6, 7, 8)
@@ -410,6 +418,34 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="curriculum: first train on --scenario with --n-agents alone for this many samples",
     )
+    p.add_argument(
+        "--calibrate",
+        default=GENERAL_CALIBRATE,
+        metavar="VECTOR",
+        help="after training, choose the deployment gain of this basis vector on held-out "
+        "seeds of the switching target against PSO (uav_env.eval.evaluate.calibrate_gain) "
+        "and save the policy with it ('none': keep --deploy-gain as given)",
+    )
+    p.add_argument(
+        "--calibrate-seed",
+        type=int,
+        default=CALIBRATION_SEED,
+        help="the calibration's seed (default 10: not one the docs report)",
+    )
+    p.add_argument(
+        "--calibrate-runs",
+        type=int,
+        default=CALIBRATION_RUNS,
+        help="its runs, judged in blocks of --calibrate-block",
+    )
+    p.add_argument("--calibrate-block", type=int, default=CALIBRATION_BLOCK)
+    p.add_argument(
+        "--calibrate-factors",
+        type=float,
+        nargs="+",
+        default=list(CALIBRATION_FACTORS),
+        help="the factors of the learned coefficient it tries",
+    )
     # The general recipe (docs/TRAINING.md, "One policy for every scenario and any n"): the
     # learning rate decays to 0, and the training reward is φ = |e| without the effort term
     # (it slowed the approach at every n; t_c is one of the bars).
@@ -424,12 +460,12 @@ def main(argv: list[str] | None = None) -> int:
         recipe_basis_init=list(GENERAL_BASIS_INIT),
         recipe_guard=GENERAL_GUARD,
         recipe_order_guard=GENERAL_ORDER_GUARD,
-        recipe_deploy_gain=dict(GENERAL_DEPLOY_GAIN),
     )
     args = p.parse_args(argv)
     check_shaping(p, args)
     torch.set_num_threads(args.torch_threads)
     hp = hyperparameters(args)
+    check_calibration(args, hp)
     out = args.out or Path("runs") / f"general_s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
     env, timer, raw, parts = build_general_env(args, hp)
@@ -477,8 +513,69 @@ def main(argv: list[str] | None = None) -> int:
             "wall_seconds": warm["wall_seconds"],
         },
     }
-    train(model, env, timer, args, out, "ppo", extra)
+    report = train(model, env, timer, args, out, "ppo", extra)
+    if args.calibrate != "none":
+        calibrate(model, args, out, report)
     return 0
+
+
+def check_calibration(args: argparse.Namespace, hp: dict[str, Any]) -> None:
+    """Refuse a calibration that would fail after training, before it starts."""
+    if args.calibrate == "none":
+        return
+    if args.calibrate not in hp.get("basis", []):
+        raise SystemExit(
+            f"--calibrate {args.calibrate!r} is not a --basis vector of the policy "
+            f"({' '.join(hp.get('basis', [])) or 'none: --head free'}); use --calibrate none"
+        )
+    if args.calibrate_seed < 0:
+        raise SystemExit(f"--calibrate-seed must be ≥ 0, got {args.calibrate_seed}")
+    if not all(np.isfinite(f) and f >= 0.0 for f in args.calibrate_factors):
+        raise SystemExit(
+            f"--calibrate-factors must be finite and ≥ 0, got {args.calibrate_factors}"
+        )
+    runs, block = args.calibrate_runs, args.calibrate_block
+    if block < 1 or runs < block or runs % block:
+        raise SystemExit(
+            "--calibrate-runs must be a positive multiple of --calibrate-block, got "
+            f"{runs}, {block}"
+        )
+
+
+def calibrate(model: Any, args: argparse.Namespace, out: Path, report: dict[str, Any]) -> None:
+    """Choose the deployment gain of ``--calibrate`` on held-out seeds and save the final
+    policy with it; the choice and every factor's figures go into ``run.json``. Checkpoints
+    and ``best_model.zip`` keep the gains they were saved with."""
+    policy = load_policy(out / "final_model.zip", out / "vecnormalize.pkl", "PPO", "ppo")
+    cal = calibrate_gain(
+        policy,
+        args.calibrate,
+        args.calibrate_factors,
+        seed=args.calibrate_seed,
+        runs=args.calibrate_runs,
+        block=args.calibrate_block,
+    )
+    gains = {**model.policy.gains, cal.vector: cal.factor}
+    model.policy.set_gains(gains)
+    model.policy_kwargs["gains"] = dict(gains)
+    model.save(out / "final_model.zip")
+    report["hyperparameters"]["deploy_gains"] = dict(gains)
+    report["calibration"] = {
+        "vector": cal.vector,
+        "factor": cal.factor,
+        "scenario": "switching_target",
+        "seed": args.calibrate_seed,
+        "runs": args.calibrate_runs,
+        "block": args.calibrate_block,
+        "rows": cal.rows,
+        "wall_seconds": round(cal.wall_time, 1),
+    }
+    (out / "run.json").write_text(json.dumps(report, indent=1) + "\n")
+    print(
+        f"calibrated {cal.vector} ×{cal.factor:g} on {args.calibrate_runs} runs of seed "
+        f"{args.calibrate_seed} in "
+        f"{cal.wall_time:.0f} s; saved to {out / 'final_model.zip'}"
+    )
 
 
 if __name__ == "__main__":

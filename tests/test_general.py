@@ -161,7 +161,10 @@ def test_eval_cli_grid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
 def _offline(out: Path) -> list[str]:
     """train_general.py flags of a test run: no periodic evaluation, checkpoints or progress
     bar, outputs in `out`."""
-    return ["--eval-freq", "0", "--checkpoint-freq", "0", "--no-progress", "--out", str(out)]
+    return [
+        *("--eval-freq", "0", "--checkpoint-freq", "0", "--no-progress", "--out", str(out)),
+        *("--calibrate", "none"),
+    ]
 
 
 def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
@@ -185,6 +188,8 @@ def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
         "--timesteps",
         "1000",
         *_offline(out),
+        *("--calibrate", "velocity", "--calibrate-seed", "12", "--calibrate-factors", "1", "2"),
+        *("--calibrate-runs", "4", "--calibrate-block", "2"),
     ]
     assert mod.main(args) == 0
     parts = json.loads((out / "parts.json").read_text())
@@ -205,9 +210,12 @@ def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
     # The recipe trains without the order guard and saves the policy with it on.
     assert run["hyperparameters"]["order_guard"] is True
     assert pol.policy.order_guard and pol.policy.guard == 1.0
-    # ... and with the velocity damping of the recipe's deployed gains.
-    assert run["hyperparameters"]["deploy_gains"] == {"velocity": 1.75}
-    assert pol.policy.gains == {"velocity": 1.75}
+    # ... and with the velocity damping its calibration chose on the held-out seed.
+    cal = run["calibration"]
+    assert cal["vector"] == "velocity" and (cal["seed"], cal["runs"], cal["block"]) == (12, 4, 2)
+    assert [r["factor"] for r in cal["rows"]] == [1.0, 2.0] and cal["factor"] in (1.0, 2.0)
+    assert run["hyperparameters"]["deploy_gains"] == {"velocity": cal["factor"]}
+    assert pol.policy.gains == {"velocity": cal["factor"]}
 
 
 def test_shipped_policy_keeps_the_ring_order_of_a_hexagon() -> None:
@@ -244,6 +252,26 @@ def test_shipped_policy_is_deployed_with_the_damping_that_beats_pso_on_the_switc
     assert deployed.oscillation.mean() < pso.oscillation.mean()
     assert learned.t_c.mean() < deployed.t_c.mean()
     assert learned.oscillation.mean() > pso.oscillation.mean() + 1e-3
+
+
+def test_calibration_finds_the_shipped_damping_and_leaves_the_policy_as_it_was() -> None:
+    from uav_env.eval.evaluate import calibrate_gain
+
+    pol = load_shipped_policy()
+    # Seed 14 (not the calibration's seed 10): 20 runs, one block.
+    cal = calibrate_gain(pol, "velocity", (1.0, 1.75), seed=14, runs=20)
+    assert cal.factor == 1.75
+    assert [r["blocks_both_better"] for r in cal.rows] == [0, 1]
+    assert cal.rows[0]["delta_osc"][0] > 0.0 > cal.rows[1]["delta_osc"][0]
+    assert pol.policy.gains == {"velocity": 1.75}
+    with pytest.raises(ConfigError, match="not a vector"):
+        calibrate_gain(pol, "thrust")
+    with pytest.raises(ConfigError, match="finite numbers"):
+        calibrate_gain(pol, "velocity", (float("nan"),))
+    with pytest.raises(ConfigError, match="multiple of block"):
+        calibrate_gain(pol, "velocity", runs=30, block=20)
+    with pytest.raises(ConfigError, match="needs a policy whose network has gains"):
+        calibrate_gain(load_shipped_policy("fixed_target_n3"))
 
 
 def test_shipped_policy_keeps_off_near_neighbours_after_the_clip() -> None:
@@ -401,6 +429,12 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
         (["--deploy-gain", "velocity=-1"], "VECTOR=FACTOR"),
         (["--deploy-gain", "velocity"], "VECTOR=FACTOR"),
         (["--deploy-gain", "velocity=fast"], "VECTOR=FACTOR"),
+        (["--calibrate", "thrust"], "not a --basis vector"),
+        (["--head", "free", "--calibrate", "velocity"], "not a --basis vector"),
+        (["--calibrate", "velocity", "--calibrate-seed", "-1"], "must be ≥ 0"),
+        (["--calibrate", "velocity", "--calibrate-runs", "30"], "positive multiple"),
+        (["--calibrate", "velocity", "--calibrate-factors", "-1"], "finite and ≥ 0"),
+        (["--calibrate", "velocity", "--calibrate-runs", "0"], "positive multiple"),
     ],
 )
 def test_train_general_refuses_a_bad_basis(
@@ -408,7 +442,7 @@ def test_train_general_refuses_a_bad_basis(
 ) -> None:
     mod = _script("train_general")
     with pytest.raises(SystemExit, match=message):
-        mod.main([*flags, *_offline(tmp_path / "x")])
+        mod.main([*_offline(tmp_path / "x"), *flags])
     with pytest.raises(SystemExit):
         mod.main(["--head", "wide", *_offline(tmp_path / "y")])
     assert "invalid choice: 'wide'" in capsys.readouterr().err

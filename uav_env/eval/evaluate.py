@@ -42,10 +42,16 @@ from uav_env.eval.experiments import (
 )
 
 __all__ = [
+    "CALIBRATION_BLOCK",
+    "CALIBRATION_FACTORS",
+    "CALIBRATION_RUNS",
+    "CALIBRATION_SEED",
+    "Calibration",
     "Evaluation",
     "SeedsEvaluation",
     "add_arguments",
     "available_experts",
+    "calibrate_gain",
     "comparison_callback",
     "evaluate",
     "evaluate_grid",
@@ -441,6 +447,112 @@ def evaluate_seeds(
         (outdir / "seeds.md").write_text(text + "\n")
         files.append(outdir / "seeds.md")
     return SeedsEvaluation(metrics, rows, text, files, wall)
+
+
+#: The factors :func:`calibrate_gain` tries unless told otherwise.
+CALIBRATION_FACTORS = (1.0, 1.25, 1.5, 1.6, 1.7, 1.75, 1.8, 1.9, 2.0, 2.25, 2.5)
+#: Its starts: 200 runs of seed 10, judged in ten blocks of 20. No seed that `uav-env paper`
+#: and the docs' ten-seed tables report (0–9) is among them, and one batch of 200 fleets costs
+#: about what two batches of 20 do (the policy's forward pass dominates).
+CALIBRATION_SEED = 10
+CALIBRATION_RUNS = 200
+CALIBRATION_BLOCK = 20
+
+
+@dataclass
+class Calibration:
+    """Result of :func:`calibrate_gain`: the factor chosen and one row per factor tried."""
+
+    vector: str
+    factor: float
+    rows: list[dict[str, Any]]
+    wall_time: float
+
+
+def calibrate_gain(
+    policy: Policy,
+    vector: str = "velocity",
+    factors: Sequence[float] = CALIBRATION_FACTORS,
+    scenario: str = "switching_target",
+    seed: int = CALIBRATION_SEED,
+    runs: int = CALIBRATION_RUNS,
+    block: int = CALIBRATION_BLOCK,
+    reference: str = "pso",
+    num_threads: int | None = None,
+) -> Calibration:
+    """Choose the deployment gain of one error vector of an error-basis policy
+    (``ErrorBasisPolicy.set_gains``) against `reference` on held-out starts.
+
+    Each factor in `factors` multiplies the policy's learned coefficient of `vector` (its
+    other gains are kept); the policy flies `runs` runs of `scenario` from `seed`, and the
+    reference the same starts. The runs are cut into blocks of `block` (each like one seed of
+    `uav-env paper`), and the factor chosen is the one with the most blocks where the policy's
+    mean t_c is below the reference's *and* its mean oscillation no worse; a tie goes to the
+    lower paired mean t_c. Why a probe and not training: the velocity damping decides on the
+    switching target whether the drones overrun the ring, which flips most legs between
+    converging on the radius and on the formation within a factor of 0.1–0.2, and where that
+    threshold lies differs between two trainings of the same recipe (docs/TRAINING.md, "The
+    deployed damping").
+
+    The policy is left with its gains as they were; set the chosen one with
+    ``policy.policy.set_gains({..., vector: result.factor})``."""
+    from uav_env.errors import ConfigError
+
+    net = getattr(policy, "policy", None)
+    if not hasattr(net, "set_gains"):
+        raise ConfigError(
+            "calibrate_gain needs a policy whose network has gains (an SB3Policy over "
+            f"uav_env.learn.features.ErrorBasisPolicy), got {type(policy).__name__}"
+        )
+    if vector not in net.basis:
+        raise ConfigError(f"{vector!r} is not a vector of this policy's basis {list(net.basis)}")
+    factors = [float(f) for f in factors]
+    if not factors or not all(math.isfinite(f) and f >= 0.0 for f in factors):
+        raise ConfigError(f"factors must be finite numbers ≥ 0, at least one; got {factors}")
+    if seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed}")
+    if block < 1 or runs < block or runs % block:
+        raise ConfigError(
+            f"runs must be a positive multiple of block (≥ 1), got runs={runs}, block={block}"
+        )
+    t0 = time.perf_counter()
+
+    def blocks(m: RunMetrics, name: str) -> NDArray[np.float64]:
+        x = getattr(m, name).reshape(-1, block)
+        return np.array([_seed_mean(b) for b in x])
+
+    ref = run_metrics(simulate(reference, scenario, runs, seed, num_threads=num_threads))
+    kept = dict(net.gains)
+    rng = np.random.default_rng(0)
+    rows: list[dict[str, Any]] = []
+    best: tuple[tuple[int, float], float] | None = None
+    try:
+        for f in factors:
+            net.set_gains({**kept, vector: f})
+            m = run_metrics(simulate(policy, scenario, runs, seed, num_threads=num_threads))
+            faster = blocks(m, "t_c") < blocks(ref, "t_c")
+            smoother = blocks(m, "oscillation") <= blocks(ref, "oscillation")
+            d_tc = paired_difference(m.t_c, ref.t_c, rng)
+            d_osc = paired_difference(m.oscillation, ref.oscillation, rng)
+            both = int((faster & smoother).sum())
+            rows.append(
+                {
+                    "factor": f,
+                    "blocks_both_better": both,
+                    "blocks_t_c_better": int(faster.sum()),
+                    "blocks_osc_no_worse": int(smoother.sum()),
+                    "delta_t_c": list(d_tc[:3]),
+                    "delta_osc": list(d_osc[:3]),
+                }
+            )
+            # NaN (no run converged under both) ranks last among equal counts.
+            key = (both, -d_tc[0] if math.isfinite(d_tc[0]) else -math.inf)
+            if best is None or key > best[0]:
+                best = (key, f)
+    finally:
+        net.set_gains(kept)
+    assert best is not None
+    return Calibration(vector, best[1], rows, time.perf_counter() - t0)
 
 
 def plot_grid(
