@@ -423,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
         default=GENERAL_CALIBRATE,
         metavar="VECTOR",
         help="after training, choose the deployment gain of this basis vector on held-out "
-        "seeds of the switching target against PSO (uav_env.eval.evaluate.calibrate_gain) "
+        "runs of the switching target against PSO (uav_env.eval.evaluate.calibrate_gain) "
         "and save the policy with it ('none': keep --deploy-gain as given)",
     )
     p.add_argument(
@@ -543,7 +543,7 @@ def check_calibration(args: argparse.Namespace, hp: dict[str, Any]) -> None:
 
 
 def calibrate(model: Any, args: argparse.Namespace, out: Path, report: dict[str, Any]) -> None:
-    """Choose the deployment gain of ``--calibrate`` on held-out seeds and save the final
+    """Choose the deployment gain of ``--calibrate`` on held-out runs and save the final
     policy with it; the choice and every factor's figures go into ``run.json``. Checkpoints
     and ``best_model.zip`` keep the gains they were saved with."""
     policy = load_policy(out / "final_model.zip", out / "vecnormalize.pkl", "PPO", "ppo")
