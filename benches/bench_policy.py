@@ -1,7 +1,7 @@
-"""Inference cost of the shipped general policy, with and without its order guard and its
-guard after the env's clip (``keep_off``), against a core step and the PSO expert on the
-same batch, in the same run. Median of 7 interleaved runs
-of 50 calls each after a warm-up; one torch thread, one rayon thread.
+"""Inference cost of the shipped general policy, with and without its order guard, its
+guard after the env's clip (``keep_off``) and its deployed gains, against a core step and
+the PSO expert on the same batch, in the same run. Median of 7 interleaved runs of 50 calls
+each after a warm-up; one torch thread, one rayon thread.
 
     RAYON_NUM_THREADS=1 python benches/bench_policy.py
 """
@@ -32,8 +32,15 @@ def rate(f: Callable[[], object], calls: int = 50) -> float:
     return calls / (time.perf_counter() - t0)
 
 
-def act(pol: Any, obs: np.ndarray, order_guard: bool, after_clip: bool = True) -> object:
+def act(
+    pol: Any,
+    obs: np.ndarray,
+    order_guard: bool,
+    after_clip: bool = True,
+    gains: dict[str, float] | None = None,
+) -> object:
     pol.policy.order_guard = order_guard
+    pol.policy.set_gains(gains)
     if after_clip:
         pol.policy.__dict__.pop("_predict", None)  # the class's: guarded after the clip
     else:
@@ -45,15 +52,17 @@ def act(pol: Any, obs: np.ndarray, order_guard: bool, after_clip: bool = True) -
 def main() -> None:
     torch.set_num_threads(1)
     pol = load_shipped_policy()
+    shipped = dict(pol.policy.gains)
     for e, n in ((64, 3), (64, 6), (16, 10)):
         b = uav_env.FleetBatch(e, scenario="fixed_target", n_agents=n, seed=0, num_threads=1)
         obs = b.obs.copy()
         zero = np.zeros((e, n, 2), np.float32)
 
         ways = {
-            "policy, order guard on (shipped)": partial(act, pol, obs, True),
-            "policy, order guard off": partial(act, pol, obs, False),
-            "policy, guarded before the clip only": partial(act, pol, obs, True, False),
+            "policy, order guard on (shipped)": partial(act, pol, obs, True, True, shipped),
+            "policy, order guard off": partial(act, pol, obs, False, True, shipped),
+            "policy, guarded before the clip only": partial(act, pol, obs, True, False, shipped),
+            "policy, no deployed gains": partial(act, pol, obs, True, True, None),
             "PSO expert actions": lambda b=b: b.expert_actions("pso"),
             "core step": lambda b=b, z=zero: b.step(z),
         }
@@ -61,7 +70,7 @@ def main() -> None:
         for _ in range(7):  # interleaved, so drift hits every variant alike
             for k, f in ways.items():
                 runs[k].append(rate(f))
-        act(pol, obs, True)  # leave it as shipped
+        act(pol, obs, True, True, shipped)  # leave it as shipped
         med = {k: statistics.median(v) for k, v in runs.items()}
         base = med["policy, order guard off"]
         print(f"E = {e} fleets of n = {n} ({e * n} agent rows per call):")

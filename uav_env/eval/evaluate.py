@@ -522,6 +522,7 @@ def calibrate_gain(
         return np.array([_seed_mean(b) for b in x])
 
     ref = run_metrics(simulate(reference, scenario, runs, seed, num_threads=num_threads))
+    ref_tc, ref_osc = blocks(ref, "t_c"), blocks(ref, "oscillation")
     kept = dict(net.gains)
     rng = np.random.default_rng(0)
     rows: list[dict[str, Any]] = []
@@ -530,8 +531,8 @@ def calibrate_gain(
         for f in factors:
             net.set_gains({**kept, vector: f})
             m = run_metrics(simulate(policy, scenario, runs, seed, num_threads=num_threads))
-            faster = blocks(m, "t_c") < blocks(ref, "t_c")
-            smoother = blocks(m, "oscillation") <= blocks(ref, "oscillation")
+            faster = blocks(m, "t_c") < ref_tc
+            smoother = blocks(m, "oscillation") <= ref_osc
             d_tc = paired_difference(m.t_c, ref.t_c, rng)
             d_osc = paired_difference(m.oscillation, ref.oscillation, rng)
             both = int((faster & smoother).sum())

@@ -421,6 +421,14 @@ def order_mean(
     return out
 
 
+def _factor(g: Any) -> float:
+    """A gain as a float, NaN for anything that is not a real number (refused by the caller)."""
+    try:
+        return float(g)
+    except (TypeError, ValueError):
+        return math.nan
+
+
 class ErrorBasisPolicy(ActorCriticPolicy):
     """An actor-critic whose mean action is a learned, state-dependent combination of the
     formation's error vectors (:func:`error_basis`), not a free output.
@@ -494,10 +502,11 @@ class ErrorBasisPolicy(ActorCriticPolicy):
                 f"gains name vectors {unknown} that are not in this policy's basis "
                 f"{list(self.basis)}"
             )
-        bad = {n: g for n, g in gains.items() if not (math.isfinite(float(g)) and g >= 0.0)}
+        factors = {n: _factor(g) for n, g in gains.items()}
+        bad = {n: gains[n] for n, f in factors.items() if not (math.isfinite(f) and f >= 0.0)}
         if bad:
             raise ValueError(f"gains must be finite factors ≥ 0; got {bad}")
-        self.gains = {n: float(g) for n, g in gains.items()}
+        self.gains = factors
         # One factor per coefficient, or None: a policy without gains computes nothing more.
         self._gain = (
             torch.tensor([self.gains.get(n, 1.0) for n in self.basis]) if self.gains else None
