@@ -71,8 +71,9 @@ GENERAL_BASIS_INIT = (8.0, 1.25, 4.0, 0.0, 0.0, 0.0, 4.0, 2.5)
 #: this. With a radial gain of 8 a drone 1 m behind another on the way in otherwise runs into
 #: it (n = 10); the formation's spacing is at least 1.9 m, so the guard never acts there.
 GENERAL_GUARD = 1.0
-#: Ring neighbours may not pass each other (fleets of more than three; ``order_mean``): the
-#: policy's misses at n = 6 were rings settled with two neighbours swapped.
+#: Ring neighbours may not pass each other (fleets of more than three; ``order_mean``), and a
+#: ring settled out of order is repaired (``order_repair``): the policy's misses at n = 6 were
+#: rings settled with two neighbours swapped.
 GENERAL_ORDER_GUARD = True
 #: The vector whose learned coefficient the recipe calibrates after training
 #: (``uav_env.eval.evaluate.calibrate_gain``), and the saved policy multiplies: the velocity

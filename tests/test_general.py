@@ -232,6 +232,28 @@ def test_shipped_policy_keeps_the_ring_order_of_a_hexagon() -> None:
     assert guarded.converged.all() and guarded.collisions.sum() == 0
 
 
+def test_shipped_policy_repairs_a_hexagon_settled_out_of_order() -> None:
+    from uav_env.eval.experiments import run_metrics
+    from uav_env.learn import features
+
+    # Seed 3, run 4 of the n = 6 fixed target: two drones start at the same angle seen from
+    # the target and settle swapped round the ring (E_F 0.54 m), a minimum of the cost that
+    # the order guard alone and the 1 m guard keep them in. The order repair takes them out.
+    pol = load_shipped_policy()
+    tr = simulate(pol, "fixed_target", 20, 3, 6)
+    m = run_metrics(tr)
+    assert m.converged.all() and m.collisions.sum() == 0
+    assert tr.e_f[-1, 4] < 0.1
+    # The same weights and order guard without the repair stay caught.
+    repair = features.order_repair
+    try:
+        features.order_repair = lambda obs, mean, errors=None: mean
+        caught = simulate(pol, "fixed_target", 20, 3, 6)
+    finally:
+        features.order_repair = repair
+    assert caught.e_f[-1, 4] > 0.4
+
+
 def test_shipped_policy_is_deployed_with_the_damping_that_beats_pso_on_the_switching_target() -> (
     None
 ):

@@ -655,6 +655,51 @@ def test_keep_off_is_the_nearest_action_that_closes_in_on_no_near_neighbour(dims
         assert (np.linalg.norm(trial - a, axis=1)[ok] >= gap[ok] - 1e-5).all()
 
 
+def test_order_repair_sends_a_member_caught_out_of_ring_order_past_the_one_in_its_way() -> None:
+    from uav_env.learn.features import order_repair
+
+    d_p = 1.9
+    still = torch.zeros(6, 2)
+    # The n = 6 ring that the fixed target's seed 3 run 4 settled in: 2 and 3 swapped
+    # (agent 2 at 98° between 3 and 4; agent 3 at 69° between 1 and 2), 2 a little inside.
+    angles = [-67.0, -7.0, 98.0, 69.0, 173.0, -127.0]
+    pos = _ring(angles, d_p)
+    pos[2] *= 1.8 / d_p
+    pos[3] *= 2.0 / d_p
+    out = order_repair(_rows(pos, d_p), still).numpy()
+    radial = pos[:, :2] / np.linalg.norm(pos[:, :2], axis=1, keepdims=True)
+    tangent = np.stack([-radial[:, 1], radial[:, 0]], axis=1)  # anticlockwise
+
+    def parts(i: int) -> tuple[float, float]:
+        return float(out[i] @ radial[i]), float(out[i] @ tangent[i])
+
+    # Agent 2 goes clockwise, to the empty arc between its ring neighbours 1 and 3, inside
+    # the ring (it is nearer the target than 3, the first in its way); agent 3 the other
+    # way round and outside. Full steps, so the pair passes 1.2 m apart.
+    np.testing.assert_allclose(parts(2), (-1.0, -1.0), atol=1e-5)
+    np.testing.assert_allclose(parts(3), (1.0, 1.0), atol=1e-5)
+    # The others are in order (their own arc holds no one else): untouched.
+    np.testing.assert_array_equal(out[[0, 1, 4, 5]], still.numpy()[[0, 1, 4, 5]])
+    # A ring in order, with steps asked for: nothing changes.
+    ring = _rows(_ring([0.0, 60.0, 120.0, 180.0, 240.0, 300.0], d_p), d_p)
+    push = torch.as_tensor(np.random.default_rng(0).normal(0, 1, (6, 2)), dtype=torch.float32)
+    np.testing.assert_array_equal(order_repair(ring, push).numpy(), push.numpy())
+    # On the way in (agent 2 1.1 m outside the ring) the order is the approach's business.
+    far = pos.copy()
+    far[2] *= 3.0 / 1.8
+    np.testing.assert_array_equal(order_repair(_rows(far, d_p), still).numpy()[2], [0.0, 0.0])
+    # A long arc between i's ring neighbours is not a wrong order if no one else is on it:
+    # agent 0 at −70° with 1 at −42° and 5 at 85°, the other three between 1 and 5, is where
+    # it belongs; the others close the gap.
+    sorted_ = _rows(_ring([-70.0, -42.0, -27.0, 0.0, 13.0, 85.0], d_p), d_p)
+    np.testing.assert_array_equal(order_repair(sorted_, still).numpy()[0], [0.0, 0.0])
+    # Three drones are in ring order whichever way round; a vertical component is kept.
+    trio = _rows(_ring([0.0, 10.0, 200.0], d_p), d_p)
+    np.testing.assert_array_equal(order_repair(trio, push[:3]).numpy(), push[:3].numpy())
+    up = torch.cat([still, torch.full((6, 1), 0.5)], dim=1)
+    np.testing.assert_array_equal(order_repair(_rows(pos, d_p), up).numpy()[:, 2], 0.5)
+
+
 def test_order_guard_keeps_ring_neighbours_from_passing_each_other() -> None:
     from uav_env.learn.features import order_mean
 

@@ -37,6 +37,7 @@ __all__ = [
     "guard_mean",
     "keep_off",
     "order_mean",
+    "order_repair",
     "slot_count",
 ]
 
@@ -421,6 +422,76 @@ def order_mean(
     return out
 
 
+#: How near the ring (|e_T|, m) an agent is before :func:`order_repair` looks at its order: a
+#: ring that has settled, not a fleet still on its way in, whose order the approach sorts out.
+_REPAIR_NEAR = 0.3
+#: How far (m) inside or outside the ring :func:`order_repair` sends an agent to pass others.
+_REPAIR_OFFSET = 0.6
+
+
+def order_repair(
+    obs: torch.Tensor, mean: torch.Tensor, errors: _Errors | None = None
+) -> torch.Tensor:
+    """`mean` (B, A) with the step of an agent caught out of ring order replaced by one that
+    takes it back into its place; rows not caught are returned as they are.
+
+    The index-based cost has local minima in which a ring of more than three settles with a
+    member between the wrong neighbours: both ring neighbours of agent i pulled one way and
+    pushed the other cancel out, and the 1 m guard keeps i from squeezing past anyone on the
+    ring (the fixed target at n = 6, seeds 3, 4, 15 and 16: 19/20 each; docs/TRAINING.md,
+    "The order repair"). Seen from the target, i's two ring neighbours cut the circle into
+    two arcs. In a ring in order the arc holding i holds no one else. Agent i is **caught**
+    when it is near the ring (|e_T| < 0.3 m), both ring neighbours are in view, some other
+    live neighbour is on i's own arc, and no one is on the other arc, the empty place i
+    belongs in. A caught agent steps at full speed round the target towards that arc, the
+    shorter way, and 0.6 m outside the ring if it is farther from the target than the first
+    agent in its way, inside otherwise, so that it passes at another radius; the proximity
+    guard still applies after. On the way in the approach sorts the order out by itself and
+    the test rarely holds: where it holds there the agent is only sent the way it had to go.
+    Only for rings of more than three members (a trio is in order either way round), like
+    :func:`order_mean`; the step's vertical part is kept. `errors` as in
+    :func:`error_basis`."""
+    x = _Errors(obs) if errors is None else errors
+    if not x.k:
+        return mean
+    live = x.mask[..., 0] > 0.5
+    desired = x.s[..., _SLOT["desired"]][..., 0]
+    least = torch.where(live, desired, torch.full_like(desired, math.inf)).amin(dim=1)
+    d_p = obs[:, _OWN["target_distance"]][:, 0]
+    near = x.e[:, 0].abs() < _REPAIR_NEAR
+    ring = live & (desired <= (least * (1.0 + 1e-4)).unsqueeze(1))
+    candidate = (least < _SWARM_CHORD * d_p) & near & (ring.sum(dim=1) == 2)
+    if not bool(candidate.any()):
+        return mean
+    frm = -x.r[:, :2]  # x_i − P_d
+    rad = torch.linalg.vector_norm(frm, dim=1).clamp_min(1e-6)
+    rhat = frm / rad.unsqueeze(1)
+    that = torch.stack([-rhat[:, 1], rhat[:, 0]], dim=1)  # anticlockwise
+    b = (x.rel - x.r.unsqueeze(1))[..., :2]  # x_j − P_d
+    cross = frm[:, None, 0] * b[..., 1] - frm[:, None, 1] * b[..., 0]
+    # Each neighbour's angle round the target from i, anticlockwise, in [0, 2π).
+    turn = 2.0 * math.pi
+    a = torch.remainder(torch.atan2(cross, (frm.unsqueeze(1) * b).sum(dim=2)), turn)
+    first = torch.where(ring, a, torch.full_like(a, math.inf)).amin(dim=1)
+    last = torch.where(ring, a, torch.full_like(a, -1.0)).amax(dim=1)
+    others = live & ~ring
+    away = others & (a > first.unsqueeze(1)) & (a < last.unsqueeze(1))  # the arc without i
+    caught = candidate & ((others & ~away).sum(dim=1) > 0) & (away.sum(dim=1) == 0)
+    if not bool(caught.any()):
+        return mean
+    ccw = first <= turn - last  # the empty arc is nearer anticlockwise
+    on_way = torch.where(ccw.unsqueeze(1), a, turn - a)
+    j = torch.where(live, on_way, torch.full_like(a, math.inf)).argmin(dim=1)
+    r_j = torch.linalg.vector_norm(b, dim=2)[torch.arange(len(obs)), j]
+    goal = d_p + torch.where(rad >= r_j, _REPAIR_OFFSET, -_REPAIR_OFFSET)
+    radial = ((goal - rad) / _H_BOX).clamp(-1.0, 1.0)
+    side = torch.where(ccw, 1.0, -1.0)
+    out = mean.clone()
+    step = radial.unsqueeze(1) * rhat + side.unsqueeze(1) * that
+    out[:, :2] = torch.where(caught.unsqueeze(1), step, mean[:, :2])
+    return out
+
+
 def _factor(g: Any) -> float:
     """A gain as a float, NaN for anything that is not a real number (refused by the caller)."""
     try:
@@ -454,11 +525,13 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     other round the target (:func:`order_mean`, the rule of `pso.keep_order`): the one
     structural miss of the unguarded policy at n = 6 was a ring settled with two neighbours
     swapped. In the formation every gap is wider than the guard's margin, so a zero step
-    stays zero there too. `gains` (by vector name; 1 for any not named) multiply the learned
-    coefficients before they combine the vectors: a calibration of a trained policy, set at
-    deployment (:meth:`set_gains`; ``train_ppo.deploy_guards``) and saved with it, which keeps
-    the action zero in the formation at rest. The general policy is trained without and
-    deployed with 1.75 on ``velocity`` (docs/TRAINING.md, "The deployed damping"). Use it with
+    stays zero there too. The order guard also repairs a ring that settled out of order
+    anyway (:func:`order_repair`), which never fires in the formation. `gains` (by vector
+    name; 1 for any not named) multiply the learned coefficients before they combine the
+    vectors: a calibration of a trained policy, set at deployment (:meth:`set_gains`;
+    ``train_ppo.deploy_guards``) and saved with it, which keeps the action zero in the
+    formation at rest. The general policy is trained without and deployed with 1.75 on
+    ``velocity`` (docs/TRAINING.md, "The deployed damping"). Use it with
     :class:`FormationFeatures`, which reads the same raw observation."""
 
     def __init__(
@@ -556,7 +629,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
             # turns a long radial step plus a small tangential one into a diagonal.
             mean = mean / mean.abs().amax(dim=1, keepdim=True).clamp_min(1.0)
         if self.order_guard:
-            mean = order_mean(obs, mean, errors)
+            mean = order_repair(obs, order_mean(obs, mean, errors), errors)
         if self.guard > 0.0:
             # Last: keeping off a near neighbour outranks keeping the order.
             mean = guard_mean(obs, mean, self.guard, errors)
