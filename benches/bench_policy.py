@@ -1,7 +1,9 @@
 """Inference cost of the shipped general policy, with and without its order guard, its
-guard after the env's clip (``keep_off``) and its deployed gains, against a core step and
-the PSO expert on the same batch, in the same run. Median of 7 interleaved runs of 50 calls
-each after a warm-up; one torch thread, one rayon thread.
+order repair, its guard after the env's clip (``keep_off``) and its deployed gains, against
+a core step and the PSO expert on the same batch, in the same run. The order repair only
+looks at agents near the ring, so it is also timed on the batch flown for 10 s (settled).
+Median of 7 interleaved runs of 50 calls each after a warm-up; one torch thread, one rayon
+thread.
 
     RAYON_NUM_THREADS=1 python benches/bench_policy.py
 """
@@ -19,6 +21,7 @@ import torch
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 import uav_env
+from uav_env.learn import features
 from uav_env.learn.policies import load_shipped_policy
 
 
@@ -49,6 +52,16 @@ def act(
     return pol(obs)
 
 
+def act_unrepaired(pol: Any, obs: np.ndarray, gains: dict[str, float]) -> object:
+    """The shipped policy with :func:`features.order_repair` taken out."""
+    repair = features.order_repair
+    features.order_repair = lambda obs, mean, errors=None: mean
+    try:
+        return act(pol, obs, True, True, gains)
+    finally:
+        features.order_repair = repair
+
+
 def main() -> None:
     torch.set_num_threads(1)
     pol = load_shipped_policy()
@@ -57,12 +70,19 @@ def main() -> None:
         b = uav_env.FleetBatch(e, scenario="fixed_target", n_agents=n, seed=0, num_threads=1)
         obs = b.obs.copy()
         zero = np.zeros((e, n, 2), np.float32)
+        flown = uav_env.FleetBatch(e, "fixed_target", n, 0, 1, autoreset="disabled")
+        for _ in range(100):
+            flown.step(pol(flown.obs.copy()))
+        settled = flown.obs.copy()
 
         ways = {
             "policy, order guard on (shipped)": partial(act, pol, obs, True, True, shipped),
             "policy, order guard off": partial(act, pol, obs, False, True, shipped),
             "policy, guarded before the clip only": partial(act, pol, obs, True, False, shipped),
             "policy, no deployed gains": partial(act, pol, obs, True, True, None),
+            "policy, no order repair": partial(act_unrepaired, pol, obs, shipped),
+            "settled: policy (shipped)": partial(act, pol, settled, True, True, shipped),
+            "settled: policy, no order repair": partial(act_unrepaired, pol, settled, shipped),
             "PSO expert actions": lambda b=b: b.expert_actions("pso"),
             "core step": lambda b=b, z=zero: b.step(z),
         }

@@ -446,11 +446,11 @@ def order_repair(
     belongs in. A caught agent steps at full speed round the target towards that arc, the
     shorter way, and 0.6 m outside the ring if it is farther from the target than the first
     agent in its way, inside otherwise, so that it passes at another radius; the proximity
-    guard still applies after. On the way in the approach sorts the order out by itself and
-    the test rarely holds: where it holds there the agent is only sent the way it had to go.
-    Only for rings of more than three members (a trio is in order either way round), like
-    :func:`order_mean`; the step's vertical part is kept. `errors` as in
-    :func:`error_basis`."""
+    guard still applies after. A looser test (both ring neighbours on one side) also fired
+    on ordinary approaches and slowed them by seconds; this one left the convergence time of
+    the n = 6 runs it did not rescue unchanged (−0.03 s on average). Only for rings of more
+    than three members (a trio is in order either way round), like :func:`order_mean`; the
+    step's vertical part is kept. `errors` as in :func:`error_basis`."""
     x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
