@@ -345,6 +345,36 @@ _ORDER_MIN_ARC = 0.1
 _SWARM_CHORD = 1.6
 
 
+def _ring_members(
+    obs: torch.Tensor, x: _Errors
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(live (B, K), least desired distance (B,), d_p (B,), ring (B, K)): the live
+    neighbours, and among them the ring neighbours, the live ones of least desired
+    distance. A row is of a swarm (more than three members) when least < 1.6·d_p."""
+    live = x.mask[..., 0] > 0.5
+    desired = x.s[..., _SLOT["desired"]][..., 0]
+    least = torch.where(live, desired, torch.full_like(desired, math.inf)).amin(dim=1)
+    d_p = obs[:, _OWN["target_distance"]][:, 0]
+    ring = live & (desired <= (least * (1.0 + 1e-4)).unsqueeze(1))
+    return live, least, d_p, ring
+
+
+def _around_target(
+    x: _Errors,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Seen from the target, in the plane: the length (B,) of x_i − P_d, its unit vector
+    (B, 2), the unit vector across it (anticlockwise), each neighbour's x_j − P_d (B, K, 2)
+    and the angle (B, K) from x_i's ray to x_j's, anticlockwise, in (−π, π]."""
+    frm = -x.r[:, :2]
+    rad = torch.linalg.vector_norm(frm, dim=1).clamp_min(1e-6)
+    rhat = frm / rad.unsqueeze(1)
+    that = torch.stack([-rhat[:, 1], rhat[:, 0]], dim=1)
+    b = (x.rel - x.r.unsqueeze(1))[..., :2]
+    cross = frm[:, None, 0] * b[..., 1] - frm[:, None, 1] * b[..., 0]
+    phi = torch.atan2(cross, (frm.unsqueeze(1) * b).sum(dim=2))
+    return rad, rhat, that, b, phi
+
+
 def order_mean(
     obs: torch.Tensor, mean: torch.Tensor, errors: _Errors | None = None
 ) -> torch.Tensor:
@@ -369,22 +399,12 @@ def order_mean(
     x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
-    live = x.mask[..., 0] > 0.5
-    desired = x.s[..., _SLOT["desired"]][..., 0]
-    least = torch.where(live, desired, torch.full_like(desired, math.inf)).amin(dim=1)
-    d_p = obs[:, _OWN["target_distance"]][:, 0]
+    live, least, d_p, ring = _ring_members(obs, x)
     swarm = least < _SWARM_CHORD * d_p
     if not bool(swarm.any()):
         return mean  # trios only (a batch at n = 3): nothing to guard, no cost
-    frm = -x.r[:, :2]  # x_i − P_d
-    rad = torch.linalg.vector_norm(frm, dim=1).clamp_min(1e-6)
-    rhat = frm / rad.unsqueeze(1)
-    that = torch.stack([-rhat[:, 1], rhat[:, 0]], dim=1)  # anticlockwise
-    b = (x.rel - x.r.unsqueeze(1))[..., :2]  # x_j − P_d
-    cross = frm[:, None, 0] * b[..., 1] - frm[:, None, 1] * b[..., 0]
-    phi = torch.atan2(cross, (frm.unsqueeze(1) * b).sum(dim=2))  # (B, K), anticlockwise
+    rad, rhat, that, _, phi = _around_target(x)
     inf = torch.full_like(phi, math.inf)
-    ring = live & (desired <= (least * (1.0 + 1e-4)).unsqueeze(1))
     two = ring.sum(dim=1) == 2
 
     def nearest(sel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -454,24 +474,15 @@ def order_repair(
     x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
-    live = x.mask[..., 0] > 0.5
-    desired = x.s[..., _SLOT["desired"]][..., 0]
-    least = torch.where(live, desired, torch.full_like(desired, math.inf)).amin(dim=1)
-    d_p = obs[:, _OWN["target_distance"]][:, 0]
+    live, least, d_p, ring = _ring_members(obs, x)
     near = x.e[:, 0].abs() < _REPAIR_NEAR
-    ring = live & (desired <= (least * (1.0 + 1e-4)).unsqueeze(1))
     candidate = (least < _SWARM_CHORD * d_p) & near & (ring.sum(dim=1) == 2)
     if not bool(candidate.any()):
         return mean
-    frm = -x.r[:, :2]  # x_i − P_d
-    rad = torch.linalg.vector_norm(frm, dim=1).clamp_min(1e-6)
-    rhat = frm / rad.unsqueeze(1)
-    that = torch.stack([-rhat[:, 1], rhat[:, 0]], dim=1)  # anticlockwise
-    b = (x.rel - x.r.unsqueeze(1))[..., :2]  # x_j − P_d
-    cross = frm[:, None, 0] * b[..., 1] - frm[:, None, 1] * b[..., 0]
+    rad, rhat, that, b, phi = _around_target(x)
     # Each neighbour's angle round the target from i, anticlockwise, in [0, 2π).
     turn = 2.0 * math.pi
-    a = torch.remainder(torch.atan2(cross, (frm.unsqueeze(1) * b).sum(dim=2)), turn)
+    a = torch.remainder(phi, turn)
     first = torch.where(ring, a, torch.full_like(a, math.inf)).amin(dim=1)
     last = torch.where(ring, a, torch.full_like(a, -1.0)).amax(dim=1)
     others = live & ~ring
