@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping, Sequence
+from functools import cached_property
 from typing import Any
 
 import gymnasium as gym
@@ -69,12 +70,15 @@ def slot_count(obs_dim: int) -> int:
 class _Errors:
     """The cost's distance errors of raw observation rows (B, O), shared by the features and
     the error basis: r = P_d − x_i, its norm, u_T and e_T; with K > 0 slots also the slot
-    block s (B, K, SLOT_DIM), x_j − x_i, its norm d_j, u_j, e_j and the alive·valid mask."""
+    block s (B, K, SLOT_DIM), x_j − x_i, its norm d_j, u_j, e_j and the alive·valid mask.
+    The ring views (:attr:`ring_members`, :attr:`around_target`) are computed on first use
+    and kept, so the order guard and the order repair share them."""
 
     def __init__(self, o: torch.Tensor) -> None:
         self.r = o[:, _OWN["target_offset"]]
         self.dist = torch.linalg.vector_norm(self.r, dim=1, keepdim=True).clamp_min(1e-6)
         self.u = self.r / self.dist
+        self.d_p = o[:, _OWN["target_distance"]][:, 0]
         self.e = self.dist - o[:, _OWN["target_distance"]]
         self.k = slot_count(int(o.shape[1]))
         if self.k:
@@ -84,6 +88,34 @@ class _Errors:
             self.mask = self.s[..., _SLOT["alive"]] * self.s[..., _SLOT["valid"]]
             self.uj = self.rel / self.dj
             self.ej = self.dj - self.s[..., _SLOT["desired"]]
+
+    @cached_property
+    def ring_members(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(live (B, K), ring (B, K), swarm (B,)): the live neighbours; among them the ring
+        neighbours, the live ones of least desired distance; and whether the row's ring has
+        more than three members (that distance below 1.6·d_p). Needs K > 0."""
+        live = self.mask[..., 0] > 0.5
+        desired = self.s[..., _SLOT["desired"]][..., 0]
+        least = torch.where(live, desired, torch.full_like(desired, math.inf)).amin(dim=1)
+        ring = live & (desired <= (least * (1.0 + 1e-4)).unsqueeze(1))
+        return live, ring, least < _SWARM_CHORD * self.d_p
+
+    @cached_property
+    def around_target(
+        self,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Seen from the target, in the plane: the length (B,) of x_i − P_d, its unit vector
+        (B, 2), the unit vector across it (anticlockwise), each neighbour's x_j − P_d
+        (B, K, 2) and the angle (B, K) from x_i's ray to x_j's, anticlockwise, in (−π, π].
+        Needs K > 0."""
+        frm = -self.r[:, :2]
+        rad = torch.linalg.vector_norm(frm, dim=1).clamp_min(1e-6)
+        rhat = frm / rad.unsqueeze(1)
+        that = torch.stack([-rhat[:, 1], rhat[:, 0]], dim=1)
+        b = (self.rel - self.r.unsqueeze(1))[..., :2]
+        cross = frm[:, None, 0] * b[..., 1] - frm[:, None, 1] * b[..., 0]
+        phi = torch.atan2(cross, (frm.unsqueeze(1) * b).sum(dim=2))
+        return rad, rhat, that, b, phi
 
 
 class FormationFeatures(BaseFeaturesExtractor):
@@ -345,36 +377,6 @@ _ORDER_MIN_ARC = 0.1
 _SWARM_CHORD = 1.6
 
 
-def _ring_members(
-    obs: torch.Tensor, x: _Errors
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(live (B, K), least desired distance (B,), d_p (B,), ring (B, K)): the live
-    neighbours, and among them the ring neighbours, the live ones of least desired
-    distance. A row is of a swarm (more than three members) when least < 1.6·d_p."""
-    live = x.mask[..., 0] > 0.5
-    desired = x.s[..., _SLOT["desired"]][..., 0]
-    least = torch.where(live, desired, torch.full_like(desired, math.inf)).amin(dim=1)
-    d_p = obs[:, _OWN["target_distance"]][:, 0]
-    ring = live & (desired <= (least * (1.0 + 1e-4)).unsqueeze(1))
-    return live, least, d_p, ring
-
-
-def _around_target(
-    x: _Errors,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Seen from the target, in the plane: the length (B,) of x_i − P_d, its unit vector
-    (B, 2), the unit vector across it (anticlockwise), each neighbour's x_j − P_d (B, K, 2)
-    and the angle (B, K) from x_i's ray to x_j's, anticlockwise, in (−π, π]."""
-    frm = -x.r[:, :2]
-    rad = torch.linalg.vector_norm(frm, dim=1).clamp_min(1e-6)
-    rhat = frm / rad.unsqueeze(1)
-    that = torch.stack([-rhat[:, 1], rhat[:, 0]], dim=1)
-    b = (x.rel - x.r.unsqueeze(1))[..., :2]
-    cross = frm[:, None, 0] * b[..., 1] - frm[:, None, 1] * b[..., 0]
-    phi = torch.atan2(cross, (frm.unsqueeze(1) * b).sum(dim=2))
-    return rad, rhat, that, b, phi
-
-
 def order_mean(
     obs: torch.Tensor, mean: torch.Tensor, errors: _Errors | None = None
 ) -> torch.Tensor:
@@ -399,11 +401,10 @@ def order_mean(
     x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
-    live, least, d_p, ring = _ring_members(obs, x)
-    swarm = least < _SWARM_CHORD * d_p
+    live, ring, swarm = x.ring_members
     if not bool(swarm.any()):
         return mean  # trios only (a batch at n = 3): nothing to guard, no cost
-    rad, rhat, that, _, phi = _around_target(x)
+    rad, rhat, that, _, phi = x.around_target
     inf = torch.full_like(phi, math.inf)
     two = ring.sum(dim=1) == 2
 
@@ -420,7 +421,7 @@ def order_mean(
     n_ahead, n_behind = nearest(live)
     ahead = torch.where(between, r_ahead, torch.where(two, inf[:, 0], n_ahead))
     behind = torch.where(between, r_behind, torch.where(two, inf[:, 0], n_behind))
-    margin = (_ORDER_MIN_ARC / torch.minimum(rad, d_p).clamp_min(1e-3)).clamp(max=math.pi / 2)
+    margin = (_ORDER_MIN_ARC / torch.minimum(rad, x.d_p).clamp_min(1e-3)).clamp(max=math.pi / 2)
     # The sector [lo, hi] of angles (from i's ray) the step may end in (1.4 rad: tan finite);
     # a side with no neighbour is open.
     hi = (0.5 * (ahead - margin)).clamp(max=1.4)
@@ -474,12 +475,11 @@ def order_repair(
     x = _Errors(obs) if errors is None else errors
     if not x.k:
         return mean
-    live, least, d_p, ring = _ring_members(obs, x)
-    near = x.e[:, 0].abs() < _REPAIR_NEAR
-    candidate = (least < _SWARM_CHORD * d_p) & near & (ring.sum(dim=1) == 2)
+    live, ring, swarm = x.ring_members
+    candidate = swarm & (x.e[:, 0].abs() < _REPAIR_NEAR) & (ring.sum(dim=1) == 2)
     if not bool(candidate.any()):
         return mean
-    rad, rhat, that, b, phi = _around_target(x)
+    rad, rhat, that, b, phi = x.around_target
     # Each neighbour's angle round the target from i, anticlockwise, in [0, 2π).
     turn = 2.0 * math.pi
     a = torch.remainder(phi, turn)
@@ -494,7 +494,7 @@ def order_repair(
     on_way = torch.where(ccw.unsqueeze(1), a, turn - a)
     j = torch.where(live, on_way, torch.full_like(a, math.inf)).argmin(dim=1)
     r_j = torch.linalg.vector_norm(b, dim=2)[torch.arange(len(obs)), j]
-    goal = d_p + torch.where(rad >= r_j, _REPAIR_OFFSET, -_REPAIR_OFFSET)
+    goal = x.d_p + torch.where(rad >= r_j, _REPAIR_OFFSET, -_REPAIR_OFFSET)
     radial = ((goal - rad) / _H_BOX).clamp(-1.0, 1.0)
     side = torch.where(ccw, 1.0, -1.0)
     out = mean.clone()
