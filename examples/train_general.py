@@ -75,6 +75,8 @@ GENERAL_GUARD = 1.0
 #: ring settled out of order is repaired (``order_repair``): the policy's misses at n = 6 were
 #: rings settled with two neighbours swapped.
 GENERAL_ORDER_GUARD = True
+#: The torch release the shipped weights were trained on (uav_env/data/ppo_general.json).
+SHIPPED_TORCH = "2.15.0"
 #: The vector whose learned coefficient the recipe calibrates after training
 #: (``uav_env.eval.evaluate.calibrate_gain``), and the saved policy multiplies: the velocity
 #: damping. Training brings it from 0 to about −1.1, where on the switching target's 3 m
@@ -476,6 +478,16 @@ def main(argv: list[str] | None = None) -> int:
         f"({hp['n_steps'] * raw.num_envs} samples per update)",
         flush=True,
     )
+    if torch.__version__.split("+")[0] != SHIPPED_TORCH:
+        # The weights depend on torch's kernels: the recorded command re-trains the shipped
+        # file bit for bit on torch 2.15.0 and gives other (run-to-run identical) weights on
+        # 2.16.0 (docs/TRAINING.md, "Re-running the recipe").
+        print(
+            f"note: torch {torch.__version__}; the shipped policy was trained on torch "
+            f"{SHIPPED_TORCH}, so its weights come out bit for bit only on that install "
+            '(pip install -e ".[sb3]" -c examples/constraints-train.txt)',
+            flush=True,
+        )
     model = make_ppo(env, args.seed, hp, str(out / "tb"))
     warm = None
     if args.warmup_timesteps > 0:
