@@ -50,7 +50,13 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, 
 import uav_env
 from uav_env.envs.sb3 import mixed_vec_env, vec_env
 from uav_env.eval.evaluate import comparison_callback
-from uav_env.learn.features import BASIS, DEFAULT_BASIS, ErrorBasisPolicy, FormationFeatures
+from uav_env.learn.features import (
+    BASIS,
+    DEFAULT_BASIS,
+    ErrorBasisPolicy,
+    FormationFeatures,
+    check_pull_boost,
+)
 
 # VecNormalize warns about the unbounded Box observation space; the env is in SI units.
 warnings.filterwarnings("ignore", message=".*infinity.*")
@@ -294,6 +300,8 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         model.policy_kwargs["order_guard"] = True
     if hp.get("deploy_gains"):
         model.policy_kwargs["gains"] = dict(hp["deploy_gains"])
+    if hp.get("deploy_pull_boost"):
+        model.policy_kwargs["pull_boost"] = list(hp["deploy_pull_boost"])
     return model
 
 
@@ -311,11 +319,14 @@ def deploy_guards(model: Any) -> None:
 
     The same holds for ``--deploy-gain`` (``ErrorBasisPolicy(gains=...)``): factors on the
     learned coefficients, a calibration of the trained policy that training itself never
-    sees (docs/TRAINING.md, "The deployed damping")."""
+    sees (docs/TRAINING.md, "The deployed damping"), and for ``--deploy-pull-boost``
+    (``ErrorBasisPolicy(pull_boost=...)``, "The pull boost")."""
     if model.policy_kwargs.get("order_guard"):
         model.policy.order_guard = True
     if model.policy_kwargs.get("gains"):
         model.policy.set_gains(model.policy_kwargs["gains"])
+    if model.policy_kwargs.get("pull_boost"):
+        model.policy.set_pull_boost(model.policy_kwargs["pull_boost"])
 
 
 def train(
@@ -567,6 +578,16 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         "by these factors in the saved policy (training runs without; none given: no gains; "
         "default: the script's recipe)",
     )
+    p.add_argument(
+        "--deploy-pull-boost",
+        nargs=3,
+        type=float,
+        default=None,
+        metavar=("GAIN", "ONSET", "RAMP"),
+        help="with --head basis: in the saved policy, multiply the chord pull of a neighbour "
+        "closer than desired by more than ONSET m by up to GAIN, reached RAMP m further "
+        "(training runs without; GAIN 1: none; default: the script's recipe)",
+    )
     # A script's own recipe (train_general.py sets its own with set_defaults).
     p.set_defaults(
         recipe_basis=list(DEFAULT_BASIS),
@@ -574,6 +595,7 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         recipe_guard=0.0,
         recipe_order_guard=False,
         recipe_deploy_gain={},
+        recipe_deploy_pull_boost=None,
     )
     p.add_argument(
         "--squash",
@@ -593,10 +615,11 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
             or args.guard
             or args.order_guard
             or args.deploy_gain
+            or args.deploy_pull_boost
         ):
             raise SystemExit(
-                "--basis, --basis-init, --squash, --guard, --order-guard and --deploy-gain "
-                "need --head basis"
+                "--basis, --basis-init, --squash, --guard, --order-guard, --deploy-gain and "
+                "--deploy-pull-boost need --head basis"
             )
         return hp
     basis = list(args.recipe_basis) if args.basis is None else list(args.basis)
@@ -632,6 +655,15 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit(f"--deploy-gain names {unknown}, not --basis vectors ({' '.join(basis)})")
     if gains:
         hp["deploy_gains"] = gains
+    boost = args.deploy_pull_boost
+    if boost is None:
+        boost = args.recipe_deploy_pull_boost
+    try:
+        boost = check_pull_boost(boost)
+    except ValueError as e:
+        raise SystemExit(f"--deploy-pull-boost: {e}") from None
+    if boost is not None and boost[0] > 1.0:
+        hp["deploy_pull_boost"] = list(boost)
     return hp
 
 

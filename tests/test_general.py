@@ -451,6 +451,9 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
         (["--deploy-gain", "velocity=-1"], "VECTOR=FACTOR"),
         (["--deploy-gain", "velocity"], "VECTOR=FACTOR"),
         (["--deploy-gain", "velocity=fast"], "VECTOR=FACTOR"),
+        (["--deploy-pull-boost", "0.5", "0.6", "0.3"], "gain must be a finite factor ≥ 1"),
+        (["--deploy-pull-boost", "2", "0.6", "0"], "ramp must be a finite distance > 0"),
+        (["--head", "free", "--deploy-pull-boost", "2", "0.6", "0.3"], "need --head basis"),
         (["--calibrate", "thrust"], "not a --basis vector"),
         (["--head", "free", "--calibrate", "velocity"], "not a --basis vector"),
         (["--calibrate", "velocity", "--calibrate-seed", "-1"], "must be ≥ 0"),
@@ -489,3 +492,36 @@ def test_oscillation_legs_splits_every_converged_leg(capsys: pytest.CaptureFixtu
         assert parts[0][0] + parts[1][0] == 4 * runs
     with pytest.raises(SystemExit):
         mod.main(["--runs", "0"])
+
+
+def test_gain_probe_flies_the_probed_policy_and_refuses_bad_flags(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    mod = _script("gain_probe")
+    argv = ["--scenarios", "switching_target", "--seeds", "0", "--runs", "2"]
+    assert mod.main([*argv, "--pull-boost", "2", "0.6", "0.3", "--legs"]) == 0
+    out = capsys.readouterr().out
+    assert "pull boost (2.0, 0.6, 0.3)" in out
+    rows = [x for x in out.splitlines() if x.startswith("| ppo |") or x.startswith("| pso |")]
+    assert len(rows) == 2 and "2/2" in rows[1]
+    # Every converged leg is counted, four per run for both planners.
+    assert out.count("switching_target pso: 8 legs") == 1
+    assert out.count("switching_target ppo: 8 legs") == 1
+    # The split with equal factors is the velocity vector scaled, whichever split.
+    import torch
+
+    from uav_env.learn.features import _Errors
+
+    rows_ = torch.randn(5, int(mod.features.OWN_DIM + 2 * mod.features.SLOT_DIM))
+    x = _Errors(rows_)
+    v = torch.randn(5, 3)
+    for kind in ("radial", "common"):
+        torch.testing.assert_close(mod.split_velocity(x, v, kind, 1.5, 1.5), 1.5 * v)
+    for bad in (
+        ["--split", "sideways", "1", "1"],
+        ["--split", "radial", "x", "1"],
+        ["--pull-boost", "0.5", "0.6", "0.3"],
+        ["--runs", "0"],
+    ):
+        with pytest.raises(SystemExit):
+            mod.main([*argv, *bad])

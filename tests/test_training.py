@@ -700,6 +700,67 @@ def test_order_repair_sends_a_member_caught_out_of_ring_order_past_the_one_in_it
     np.testing.assert_array_equal(order_repair(_rows(pos, d_p), up).numpy()[:, 2], 0.5)
 
 
+def test_pull_boost_multiplies_only_the_pull_of_a_neighbour_much_too_close() -> None:
+    from uav_env.learn.features import ErrorBasisPolicy, error_basis
+
+    d_p = 1.9
+    names = ("pull", "pull_tangential", "target_error")
+    boost = (2.0, 0.6, 0.3)
+    # A triangle at rest on the ring: every vector is zero with the boost as without.
+    ring = _rows(_ring([0.0, 120.0, 240.0], d_p), d_p)
+    at_rest = error_basis(ring, names, pull_boost=boost).numpy()
+    np.testing.assert_allclose(at_rest, 0.0, atol=1e-6)
+    np.testing.assert_array_equal(at_rest, error_basis(ring, names).numpy())
+
+    def pulls(gap: float) -> tuple[np.ndarray, np.ndarray]:
+        """Agent 0's pull without and with the boost, its one neighbour `gap` m away on the
+        ring's tangent (desired: the triangle's chord, 3.29 m)."""
+        pos = np.array([[d_p, 0.0, 0.0], [d_p, gap, 0.0]])
+        rows = _rows(pos, d_p)
+        plain = error_basis(rows[:1], names)[0].numpy()
+        return plain, error_basis(rows[:1], names, pull_boost=boost)[0].numpy()
+
+    chord = 2 * d_p * np.sin(np.pi / 2)  # _rows' desired distance for n = 2
+    for too_close, factor in ((0.3, 1.0), (0.6, 1.0), (0.75, 1.5), (0.9, 2.0), (1.5, 2.0)):
+        plain, boosted = pulls(chord - too_close)
+        np.testing.assert_allclose(boosted[:2], factor * plain[:2], rtol=1e-5, atol=1e-7)
+        assert np.linalg.norm(plain[0]) > 0.1  # the pull is there to scale
+        np.testing.assert_array_equal(boosted[2], plain[2])  # the radial term is untouched
+    plain, boosted = pulls(chord + 1.0)  # too far apart: not a compression
+    np.testing.assert_array_equal(boosted, plain)
+    # Bad values are refused, naming what was expected.
+    for bad, what in (
+        ((0.5, 0.6, 0.3), "gain"),
+        ((2.0, -1.0, 0.3), "onset"),
+        ((2.0, 0.6, 0.0), "ramp"),
+        ((2.0, 0.6), "three numbers"),
+        ((2.0, float("nan"), 0.3), "onset"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            error_basis(ring, names, pull_boost=bad)
+    # The policy keeps it, and saves it with its other arguments.
+    import gymnasium as gym
+
+    from uav_env.learn.features import FormationFeatures
+
+    obs = gym.spaces.Box(-np.inf, np.inf, (int(ring.shape[1]),), np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    pol = ErrorBasisPolicy(
+        obs,
+        act,
+        lambda _: 1e-3,
+        features_extractor_class=FormationFeatures,
+        basis=names,
+        pull_boost=boost,
+    )
+    assert pol.pull_boost == boost
+    assert pol._get_constructor_parameters()["pull_boost"] == list(boost)
+    pol.set_pull_boost(None)
+    assert pol.pull_boost is None
+    with pytest.raises(ValueError, match="gain"):
+        pol.set_pull_boost((0.0, 0.6, 0.3))
+
+
 def test_order_guard_keeps_ring_neighbours_from_passing_each_other() -> None:
     from uav_env.learn.features import order_mean
 

@@ -34,6 +34,7 @@ __all__ = [
     "SLOT_DIM",
     "ErrorBasisPolicy",
     "FormationFeatures",
+    "check_pull_boost",
     "error_basis",
     "guard_mean",
     "keep_off",
@@ -243,8 +244,31 @@ def _check_basis(names: Sequence[str]) -> None:
         raise ValueError(f"unknown basis vectors {unknown}; expected names from {list(BASIS)}")
 
 
+def check_pull_boost(boost: Sequence[float] | None) -> tuple[float, float, float] | None:
+    """`boost` as (gain, onset, ramp) floats, or None for none; ValueError unless the gain is
+    finite and ≥ 1, the onset finite and ≥ 0 m and the ramp finite and > 0 m."""
+    if boost is None:
+        return None
+    try:
+        gain, onset, ramp = (float(v) for v in boost)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"pull_boost must be three numbers (gain, onset m, ramp m) or None; got {boost!r}"
+        ) from None
+    if not (math.isfinite(gain) and gain >= 1.0):
+        raise ValueError(f"pull_boost's gain must be a finite factor ≥ 1; got {gain!r}")
+    if not (math.isfinite(onset) and onset >= 0.0):
+        raise ValueError(f"pull_boost's onset must be a finite distance ≥ 0 m; got {onset!r}")
+    if not (math.isfinite(ramp) and ramp > 0.0):
+        raise ValueError(f"pull_boost's ramp must be a finite distance > 0 m; got {ramp!r}")
+    return gain, onset, ramp
+
+
 def error_basis(
-    obs: torch.Tensor, names: Sequence[str] = DEFAULT_BASIS, errors: _Errors | None = None
+    obs: torch.Tensor,
+    names: Sequence[str] = DEFAULT_BASIS,
+    errors: _Errors | None = None,
+    pull_boost: Sequence[float] | None = None,
 ) -> torch.Tensor:
     """The named vectors of :data:`BASIS` for each raw observation row:
     (B, O) → (B, len(names), 3).
@@ -252,8 +276,12 @@ def error_basis(
     Every one of them is zero when the agent and its live, valid neighbours are at rest in
     the formation (each distance error zero, each neighbour farther than the 1 m margin),
     so any combination of them is too. `errors`: the rows' :class:`_Errors`, if the caller
-    has them already."""
+    has them already. `pull_boost` (gain, onset, ramp): in ``pull`` and
+    ``pull_tangential``, the term of a neighbour closer than desired by more than onset m
+    is multiplied by up to gain, reached onset + ramp m too close (linearly in between; see
+    :class:`ErrorBasisPolicy`). It leaves every vector zero in the formation."""
     _check_basis(names)
+    boost = check_pull_boost(pull_boost)
     o = obs
     x = _Errors(o) if errors is None else errors
     need = set(names)
@@ -279,7 +307,11 @@ def error_basis(
     if x.k:
         # Only what is asked for: the basis is evaluated on every PPO minibatch.
         if "pull" in need:
-            v["pull"] = (x.ej * x.uj * x.mask).sum(dim=1)
+            ej = x.ej
+            if boost is not None:
+                gain, onset, ramp = boost
+                ej = ej * (1.0 + (gain - 1.0) * ((-ej - onset) / ramp).clamp(0.0, 1.0))
+            v["pull"] = (ej * x.uj * x.mask).sum(dim=1)
         if "pull_direction" in need:
             sat = x.ej / x.ej.abs().clamp_min(SATURATION)
             v["pull_direction"] = (sat * x.uj * x.mask).sum(dim=1)
@@ -542,8 +574,14 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     vectors: a calibration of a trained policy, set at deployment (:meth:`set_gains`;
     ``train_ppo.deploy_guards``) and saved with it, which keeps the action zero in the
     formation at rest. The general policy is trained without and deployed with 1.75 on
-    ``velocity`` (docs/TRAINING.md, "The deployed damping"). Use it with
-    :class:`FormationFeatures`, which reads the same raw observation."""
+    ``velocity`` (docs/TRAINING.md, "The deployed damping"). `pull_boost` (gain, onset,
+    ramp; :func:`error_basis`), also set at deployment (:meth:`set_pull_boost`), multiplies
+    the chord pull of a neighbour much closer than desired: when the switching target jumps
+    3 m, the drones head for the near side of the new ring, and with the learned pull the
+    triangle shrinks by up to 1 m on the way and opens again only on the ring. The shipped
+    policy has none: (2, 0.6, 0.3) made the switching target faster but the fixed target's
+    oscillation worse on other seeds (docs/TRAINING.md, "Deployment probes after the order
+    repair"). Use it with :class:`FormationFeatures`, which reads the same raw observation."""
 
     def __init__(
         self,
@@ -554,6 +592,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         guard: float = 0.0,
         order_guard: bool = False,
         gains: Mapping[str, float] | None = None,
+        pull_boost: Sequence[float] | None = None,
         **kwargs: Any,
     ):
         self.basis = tuple(basis)
@@ -574,7 +613,14 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         if not all(math.isfinite(c) for c in self.basis_init):
             raise ValueError(f"basis_init must be finite numbers; got {self.basis_init}")
         self.set_gains(gains)
+        self.set_pull_boost(pull_boost)
         super().__init__(*args, **kwargs)
+
+    def set_pull_boost(self, boost: Sequence[float] | None) -> None:
+        """From now on multiply the chord pull of a neighbour closer than desired by more than
+        onset m by up to gain (`boost` = (gain ≥ 1, onset ≥ 0 m, ramp > 0 m); None for none):
+        see :func:`error_basis`."""
+        self.pull_boost = check_pull_boost(boost)
 
     def set_gains(self, gains: Mapping[str, float] | None) -> None:
         """Multiply the learned coefficients of the named vectors by these factors from now
@@ -620,6 +666,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         data["guard"] = self.guard
         data["order_guard"] = self.order_guard
         data["gains"] = dict(self.gains)
+        data["pull_boost"] = None if self.pull_boost is None else list(self.pull_boost)
         return data
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
@@ -633,7 +680,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         coeff = self.action_net(latent_pi)
         if self._gain is not None:
             coeff = coeff * self._gain.to(coeff)
-        basis = error_basis(obs, self.basis, errors)[..., : self.action_dim]
+        basis = error_basis(obs, self.basis, errors, self.pull_boost)[..., : self.action_dim]
         mean = torch.einsum("bk,bkd->bd", coeff, basis)
         if self.squash:
             # Into the action box along its own direction: clipping each axis on its own
