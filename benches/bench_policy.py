@@ -1,5 +1,6 @@
 """Inference cost of the shipped general policy, with and without its order guard, its
-order repair, its guard after the env's clip (``keep_off``) and its deployed gains, against
+order repair, its guard after the env's clip (``keep_off``) and its deployed gains, and with
+the pull boost it does not ship with (``ErrorBasisPolicy(pull_boost=...)``), against
 a core step and the PSO expert on the same batch, in the same run. The order repair only
 looks at agents near the ring, so it is also timed on the batch flown for 10 s (settled).
 Median of 7 interleaved runs of 50 calls each after a warm-up; one torch thread, one rayon
@@ -41,9 +42,11 @@ def act(
     order_guard: bool,
     after_clip: bool = True,
     gains: dict[str, float] | None = None,
+    pull_boost: tuple[float, float, float] | None = None,
 ) -> object:
     pol.policy.order_guard = order_guard
     pol.policy.set_gains(gains)
+    pol.policy.set_pull_boost(pull_boost)
     if after_clip:
         pol.policy.__dict__.pop("_predict", None)  # the class's: guarded after the clip
     else:
@@ -81,6 +84,9 @@ def main() -> None:
             "policy, guarded before the clip only": partial(act, pol, obs, True, False, shipped),
             "policy, no deployed gains": partial(act, pol, obs, True, True, None),
             "policy, no order repair": partial(act_unrepaired, pol, obs, shipped),
+            "policy, pull boost (2, 0.6, 0.3)": partial(
+                act, pol, obs, True, True, shipped, (2.0, 0.6, 0.3)
+            ),
             "settled: policy (shipped)": partial(act, pol, settled, True, True, shipped),
             "settled: policy, no order repair": partial(act_unrepaired, pol, settled, shipped),
             "PSO expert actions": lambda b=b: b.expert_actions("pso"),

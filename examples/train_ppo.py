@@ -320,7 +320,7 @@ def deploy_guards(model: Any) -> None:
     The same holds for ``--deploy-gain`` (``ErrorBasisPolicy(gains=...)``): factors on the
     learned coefficients, a calibration of the trained policy that training itself never
     sees (docs/TRAINING.md, "The deployed damping"), and for ``--deploy-pull-boost``
-    (``ErrorBasisPolicy(pull_boost=...)``, "The pull boost")."""
+    (``ErrorBasisPolicy(pull_boost=...)``, "Deployment probes after the order repair")."""
     if model.policy_kwargs.get("order_guard"):
         model.policy.order_guard = True
     if model.policy_kwargs.get("gains"):
