@@ -1,5 +1,5 @@
 """Scale parts of the shipped policy's action at evaluation and compare it with PSO on the
-same seeds (docs/TRAINING.md, "Deployment gains probed after the order repair").
+same seeds (docs/TRAINING.md, "Deployment probes after the order repair").
 
     python examples/gain_probe.py --scenarios switching_target fixed_target --seeds 10-19 \\
         --split common 1.75 1.3
@@ -21,14 +21,15 @@ coefficients multiply, while the coefficients themselves (the network) stay as t
 
 Prints the table of ``uav_env.eval.evaluate.evaluate_seeds`` (seeds where the policy's mean
 t_c is below PSO's and its oscillation no worse, paired differences with bootstrap intervals)
-and, with ``--legs``, how the policy's and PSO's legs converged: the share whose radius
-entered the band last, D_T − d_p at t_c and the std of D_T after it.
+and, with ``--legs``, how the policy's and PSO's legs converged on the first three seeds:
+the share whose radius entered the band last, D_T − d_p at t_c and the std of D_T after it.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import sys
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -132,7 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", nargs=3, metavar=("KIND", "A", "B"))
     ap.add_argument("--pull-boost", nargs=3, type=float, metavar=("G", "ONSET", "RAMP"))
     ap.add_argument("--radial-near", nargs=2, type=float, metavar=("G", "R"))
-    ap.add_argument("--legs", action="store_true", help="also how the legs converged")
+    ap.add_argument(
+        "--legs", action="store_true", help="also how the legs converged (the first 3 seeds)"
+    )
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error(f"--runs must be at least 1, got {args.runs}")
@@ -140,11 +143,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.split[0] not in ("radial", "common"):
             ap.error(f"--split KIND must be 'radial' or 'common', got {args.split[0]!r}")
         try:
-            [float(v) for v in args.split[1:]]
+            factors = [float(v) for v in args.split[1:]]
         except ValueError:
-            ap.error(f"--split factors must be numbers, got {args.split[1:]}")
-    if args.radial_near and args.radial_near[1] <= 0:
-        ap.error("--radial-near needs R > 0")
+            factors = [math.nan]
+        if not all(math.isfinite(f) and f >= 0.0 for f in factors):
+            ap.error(f"--split factors must be finite numbers ≥ 0, got {args.split[1:]}")
+    if args.radial_near and not (
+        math.isfinite(args.radial_near[0])
+        and args.radial_near[0] >= 0.0
+        and math.isfinite(args.radial_near[1])
+        and args.radial_near[1] > 0.0
+    ):
+        ap.error(f"--radial-near needs a finite G ≥ 0 and R > 0, got {args.radial_near}")
 
     from uav_env.learn.policies import load_shipped_policy
 

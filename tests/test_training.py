@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import sys
 import warnings
 from pathlib import Path
@@ -759,6 +760,43 @@ def test_pull_boost_multiplies_only_the_pull_of_a_neighbour_much_too_close() -> 
     assert pol.pull_boost is None
     with pytest.raises(ValueError, match="gain"):
         pol.set_pull_boost((0.0, 0.6, 0.3))
+
+
+def test_any_pull_boost_is_refused_or_keeps_the_basis_finite_and_zero_at_rest() -> None:
+    hypothesis = pytest.importorskip("hypothesis")
+    from hypothesis import strategies as st
+
+    from uav_env.learn.features import BASIS, PULL_BOOST_LIMITS, error_basis
+
+    d_p = 1.9
+    names = tuple(BASIS)
+    ring = _rows(_ring([0.0, 72.0, 144.0, 216.0, 288.0], d_p), d_p)
+    rng = np.random.default_rng(0)
+    bunched = _rows(rng.normal(0.0, 0.6, (5, 3)), d_p, rng.normal(0.0, 1.0, (5, 3)))
+    plain_rest = error_basis(ring, names).numpy()
+    number = st.one_of(
+        st.floats(allow_nan=True, allow_infinity=True), st.floats(-3.0, 5.0), st.just(0.0)
+    )
+
+    @hypothesis.settings(max_examples=300, derandomize=True, deadline=None, database=None)
+    @hypothesis.given(st.tuples(number, number, number))
+    def check(boost: tuple[float, float, float]) -> None:
+        try:
+            rest = error_basis(ring, names, pull_boost=boost).numpy()
+        except ValueError as e:
+            assert "pull_boost" in str(e)
+            inside = [
+                math.isfinite(v) and lo <= v <= hi
+                for v, (lo, hi) in zip(boost, PULL_BOOST_LIMITS.values(), strict=True)
+            ]
+            assert not all(inside)
+            return
+        # Nothing to boost in the formation (to float32 rounding: the ring's own pair errors).
+        np.testing.assert_allclose(rest, plain_rest, rtol=0.0, atol=1e-6)
+        out = error_basis(bunched, names, pull_boost=boost).numpy()
+        assert np.isfinite(out).all()
+
+    check()
 
 
 def test_order_guard_keeps_ring_neighbours_from_passing_each_other() -> None:

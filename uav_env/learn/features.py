@@ -30,6 +30,7 @@ __all__ = [
     "BASIS",
     "DEFAULT_BASIS",
     "OWN_DIM",
+    "PULL_BOOST_LIMITS",
     "SATURATION",
     "SLOT_DIM",
     "ErrorBasisPolicy",
@@ -244,9 +245,16 @@ def _check_basis(names: Sequence[str]) -> None:
         raise ValueError(f"unknown basis vectors {unknown}; expected names from {list(BASIS)}")
 
 
+#: The pull boost's admissible ranges (gain, onset m, ramp m). Beyond them the float32 basis
+#: is no longer finite: a gain near float32's largest value times a zero ramp term is NaN, and
+#: a ramp below float32's resolution divides by zero.
+PULL_BOOST_LIMITS = {"gain": (1.0, 100.0), "onset": (0.0, 100.0), "ramp": (1e-3, 100.0)}
+
+
 def check_pull_boost(boost: Sequence[float] | None) -> tuple[float, float, float] | None:
-    """`boost` as (gain, onset, ramp) floats, or None for none; ValueError unless the gain is
-    finite and ≥ 1, the onset finite and ≥ 0 m and the ramp finite and > 0 m."""
+    """`boost` as (gain, onset, ramp) floats, or None for none; ValueError unless each is a
+    finite number within :data:`PULL_BOOST_LIMITS`: a gain ≥ 1, an onset ≥ 0 m and a ramp
+    > 0 m."""
     if boost is None:
         return None
     try:
@@ -255,12 +263,14 @@ def check_pull_boost(boost: Sequence[float] | None) -> tuple[float, float, float
         raise ValueError(
             f"pull_boost must be three numbers (gain, onset m, ramp m) or None; got {boost!r}"
         ) from None
-    if not (math.isfinite(gain) and gain >= 1.0):
-        raise ValueError(f"pull_boost's gain must be a finite factor ≥ 1; got {gain!r}")
-    if not (math.isfinite(onset) and onset >= 0.0):
-        raise ValueError(f"pull_boost's onset must be a finite distance ≥ 0 m; got {onset!r}")
-    if not (math.isfinite(ramp) and ramp > 0.0):
-        raise ValueError(f"pull_boost's ramp must be a finite distance > 0 m; got {ramp!r}")
+    what = {"gain": "factor ≥ 1", "onset": "distance ≥ 0 m", "ramp": "distance > 0 m"}
+    for name, v in (("gain", gain), ("onset", onset), ("ramp", ramp)):
+        lo, hi = PULL_BOOST_LIMITS[name]
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(
+                f"pull_boost's {name} must be a finite {what[name]} (from {lo:g} to {hi:g}); "
+                f"got {v!r}"
+            )
     return gain, onset, ramp
 
 
