@@ -16,6 +16,11 @@ coefficients multiply, while the coefficients themselves (the network) stay as t
 - ``--pull-boost G ONSET RAMP``: the policy's pull boost (``ErrorBasisPolicy.set_pull_boost``:
   the chord pull of a pair closer than desired by more than ONSET m multiplied by up to G,
   reached RAMP m further; G = 1: none). Unless given, the shipped one is kept;
+- ``--fleet-radial W ONSET FULL INTACT``: the policy's fleet radial
+  (``ErrorBasisPolicy.set_fleet_radial``: the radial vector blended with the mean radial error
+  of the agent and its live neighbours, by up to W while all are more than ONSET m off the
+  ring and every chord within INTACT m of its length; W = 0: none). Unless given, the shipped
+  one is kept;
 - ``--radial-near G R``: the radial term multiplied by up to G on the ring, falling to 1 at
   R m from it.
 
@@ -69,8 +74,9 @@ def probed(args: argparse.Namespace) -> Iterator[None]:
         names: Sequence[str] = features.DEFAULT_BASIS,
         errors: features._Errors | None = None,
         pull_boost: Sequence[float] | None = None,
+        fleet_radial: Sequence[float] | None = None,
     ) -> torch.Tensor:
-        out = plain(obs, names, errors, pull_boost).clone()
+        out = plain(obs, names, errors, pull_boost, fleet_radial).clone()
         x = features._Errors(obs) if errors is None else errors
         names = list(names)
         if args.split and "velocity" in names:
@@ -132,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gain", type=_gain, action="append", default=[], metavar="NAME=F")
     ap.add_argument("--split", nargs=3, metavar=("KIND", "A", "B"))
     ap.add_argument("--pull-boost", nargs=3, type=float, metavar=("G", "ONSET", "RAMP"))
+    ap.add_argument("--fleet-radial", nargs=4, type=float, metavar=("W", "ONSET", "FULL", "INTACT"))
     ap.add_argument("--radial-near", nargs=2, type=float, metavar=("G", "R"))
     ap.add_argument(
         "--legs", action="store_true", help="also how the legs converged (the first 3 seeds)"
@@ -167,10 +174,14 @@ def main(argv: list[str] | None = None) -> int:
         pol.policy.set_gains(gains)
         if args.pull_boost is not None:
             pol.policy.set_pull_boost(None if args.pull_boost[0] == 1.0 else args.pull_boost)
+        if args.fleet_radial is not None:
+            fleet = args.fleet_radial
+            pol.policy.set_fleet_radial(None if fleet[0] == 0.0 else fleet)
     except ValueError as e:
         ap.error(str(e))
     print(
-        f"gains {gains}; pull boost {pol.policy.pull_boost}; split {args.split}; "
+        f"gains {gains}; pull boost {pol.policy.pull_boost}; "
+        f"fleet radial {pol.policy.fleet_radial}; split {args.split}; "
         f"radial near {args.radial_near}\n"
     )
     with probed(args):

@@ -75,6 +75,13 @@ GENERAL_GUARD = 1.0
 #: ring settled out of order is repaired (``order_repair``): the policy's misses at n = 6 were
 #: rings settled with two neighbours swapped.
 GENERAL_ORDER_GUARD = True
+#: The saved policy's fleet radial (``ErrorBasisPolicy(fleet_radial=...)``; weight, onset m,
+#: full m, intact m): while every drone in view is more than 0.2 m off the ring and the
+#: formation within 0.3 m of its chords, the radial vector is the mean of the fleet's, so a
+#: formation whose target jumped 3 m flies over as one instead of collapsing onto the near
+#: side of the new ring. Training runs without it, like the order guard (docs/TRAINING.md,
+#: "The fleet radial").
+GENERAL_FLEET_RADIAL = (1.0, 0.2, 0.6, 0.3)
 #: The torch release the shipped weights were trained on (uav_env/data/ppo_general.json).
 SHIPPED_TORCH = "2.15.0"
 #: The vector whose learned coefficient the recipe calibrates after training
@@ -463,6 +470,7 @@ def main(argv: list[str] | None = None) -> int:
         recipe_basis_init=list(GENERAL_BASIS_INIT),
         recipe_guard=GENERAL_GUARD,
         recipe_order_guard=GENERAL_ORDER_GUARD,
+        recipe_deploy_fleet_radial=GENERAL_FLEET_RADIAL,
     )
     args = p.parse_args(argv)
     check_shaping(p, args)

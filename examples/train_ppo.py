@@ -36,7 +36,7 @@ import shlex
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +55,7 @@ from uav_env.learn.features import (
     DEFAULT_BASIS,
     ErrorBasisPolicy,
     FormationFeatures,
+    check_fleet_radial,
     check_pull_boost,
 )
 
@@ -302,6 +303,8 @@ def make_ppo(env: VecEnv, seed: int, hp: dict[str, Any], tb: str | None, verbose
         model.policy_kwargs["gains"] = dict(hp["deploy_gains"])
     if hp.get("deploy_pull_boost"):
         model.policy_kwargs["pull_boost"] = list(hp["deploy_pull_boost"])
+    if hp.get("deploy_fleet_radial"):
+        model.policy_kwargs["fleet_radial"] = list(hp["deploy_fleet_radial"])
     return model
 
 
@@ -319,14 +322,18 @@ def deploy_guards(model: Any) -> None:
 
     The same holds for ``--deploy-gain`` (``ErrorBasisPolicy(gains=...)``): factors on the
     learned coefficients, a calibration of the trained policy that training itself never
-    sees (docs/TRAINING.md, "The deployed damping"), and for ``--deploy-pull-boost``
-    (``ErrorBasisPolicy(pull_boost=...)``, "Deployment probes after the order repair")."""
+    sees (docs/TRAINING.md, "The deployed damping"), for ``--deploy-pull-boost``
+    (``ErrorBasisPolicy(pull_boost=...)``, "Deployment probes after the order repair") and
+    for ``--deploy-fleet-radial`` (``ErrorBasisPolicy(fleet_radial=...)``, "The fleet
+    radial")."""
     if model.policy_kwargs.get("order_guard"):
         model.policy.order_guard = True
     if model.policy_kwargs.get("gains"):
         model.policy.set_gains(model.policy_kwargs["gains"])
     if model.policy_kwargs.get("pull_boost"):
         model.policy.set_pull_boost(model.policy_kwargs["pull_boost"])
+    if model.policy_kwargs.get("fleet_radial"):
+        model.policy.set_fleet_radial(model.policy_kwargs["fleet_radial"])
 
 
 def train(
@@ -588,6 +595,18 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         "closer than desired by more than ONSET m by up to GAIN, reached RAMP m further "
         "(training runs without; GAIN 1: none; default: the script's recipe)",
     )
+    p.add_argument(
+        "--deploy-fleet-radial",
+        nargs=4,
+        type=float,
+        default=None,
+        metavar=("WEIGHT", "ONSET", "FULL", "INTACT"),
+        help="with --head basis: in the saved policy, blend the radial vector with the mean "
+        "radial error of the agent and its live neighbours, by up to WEIGHT while every one "
+        "of them is more than ONSET m off the ring (WEIGHT from FULL m) and no chord in view "
+        "is more than INTACT m off (none from twice that; training runs without; WEIGHT 0: "
+        "none; default: the script's recipe)",
+    )
     # A script's own recipe (train_general.py sets its own with set_defaults).
     p.set_defaults(
         recipe_basis=list(DEFAULT_BASIS),
@@ -596,6 +615,7 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
         recipe_order_guard=False,
         recipe_deploy_gain={},
         recipe_deploy_pull_boost=None,
+        recipe_deploy_fleet_radial=None,
     )
     p.add_argument(
         "--squash",
@@ -616,10 +636,11 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
             or args.order_guard
             or args.deploy_gain
             or args.deploy_pull_boost
+            or args.deploy_fleet_radial
         ):
             raise SystemExit(
-                "--basis, --basis-init, --squash, --guard, --order-guard, --deploy-gain and "
-                "--deploy-pull-boost need --head basis"
+                "--basis, --basis-init, --squash, --guard, --order-guard, --deploy-gain, "
+                "--deploy-pull-boost and --deploy-fleet-radial need --head basis"
             )
         return hp
     basis = list(args.recipe_basis) if args.basis is None else list(args.basis)
@@ -655,16 +676,27 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit(f"--deploy-gain names {unknown}, not --basis vectors ({' '.join(basis)})")
     if gains:
         hp["deploy_gains"] = gains
-    boost = args.deploy_pull_boost
-    if boost is None:
-        boost = args.recipe_deploy_pull_boost
-    try:
-        boost = check_pull_boost(boost)
-    except ValueError as e:
-        raise SystemExit(f"--deploy-pull-boost: {e}") from None
-    if boost is not None and boost[0] > 1.0:
+    boost = _deploy_option(args, "pull_boost", check_pull_boost)
+    if boost is not None and boost[0] > 1.0:  # a gain of 1 is none
         hp["deploy_pull_boost"] = list(boost)
+    fleet = _deploy_option(args, "fleet_radial", check_fleet_radial)
+    if fleet is not None and fleet[0] > 0.0:  # a weight of 0 is none
+        hp["deploy_fleet_radial"] = list(fleet)
     return hp
+
+
+def _deploy_option(
+    args: argparse.Namespace, name: str, check: Callable[[Any], tuple[float, ...] | None]
+) -> tuple[float, ...] | None:
+    """``--deploy-NAME`` as given, else the script's recipe, through `check`; a bad value
+    exits naming the flag."""
+    value = getattr(args, f"deploy_{name}")
+    if value is None:
+        value = getattr(args, f"recipe_deploy_{name}")
+    try:
+        return check(value)
+    except ValueError as e:
+        raise SystemExit(f"--deploy-{name.replace('_', '-')}: {e}") from None
 
 
 def parse_gains(items: list[str]) -> dict[str, float]:

@@ -216,6 +216,9 @@ def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
     assert [r["factor"] for r in cal["rows"]] == [1.0, 2.0] and cal["factor"] in (1.0, 2.0)
     assert run["hyperparameters"]["deploy_gains"] == {"velocity": cal["factor"]}
     assert pol.policy.gains == {"velocity": cal["factor"]}
+    # ... and with the recipe's fleet radial, which training never sees either.
+    assert run["hyperparameters"]["deploy_fleet_radial"] == list(mod.GENERAL_FLEET_RADIAL)
+    assert pol.policy.fleet_radial == mod.GENERAL_FLEET_RADIAL
 
 
 def test_shipped_policy_keeps_the_ring_order_of_a_hexagon() -> None:
@@ -276,6 +279,29 @@ def test_shipped_policy_is_deployed_with_the_damping_that_beats_pso_on_the_switc
     assert learned.oscillation.mean() > pso.oscillation.mean() + 1e-3
 
 
+def test_shipped_policy_flies_a_jumped_triangle_over_as_one() -> None:
+    from uav_env.eval.experiments import run_metrics
+
+    # Seed 31 (no table or choice used it): on each 3 m jump of the switching target the
+    # learned radial error sends every drone to its nearest point of the new ring and the
+    # triangle closes up on the way; with the fleet radial the three fly over together.
+    pol = load_shipped_policy()
+    assert pol.policy.fleet_radial == (1.0, 0.2, 0.6, 0.3)
+    pso = run_metrics(simulate("pso", "switching_target", 20, 31))
+    fleet = simulate(pol, "switching_target", 20, 31)
+    pol.policy.set_fleet_radial(None)
+    own = simulate(pol, "switching_target", 20, 31)
+    shrink = {}
+    for name, tr in (("fleet", fleet), ("own", own)):
+        m = run_metrics(tr)
+        assert m.converged.all() and m.collisions.sum() == 0
+        shrink[name] = float((tr.d_i - tr.desired_d_i)[tr.time > 1.0].min(axis=0).mean())
+    assert shrink["own"] < -0.7 < -0.6 < shrink["fleet"]
+    m = run_metrics(fleet)
+    assert m.t_c.mean() < pso.t_c.mean() - 0.15 < run_metrics(own).t_c.mean()
+    assert m.oscillation.mean() <= pso.oscillation.mean()
+
+
 def test_calibration_finds_the_shipped_damping_and_leaves_the_policy_as_it_was() -> None:
     from uav_env.eval.evaluate import calibrate_gain
 
@@ -300,8 +326,10 @@ def test_shipped_policy_keeps_off_near_neighbours_after_the_clip() -> None:
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     # Seed 1, run 11 of the n = 6 member failure: two survivors 0.85 m apart fly at each
-    # other when only the unclipped mean is guarded, and come within 0.31 m.
+    # other when only the unclipped mean is guarded, and come within 0.31 m. That start was
+    # found before the fleet radial, which flies it otherwise: without it, as then.
     pol = load_shipped_policy()
+    pol.policy.set_fleet_radial(None)
     closest = {}
     for deployed in (True, False):
         if not deployed:
@@ -454,6 +482,9 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
         (["--deploy-pull-boost", "0.5", "0.6", "0.3"], "gain must be a finite factor ≥ 1"),
         (["--deploy-pull-boost", "2", "0.6", "0"], "ramp must be a finite distance > 0"),
         (["--head", "free", "--deploy-pull-boost", "2", "0.6", "0.3"], "need --head basis"),
+        (["--deploy-fleet-radial", "1", "0.2", "0.6", "-1"], "intact must be a finite"),
+        (["--deploy-fleet-radial", "1", "0.6", "0.6", "0.3"], "must exceed its onset"),
+        (["--head", "free", "--deploy-fleet-radial", "1", "0.2", "0.6", "0.3"], "need --head"),
         (["--calibrate", "thrust"], "not a --basis vector"),
         (["--head", "free", "--calibrate", "velocity"], "not a --basis vector"),
         (["--calibrate", "velocity", "--calibrate-seed", "-1"], "must be ≥ 0"),
@@ -502,6 +533,8 @@ def test_gain_probe_flies_the_probed_policy_and_refuses_bad_flags(
     assert mod.main([*argv, "--pull-boost", "2", "0.6", "0.3", "--legs"]) == 0
     out = capsys.readouterr().out
     assert "pull boost (2.0, 0.6, 0.3)" in out
+    # The shipped fleet radial is kept unless the flag says otherwise.
+    assert "fleet radial (1.0, 0.2, 0.6, 0.3)" in out
     rows = [x for x in out.splitlines() if x.startswith("| ppo |") or x.startswith("| pso |")]
     assert len(rows) == 2 and "2/2" in rows[1]
     # Every converged leg is counted, four per run for both planners.
@@ -521,6 +554,8 @@ def test_gain_probe_flies_the_probed_policy_and_refuses_bad_flags(
         ["--split", "sideways", "1", "1"],
         ["--split", "radial", "x", "1"],
         ["--pull-boost", "0.5", "0.6", "0.3"],
+        ["--fleet-radial", "2", "0.2", "0.6", "0.3"],
+        ["--fleet-radial", "1", "0.6", "0.2", "0.3"],
         ["--runs", "0"],
     ):
         with pytest.raises(SystemExit):

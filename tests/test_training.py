@@ -8,6 +8,7 @@ import math
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -701,8 +702,24 @@ def test_order_repair_sends_a_member_caught_out_of_ring_order_past_the_one_in_it
     np.testing.assert_array_equal(order_repair(_rows(pos, d_p), up).numpy()[:, 2], 0.5)
 
 
+def _basis_policy(obs_dim: int, names: tuple[str, ...], **kwargs: Any) -> Any:
+    """An untrained 3-D :class:`ErrorBasisPolicy` on observation rows of `obs_dim`."""
+    import gymnasium as gym
+
+    from uav_env.learn.features import ErrorBasisPolicy, FormationFeatures
+
+    return ErrorBasisPolicy(
+        gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+        gym.spaces.Box(-1.0, 1.0, (3,), np.float32),
+        lambda _: 1e-3,
+        features_extractor_class=FormationFeatures,
+        basis=names,
+        **kwargs,
+    )
+
+
 def test_pull_boost_multiplies_only_the_pull_of_a_neighbour_much_too_close() -> None:
-    from uav_env.learn.features import ErrorBasisPolicy, error_basis
+    from uav_env.learn.features import error_basis
 
     d_p = 1.9
     names = ("pull", "pull_tangential", "target_error")
@@ -740,26 +757,111 @@ def test_pull_boost_multiplies_only_the_pull_of_a_neighbour_much_too_close() -> 
         with pytest.raises(ValueError, match=what):
             error_basis(ring, names, pull_boost=bad)
     # The policy keeps it, and saves it with its other arguments.
-    import gymnasium as gym
-
-    from uav_env.learn.features import FormationFeatures
-
-    obs = gym.spaces.Box(-np.inf, np.inf, (int(ring.shape[1]),), np.float32)
-    act = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
-    pol = ErrorBasisPolicy(
-        obs,
-        act,
-        lambda _: 1e-3,
-        features_extractor_class=FormationFeatures,
-        basis=names,
-        pull_boost=boost,
-    )
+    pol = _basis_policy(int(ring.shape[1]), names, pull_boost=boost)
     assert pol.pull_boost == boost
     assert pol._get_constructor_parameters()["pull_boost"] == list(boost)
     pol.set_pull_boost(None)
     assert pol.pull_boost is None
     with pytest.raises(ValueError, match="gain"):
         pol.set_pull_boost((0.0, 0.6, 0.3))
+
+
+def test_fleet_radial_moves_a_jumped_formation_together_and_leaves_the_ring_alone() -> None:
+
+    from uav_env.learn.features import (
+        _SLOT,
+        OWN_DIM,
+        SLOT_DIM,
+        error_basis,
+    )
+
+    d_p = 1.9
+    names = ("target_error", "pull", "velocity")
+    spec = (1.0, 0.2, 0.6, 0.3)
+    ring = _ring([0.0, 120.0, 240.0], d_p)
+    # At rest on the ring: zero, as without.
+    rest = error_basis(_rows(ring, d_p), names, fleet_radial=spec).numpy()
+    np.testing.assert_allclose(rest, 0.0, atol=1e-6)
+    # The target has jumped 3 m along x: each drone's own radial error points at its nearest
+    # point of the new ring, so the three converge on its near side. Every one of them is far
+    # off the ring, so each flies the fleet's mean: the same vector for all three.
+    jumped = ring - np.array([3.0, 0.0, 0.0])
+    plain = error_basis(_rows(jumped, d_p), names).numpy()
+    fleet = error_basis(_rows(jumped, d_p), names, fleet_radial=spec).numpy()
+    np.testing.assert_allclose(fleet[:, 0], np.tile(plain[:, 0].mean(0), (3, 1)), atol=1e-5)
+    assert np.ptp(plain[:, 0, 1]) > 1.0  # the own vectors did differ: they converge
+    np.testing.assert_array_equal(fleet[:, 1:], plain[:, 1:])  # the other vectors untouched
+    # Half a weight blends half-way; weight 0 is none.
+    half = error_basis(_rows(jumped, d_p), names, fleet_radial=(0.5, 0.2, 0.6, 0.3)).numpy()
+    np.testing.assert_allclose(half[:, 0], (plain[:, 0] + fleet[:, 0]) / 2, atol=1e-5)
+    zero = error_basis(_rows(jumped, d_p), names, fleet_radial=(0.0, 0.2, 0.6, 0.3)).numpy()
+    np.testing.assert_array_equal(zero, plain)
+
+    def radial(pos: np.ndarray, rows: torch.Tensor | None = None) -> tuple[np.ndarray, ...]:
+        rows = _rows(pos, d_p) if rows is None else rows
+        own = error_basis(rows, names).numpy()[:, 0]
+        return own, error_basis(rows, names, fleet_radial=spec).numpy()[:, 0]
+
+    # Once one of them is within onset of the ring, every one flies its own error again...
+    # (a 3.9 m jump leaves agent 0 0.1 m outside the new ring, the others 2.7 m off it)
+    own, mixed = radial(ring - np.array([3.9, 0.0, 0.0]))
+    np.testing.assert_array_equal(mixed, own)
+    # ...and half-way through the ramp (a 3.4 m jump: agent 0 0.4 m inside) it is one half.
+    own, mixed = radial(ring - np.array([3.4, 0.0, 0.0]))
+    np.testing.assert_allclose(mixed, own + 0.5 * (own.mean(0) - own), atol=1e-5)
+    # A failed member's error is not the fleet's: with agent 2 dead in its neighbours' slots,
+    # agents 0 and 1 fly the mean of their own two.
+    rows = _rows(jumped, d_p).clone()
+    for i, k in ((0, 1), (1, 1)):  # agent 2 is slot 1 of agents 0 and 1
+        rows[i, OWN_DIM + k * SLOT_DIM + _SLOT["alive"].start] = 0.0
+    own, mixed = radial(jumped, rows)
+    np.testing.assert_allclose(mixed[:2], np.tile(own[:2].mean(0), (2, 1)), atol=1e-5)
+
+    # A broken formation flies as trained: with agent 2 pushed out until a chord is more than
+    # 0.6 m off (twice intact) nobody blends; with a chord c between 0.3 and 0.6 m off, they
+    # blend by 2 − c / 0.3.
+    def pushed(by: float) -> np.ndarray:
+        out = jumped.copy()
+        out[2] = out[2] + by * (out[2] - (jumped[0] + jumped[1]) / 2) / np.linalg.norm(
+            out[2] - (jumped[0] + jumped[1]) / 2
+        )
+        return out
+
+    def chords(pos: np.ndarray) -> float:
+        """Agent 2's largest chord error."""
+        d = np.linalg.norm(pos[2] - pos[:2], axis=1)
+        return float(np.abs(d - 2 * d_p * np.sin(np.pi / 3)).max())
+
+    far = pushed(0.7)
+    assert chords(far) > 0.6
+    own, mixed = radial(far)
+    np.testing.assert_array_equal(mixed, own)
+    part = pushed(0.5)
+    c = chords(part)
+    assert 0.3 < c < 0.6
+    own, mixed = radial(part)
+    w = 2.0 - c / 0.3
+    np.testing.assert_allclose(mixed, own + w * (own.mean(0) - own), atol=1e-4)
+    # Bad values are refused, naming what was expected.
+    for bad, what in (
+        ((1.5, 0.2, 0.6, 0.3), "weight"),
+        ((1.0, -0.1, 0.6, 0.3), "onset"),
+        ((1.0, 0.2, 0.2, 0.3), "exceed its onset"),
+        ((1.0, 0.2, 0.6), "four numbers"),
+        ((float("nan"), 0.2, 0.6, 0.3), "weight"),
+        ((1.0, 0.2, float("inf"), 0.3), "full"),
+        ((1.0, 0.2, 0.6, 0.0), "intact"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            error_basis(_rows(ring, d_p), names, fleet_radial=bad)
+    # The policy keeps it, and saves it with its other arguments.
+    pol = _basis_policy(int(rows.shape[1]), names, fleet_radial=spec)
+    assert pol.fleet_radial == spec
+    assert pol._get_constructor_parameters()["fleet_radial"] == list(spec)
+    pol.set_fleet_radial(None)
+    assert pol.fleet_radial is None
+    with pytest.raises(ValueError, match="weight"):
+        pol.set_fleet_radial((-1.0, 0.2, 0.6, 0.3))
 
 
 def test_any_pull_boost_is_refused_or_keeps_the_basis_finite_and_zero_at_rest() -> None:

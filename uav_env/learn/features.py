@@ -35,6 +35,7 @@ __all__ = [
     "SLOT_DIM",
     "ErrorBasisPolicy",
     "FormationFeatures",
+    "check_fleet_radial",
     "check_pull_boost",
     "error_basis",
     "guard_mean",
@@ -274,11 +275,83 @@ def check_pull_boost(boost: Sequence[float] | None) -> tuple[float, float, float
     return gain, onset, ramp
 
 
+#: The fleet radial's admissible ranges (weight, onset m, full m, intact m); full must exceed
+#: onset by at least 1 mm, the ramp's width, which it divides by.
+FLEET_RADIAL_LIMITS = {
+    "weight": (0.0, 1.0),
+    "onset": (0.0, 100.0),
+    "full": (1e-3, 100.0),
+    "intact": (1e-3, 100.0),
+}
+
+
+def check_fleet_radial(
+    spec: Sequence[float] | None,
+) -> tuple[float, float, float, float] | None:
+    """`spec` as (weight, onset, full, intact) floats, or None for none; ValueError unless
+    each is a finite number within :data:`FLEET_RADIAL_LIMITS` and full ≥ onset + 1 mm."""
+    if spec is None:
+        return None
+    try:
+        weight, onset, full, intact = (float(v) for v in spec)
+    except (TypeError, ValueError):
+        raise ValueError(
+            "fleet_radial must be four numbers (weight, onset m, full m, intact m) or None; "
+            f"got {spec!r}"
+        ) from None
+    what = {
+        "weight": "share from 0 to 1",
+        "onset": "distance ≥ 0 m",
+        "full": "distance > 0 m",
+        "intact": "distance > 0 m",
+    }
+    values = {"weight": weight, "onset": onset, "full": full, "intact": intact}
+    for name, v in values.items():
+        lo, hi = FLEET_RADIAL_LIMITS[name]
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(
+                f"fleet_radial's {name} must be a finite {what[name]} (from {lo:g} to {hi:g}); "
+                f"got {v!r}"
+            )
+    if full < onset + 1e-3:
+        raise ValueError(
+            f"fleet_radial's full ({full:g} m) must exceed its onset ({onset:g} m) by at least 1 mm"
+        )
+    return weight, onset, full, intact
+
+
+def _fleet_radial(x: _Errors, spec: tuple[float, float, float, float]) -> torch.Tensor:
+    """The radial vector e_T·u_T blended with the mean of the radial error vectors of the
+    agent and its live, valid neighbours, by weight·ramp(m)·intact(c): m the least |e_T|
+    among them (the ramp 0 below onset m, 1 beyond full m), c the largest chord error |e_j|
+    in view (1 up to intact m, 0 from twice that; see :class:`ErrorBasisPolicy`)."""
+    own = x.e * x.u
+    if not x.k:
+        return own
+    weight, onset, full, intact = spec
+    to_target = x.r.unsqueeze(1) - x.rel  # (B, K, 3): P_d − x_j
+    dist = torch.linalg.vector_norm(to_target, dim=2, keepdim=True).clamp_min(1e-6)
+    ej = dist - x.d_p[:, None, None]
+    live = x.mask
+    mean = (own + (ej * to_target / dist * live).sum(dim=1)) / (1.0 + live.sum(dim=1))
+    # The least radial error in view; a dead or empty slot cannot close the gate.
+    nearest = torch.where(live > 0, ej.abs(), torch.full_like(ej, math.inf)).amin(dim=1)
+    nearest = torch.minimum(nearest, x.e.abs())
+    chord = (x.ej.abs() * live).amax(dim=1)
+    w = (
+        weight
+        * ((nearest - onset) / (full - onset)).clamp(0.0, 1.0)
+        * (2.0 - chord / intact).clamp(0.0, 1.0)
+    )
+    return own + w * (mean - own)
+
+
 def error_basis(
     obs: torch.Tensor,
     names: Sequence[str] = DEFAULT_BASIS,
     errors: _Errors | None = None,
     pull_boost: Sequence[float] | None = None,
+    fleet_radial: Sequence[float] | None = None,
 ) -> torch.Tensor:
     """The named vectors of :data:`BASIS` for each raw observation row:
     (B, O) → (B, len(names), 3).
@@ -289,9 +362,13 @@ def error_basis(
     has them already. `pull_boost` (gain, onset, ramp): in ``pull`` and
     ``pull_tangential``, the term of a neighbour closer than desired by more than onset m
     is multiplied by up to gain, reached onset + ramp m too close (linearly in between; see
-    :class:`ErrorBasisPolicy`). It leaves every vector zero in the formation."""
+    :class:`ErrorBasisPolicy`). `fleet_radial` (weight, onset, full, intact):
+    ``target_error`` blended with the fleet's mean radial error while every agent in view is
+    off the ring and the formation intact (:class:`ErrorBasisPolicy`). Both leave every
+    vector zero in the formation."""
     _check_basis(names)
     boost = check_pull_boost(pull_boost)
+    fleet = check_fleet_radial(fleet_radial)
     o = obs
     x = _Errors(o) if errors is None else errors
     need = set(names)
@@ -309,7 +386,7 @@ def error_basis(
         return w - (w * x.u).sum(dim=1, keepdim=True) * x.u
 
     v: dict[str, torch.Tensor] = {
-        "target_error": x.e * x.u,
+        "target_error": x.e * x.u if fleet is None else _fleet_radial(x, fleet),
         "target_direction": x.e * x.u / x.e.abs().clamp_min(SATURATION),
         "velocity": o[:, _OWN["velocity"]],
         "target_velocity": o[:, _OWN["target_velocity"]],
@@ -591,7 +668,18 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     triangle shrinks by up to 1 m on the way and opens again only on the ring. The shipped
     policy has none: (2, 0.6, 0.3) made the switching target faster but the fixed target's
     oscillation worse on other seeds (docs/TRAINING.md, "Deployment probes after the order
-    repair"). Use it with :class:`FormationFeatures`, which reads the same raw observation."""
+    repair"). `fleet_radial` (weight, onset, full, intact), also set at deployment
+    (:meth:`set_fleet_radial`), mends that collapse at its cause. While every agent in view
+    (itself and its live, valid neighbours) is more than onset m off the ring, and no chord
+    in view is more than intact m off its length, the radial vector is blended with the mean
+    of their radial error vectors, reaching `weight` at full m. That mean is what the
+    fleet's errors have in common, a translation of the whole formation: after a jump the
+    drones move together instead of each to its nearest point of the new ring. The blend
+    fades out as the first of them nears the ring, so the settling is the learned one, and
+    out as the formation breaks (to zero at 2·intact), so a fleet still forming from
+    scattered starts flies as trained; every vector stays zero in the formation. The shipped
+    policy has (1, 0.2, 0.6, 0.3) (docs/TRAINING.md, "The fleet radial"). Use it with
+    :class:`FormationFeatures`, which reads the same raw observation."""
 
     def __init__(
         self,
@@ -603,6 +691,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         order_guard: bool = False,
         gains: Mapping[str, float] | None = None,
         pull_boost: Sequence[float] | None = None,
+        fleet_radial: Sequence[float] | None = None,
         **kwargs: Any,
     ):
         self.basis = tuple(basis)
@@ -624,6 +713,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
             raise ValueError(f"basis_init must be finite numbers; got {self.basis_init}")
         self.set_gains(gains)
         self.set_pull_boost(pull_boost)
+        self.set_fleet_radial(fleet_radial)
         super().__init__(*args, **kwargs)
 
     def set_pull_boost(self, boost: Sequence[float] | None) -> None:
@@ -631,6 +721,13 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         onset m by up to gain (`boost` = (gain ≥ 1, onset ≥ 0 m, ramp > 0 m); None for none):
         see :func:`error_basis`."""
         self.pull_boost = check_pull_boost(boost)
+
+    def set_fleet_radial(self, spec: Sequence[float] | None) -> None:
+        """From now on blend the radial vector with the fleet's mean radial error while every
+        agent in view is off the ring and the formation intact (`spec` = (weight 0–1,
+        onset ≥ 0 m, full > onset m, intact > 0 m); None for none): see
+        :class:`ErrorBasisPolicy`."""
+        self.fleet_radial = check_fleet_radial(spec)
 
     def set_gains(self, gains: Mapping[str, float] | None) -> None:
         """Multiply the learned coefficients of the named vectors by these factors from now
@@ -677,6 +774,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         data["order_guard"] = self.order_guard
         data["gains"] = dict(self.gains)
         data["pull_boost"] = None if self.pull_boost is None else list(self.pull_boost)
+        data["fleet_radial"] = None if self.fleet_radial is None else list(self.fleet_radial)
         return data
 
     def _distribution(self, obs: torch.Tensor, latent_pi: torch.Tensor) -> Distribution:
@@ -690,7 +788,8 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         coeff = self.action_net(latent_pi)
         if self._gain is not None:
             coeff = coeff * self._gain.to(coeff)
-        basis = error_basis(obs, self.basis, errors, self.pull_boost)[..., : self.action_dim]
+        basis = error_basis(obs, self.basis, errors, self.pull_boost, self.fleet_radial)
+        basis = basis[..., : self.action_dim]
         mean = torch.einsum("bk,bkd->bd", coeff, basis)
         if self.squash:
             # Into the action box along its own direction: clipping each axis on its own
