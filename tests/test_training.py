@@ -901,6 +901,42 @@ def test_any_pull_boost_is_refused_or_keeps_the_basis_finite_and_zero_at_rest() 
     check()
 
 
+def test_any_fleet_radial_is_refused_or_keeps_the_basis_finite_and_zero_at_rest() -> None:
+    hypothesis = pytest.importorskip("hypothesis")
+    from hypothesis import strategies as st
+
+    from uav_env.learn.features import BASIS, FLEET_RADIAL_LIMITS, error_basis
+
+    d_p = 1.9
+    names = tuple(BASIS)
+    ring = _rows(_ring([0.0, 72.0, 144.0, 216.0, 288.0], d_p), d_p)
+    rng = np.random.default_rng(1)
+    scattered = _rows(rng.normal(0.0, 3.0, (5, 3)), d_p, rng.normal(0.0, 1.0, (5, 3)))
+    plain_rest = error_basis(ring, names).numpy()
+    number = st.one_of(
+        st.floats(allow_nan=True, allow_infinity=True), st.floats(-1.0, 2.0), st.just(0.0)
+    )
+
+    @hypothesis.settings(max_examples=300, derandomize=True, deadline=None, database=None)
+    @hypothesis.given(st.tuples(number, number, number, number))
+    def check(spec: tuple[float, float, float, float]) -> None:
+        try:
+            rest = error_basis(ring, names, fleet_radial=spec).numpy()
+        except ValueError as e:
+            assert "fleet_radial" in str(e)
+            inside = [
+                math.isfinite(v) and lo <= v <= hi
+                for v, (lo, hi) in zip(spec, FLEET_RADIAL_LIMITS.values(), strict=True)
+            ]
+            assert not all(inside) or spec[2] < spec[1] + 1e-3
+            return
+        np.testing.assert_allclose(rest, plain_rest, rtol=0.0, atol=1e-6)
+        out = error_basis(scattered, names, fleet_radial=spec).numpy()
+        assert np.isfinite(out).all()
+
+    check()
+
+
 def test_order_guard_keeps_ring_neighbours_from_passing_each_other() -> None:
     from uav_env.learn.features import order_mean
 

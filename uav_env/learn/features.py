@@ -29,6 +29,7 @@ from uav_env import _core
 __all__ = [
     "BASIS",
     "DEFAULT_BASIS",
+    "FLEET_RADIAL_LIMITS",
     "OWN_DIM",
     "PULL_BOOST_LIMITS",
     "SATURATION",
