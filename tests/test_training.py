@@ -864,74 +864,52 @@ def test_fleet_radial_moves_a_jumped_formation_together_and_leaves_the_ring_alon
         pol.set_fleet_radial((-1.0, 0.2, 0.6, 0.3))
 
 
-def test_any_pull_boost_is_refused_or_keeps_the_basis_finite_and_zero_at_rest() -> None:
+@pytest.mark.parametrize(
+    ("option", "limits", "low", "high", "spread"),
+    [
+        # The boost acts on bunched neighbours, the fleet radial on drones far off the ring.
+        ("pull_boost", "PULL_BOOST_LIMITS", -3.0, 5.0, 0.6),
+        ("fleet_radial", "FLEET_RADIAL_LIMITS", -1.0, 2.0, 3.0),
+    ],
+)
+def test_any_deployment_option_is_refused_or_keeps_the_basis_finite_and_zero_at_rest(
+    option: str, limits: str, low: float, high: float, spread: float
+) -> None:
     hypothesis = pytest.importorskip("hypothesis")
     from hypothesis import strategies as st
 
-    from uav_env.learn.features import BASIS, PULL_BOOST_LIMITS, error_basis
+    from uav_env.learn import features
+    from uav_env.learn.features import BASIS, error_basis
 
+    bounds = getattr(features, limits)
     d_p = 1.9
     names = tuple(BASIS)
     ring = _rows(_ring([0.0, 72.0, 144.0, 216.0, 288.0], d_p), d_p)
     rng = np.random.default_rng(0)
-    bunched = _rows(rng.normal(0.0, 0.6, (5, 3)), d_p, rng.normal(0.0, 1.0, (5, 3)))
+    away = _rows(rng.normal(0.0, spread, (5, 3)), d_p, rng.normal(0.0, 1.0, (5, 3)))
     plain_rest = error_basis(ring, names).numpy()
     number = st.one_of(
-        st.floats(allow_nan=True, allow_infinity=True), st.floats(-3.0, 5.0), st.just(0.0)
+        st.floats(allow_nan=True, allow_infinity=True), st.floats(low, high), st.just(0.0)
     )
 
     @hypothesis.settings(max_examples=300, derandomize=True, deadline=None, database=None)
-    @hypothesis.given(st.tuples(number, number, number))
-    def check(boost: tuple[float, float, float]) -> None:
+    @hypothesis.given(st.tuples(*[number] * len(bounds)))
+    def check(spec: tuple[float, ...]) -> None:
         try:
-            rest = error_basis(ring, names, pull_boost=boost).numpy()
+            rest = error_basis(ring, names, **{option: spec}).numpy()
         except ValueError as e:
-            assert "pull_boost" in str(e)
+            assert option in str(e)
             inside = [
                 math.isfinite(v) and lo <= v <= hi
-                for v, (lo, hi) in zip(boost, PULL_BOOST_LIMITS.values(), strict=True)
+                for v, (lo, hi) in zip(spec, bounds.values(), strict=True)
             ]
-            assert not all(inside)
+            # The fleet radial's ramp must also be at least 1 mm wide.
+            ramp_ok = option != "fleet_radial" or spec[2] >= spec[1] + 1e-3
+            assert not (all(inside) and ramp_ok)
             return
-        # Nothing to boost in the formation (to float32 rounding: the ring's own pair errors).
+        # Nothing to change in the formation (to float32 rounding: the ring's pair errors).
         np.testing.assert_allclose(rest, plain_rest, rtol=0.0, atol=1e-6)
-        out = error_basis(bunched, names, pull_boost=boost).numpy()
-        assert np.isfinite(out).all()
-
-    check()
-
-
-def test_any_fleet_radial_is_refused_or_keeps_the_basis_finite_and_zero_at_rest() -> None:
-    hypothesis = pytest.importorskip("hypothesis")
-    from hypothesis import strategies as st
-
-    from uav_env.learn.features import BASIS, FLEET_RADIAL_LIMITS, error_basis
-
-    d_p = 1.9
-    names = tuple(BASIS)
-    ring = _rows(_ring([0.0, 72.0, 144.0, 216.0, 288.0], d_p), d_p)
-    rng = np.random.default_rng(1)
-    scattered = _rows(rng.normal(0.0, 3.0, (5, 3)), d_p, rng.normal(0.0, 1.0, (5, 3)))
-    plain_rest = error_basis(ring, names).numpy()
-    number = st.one_of(
-        st.floats(allow_nan=True, allow_infinity=True), st.floats(-1.0, 2.0), st.just(0.0)
-    )
-
-    @hypothesis.settings(max_examples=300, derandomize=True, deadline=None, database=None)
-    @hypothesis.given(st.tuples(number, number, number, number))
-    def check(spec: tuple[float, float, float, float]) -> None:
-        try:
-            rest = error_basis(ring, names, fleet_radial=spec).numpy()
-        except ValueError as e:
-            assert "fleet_radial" in str(e)
-            inside = [
-                math.isfinite(v) and lo <= v <= hi
-                for v, (lo, hi) in zip(spec, FLEET_RADIAL_LIMITS.values(), strict=True)
-            ]
-            assert not all(inside) or spec[2] < spec[1] + 1e-3
-            return
-        np.testing.assert_allclose(rest, plain_rest, rtol=0.0, atol=1e-6)
-        out = error_basis(scattered, names, fleet_radial=spec).numpy()
+        out = error_basis(away, names, **{option: spec}).numpy()
         assert np.isfinite(out).all()
 
     check()
