@@ -253,26 +253,47 @@ def _check_basis(names: Sequence[str]) -> None:
 PULL_BOOST_LIMITS = {"gain": (1.0, 100.0), "onset": (0.0, 100.0), "ramp": (1e-3, 100.0)}
 
 
+def _ranged(
+    option: str,
+    spec: Sequence[float],
+    limits: Mapping[str, tuple[float, float]],
+    what: Mapping[str, str],
+    units: Mapping[str, str],
+) -> tuple[float, ...]:
+    """`spec` as floats, one per field of `limits`, each finite within its range; ValueError
+    naming `option` and the field otherwise (`what`: the field's kind, `units`: its unit)."""
+    count = {3: "three", 4: "four"}.get(len(limits), str(len(limits)))
+    fields = ", ".join(f"{n} {units[n]}".rstrip() for n in limits)
+    try:
+        values = tuple(float(v) for v in spec)
+        if len(values) != len(limits):
+            raise ValueError
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{option} must be {count} numbers ({fields}) or None; got {spec!r}"
+        ) from None
+    for (name, (lo, hi)), v in zip(limits.items(), values, strict=True):
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(
+                f"{option}'s {name} must be a finite {what[name]} (from {lo:g} to {hi:g}); "
+                f"got {v!r}"
+            )
+    return values
+
+
 def check_pull_boost(boost: Sequence[float] | None) -> tuple[float, float, float] | None:
     """`boost` as (gain, onset, ramp) floats, or None for none; ValueError unless each is a
     finite number within :data:`PULL_BOOST_LIMITS`: a gain ≥ 1, an onset ≥ 0 m and a ramp
     > 0 m."""
     if boost is None:
         return None
-    try:
-        gain, onset, ramp = (float(v) for v in boost)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"pull_boost must be three numbers (gain, onset m, ramp m) or None; got {boost!r}"
-        ) from None
-    what = {"gain": "factor ≥ 1", "onset": "distance ≥ 0 m", "ramp": "distance > 0 m"}
-    for name, v in (("gain", gain), ("onset", onset), ("ramp", ramp)):
-        lo, hi = PULL_BOOST_LIMITS[name]
-        if not (math.isfinite(v) and lo <= v <= hi):
-            raise ValueError(
-                f"pull_boost's {name} must be a finite {what[name]} (from {lo:g} to {hi:g}); "
-                f"got {v!r}"
-            )
+    gain, onset, ramp = _ranged(
+        "pull_boost",
+        boost,
+        PULL_BOOST_LIMITS,
+        {"gain": "factor ≥ 1", "onset": "distance ≥ 0 m", "ramp": "distance > 0 m"},
+        {"gain": "", "onset": "m", "ramp": "m"},
+    )
     return gain, onset, ramp
 
 
@@ -293,27 +314,18 @@ def check_fleet_radial(
     each is a finite number within :data:`FLEET_RADIAL_LIMITS` and full ≥ onset + 1 mm."""
     if spec is None:
         return None
-    try:
-        weight, onset, full, intact = (float(v) for v in spec)
-    except (TypeError, ValueError):
-        raise ValueError(
-            "fleet_radial must be four numbers (weight, onset m, full m, intact m) or None; "
-            f"got {spec!r}"
-        ) from None
-    what = {
-        "weight": "share from 0 to 1",
-        "onset": "distance ≥ 0 m",
-        "full": "distance > 0 m",
-        "intact": "distance > 0 m",
-    }
-    values = {"weight": weight, "onset": onset, "full": full, "intact": intact}
-    for name, v in values.items():
-        lo, hi = FLEET_RADIAL_LIMITS[name]
-        if not (math.isfinite(v) and lo <= v <= hi):
-            raise ValueError(
-                f"fleet_radial's {name} must be a finite {what[name]} (from {lo:g} to {hi:g}); "
-                f"got {v!r}"
-            )
+    weight, onset, full, intact = _ranged(
+        "fleet_radial",
+        spec,
+        FLEET_RADIAL_LIMITS,
+        {
+            "weight": "share from 0 to 1",
+            "onset": "distance ≥ 0 m",
+            "full": "distance > 0 m",
+            "intact": "distance > 0 m",
+        },
+        {"weight": "", "onset": "m", "full": "m", "intact": "m"},
+    )
     if full < onset + 1e-3:
         raise ValueError(
             f"fleet_radial's full ({full:g} m) must exceed its onset ({onset:g} m) by at least 1 mm"
