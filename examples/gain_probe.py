@@ -8,9 +8,9 @@ A probe, not an option of the package: it changes the error vectors the policy's
 coefficients multiply, while the coefficients themselves (the network) stay as trained.
 
 - ``--gain NAME=F``: the deployment gain of one basis vector (``ErrorBasisPolicy.set_gains``;
-  the shipped ``velocity=1.75`` is kept unless given);
+  the shipped gains, ``target_error=1.25`` and ``velocity=1.7``, are kept unless given);
 - ``--split radial|common A B``: the velocity damping in two parts, with factors A and B on
-  the learned velocity coefficient instead of the shipped 1.75. ``radial``: v_i along u_T
+  the learned velocity coefficient instead of the shipped factor. ``radial``: v_i along u_T
   (towards the target) and across it; ``common``: the mean velocity v̄ of the agent and its
   live neighbours, and v_i − v̄ (the formation's own motion);
 - ``--pull-boost G ONSET RAMP``: the policy's pull boost (``ErrorBasisPolicy.set_pull_boost``:

@@ -82,6 +82,13 @@ GENERAL_ORDER_GUARD = True
 #: side of the new ring. Training runs without it, like the order guard (docs/TRAINING.md,
 #: "The fleet radial").
 GENERAL_FLEET_RADIAL = (1.0, 0.2, 0.6, 0.3)
+#: The saved policy's gains before the calibration (``ErrorBasisPolicy(gains=...)``): the
+#: radial coefficient ×1.25. A stiffer radius brings each drone onto the ring before the
+#: formation closes, so fewer legs start their settled part at the band's edge and the
+#: oscillation after t_c drops on every scenario, at some t_c; the fleet radial's gain on the
+#: switching target pays for it. ×1.5 cost the member failure's t_c its 1.1× margin on the
+#: paper's seed (docs/TRAINING.md, "The radial gain").
+GENERAL_DEPLOY_GAINS = {"target_error": 1.25}
 #: The torch release the shipped weights were trained on (uav_env/data/ppo_general.json).
 SHIPPED_TORCH = "2.15.0"
 #: The vector whose learned coefficient the recipe calibrates after training
@@ -89,9 +96,10 @@ SHIPPED_TORCH = "2.15.0"
 #: damping. Training brings it from 0 to about −1.1, where on the switching target's 3 m
 #: jumps the drones overrun the ring, a quarter of the legs converge on the radius with D_T
 #: at the band's edge, and the oscillation after t_c is 1.4–1.8 mm above PSO's on every seed.
-#: A factor of 1.75–2 removes that and keeps t_c better than PSO's; where exactly differs
-#: between two trainings, so the recipe probes it on 200 held-out runs (docs/TRAINING.md,
-#: "The deployed damping").
+#: A factor of 1.75–2 removes that and keeps t_c better than PSO's (1.7 with the radial gain
+#: of GENERAL_DEPLOY_GAINS on, which the calibration keeps); where exactly differs between two
+#: trainings, so the recipe probes it on 200 held-out runs (docs/TRAINING.md, "The deployed
+#: damping").
 GENERAL_CALIBRATE = "velocity"
 
 #: Default fleet sizes of the mixture: 2 … 8 (n = 10 stays unseen, for evaluation).
@@ -471,6 +479,7 @@ def main(argv: list[str] | None = None) -> int:
         recipe_guard=GENERAL_GUARD,
         recipe_order_guard=GENERAL_ORDER_GUARD,
         recipe_deploy_fleet_radial=GENERAL_FLEET_RADIAL,
+        recipe_deploy_gain=dict(GENERAL_DEPLOY_GAINS),
     )
     args = p.parse_args(argv)
     check_shaping(p, args)

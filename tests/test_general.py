@@ -210,12 +210,15 @@ def test_train_general_mixes_scenarios_and_sizes(tmp_path: Path) -> None:
     # The recipe trains without the order guard and saves the policy with it on.
     assert run["hyperparameters"]["order_guard"] is True
     assert pol.policy.order_guard and pol.policy.guard == 1.0
-    # ... and with the velocity damping its calibration chose on the held-out seed.
+    # ... and with the recipe's radial gain and the velocity damping its calibration chose,
+    # with that gain on, on the held-out seed.
     cal = run["calibration"]
     assert cal["vector"] == "velocity" and (cal["seed"], cal["runs"], cal["block"]) == (12, 4, 2)
     assert [r["factor"] for r in cal["rows"]] == [1.0, 2.0] and cal["factor"] in (1.0, 2.0)
-    assert run["hyperparameters"]["deploy_gains"] == {"velocity": cal["factor"]}
-    assert pol.policy.gains == {"velocity": cal["factor"]}
+    gains = {**mod.GENERAL_DEPLOY_GAINS, "velocity": cal["factor"]}
+    assert mod.GENERAL_DEPLOY_GAINS == {"target_error": 1.25}
+    assert run["hyperparameters"]["deploy_gains"] == gains
+    assert pol.policy.gains == gains
     # ... and with the recipe's fleet radial, which training never sees either.
     assert run["hyperparameters"]["deploy_fleet_radial"] == list(mod.GENERAL_FLEET_RADIAL)
     assert pol.policy.fleet_radial == mod.GENERAL_FLEET_RADIAL
@@ -262,14 +265,13 @@ def test_shipped_policy_is_deployed_with_the_damping_that_beats_pso_on_the_switc
 ):
     from uav_env.eval.experiments import run_metrics
 
-    # Seed 14 (one of the ten held-out seeds the gain was chosen on, where all ten agree):
-    # with the learned damping the policy is faster than PSO but settles less smoothly; with
-    # the deployed ×1.75 it is better on both.
+    # Seed 14 (not the calibration's seed 10): with the learned damping the policy is faster
+    # than PSO but settles less smoothly; with the deployed ×1.7 it is better on both.
     pol = load_shipped_policy()
-    assert pol.policy.gains == {"velocity": 1.75}
+    assert pol.policy.gains == {"target_error": 1.25, "velocity": 1.7}
     pso = run_metrics(simulate("pso", "switching_target", 20, 14))
     deployed = run_metrics(simulate(pol, "switching_target", 20, 14))
-    pol.policy.set_gains(None)
+    pol.policy.set_gains({"target_error": 1.25})
     learned = run_metrics(simulate(pol, "switching_target", 20, 14))
     for m in (pso, deployed, learned):
         assert m.converged.all() and m.collisions.sum() == 0
@@ -277,6 +279,27 @@ def test_shipped_policy_is_deployed_with_the_damping_that_beats_pso_on_the_switc
     assert deployed.oscillation.mean() < pso.oscillation.mean()
     assert learned.t_c.mean() < deployed.t_c.mean()
     assert learned.oscillation.mean() > pso.oscillation.mean() + 1e-3
+
+
+def test_shipped_policy_settles_the_fixed_target_smoother_than_pso_with_its_radial_gain() -> None:
+    from uav_env.eval.experiments import run_metrics
+
+    # Seeds 9 and 15, where the fixed target's oscillation after t_c was above PSO's without
+    # the radial gain: ×1.25 brings each drone onto the ring before the triangle closes, so
+    # fewer runs start their settled part at the band's edge.
+    pol = load_shipped_policy()
+    assert pol.policy.gains == {"target_error": 1.25, "velocity": 1.7}
+    for seed in (9, 15):
+        pso = run_metrics(simulate("pso", "fixed_target", 20, seed))
+        pol.policy.set_gains({"target_error": 1.25, "velocity": 1.7})
+        stiff = run_metrics(simulate(pol, "fixed_target", 20, seed))
+        pol.policy.set_gains({"velocity": 1.7})
+        learned = run_metrics(simulate(pol, "fixed_target", 20, seed))
+        for m in (pso, stiff, learned):
+            assert m.converged.all() and m.collisions.sum() == 0
+        assert stiff.oscillation.mean() < pso.oscillation.mean() < learned.oscillation.mean()
+        # What it costs: t_c within 2 % of PSO's.
+        assert stiff.t_c.mean() < 1.02 * pso.t_c.mean()
 
 
 def test_shipped_policy_flies_a_jumped_triangle_over_as_one() -> None:
@@ -306,12 +329,12 @@ def test_calibration_finds_the_shipped_damping_and_leaves_the_policy_as_it_was()
     from uav_env.eval.evaluate import calibrate_gain
 
     pol = load_shipped_policy()
-    # Seed 14 (not the calibration's seed 10): 20 runs, one block.
-    cal = calibrate_gain(pol, "velocity", (1.0, 1.75), seed=14, runs=20)
-    assert cal.factor == 1.75
+    # Seed 14 (not the calibration's seed 10): 20 runs, one block; the radial gain is kept.
+    cal = calibrate_gain(pol, "velocity", (1.0, 1.7), seed=14, runs=20)
+    assert cal.factor == 1.7
     assert [r["blocks_both_better"] for r in cal.rows] == [0, 1]
     assert cal.rows[0]["delta_osc"][0] > 0.0 > cal.rows[1]["delta_osc"][0]
-    assert pol.policy.gains == {"velocity": 1.75}
+    assert pol.policy.gains == {"target_error": 1.25, "velocity": 1.7}
     with pytest.raises(ConfigError, match="not a vector"):
         calibrate_gain(pol, "thrust")
     with pytest.raises(ConfigError, match="finite numbers"):

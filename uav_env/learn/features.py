@@ -673,8 +673,9 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     name; 1 for any not named) multiply the learned coefficients before they combine the
     vectors: a calibration of a trained policy, set at deployment (:meth:`set_gains`;
     ``train_ppo.deploy_guards``) and saved with it, which keeps the action zero in the
-    formation at rest. The general policy is trained without and deployed with 1.75 on
-    ``velocity`` (docs/TRAINING.md, "The deployed damping"). `pull_boost` (gain, onset,
+    formation at rest. The general policy is trained without and deployed with 1.25 on
+    ``target_error`` and 1.7 on ``velocity`` (docs/TRAINING.md, "The deployed damping" and
+    "The radial gain"). `pull_boost` (gain, onset,
     ramp; :func:`error_basis`), also set at deployment (:meth:`set_pull_boost`), multiplies
     the chord pull of a neighbour much closer than desired: when the switching target jumps
     3 m, the drones head for the near side of the new ring, and with the learned pull the
