@@ -85,9 +85,9 @@ GENERAL_FLEET_RADIAL = (1.0, 0.2, 0.6, 0.3)
 #: The saved policy's gains before the calibration (``ErrorBasisPolicy(gains=...)``): the
 #: radial coefficient ×1.25. A stiffer radius brings each drone onto the ring before the
 #: formation closes, so fewer legs start their settled part at the band's edge and the
-#: oscillation after t_c drops on every scenario, at some t_c; the fleet radial's gain on the
-#: switching target pays for it. ×1.5 cost the member failure's t_c its 1.1× margin on the
-#: paper's seed (docs/TRAINING.md, "The radial gain").
+#: oscillation after t_c drops on every scenario, at some t_c, paid for out of the switching
+#: target's lead over PSO that the fleet radial bought. ×1.5 cost the member failure's t_c
+#: its 1.1× margin on the paper's seed (docs/TRAINING.md, "The radial gain").
 GENERAL_DEPLOY_GAINS = {"target_error": 1.25}
 #: The torch release the shipped weights were trained on (uav_env/data/ppo_general.json).
 SHIPPED_TORCH = "2.15.0"

@@ -675,11 +675,11 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     ``train_ppo.deploy_guards``) and saved with it, which keeps the action zero in the
     formation at rest. The general policy is trained without and deployed with 1.25 on
     ``target_error`` and 1.7 on ``velocity`` (docs/TRAINING.md, "The deployed damping" and
-    "The radial gain"). `pull_boost` (gain, onset,
-    ramp; :func:`error_basis`), also set at deployment (:meth:`set_pull_boost`), multiplies
-    the chord pull of a neighbour much closer than desired: when the switching target jumps
-    3 m, the drones head for the near side of the new ring, and with the learned pull the
-    triangle shrinks by up to 1 m on the way and opens again only on the ring. The shipped
+    "The radial gain"). `pull_boost` (gain, onset, ramp; :func:`error_basis`), also set at
+    deployment (:meth:`set_pull_boost`), multiplies the chord pull of a neighbour much closer
+    than desired: when the switching target jumps 3 m, the drones head for the near side of
+    the new ring, and with the learned pull the triangle shrinks by up to 1 m on the way and
+    opens again only on the ring. The shipped
     policy has none: (2, 0.6, 0.3) made the switching target faster but the fixed target's
     oscillation worse on other seeds (docs/TRAINING.md, "Deployment probes after the order
     repair"). `fleet_radial` (weight, onset, full, intact), also set at deployment
