@@ -679,11 +679,11 @@ class ErrorBasisPolicy(ActorCriticPolicy):
     deployment (:meth:`set_pull_boost`), multiplies the chord pull of a neighbour much closer
     than desired: when the switching target jumps 3 m, the drones head for the near side of
     the new ring, and with the learned pull the triangle shrinks by up to 1 m on the way and
-    opens again only on the ring. The shipped
-    policy has none: (2, 0.6, 0.3) made the switching target faster but the fixed target's
-    oscillation worse on other seeds (docs/TRAINING.md, "Deployment probes after the order
-    repair"). `fleet_radial` (weight, onset, full, intact), also set at deployment
-    (:meth:`set_fleet_radial`), mends that collapse at its cause. While every agent in view
+    opens again only on the ring. The shipped policy has none: (2, 0.6, 0.3) made the
+    switching target faster but the fixed target's oscillation worse on other seeds
+    (docs/TRAINING.md, "Deployment probes after the order repair"). `fleet_radial` (weight,
+    onset, full, intact), also set at deployment (:meth:`set_fleet_radial`), mends that
+    collapse at its cause. While every agent in view
     (itself and its live, valid neighbours) is more than onset m off the ring, and no chord
     in view is more than intact m off its length, the radial vector is blended with the mean
     of their radial error vectors, reaching `weight` at full m. That mean is what the
