@@ -186,11 +186,12 @@ def test_render_of_a_drone_far_away_is_quick() -> None:
 def test_a_long_step_and_expert_call_stop_on_ctrl_c() -> None:
     out = run("""
         import os, signal, threading
-        # ~2.5·10⁸ drone-substeps per step (3.7 s here): the 0.3 s timer fires mid-step even
-        # on a day the machine runs several times faster (with 6·10⁷, 0.9 s here, one CI run
-        # saw the step finish uninterrupted).
-        b = FleetBatch(16384, seed=0, num_threads=1, sim_dt=1e-5, ctrl_dt=1e-5, plan_dt=0.05)
-        a = np.zeros((16384, 3, 2), np.float32)
+        # Python raises KeyboardInterrupt only if SIGINT was at its default when it started; a
+        # background job of a non-interactive shell (`cmd &` in a script) inherits it ignored.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        # ~6·10⁷ drone-substeps per step: over a second even at 50 M drone-substeps/s.
+        b = FleetBatch(4096, seed=0, num_threads=1, sim_dt=1e-5, ctrl_dt=1e-5, plan_dt=0.05)
+        a = np.zeros((4096, 3, 2), np.float32)
 
         def interrupted(fn):
             threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
