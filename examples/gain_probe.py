@@ -22,7 +22,10 @@ coefficients multiply, while the coefficients themselves (the network) stay as t
   ring and every chord within INTACT m of its length; W = 0: none). Unless given, the shipped
   one is kept;
 - ``--radial-near G R``: the radial term multiplied by up to G on the ring, falling to 1 at
-  R m from it.
+  R m from it;
+- ``--survivor-gain NAME=F``: one basis vector multiplied by F (on top of the deployment
+  gains) only for an agent that sees a failed member in one of its slots, the case
+  ``ring_angle_failure`` acts in, so the other scenarios fly as shipped.
 
 Prints the table of ``uav_env.eval.evaluate.evaluate_seeds`` (seeds where the policy's mean
 t_c is below PSO's and its oscillation no worse, paired differences with bootstrap intervals)
@@ -86,6 +89,13 @@ def probed(args: argparse.Namespace) -> Iterator[None]:
             g_max, r = args.radial_near
             g = 1.0 + (g_max - 1.0) * (1.0 - x.e.abs() / r).clamp(0.0, 1.0)
             out[:, names.index("target_error")] *= g
+        if args.survivor_gain and x.k:
+            valid, alive = features._SLOT["valid"], features._SLOT["alive"]
+            failed = (x.s[..., valid] * (1.0 - x.s[..., alive])).sum(dim=(1, 2)) > 0
+            for name, f in args.survivor_gain:
+                if name in names:
+                    i = names.index(name)
+                    out[:, i] = torch.where(failed[:, None], f * out[:, i], out[:, i])
         return out
 
     features.error_basis = basis
@@ -140,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pull-boost", nargs=3, type=float, metavar=("G", "ONSET", "RAMP"))
     ap.add_argument("--fleet-radial", nargs=4, type=float, metavar=("W", "ONSET", "FULL", "INTACT"))
     ap.add_argument("--radial-near", nargs=2, type=float, metavar=("G", "R"))
+    ap.add_argument("--survivor-gain", type=_gain, action="append", default=[], metavar="NAME=F")
     ap.add_argument(
         "--legs", action="store_true", help="also how the legs converged (the first 3 seeds)"
     )
@@ -162,6 +173,12 @@ def main(argv: list[str] | None = None) -> int:
         and args.radial_near[1] > 0.0
     ):
         ap.error(f"--radial-near needs a finite G ≥ 0 and R > 0, got {args.radial_near}")
+    for name, f in args.survivor_gain:
+        if name not in features.BASIS or not (math.isfinite(f) and f >= 0.0):
+            ap.error(
+                f"--survivor-gain needs a basis vector of {list(features.BASIS)} and a finite "
+                f"factor ≥ 0, got {name}={f}"
+            )
 
     from uav_env.learn.policies import load_shipped_policy
 
@@ -182,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"gains {gains}; pull boost {pol.policy.pull_boost}; "
         f"fleet radial {pol.policy.fleet_radial}; split {args.split}; "
-        f"radial near {args.radial_near}\n"
+        f"radial near {args.radial_near}; survivor gains {dict(args.survivor_gain)}\n"
     )
     with probed(args):
         ev = evaluate_seeds({"pso": "pso", "ppo": pol}, args.scenarios, args.seeds, args.runs)

@@ -4,6 +4,7 @@ and the general training script."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -548,6 +549,45 @@ def test_oscillation_legs_splits_every_converged_leg(capsys: pytest.CaptureFixtu
         mod.main(["--runs", "0"])
 
 
+def test_seed_bars_judge_each_bar_and_fly_a_seed(capsys: pytest.CaptureFixture[str]) -> None:
+    mod = _script("seed_bars")
+    S = mod.Summary
+    keys = [(s, 3) for s in mod.SCENARIOS] + [("fixed_target", 6), ("fixed_target", 10)]
+    pso = {k: S(20, 0.0, 6.0, 0.006) for k in keys}
+    pso["member_failure", 3] = S(5, 0.0, 5.0, 0.003)
+    # Every bar met: faster on three scenarios, 1.09× and no better on two; oscillation
+    # worse only with the failure.
+    good = {k: S(20, 0.0, 5.5, 0.005) for k in keys}
+    good["fixed_target", 3] = S(20, 0.0, 6.5, 0.006)
+    good["member_failure", 3] = S(20, 0.0, 5.45, 0.004)
+    assert mod.bars(good, pso) == dict.fromkeys(mod.BARS, True)
+
+    def only_misses(change: dict, bar: str) -> None:
+        got = mod.bars({**good, **change}, pso)
+        assert got == {b: b != bar for b in mod.BARS}, (change, got)
+
+    only_misses({("disturbance", 3): S(18, 0.0, 5.5, 0.005)}, "conv")
+    only_misses({("member_failure", 3): S(4, 0.0, 5.45, 0.004)}, "conv")
+    only_misses({("moving_target", 3): S(20, 2.0, 5.5, 0.005)}, "conv")
+    only_misses({("member_failure", 3): S(20, 0.0, 5.6, 0.004)}, "tc1.1")  # 1.12×
+    only_misses({("switching_target", 3): S(20, 0.0, 6.0, 0.005)}, "tc3")  # a tie is no win
+    only_misses({("disturbance", 3): S(20, 0.0, 5.5, 0.0061)}, "osc4")
+    only_misses({("fixed_target", 10): S(19, 0.0, 5.5, 0.005)}, "n6/10")
+    only_misses({("fixed_target", 6): S(20, 1.0, 5.5, 0.005)}, "n6/10")
+    # A PSO that never converges loses the t_c comparisons to a policy that does.
+    never = {**pso, ("fixed_target", 3): S(0, 0.0, math.nan, math.nan)}
+    assert mod.bars(good, never)["tc3"] and mod.bars(good, never)["tc1.1"]
+
+    assert mod.main(["--seeds", "0", "--runs", "2"]) == 0
+    out = capsys.readouterr().out
+    seed_line = next(x for x in out.splitlines() if x.startswith("seed 0: "))
+    assert "t_c / PSO's: fixe " in seed_line and "memb " in seed_line
+    assert "every bar on " in out and "/1 seeds; per bar: conv " in out
+    for bad in (["--runs", "0"], ["--seeds", "3,3"], ["--survivor-gain", "pull=-2"]):
+        with pytest.raises(SystemExit):
+            mod.main(bad)
+
+
 def test_gain_probe_flies_the_probed_policy_and_refuses_bad_flags(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
@@ -573,12 +613,34 @@ def test_gain_probe_flies_the_probed_policy_and_refuses_bad_flags(
     v = torch.randn(5, 3)
     for kind in ("radial", "common"):
         torch.testing.assert_close(mod.split_velocity(x, v, kind, 1.5, 1.5), 1.5 * v)
+    # A survivor gain scales its vector only in the rows that see a failed member.
+    slot = {k: (s.start, s.stop) for k, s in mod.features._SLOT.items()}
+    own = int(mod.features.OWN_DIM)
+    rows_[:, own + slot["valid"][0]] = 1.0  # slot 0 of every row holds a valid neighbour
+    rows_[:, own + mod.features.SLOT_DIM + slot["valid"][0]] = 0.0  # and slot 1 none
+    rows_[:, own + slot["alive"][0]] = torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0])
+    args = mod.argparse.Namespace(
+        split=None, radial_near=None, survivor_gain=[("target_error", 3.0)]
+    )
+    names = list(mod.features.DEFAULT_BASIS)
+    plain = mod.features.error_basis(rows_, names)
+    with mod.probed(args):
+        probed = mod.features.error_basis(rows_, names)
+    i = names.index("target_error")
+    factor = torch.tensor([1.0, 3.0, 1.0, 3.0, 1.0])[:, None]
+    assert plain[:, i].abs().amin() > 0  # the check below could fail
+    torch.testing.assert_close(probed[:, i], factor * plain[:, i])
+    rest = [k for k in range(len(names)) if k != i]
+    torch.testing.assert_close(probed[:, rest], plain[:, rest])
     for bad in (
         ["--split", "sideways", "1", "1"],
         ["--split", "radial", "x", "1"],
         ["--pull-boost", "0.5", "0.6", "0.3"],
         ["--fleet-radial", "2", "0.2", "0.6", "0.3"],
         ["--fleet-radial", "1", "0.6", "0.2", "0.3"],
+        ["--survivor-gain", "sideways=2"],
+        ["--survivor-gain", "pull=-1"],
+        ["--survivor-gain", "pull=nan"],
         ["--runs", "0"],
     ):
         with pytest.raises(SystemExit):
