@@ -134,11 +134,25 @@ def judge_seed(policy: Policy, seed: int, runs: int) -> tuple[dict[str, bool], s
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=gain_probe._seeds, default=list(range(10)))
-    ap.add_argument("--runs", type=int, default=20)
-    ap.add_argument("--gain", type=gain_probe._gain, action="append", default=[], metavar="NAME=F")
     ap.add_argument(
-        "--survivor-gain", type=gain_probe._gain, action="append", default=[], metavar="NAME=F"
+        "--seeds", type=gain_probe._seeds, default=list(range(10)), help="'0-29', '0,3,5' or '7'"
+    )
+    ap.add_argument("--runs", type=int, default=20, help="runs per seed and configuration")
+    ap.add_argument(
+        "--gain",
+        type=gain_probe._gain,
+        action="append",
+        default=[],
+        metavar="NAME=F",
+        help="a deployment gain of one basis vector (the shipped ones are kept unless given)",
+    )
+    ap.add_argument(
+        "--survivor-gain",
+        type=gain_probe._gain,
+        action="append",
+        default=[],
+        metavar="NAME=F",
+        help="one basis vector times F only for agents that see a failed member",
     )
     args = ap.parse_args(argv)
     if args.runs < 1:
