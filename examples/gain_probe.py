@@ -121,6 +121,17 @@ def _gain(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"expected NAME=FACTOR, got {text!r}") from None
 
 
+def check_survivor_gains(ap: argparse.ArgumentParser, gains: Sequence[tuple[str, float]]) -> None:
+    """Refuse (a usage error) a ``--survivor-gain`` that names no basis vector or whose factor
+    is not finite and ≥ 0."""
+    for name, f in gains:
+        if name not in features.BASIS or not (math.isfinite(f) and f >= 0.0):
+            ap.error(
+                f"--survivor-gain needs a basis vector of {list(features.BASIS)} and a finite "
+                f"factor ≥ 0, got {name}={f}"
+            )
+
+
 def legs(policy: Any, scenario: str, seeds: Sequence[int], runs: int) -> str:
     """How each planner's converged legs entered the band (see the module docstring)."""
     lines = []
@@ -173,12 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         and args.radial_near[1] > 0.0
     ):
         ap.error(f"--radial-near needs a finite G ≥ 0 and R > 0, got {args.radial_near}")
-    for name, f in args.survivor_gain:
-        if name not in features.BASIS or not (math.isfinite(f) and f >= 0.0):
-            ap.error(
-                f"--survivor-gain needs a basis vector of {list(features.BASIS)} and a finite "
-                f"factor ≥ 0, got {name}={f}"
-            )
+    check_survivor_gains(ap, args.survivor_gain)
 
     from uav_env.learn.policies import load_shipped_policy
 

@@ -159,15 +159,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--runs must be at least 1, got {args.runs}")
     if not args.seeds or min(args.seeds) < 0 or len(set(args.seeds)) != len(args.seeds):
         ap.error(f"--seeds must be distinct non-negative integers, got {args.seeds}")
-    from uav_env.learn import features
+    gain_probe.check_survivor_gains(ap, args.survivor_gain)
     from uav_env.learn.policies import load_shipped_policy
 
-    for name, f in args.survivor_gain:
-        if name not in features.BASIS or not (math.isfinite(f) and f >= 0.0):
-            ap.error(
-                f"--survivor-gain needs a basis vector of {list(features.BASIS)} and a finite "
-                f"factor ≥ 0, got {name}={f}"
-            )
     pol = load_shipped_policy()
     gains = {**pol.policy.gains, **dict(args.gain)}
     try:
