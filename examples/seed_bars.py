@@ -17,7 +17,7 @@ the five scenarios at n = 3 and of `fixed_target` at n = 6 and 10, and a seed me
   PSO, with no collision.
 
 Means are over each planner's own converged runs, as `uav-env paper` reports them; a
-scenario where PSO converges in none counts as a t_c win for a policy that converges.
+scenario where PSO converges in none counts as a win for a policy that converges.
 ``--gain`` and ``--survivor-gain`` change the policy as ``gain_probe.py``'s flags of those
 names do. Prints one line per seed and the counts.
 """
@@ -80,6 +80,13 @@ def _below(p: Summary, r: Summary) -> bool:
     return not math.isnan(p.t_c) and p.t_c < r.t_c
 
 
+def _steadier(p: Summary, r: Summary) -> bool:
+    """The policy's mean oscillation no worse than the reference's."""
+    if math.isnan(r.oscillation):
+        return p.converged > 0
+    return not math.isnan(p.oscillation) and p.oscillation <= r.oscillation
+
+
 def bars(
     policy: Mapping[tuple[str, int], Summary], pso: Mapping[tuple[str, int], Summary]
 ) -> dict[str, bool]:
@@ -91,17 +98,12 @@ def bars(
         and policy[failure].converged >= pso[failure].converged
         and all(policy[k].collisions == 0 for k in n3)
     )
-    osc = [
-        not math.isnan(policy[k].oscillation)
-        and (math.isnan(pso[k].oscillation) or policy[k].oscillation <= pso[k].oscillation)
-        for k in n3
-    ]
     big = [("fixed_target", n) for n in (6, 10)]
     return {
         "conv": conv,
         "tc1.1": all(_within(policy[k], pso[k], 1.1) for k in n3),
         "tc3": sum(_below(policy[k], pso[k]) for k in n3) >= 3,
-        "osc4": sum(osc) >= 4,
+        "osc4": sum(_steadier(policy[k], pso[k]) for k in n3) >= 4,
         "n6/10": all(
             policy[k].converged >= pso[k].converged and policy[k].collisions == 0 for k in big
         ),
@@ -119,11 +121,7 @@ def judge_seed(policy: Policy, seed: int, runs: int) -> tuple[dict[str, bool], s
     b = bars(got["ppo"], got["pso"])
     p, r = got["ppo"], got["pso"]
     ratio = " ".join(f"{s[:4]} {p[s, 3].t_c / r[s, 3].t_c:.2f}" for s in SCENARIOS)
-    worse = [
-        s[:4]
-        for s in SCENARIOS
-        if not (math.isnan(r[s, 3].oscillation) or p[s, 3].oscillation <= r[s, 3].oscillation)
-    ]
+    worse = [s[:4] for s in SCENARIOS if not _steadier(p[s, 3], r[s, 3])]
     missed = [name for name in BARS if not b[name]]
     line = (
         f"seed {seed}: {'every bar' if not missed else 'misses ' + ', '.join(missed)}; "
