@@ -90,12 +90,10 @@ def probed(args: argparse.Namespace) -> Iterator[None]:
             g = 1.0 + (g_max - 1.0) * (1.0 - x.e.abs() / r).clamp(0.0, 1.0)
             out[:, names.index("target_error")] *= g
         if args.survivor_gain and x.k:
-            valid, alive = features._SLOT["valid"], features._SLOT["alive"]
-            failed = (x.s[..., valid] * (1.0 - x.s[..., alive])).sum(dim=(1, 2)) > 0
             for name, f in args.survivor_gain:
                 if name in names:
                     i = names.index(name)
-                    out[:, i] = torch.where(failed[:, None], f * out[:, i], out[:, i])
+                    out[:, i] = torch.where(x.sees_failed, f * out[:, i], out[:, i])
         return out
 
     features.error_basis = basis

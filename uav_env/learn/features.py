@@ -94,6 +94,13 @@ class _Errors:
             self.ej = self.dj - self.s[..., _SLOT["desired"]]
 
     @cached_property
+    def sees_failed(self) -> torch.Tensor:
+        """(B, 1) bool: whether a slot of the row holds a failed member (valid, not alive),
+        the case ``ring_angle_failure`` acts in. Needs K > 0."""
+        failed = self.s[..., _SLOT["valid"]] * (1.0 - self.s[..., _SLOT["alive"]])
+        return failed.sum(dim=1) > 0
+
+    @cached_property
     def ring_members(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(live (B, K), ring (B, K), swarm (B,)): the live neighbours; among them the ring
         neighbours, the live ones of least desired distance; and whether the row's ring has
@@ -426,8 +433,7 @@ def error_basis(
         if "ring_angle_single" in need:
             v["ring_angle_single"] = v["ring_angle"] * (x.mask.sum(dim=1) == 1)
         if "ring_angle_failure" in need:
-            failed = x.s[..., _SLOT["valid"]] * (1.0 - x.s[..., _SLOT["alive"]])
-            v["ring_angle_failure"] = v["ring_angle"] * (failed.sum(dim=1) > 0)
+            v["ring_angle_failure"] = v["ring_angle"] * x.sees_failed
     else:
         # No slots: every neighbour term is zero.
         v.update(dict.fromkeys(set(BASIS) - set(v), torch.zeros_like(x.r)))
