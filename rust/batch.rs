@@ -308,8 +308,11 @@ impl Fleet {
 pub const STATE_FORMAT: &str = "uav_env.state";
 /// Bumped whenever [`FleetState`], [`Results`] or [`Config`] change shape, except for a field
 /// added with a serde default that reproduces how older snapshots ran (`sim.precision`: absent
-/// means the f64 kernel), which older snapshots still load with.
-pub const STATE_VERSION: u32 = 2;
+/// means the f64 kernel), which older snapshots still load with; and when the framing changes
+/// (3: the checksum after the snapshot).
+pub const STATE_VERSION: u32 = 3;
+/// Version 2 is version 3 without the checksum: it still restores, its values checked.
+pub const OLDEST_STATE_VERSION: u32 = 2;
 
 #[derive(Serialize, Deserialize)]
 struct Header {
@@ -328,10 +331,14 @@ struct Snapshot {
     fleets: Vec<(FleetState, Results)>,
 }
 
+/// The snapshot, then the CRC-32 of its bytes as a second CBOR item (since version 3), so a
+/// flipped or truncated byte is refused even where it would still decode to a valid state.
 fn encode(s: &Snapshot) -> Result<Vec<u8>> {
+    let fail = |e: &dyn std::fmt::Display| Error::State(format!("cannot encode the state: {e}"));
     let mut out = Vec::new();
-    ciborium::into_writer(s, &mut out)
-        .map_err(|e| Error::State(format!("cannot encode the state: {e}")))?;
+    ciborium::into_writer(s, &mut out).map_err(|e| fail(&e))?;
+    let crc = crc32fast::hash(&out);
+    ciborium::into_writer(&crc, &mut out).map_err(|e| fail(&e))?;
     Ok(out)
 }
 
@@ -345,13 +352,28 @@ fn decode(bytes: &[u8]) -> Result<Snapshot> {
     if h.format != STATE_FORMAT {
         return Err(bad(&format!("format {:?}", h.format)));
     }
-    if h.version != STATE_VERSION {
+    if !(OLDEST_STATE_VERSION..=STATE_VERSION).contains(&h.version) {
         return Err(Error::State(format!(
-            "state version {} cannot be restored by this uav_env (state version {STATE_VERSION})",
+            "state version {} cannot be restored by this uav_env (it reads versions \
+             {OLDEST_STATE_VERSION} to {STATE_VERSION})",
             h.version
         )));
     }
-    ciborium::from_reader(bytes).map_err(|e| bad(&e))
+    let mut rest = bytes;
+    let s: Snapshot = ciborium::from_reader(&mut rest).map_err(|e| bad(&e))?;
+    if h.version >= 3 {
+        let body = &bytes[..bytes.len() - rest.len()];
+        let crc: u32 = ciborium::from_reader(&mut rest)
+            .map_err(|_| bad(&"its checksum is missing (truncated bytes?)"))?;
+        if crc != crc32fast::hash(body) || !rest.is_empty() {
+            return Err(Error::State(
+                "the state is corrupted: its checksum does not match its bytes (expected \
+                 bytes from get_state or get_fleet_state, unedited)"
+                    .into(),
+            ));
+        }
+    }
+    Ok(s)
 }
 
 /// The first section where two configurations differ, for the error message.
@@ -1005,6 +1027,23 @@ impl Batch {
                     "the state is corrupted: its arrays do not match the configuration".into(),
                 ));
             }
+            let t = &self.shared.timing;
+            let bad = st
+                .implausible(self.shared.cfg.sim.plan_dt, t.max_steps)
+                .or_else(|| {
+                    // Metrics and the final infos hold NaN for what is undefined (t_c before
+                    // convergence); everything else a step writes is finite.
+                    let f32s = r.obs.iter().chain(&r.final_obs).chain(&r.reward);
+                    (!(f32s.into_iter().all(|x| x.is_finite())
+                        && r.cost.iter().all(|x| x.is_finite())))
+                    .then(|| "the last results: a non-finite observation, reward or cost".into())
+                });
+            if let Some(what) = bad {
+                return Err(Error::State(format!(
+                    "the state is corrupted: {what} (expected bytes from get_state or \
+                     get_fleet_state, unedited)"
+                )));
+            }
         }
         Ok(s)
     }
@@ -1197,6 +1236,108 @@ mod tests {
             .to_string()
             .contains("one fleet"));
         assert!(b.get_fleet_state(2).is_err());
+    }
+
+    /// Fleet 0's snapshot of `b` with `edit` applied, encoded with a valid checksum.
+    fn edited(b: &Batch, edit: impl Fn(&mut FleetState, &mut Results)) -> Vec<u8> {
+        let mut s = decode(&b.get_state().unwrap()).unwrap();
+        let (st, r) = &mut s.fleets[0];
+        edit(st, r);
+        encode(&s).unwrap()
+    }
+
+    #[test]
+    fn corrupted_or_implausible_states_are_refused_and_change_nothing() {
+        let (mut b, mut out) = batch("disturbance", 3, 2, 1);
+        let mut rng = rng::stream(3, 0, 0, Stream::Scenario);
+        for _ in 0..5 {
+            let a = actions(&b, &mut rng);
+            b.step(&a, &mut out.view()).unwrap();
+        }
+        let before = b.get_state().unwrap();
+        let mut cases: Vec<(Vec<u8>, &str)> = vec![
+            (
+                edited(&b, |st, _| st.drones.rigid[1].p.x = f64::NAN),
+                "drone 1: a non-finite position",
+            ),
+            (
+                edited(&b, |st, _| st.drones.rigid[0].q.w *= 1.01),
+                "drone 0: its attitude is not a unit quaternion",
+            ),
+            (
+                edited(&b, |st, _| st.drones.scales[2][0] = 0.0),
+                "drone 2: a randomisation factor",
+            ),
+            (
+                edited(&b, |st, _| st.world.gusts[0].remaining = f64::INFINITY),
+                "drone 0: a gust",
+            ),
+            (
+                edited(&b, |st, _| st.world.wind.y = f64::NEG_INFINITY),
+                "world: a non-finite",
+            ),
+            (edited(&b, |st, _| st.clock.time += 0.05), "clock: time"),
+            (
+                edited(&b, |st, _| {
+                    st.clock.step_count = b.shared.timing.max_steps + 1
+                }),
+                "clock: time",
+            ),
+            (
+                edited(&b, |_, r| r.obs[4] = f32::NAN),
+                "a non-finite observation",
+            ),
+        ];
+        // Any byte changed, dropped or added breaks the checksum (or the CBOR around it).
+        for k in [0, 7, before.len() / 3, before.len() / 2, before.len() - 6] {
+            let mut x = before.clone();
+            x[k] ^= 0x10;
+            cases.push((x, ""));
+        }
+        cases.push((before[..before.len() - 1].to_vec(), ""));
+        cases.push((
+            [before.as_slice(), &[0]].concat(),
+            "checksum does not match",
+        ));
+        for (bytes, msg) in cases {
+            let e = b
+                .set_state(&bytes, &mut out.view())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(msg), "{e:?} should mention {msg:?}");
+            assert_eq!(b.get_state().unwrap(), before);
+        }
+        let one = edited(&b, |st, _| st.drones.motors[0].x = f64::NAN);
+        let one = {
+            let mut s = decode(&one).unwrap();
+            s.fleets.truncate(1);
+            encode(&s).unwrap()
+        };
+        let e = b.set_fleet_state(1, &one, &mut out.view()).unwrap_err();
+        assert!(e.to_string().contains("motor thrust"), "{e}");
+        assert_eq!(b.get_state().unwrap(), before);
+    }
+
+    #[test]
+    fn version_2_states_without_a_checksum_still_restore() {
+        let (mut b, mut out) = batch("member_failure", 3, 2, 1);
+        let mut rng = rng::stream(5, 0, 0, Stream::Scenario);
+        let steps: Vec<Vec<f32>> = (0..40).map(|_| actions(&b, &mut rng)).collect();
+        for a in &steps[..20] {
+            b.step(a, &mut out.view()).unwrap();
+        }
+        let mut s = decode(&b.get_state().unwrap()).unwrap();
+        s.version = 2;
+        let mut v2 = Vec::new();
+        ciborium::into_writer(&s, &mut v2).unwrap();
+        let (mut c, mut out_c) = batch("member_failure", 3, 2, 1);
+        c.set_state(&v2, &mut out_c.view()).unwrap();
+        for a in &steps[20..] {
+            b.step(a, &mut out.view()).unwrap();
+            c.step(a, &mut out_c.view()).unwrap();
+        }
+        assert_eq!(b.fleets[0].state, c.fleets[0].state);
+        assert_eq!(out.obs, out_c.obs);
     }
 
     #[test]

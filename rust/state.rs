@@ -193,4 +193,69 @@ impl FleetState {
     pub fn n(&self) -> usize {
         self.drones.rigid.len()
     }
+
+    /// The first value of this state that no simulation produces, named for the error
+    /// message: a non-finite number anywhere, an attitude off the unit sphere, a
+    /// randomisation factor ≤ 0, a gust with negative time left, or a clock that is not
+    /// `step_count · plan_dt` within the episode. `None` for every state a step can leave
+    /// (the integrator quarantines a drone whose state overflowed, so even a crashed drone's
+    /// values are finite). A restore checks this so that edited or corrupted bytes are refused
+    /// before they reach an observation.
+    pub fn implausible(&self, plan_dt: f64, max_steps: usize) -> Option<String> {
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        let c = &self.clock;
+        #[allow(clippy::cast_precision_loss)]
+        let t = c.step_count as f64 * plan_dt;
+        if c.step_count > max_steps || c.time.to_bits() != t.to_bits() {
+            return Some(format!(
+                "clock: time {} s at step {} (expected step · plan_dt within {max_steps} steps)",
+                c.time, c.step_count
+            ));
+        }
+        let d = &self.drones;
+        for (i, r) in d.rigid.iter().enumerate() {
+            let q = [r.q.w, r.q.i, r.q.j, r.q.k];
+            let unit = (q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() <= 1e-6;
+            if !finite(r.p.as_slice()) || !finite(r.v.as_slice()) || !finite(r.w.as_slice()) {
+                return Some(format!(
+                    "drone {i}: a non-finite position, velocity or body rate"
+                ));
+            }
+            if !finite(&q) || !unit {
+                return Some(format!("drone {i}: its attitude is not a unit quaternion"));
+            }
+            if !finite(d.motors[i].as_slice()) {
+                return Some(format!("drone {i}: a non-finite motor thrust"));
+            }
+            if !d.scales[i].iter().all(|x| x.is_finite() && *x > 0.0) {
+                return Some(format!("drone {i}: a randomisation factor that is not > 0"));
+            }
+            let cmd = &self.cmd;
+            let (thrust, rates) = cmd.rate_cmd[i];
+            if !finite(cmd.reference[i].as_slice())
+                || !finite(cmd.last_h[i].as_slice())
+                || !cmd.action_norm[i].is_finite()
+                || !thrust.is_finite()
+                || !finite(rates.as_slice())
+            {
+                return Some(format!("drone {i}: a non-finite command"));
+            }
+            let g = &self.world.gusts[i];
+            if !(finite(g.accel.as_slice()) && g.remaining.is_finite() && g.remaining >= 0.0) {
+                return Some(format!("drone {i}: a gust that is not finite"));
+            }
+        }
+        let w = &self.world;
+        if !finite(w.target.position.as_slice())
+            || !finite(w.target.velocity.as_slice())
+            || !finite(w.wind.as_slice())
+        {
+            return Some("world: a non-finite target or wind".into());
+        }
+        let heard = self.heard.iter().flat_map(|b| b.p.iter().chain(&b.v));
+        if !heard.into_iter().all(|v| finite(v.as_slice())) {
+            return Some("the broadcasts held for latency: a non-finite position".into());
+        }
+        None
+    }
 }

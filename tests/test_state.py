@@ -140,6 +140,30 @@ def test_broken_states_are_rejected() -> None:
     assert b.get_state() == s
 
 
+def test_any_corrupted_byte_is_refused_and_the_batch_continues_unchanged() -> None:
+    # Every byte of a snapshot is covered: a changed value that still decodes (a NaN
+    # position, a flipped mantissa bit) must not reach an observation.
+    rng = np.random.default_rng(4)
+    b = FleetBatch(2, scenario="disturbance", seed=3, num_threads=1)
+    twin = FleetBatch(2, scenario="disturbance", seed=3, num_threads=1)
+    warm = _actions(rng, b, 25)
+    for a in warm:
+        b.step(a)
+        twin.step(a)
+    restores = [
+        (b.get_state(), b.set_state),
+        (b.get_fleet_state(1), lambda x: b.set_fleet_state(0, x)),
+    ]
+    for state, restore in restores:
+        for k in rng.choice(len(state), size=30, replace=False):
+            bad = bytearray(state)
+            bad[k] ^= 1 << int(rng.integers(8))
+            with pytest.raises(StateError):
+                restore(bytes(bad))
+    rest = _actions(rng, b, 30)
+    assert _digest(b, rest) == _digest(twin, rest)
+
+
 def _continues(make, step, copier, steps: int = 60, warm: int = 30) -> None:
     """`copier(env)` mid-episode, then the same actions on both: the same results."""
     env = make()

@@ -323,15 +323,17 @@ class FleetBatch:
 
     def get_state(self) -> bytes:
         """Every fleet's state (drones, commands, scenario, clock, random streams) and last
-        results, as versioned self-describing bytes (CBOR). :meth:`set_state` on a batch with
-        the same configuration and number of fleets continues bit-identically, for any thread
-        count."""
+        results, as versioned self-describing bytes (CBOR, followed by its CRC-32).
+        :meth:`set_state` on a batch with the same configuration and number of fleets
+        continues bit-identically, for any thread count."""
         return self._core.get_state()
 
     def set_state(self, state: bytes) -> None:
         """Restore every fleet from :meth:`get_state` bytes; the output buffers show the
         restored step. Raises :class:`StateError` for bytes of another configuration, number
-        of fleets or version, or corrupted bytes; the batch is then unchanged."""
+        of fleets or version, or corrupted bytes (a checksum that does not match, or a value
+        no step produces: non-finite, an attitude off the unit sphere, a clock out of step);
+        the batch is then unchanged."""
         self._core.set_state(_as_bytes(state))
 
     def get_fleet_state(self, i: int) -> bytes:
