@@ -116,6 +116,16 @@ def test_page_in_chromium(browser: Browser, page: Path, fixed_target: Replay) ->
     assert changed.sum() > 500  # the 3-D view itself changed, not only the labels
     assert len(at10) == 3 and at10 != at0
 
+    # The HUD reads the replay's own metrics at the frame shown (the file holds more metric
+    # columns than the page plots, so a wrong stride shows other frames' or columns' values).
+    t = 12.34
+    browser.evaluate(f"uavViewer.seek({t})")
+    k = int(np.searchsorted(fixed_target.time.astype(np.float32), t, "right")) - 1
+    m = fixed_target.metrics[k].astype(np.float32)
+    hud_text = browser.evaluate("document.getElementById('hud').textContent")
+    assert f"D_T {m[0]:.3f}  D_I {m[1]:.3f}  d_min {m[2]:.3f} m" in hud_text, (k, hud_text)
+    browser.evaluate("uavViewer.seek(10)")
+
     # The drones are drawn where they are: hiding them changes the pixels at each projected
     # position, and those pixels are not the background.
     browser.evaluate("uavViewer.setDronesVisible(false)")

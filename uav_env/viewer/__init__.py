@@ -81,6 +81,18 @@ def _desired_d_i(pairs: np.ndarray, status: np.ndarray) -> np.ndarray:
         return (both * pairs[iu]).sum(1) / both.sum(1)
 
 
+# The metric columns the page plots, in the order of METRICS in viewer.js.
+_PLOTTED = ("d_t", "d_i", "d_min")
+
+
+def _plotted(r: Replay) -> np.ndarray:
+    """The plotted columns of `r.metrics`, (F, 3), picked by name: the file's metrics have
+    more columns (collisions, E_F), and a fixed stride in the page once read them wrongly."""
+    from uav_env.replay import METRIC_NAMES
+
+    return r.metrics[:, [METRIC_NAMES.index(m) for m in _PLOTTED]]
+
+
 def _payload(r: Replay, label: str) -> dict[str, Any]:
     cfg = r.config
     arm, body = _AIRFRAMES.get(str(cfg["sim"]["airframe"]), (0.18, 0.2))
@@ -100,7 +112,7 @@ def _payload(r: Replay, label: str) -> dict[str, Any]:
         "attitudes": _b64(r.attitudes, "float32"),
         "targets": _b64(r.targets, "float32"),
         "status": _b64(r.status, "uint8"),
-        "metrics": _b64(r.metrics, "float32"),
+        "metrics": _b64(_plotted(r), "float32"),
         "desired_d_i": _b64(_desired_d_i(pairs, r.status), "float32"),
     }
 

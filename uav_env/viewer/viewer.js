@@ -30,6 +30,8 @@ const STATUS_COLOURS = [null, 0xff7f0e, 0x969696, 0xd62728];
 // One colour per replay in the metric plots.
 const REPLAY_COLOURS = ['#1f77b4', '#d62728', '#2ca02c', '#ff7f0e', '#9467bd', '#8c564b',
   '#e377c2', '#17becf'];
+// The columns of a replay's `metrics` as the page gets them (viewer/__init__.py picks them by
+// name, whatever else the file holds).
 const METRICS = [
   { key: 0, name: 'D_T', title: 'D_T: mean distance to target (m)' },
   { key: 1, name: 'D_I', title: 'D_I: mean inter-agent distance (m)' },
@@ -366,7 +368,7 @@ async function main() {
       let lo = Infinity, hi = -Infinity;
       const see = (x) => { if (Number.isFinite(x)) { lo = Math.min(lo, x); hi = Math.max(hi, x); } };
       for (const r of replays) {
-        for (let k = 0; k < r.frames; k++) see(r.metrics[4 * k + p.key]);
+        for (let k = 0; k < r.frames; k++) see(r.metrics[METRICS.length * k + p.key]);
         if (p.key === 0) see(r.target_distance);
         if (p.key === 1) for (let k = 0; k < r.frames; k++) see(r.desiredDI[k]);
         if (p.key === 2) see(r.collision_distance);
@@ -411,7 +413,7 @@ async function main() {
         c.beginPath();
         let pen = false;
         for (let k = 0; k < r.frames; k++) {
-          const v = r.metrics[4 * k + p.key];
+          const v = r.metrics[METRICS.length * k + p.key];
           if (!Number.isFinite(v)) { pen = false; continue; }
           if (pen) c.lineTo(X(r.time[k]), Y(v));
           else c.moveTo(X(r.time[k]), Y(v));
@@ -469,7 +471,7 @@ async function main() {
     views.forEach((v, i) => {
       const r = v.r;
       const [k] = frameAt(r, t);
-      const m = r.metrics.subarray(4 * k, 4 * k + 4);
+      const m = r.metrics.subarray(METRICS.length * k, METRICS.length * (k + 1));
       let text = `${r.label}  ·  D_T ${fmt(m[0])}  D_I ${fmt(m[1])}  d_min ${fmt(m[2])} m`;
       const gone = [];
       for (let j = 0; j < r.n; j++) {
