@@ -172,7 +172,7 @@ pub const LIMITS: &[Limit] = &[
         "geometry.neighbour_slots",
         0.0,
         64.0,
-        "observation width (64 slots of 8 values)",
+        "observation width (64 slots of 9 values)",
     ),
     // start
     pos("start.half_width", 0.0, ARENA, WHY_LEN),
