@@ -15,6 +15,7 @@ import pytest
 import uav_env
 from uav_env import (
     ConfigError,
+    FleetBatch,
     InputTypeError,
     NonFiniteError,
     ShapeError,
@@ -88,6 +89,24 @@ def test_pettingzoo_bad_actions(case: str, actions: Any, err: type, match: str) 
     assert e.agents == twin.agents
 
 
+def test_float64_actions_beyond_float32_are_clipped_not_called_non_finite() -> None:
+    # 1e300 is finite: like 1e30 it is clipped to the action box; only NaN and inf are refused.
+    b, ref = FleetBatch(1, seed=0), FleetBatch(1, seed=0)
+    huge = np.full((1, 3, 2), 1e300)
+    huge[0, 1] = -1e300
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no cast-overflow warning either
+        obs, *_ = b.step(huge)
+    ref_obs, *_ = ref.step(np.clip(huge, -1, 1).astype(np.float32))
+    np.testing.assert_array_equal(obs, ref_obs)
+    e = parallel_env(seed=0)
+    e.reset(seed=0)
+    e.step({a: np.full(2, 1e300) for a in e.agents})
+    huge[0, 0, 0] = np.inf
+    with pytest.raises(NonFiniteError, match="non-finite"):
+        b.step(huge)
+
+
 def test_pettingzoo_step_when_done_or_before_reset() -> None:
     e = parallel_env("fixed_target", 2, seed=0, episode_time=0.2)
     with pytest.raises(StateError, match="call reset"):
@@ -126,6 +145,8 @@ BAD_CONFIGS: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"no_such_field": 1}, ConfigError, "unexpected keyword argument 'no_such_field'"),
     ({"gains": {"zeta": "x"}}, ConfigError, "expected f64"),
     ({"gains": {"zetta": 1.0}}, ConfigError, "expected one of"),
+    ({"sim_dt": 10**400}, ConfigError, "sim_dt = an integer of 401 digits is out of range"),
+    ({"pso": {"particles": 2**70}}, ConfigError, r"pso.particles = 1180591620717411303424 is out"),
 ]
 
 

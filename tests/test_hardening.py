@@ -271,6 +271,18 @@ def test_returned_arrays_cannot_break_the_batch() -> None:
     np.testing.assert_array_equal(kept, before)
 
 
+def test_every_output_buffer_is_handed_out_read_only() -> None:
+    # Each is the batch's own buffer: a writable one would let a caller's write show up in
+    # every later reader (the env facades included) until the next step.
+    b = FleetBatch(1, seed=0)
+    b.step(np.zeros((1, 3, 2), np.float32))
+    names = [row[0] for row in uav_env._core.OUTPUTS if hasattr(b, row[0])]
+    assert "dead_band" in names and len(names) >= 14
+    for name in names:
+        v = getattr(b, name)
+        assert isinstance(v, np.ndarray) and not v.flags.writeable, name
+
+
 # --- silent wrong results ---------------------------------------------------------------
 
 

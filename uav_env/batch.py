@@ -81,6 +81,14 @@ def _plain(value: Any, path: str) -> Any:
         return [_plain(v, f"{path}[{i}]") for i, v in enumerate(value)]
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"invalid config: {path} = {value} must be a finite number")
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 2**64:
+        # Beyond what the core's parser takes as an integer: it would report a JSON error
+        # or a float without naming the field.
+        shown = value if abs(value) < 10**30 else f"an integer of {len(str(abs(value)))} digits"
+        raise ConfigError(
+            f"invalid config: {path} = {shown} is out of range (expected a magnitude below 2**64; "
+            "every field's range is in docs/LIMITS.md)"
+        )
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
     raise InputTypeError(
@@ -131,7 +139,16 @@ def as_float32(x: ArrayLike, what: str) -> NDArray[np.float32]:
         raise ShapeError(f"{what} must be a rectangular numeric array: {e}") from e
     if a.dtype.kind not in "fiub":
         raise InputTypeError(f"{what} must be numeric, got dtype {a.dtype}")
-    return np.ascontiguousarray(a, dtype=np.float32)
+    if a.dtype.kind != "f" or a.dtype.itemsize <= 4:
+        return np.ascontiguousarray(a, dtype=np.float32)
+    # A finite float64 beyond float32's range saturates at ±max (actions are clipped to the
+    # box anyway) rather than turning into an inf that would be refused as non-finite.
+    with np.errstate(over="ignore"):
+        out = np.ascontiguousarray(a, dtype=np.float32)
+    big = np.isinf(out) & np.isfinite(a)
+    if big.any():
+        np.copyto(out, np.copysign(np.finfo(np.float32).max, a), where=big, casting="unsafe")
+    return out
 
 
 def check_seed(seed: Any) -> int | None:
@@ -529,7 +546,7 @@ class FleetBatch:
         box: PSO (and APF/MPC with their ``dead_band``) hold its position. With
         ``pso.settle`` > 0 (the default for n > 3) the PSO holds once it has also settled
         there (no step gains ``settle``·Λ_min)."""
-        return self._core.dead_band
+        return _readonly(self._core.dead_band)
 
     @property
     def alive(self) -> NDArray[np.bool_]:

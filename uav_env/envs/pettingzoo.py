@@ -29,6 +29,7 @@ from uav_env.batch import (
     METRIC_NAMES,
     FleetBatch,
     PicklesMidEpisode,
+    as_float32,
     check_config_keywords,
     check_seed,
     resolved_config,
@@ -64,7 +65,7 @@ def check_agent_action(value: Any, agent: str, action_dim: int) -> NDArray[np.fl
         )
     if a.shape != (action_dim,):
         raise ShapeError(f"action for {agent!r} has shape {a.shape}, expected ({action_dim},)")
-    a = a.astype(np.float32)
+    a = as_float32(a, f"action for {agent!r}")
     if not np.isfinite(a).all():
         raise NonFiniteError(f"action for {agent!r} holds NaN or inf: {a}; expected finite values")
     return a
@@ -251,10 +252,10 @@ class UavParallelEnv(
             or not np.isfinite(arr).all()
         ):
             # Slow path: find the first bad action and say what is wrong with it.
-            arr = np.stack(
+            return np.stack(
                 [check_agent_action(r, a, self._a_dim) for a, r in zip(live, rows, strict=True)]
             )
-        return arr
+        return as_float32(arr, "actions")
 
     def _infos(self, agents: list[AgentID]) -> dict[AgentID, dict[str, Any]]:
         b = self._batch
