@@ -200,6 +200,41 @@ def test_other_format_version(saved: Path, tmp_path: Path) -> None:
     assert issubclass(uav_env.ReplayError, (uav_env.UavEnvError, ValueError))
 
 
+@pytest.mark.parametrize(
+    ("field", "value", "expected"),
+    [
+        ("steps", "abc", "an int >= 0"),
+        ("steps", None, "an int >= 0"),
+        ("seed", "x", r"an int in \[0, 2\*\*64\)"),
+        ("seed", -1, r"an int in \[0, 2\*\*64\)"),
+        ("config", "x", "the resolved configuration"),
+        ("config", {"sim": {}}, "the resolved configuration"),
+        ("overrides", [1, 2], "a dict of configuration overrides"),
+        ("fleet", "x", "an int >= 0"),
+        ("fleet", 7, "not one of its 1 fleets"),
+        ("n_agents", 3.0, "an int >= 1"),
+        ("initial_state", "blob", '"seed" or "snapshot"'),
+    ],
+)
+def test_edited_metadata_is_refused_naming_the_field(
+    saved: Path, tmp_path: Path, field: str, value: object, expected: str
+) -> None:
+    # The digest covers the arrays only: an edited field must still be a ReplayError at
+    # load, naming it, not a raw error wherever the field is first used.
+    path = _rewrite(saved, tmp_path / "m.npz", lambda m: m.update({field: value}))
+    with pytest.raises(uav_env.ReplayError, match=expected) as e:
+        Replay.load(path)
+    if field != "fleet" or value == "x":
+        assert repr(field) in str(e.value)
+
+
+@pytest.mark.parametrize("version", [True, 1.0, "1"])
+def test_a_format_version_must_be_the_int(saved: Path, tmp_path: Path, version: object) -> None:
+    path = _rewrite(saved, tmp_path / "v.npz", lambda m: m.update(format_version=version))
+    with pytest.raises(uav_env.ReplayVersionError):
+        Replay.load(path)
+
+
 def test_not_a_replay(saved: Path, tmp_path: Path) -> None:
     with pytest.raises(uav_env.ReplayError, match="no replay file"):
         Replay.load(tmp_path / "missing.npz")

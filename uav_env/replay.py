@@ -387,7 +387,7 @@ class Replay:
                         f"format = {FORMAT!r}"
                     )
                 version = meta.get("format_version")
-                if version != FORMAT_VERSION:
+                if type(version) is not int or version != FORMAT_VERSION:
                     raise ReplayVersionError(
                         f"{path} is a replay of format version {version!r} (written by uav_env "
                         f"{meta.get('uav_env_version', '?')}); uav_env {_core.__version__} reads "
@@ -412,6 +412,7 @@ class Replay:
         missing = [k for k in _META_KEYS if k not in meta]
         if missing:
             raise ReplayError(f"{path}: the metadata lacks {', '.join(missing)}")
+        _check_meta(meta, str(path))
         if meta["digest"] != _digest(arrays):
             raise ReplayError(
                 f"{path} is corrupted: its arrays do not match the digest recorded when it "
@@ -635,6 +636,47 @@ class Replay:
         return (
             f"Replay(scenario={self.scenario!r}, n_agents={self.n_agents}, "
             f"policy={self.policy!r}, steps={self.steps}, seed={self.seed})"
+        )
+
+
+def _is_int(x: Any, lo: int, hi: int | None = None) -> bool:
+    return type(x) is int and x >= lo and (hi is None or x <= hi)
+
+
+# What each metadata field must be (the digest covers the arrays only, so an edited field is
+# caught here rather than as a raw error wherever it is first used).
+_META_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "uav_env_version": ("a version string", lambda x: isinstance(x, str)),
+    "scenario": ("a scenario name", lambda x: isinstance(x, str)),
+    "n_agents": ("an int >= 1", lambda x: _is_int(x, 1)),
+    "action_dim": ("an int >= 1", lambda x: _is_int(x, 1)),
+    "seed": ("an int in [0, 2**64)", lambda x: _is_int(x, 0, 2**64 - 1)),
+    "overrides": ("a dict of configuration overrides", lambda x: isinstance(x, dict)),
+    "config": (
+        "the resolved configuration (a dict of sections)",
+        lambda x: isinstance(x, dict) and all(isinstance(x.get(k), dict) for k in _SECTIONS),
+    ),
+    "fleet": ("an int >= 0", lambda x: _is_int(x, 0)),
+    "num_fleets": ("an int >= 1", lambda x: _is_int(x, 1)),
+    "policy": ("a str", lambda x: isinstance(x, str)),
+    "steps": ("an int >= 0", lambda x: _is_int(x, 0)),
+    "initial_state": ('"seed" or "snapshot"', lambda x: x in ("seed", "snapshot")),
+    "digest": ("a SHA-256 hex digest", lambda x: isinstance(x, str)),
+}
+# The configuration sections a replay's readers use (re-simulation, the viewer).
+_SECTIONS = ("sim", "geometry")
+
+
+def _check_meta(meta: Mapping[str, Any], where: str) -> None:
+    for key, (expected, ok) in _META_TYPES.items():
+        if not ok(meta[key]):
+            raise ReplayError(
+                f"{where}: the metadata's {key!r} is {meta[key]!r:.80}, expected {expected}"
+            )
+    if meta["fleet"] >= meta["num_fleets"]:
+        raise ReplayError(
+            f"{where}: the metadata's fleet {meta['fleet']} is not one of its "
+            f"{meta['num_fleets']} fleets"
         )
 
 
