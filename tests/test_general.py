@@ -386,9 +386,11 @@ def test_paper_flies_the_shipped_policy_at_any_n(
     text = (tmp_path / "p" / "report.md").read_text()
     assert "5 agents" in text and "| ppo |" in text
     capsys.readouterr()
-    assert main(["paper", "--planners", "pso", "ppo", "--policy", "nope", "--out", out, *args]) == 0
-    assert "no shipped policy 'nope'" in capsys.readouterr().err
-    assert "| ppo |" not in (tmp_path / "p" / "report.md").read_text()
+    # An unknown policy asked for by name is an error (naming the valid ones), not a skip.
+    assert main(["paper", "--planners", "pso", "ppo", "--policy", "nope", "--out", out, *args]) == 2
+    err = capsys.readouterr().err
+    assert "--policy: no shipped policy 'nope'" in err and "'general'" in err
+    assert "| ppo |" in (tmp_path / "p" / "report.md").read_text()  # the first run's, untouched
 
 
 def _train_tiny(out: Path, seed: int) -> dict[str, np.ndarray]:

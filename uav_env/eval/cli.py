@@ -9,6 +9,7 @@ uav-env eval  [--model LABEL=PATH] [--shipped]   saved SB3 models vs the experts
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -18,9 +19,27 @@ import numpy as np
 
 import uav_env
 from uav_env.batch import EXPERTS, SCENARIOS, FleetBatch
+from uav_env.errors import ConfigError
+from uav_env.eval._checks import (
+    check_out_dir,
+    check_out_file,
+    finite_non_negative_float,
+    non_negative_int,
+    positive_int,
+)
 
 
 def _demo(args: argparse.Namespace) -> int:
+    # The output paths are checked before the flight: writing them is the last thing it does.
+    if args.gif is not None:
+        check_out_file(args.gif, "--gif", (".gif", ".mp4"))
+        if args.gif.suffix.lower() == ".mp4" and shutil.which("ffmpeg") is None:
+            raise ConfigError(
+                f"--gif {str(args.gif)!r}: writing .mp4 needs ffmpeg on PATH; install it or "
+                "give a .gif path"
+            )
+    if args.replay is not None:
+        check_out_file(args.replay, "--replay")
     b = FleetBatch(1, args.scenario, args.n_agents, args.seed, num_threads=1, autoreset="disabled")
     print(
         f"uav_env {uav_env.__version__}: {args.n_agents} drones, scenario {args.scenario!r}, "
@@ -82,8 +101,23 @@ def _paper(args: argparse.Namespace) -> int:
         summarise,
     )
 
-    out = Path(args.out)
-    planners = list(args.planners)
+    # --planners and --policy asked for explicitly must fly; by default (neither given) ppo
+    # flies when it can, and is skipped with a note when it cannot (e.g. no stable-baselines3).
+    explicit_ppo = args.policy is not None or (args.planners is not None and "ppo" in args.planners)
+    planners = list(args.planners if args.planners is not None else [*EXPERTS, "ppo"])
+    if args.policy is not None:
+        from uav_env.learn.policies import shipped_policy_path
+
+        if "ppo" not in planners:
+            raise ConfigError(
+                f"--policy {args.policy!r} picks the policy ppo flies, but --planners "
+                f"{' '.join(planners)} has no ppo; add ppo to --planners"
+            )
+        try:
+            shipped_policy_path(args.policy)
+        except ConfigError as e:
+            raise ConfigError(f"--policy: {e}") from None
+    out = check_out_dir(args.out, "--out")
     # The shipped PPO policy (uav_env/data: every scenario, any n) flies as a fourth planner.
     policies: dict = {}
     if "ppo" in planners:
@@ -96,9 +130,14 @@ def _paper(args: argparse.Namespace) -> int:
             # Raises if the policy cannot read this fleet size's observation.
             policies["ppo"].adapt(FleetBatch(1, n_agents=args.n_agents, num_threads=1).obs)
         except (ImportError, uav_env.UavEnvError) as e:
+            if explicit_ppo:
+                flag = "--policy" if args.policy is not None else "--planners ppo"
+                raise ConfigError(f"{flag}: cannot fly the shipped PPO policy: {e}") from None
             print(f"uav-env paper: skipping the shipped PPO policy: {e}", file=sys.stderr)
             planners.remove("ppo")
             policies.pop("ppo", None)
+    if not planners:
+        raise ConfigError("--planners: no planner left to fly; expected at least one")
     jobs = [(s, p) for s in args.scenarios for p in planners]
     probe = {s: FleetBatch(1, s, args.n_agents, 0, num_threads=1).max_steps for s in args.scenarios}
     total = sum(probe[s] for s, _ in jobs)
@@ -111,6 +150,7 @@ def _paper(args: argparse.Namespace) -> int:
         "switching target); min d_min over all runs; collisions in colliding pair-steps; "
         "tracking = mean |D_T − d_p| over the second half.",
     ]
+    check_out_dir(out, "--out", create=True)  # every run writes its report.md there
     t0 = time.perf_counter()
     traces: dict[str, list] = {s: [] for s in args.scenarios}
     with tqdm(total=total, unit="step", desc="paper", disable=args.quiet) as bar:
@@ -154,17 +194,23 @@ def _view(args: argparse.Namespace) -> int:
     from uav_env import viewer
     from uav_env.replay import Replay
 
+    if args.out is not None:
+        check_out_file(args.out, "--out")
+    if args.screenshot is not None:
+        check_out_file(args.screenshot, "--screenshot")
+        try:
+            w, h = (int(x) for x in args.size.lower().split("x"))
+        except ValueError:
+            w = h = 0
+        if w < 1 or h < 1:
+            raise ConfigError(
+                f"--size {args.size!r}: expected WxH of positive integers, e.g. 1000x800"
+            )
     replays = [Replay.load(f) for f in args.files]
     out = args.out or args.files[0].with_suffix(".html")
     page = viewer.write_html(replays, out, title=args.title)
     print(f"wrote {page} ({page.stat().st_size / 1e6:.2f} MB)")
     if args.screenshot is not None:
-        try:
-            w, h = (int(x) for x in args.size.lower().split("x"))
-        except ValueError:
-            raise uav_env.ConfigError(
-                f"--size {args.size!r}: expected WxH, e.g. 1000x800"
-            ) from None
         print(f"wrote {viewer.screenshot(page, args.screenshot, args.at, w, h)}")
     return 0
 
@@ -174,9 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="fly one fleet with an expert and print its metrics")
     d.add_argument("--scenario", choices=SCENARIOS, default="fixed_target")
-    d.add_argument("--n-agents", type=int, default=3)
+    d.add_argument("--n-agents", type=positive_int, default=3)
     d.add_argument("--expert", choices=EXPERTS, default="pso")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=non_negative_int, default=0)
     d.add_argument(
         "--gif", type=Path, default=None, help="also record the flight (.gif, or .mp4 with ffmpeg)"
     )
@@ -185,17 +231,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.set_defaults(func=_demo)
     r = sub.add_parser("paper", help="run the paper's experiments: tables and figures")
-    r.add_argument("--runs", type=int, default=20)
+    r.add_argument("--runs", type=positive_int, default=20)
     r.add_argument("--out", default="paper_results")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--n-agents", type=int, default=3)
+    r.add_argument("--seed", type=non_negative_int, default=0)
+    r.add_argument("--n-agents", type=positive_int, default=3)
     r.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
     r.add_argument(
         "--planners",
         nargs="+",
         choices=[*EXPERTS, "ppo"],
-        default=[*EXPERTS, "ppo"],
-        help="ppo: the pretrained policy shipped in uav_env/data (needs stable-baselines3)",
+        default=None,
+        help="default: every expert and ppo. ppo: the pretrained policy shipped in "
+        "uav_env/data (needs stable-baselines3; skipped without it unless asked for)",
     )
     r.add_argument(
         "--policy",
@@ -216,7 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("-o", "--out", type=Path, default=None, help="page (default: FILE.html)")
     v.add_argument("--title", default=None)
     v.add_argument("--screenshot", type=Path, default=None, help="also save a PNG (Chromium)")
-    v.add_argument("--at", type=float, default=0.0, help="time of the screenshot, s")
+    v.add_argument(
+        "--at", type=finite_non_negative_float, default=0.0, help="time of the screenshot, s"
+    )
     v.add_argument("--size", default="1000x800", help="screenshot size WxH, px")
     v.set_defaults(func=_view)
     from uav_env.eval.evaluate import add_arguments, run_cli

@@ -712,6 +712,7 @@ def available_experts(names: Sequence[str], scenario: str = "fixed_target") -> l
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``uav-env eval``."""
     from uav_env.batch import EXPERTS
+    from uav_env.eval._checks import non_negative_int, positive_int
 
     p.add_argument(
         "--model",
@@ -725,14 +726,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="include the pretrained PPO policy shipped in uav_env/data (the general one)",
     )
-    p.add_argument("--experts", nargs="*", choices=EXPERTS, default=list(EXPERTS))
+    p.add_argument(
+        "--experts",
+        nargs="*",
+        choices=EXPERTS,
+        default=list(EXPERTS),
+        help="default: all; none (an empty list) to evaluate only --shipped and --model",
+    )
     p.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
-    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--runs", type=positive_int, default=20)
     seed = p.add_mutually_exclusive_group()
-    seed.add_argument("--seed", type=int, default=0)
+    seed.add_argument("--seed", type=non_negative_int, default=0)
     seed.add_argument(
         "--seeds",
-        type=int,
+        type=non_negative_int,
         nargs="+",
         default=None,
         metavar="S",
@@ -744,10 +751,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="pso",
         help="the planner --seeds compares the others with (a label: pso, ppo, a --model's)",
     )
-    p.add_argument("--n-agents", type=int, default=3)
+    p.add_argument("--n-agents", type=positive_int, default=3)
     p.add_argument(
         "--grid",
-        type=int,
+        type=positive_int,
         nargs="*",
         default=None,
         metavar="N",
@@ -756,7 +763,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", default="eval_results")
     p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--torch-threads", type=int, default=1)
+    p.add_argument("--torch-threads", type=positive_int, default=1)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -800,12 +807,26 @@ def run_cli(args: argparse.Namespace) -> int:
     """``uav-env eval``: evaluate, print the report, write it with the figures."""
     from tqdm import tqdm
 
-    from uav_env.batch import FleetBatch
+    from uav_env.batch import EXPERTS, FleetBatch
     from uav_env.errors import ConfigError
+    from uav_env.eval._checks import check_out_dir
 
     if args.seeds is not None and args.grid is not None:
         raise ConfigError("--seeds and --grid cannot be combined: give one of them")
-    pols = policies_from_args(args)
+    if not (args.experts or args.shipped or args.model):
+        raise ConfigError(
+            "nothing to evaluate: --experts is empty and there is no --shipped or --model; "
+            f"expected at least one planner (experts: {' '.join(EXPERTS)})"
+        )
+    check_out_dir(args.out, "--out")  # made by the evaluation when it writes its report
+    try:
+        pols = policies_from_args(args)
+    except ImportError as e:  # --shipped or --model without the sb3 extra
+        raise ConfigError(f"{'--shipped' if args.shipped else '--model'}: {e}") from None
+    if not pols:
+        raise ConfigError(
+            f"nothing to evaluate: none of --experts {' '.join(args.experts)} runs in this build"
+        )
     if args.seeds is not None:
         steps = sum(
             FleetBatch(1, s, args.n_agents, 0, num_threads=1).max_steps for s in args.scenarios

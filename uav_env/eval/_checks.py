@@ -1,0 +1,114 @@
+"""Checks of the command line's values, made before a command simulates anything.
+
+The numeric ones are argparse ``type=`` functions (a bad value is a usage error, exit 2); the
+output-path ones raise :class:`~uav_env.ConfigError` naming the flag, which ``uav-env`` reports
+as ``uav-env: error: ...`` with exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from uav_env.errors import ConfigError
+
+__all__ = [
+    "check_out_dir",
+    "check_out_file",
+    "finite_non_negative_float",
+    "non_negative_int",
+    "positive_int",
+]
+
+
+def positive_int(text: str) -> int:
+    """An integer ≥ 1 (argparse ``type=``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive integer (≥ 1)")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """An integer ≥ 0 (argparse ``type=``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a non-negative integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a non-negative integer (≥ 0)")
+    return value
+
+
+def finite_non_negative_float(text: str) -> float:
+    """A finite number ≥ 0 (argparse ``type=``)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number ≥ 0") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number ≥ 0")
+    return value
+
+
+def _writable_dir(d: Path, flag: str, value: str | Path) -> None:
+    if not d.is_dir():
+        raise ConfigError(f"{flag} {str(value)!r}: {d} is not a directory")
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag} {str(value)!r}: the directory {d} is not writable")
+
+
+def check_out_file(path: str | Path, flag: str, suffixes: Sequence[str] | None = None) -> Path:
+    """`path` can be written as a file: its directory exists and is writable, it is not a
+    directory itself, and (with `suffixes`) it ends in one of them. Creates nothing."""
+    p = Path(path)
+    if suffixes is not None and p.suffix.lower() not in suffixes:
+        raise ConfigError(
+            f"{flag} {str(path)!r}: expected a path ending in {' or '.join(suffixes)}"
+        )
+    if p.is_dir():
+        raise ConfigError(f"{flag} {str(path)!r} is a directory; expected a file path")
+    parent = p.parent
+    if not parent.exists():
+        raise ConfigError(
+            f"{flag} {str(path)!r}: the directory {parent} does not exist; create it first"
+        )
+    _writable_dir(parent, flag, path)
+    return p
+
+
+def check_out_dir(path: str | Path, flag: str, *, create: bool = False) -> Path:
+    """`path` is a writable directory or one can be made there (its nearest existing ancestor
+    is a writable directory). With `create`, makes it (and its parents)."""
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise ConfigError(
+                f"{flag} {str(path)!r} is not a directory; expected a directory to write into"
+            )
+        _writable_dir(p, flag, path)
+    else:
+        ancestor = Path(os.path.abspath(p)).parent
+        while not ancestor.exists() and ancestor != ancestor.parent:
+            ancestor = ancestor.parent
+        if not ancestor.is_dir():
+            raise ConfigError(
+                f"{flag} {str(path)!r}: cannot make a directory there, {ancestor} is not a "
+                "directory"
+            )
+        if not os.access(ancestor, os.W_OK | os.X_OK):
+            raise ConfigError(
+                f"{flag} {str(path)!r}: cannot make a directory there, {ancestor} is not writable"
+            )
+    if create:
+        try:
+            p.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ConfigError(f"{flag} {str(path)!r}: cannot make the directory: {e}") from None
+    return p
