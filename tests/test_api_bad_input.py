@@ -332,6 +332,23 @@ def test_sb3_bad_input() -> None:
         vec_env(2, render_mode="video")
 
 
+def test_expert_bad_names_and_observation_dicts() -> None:
+    with pytest.raises(InputTypeError, match=r"expert name must be a str, one of 'pso'"):
+        make_expert(["pso"])  # type: ignore[arg-type]
+    b = uav_env.FleetBatch(1, "fixed_target", 2, seed=0)
+    width = b.obs_dim
+    pso = uav_env.experts.PSOExpert(b)
+    for obs, match in [
+        ({"a": np.zeros(width), "b": np.zeros(width - 1)}, rf"'b' has shape \({width - 1},\)"),
+        ({"a": np.zeros(width - 1), "b": np.zeros(width - 1)}, rf"'a'.*expected \({width},\)"),
+        ({"a": np.zeros(width), "b": np.zeros((2, width))}, rf"'b' has shape \(2, {width}\)"),
+    ]:
+        with pytest.raises(ShapeError, match=match):
+            pso.act(obs)
+    acts = pso.act({"a": np.zeros(width), "b": np.zeros(width)})
+    assert set(acts) == {"a", "b"} and acts["a"].shape == (2,)
+
+
 def test_errors_are_builtin_subclasses() -> None:
     assert issubclass(uav_env.ShapeError, ValueError)
     assert issubclass(uav_env.InputTypeError, TypeError)

@@ -645,3 +645,49 @@ def test_gain_probe_flies_the_probed_policy_and_refuses_bad_flags(
     ):
         with pytest.raises(SystemExit):
             mod.main([*argv, *bad])
+
+
+def test_policies_refuse_bad_names_observations_and_statistics() -> None:
+    from uav_env.errors import InputTypeError, NonFiniteError
+    from uav_env.learn.policies import OBS_LIMIT
+
+    with pytest.raises(InputTypeError, match=r"must be a str, one of 'general', "):
+        load_shipped_policy(["general"])  # type: ignore[arg-type]
+    pol = load_shipped_policy()
+    env = uav_env.parallel_env("fixed_target", 3, seed=0)
+    obs, _ = env.reset(seed=0)
+    o = np.stack(list(obs.values()))
+    good = pol(o)
+    for value, kind in [
+        (np.nan, "NaN or inf"),
+        (np.inf, "NaN or inf"),
+        (1e20, "a value beyond"),  # once NaN actions: float32 features overflow
+        (1e10, "a value beyond"),
+    ]:
+        x = np.stack([o, o])
+        x[1, 2, 0] = value
+        with pytest.raises(NonFiniteError, match=rf"{kind}.*row \(1, 2\).*column 0"):
+            pol(x)
+        with pytest.raises(NonFiniteError, match=kind):  # the SB3 model itself, too
+            pol.model.predict(pol.adapt(x[1]), deterministic=True)
+    # Every finite observation within the limit gives finite actions.
+    rng = np.random.default_rng(0)
+    x = np.repeat(o[None], 8, axis=0)
+    x[:4] = OBS_LIMIT * np.sign(rng.standard_normal(x[:4].shape))
+    x[4:] += rng.uniform(-OBS_LIMIT, OBS_LIMIT, x[4:].shape).astype(np.float32)
+    assert np.isfinite(pol(x.astype(np.float32))).all()
+    np.testing.assert_array_equal(pol(o), good)
+    p = SB3Policy(pol.model)
+    dim = p.observation_dim
+    for mean, var, err, match in [
+        (np.zeros(dim), -np.ones(dim), ConfigError, "variances >= 0"),
+        (np.zeros(dim), np.full(dim, np.nan), NonFiniteError, "obs_var holds nan"),
+        (np.full(dim, np.inf), None, NonFiniteError, "obs_mean holds inf"),
+        (np.zeros(dim - 1), None, ShapeError, rf"expected \({dim},\)"),
+        (["a"] * dim, None, InputTypeError, "must be numeric"),
+    ]:
+        with pytest.raises(err, match=match):
+            p.set_normalization(mean, var)
+    assert p.obs_mean is None  # the refused statistics were not taken
+    with pytest.raises(ConfigError, match=r"clip_obs = -1\.0 must be"):
+        SB3Policy(pol.model, clip_obs=-1.0)

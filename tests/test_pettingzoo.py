@@ -273,3 +273,21 @@ def test_every_info_is_numeric(scenario: str) -> None:
     assert seen_status <= set(range(len(uav_env.STATUS_NAMES)))
     if scenario == "member_failure":
         assert uav_env.STATUS_NAMES.index("failing") in seen_status
+
+
+def test_aec_observe_names_unknown_and_removed_agents() -> None:
+    e = env("member_failure", 3, seed=0)  # uav_0 fails at t = 3 s (step 30)
+    e.reset(seed=0)
+    with pytest.raises(uav_env.UnknownAgentError, match=r"'uav_9'; expected one of \['uav_0'"):
+        e.observe("uav_9")
+    with pytest.raises(uav_env.UnknownAgentError, match="unknown agent"):
+        e.observe(["uav_0"])  # type: ignore[arg-type]
+    zero = np.zeros(2, np.float32)
+    while "uav_0" in e.agents:
+        _, _, term, trunc, _ = e.last()
+        e.step(None if term or trunc else zero)
+    for _ in range(2 * len(e.agents)):  # one more cycle: its observations leave uav_0 out
+        e.step(zero)
+    with pytest.raises(uav_env.StateError, match=r"'uav_0' has no observation now"):
+        e.observe("uav_0")
+    assert e.observe("uav_1").shape == e.observation_space("uav_1").shape

@@ -188,3 +188,48 @@ def test_mixed_vec_env_is_its_parts_side_by_side() -> None:
         MixedVecEnv([vec_env(1, n_agents=3, seed=0), vec_env(1, n_agents=4, seed=0)])
     with pytest.raises(uav_env.ConfigError, match="fewer than the 2 scenarios"):
         mixed_vec_env(["fixed_target", "disturbance"], 1, seed=0)
+
+
+def test_mixed_vec_env_refuses_a_bad_step_in_every_part() -> None:
+    from uav_env.envs.sb3 import mixed_vec_env
+
+    def mix() -> object:
+        return mixed_vec_env(["fixed_target", "disturbance"], 2, seed=0, num_threads=1)
+
+    m, twin = mix(), mix()
+    m.reset()
+    twin.reset()
+    bad = np.zeros((6, 2), np.float32)
+    bad[4, 0] = np.nan  # slot 1 of part 1: flat index 8 of the whole array
+    with pytest.raises(uav_env.NonFiniteError, match=r"flat index 8: slot 4, column 0"):
+        m.step(bad)
+    with pytest.raises(uav_env.InputTypeError, match="must be numeric"):
+        m.step(np.full((6, 2), "a"))
+    # No part kept the actions of the refused step: none has a step to wait for.
+    with pytest.raises(uav_env.StateError, match="step_async"):
+        m.step_wait()
+    assert [p.batch.time.tolist() for p in m.parts] == [[0.0], [0.0]]
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        a = rng.uniform(-1, 1, (6, 2)).astype(np.float32)
+        for x, y in zip(m.step(a)[:3], twin.step(a)[:3], strict=True):
+            np.testing.assert_array_equal(x, y)
+    fresh = mix()
+    with pytest.raises(uav_env.StateError, match="call reset"):
+        fresh.step(np.zeros((6, 2), np.float32))
+
+
+@pytest.mark.parametrize(
+    ("args", "err", "match"),
+    [
+        ((["fixed_target"], "3"), uav_env.InputTypeError, r"num_fleets must be an int, got '3'"),
+        ((["fixed_target"], 2.0), uav_env.InputTypeError, "num_fleets must be an int"),
+        ((["fixed_target"], 0), uav_env.ConfigError, r"num_fleets = 0 must be in \[1,"),
+        (("fixed_target", 3), uav_env.InputTypeError, "scenarios must be a list"),
+    ],
+)
+def test_mixed_vec_env_checks_its_arguments(args: tuple, err: type, match: str) -> None:
+    from uav_env.envs.sb3 import mixed_vec_env
+
+    with pytest.raises(err, match=match):
+        mixed_vec_env(*args, seed=0)

@@ -500,3 +500,35 @@ def test_formation_features_are_the_cost_errors_and_slot_symmetric() -> None:
     torch.testing.assert_close(
         td["next", GROUP, "formation"], formation_features(td["next", GROUP, "observation"])
     )
+
+
+def test_bad_reset_mask_changes_nothing() -> None:
+    env, twin = FleetEnv(2, seed=0, num_threads=1), FleetEnv(2, seed=0, num_threads=1)
+    act = TensorDict({GROUP: {"action": torch.full((2, 3, 2), 0.3)}}, batch_size=[2])
+    for e in (env, twin):
+        e.reset()
+        e.step(act.clone())
+    t = env.batch.time.copy()
+    for mask, err, match in [
+        (torch.ones(2, 1), uav_env.InputTypeError, r"bool tensor .* got dtype torch.float32"),
+        (torch.ones(2, 1, dtype=torch.int64), uav_env.InputTypeError, "dtype torch.int64"),
+        (torch.ones(2, 3, dtype=torch.bool), uav_env.ShapeError, r"\(2, 3\), expected \(2, 1\)"),
+    ]:
+        with pytest.raises(err, match=match):
+            env.reset(TensorDict({"_reset": mask}, [2]))
+    np.testing.assert_array_equal(env.batch.time, t)  # nothing was reset
+    a, b = env.step(act.clone()), twin.step(act.clone())
+    _assert_same_td(a["next"], b["next"])
+
+
+def test_action_dtypes_convert_or_raise() -> None:
+    env, twin = FleetEnv(2, seed=0, num_threads=1), FleetEnv(2, seed=0, num_threads=1)
+    env.reset()
+    twin.reset()
+    value = torch.full((2, 3, 2), 0.375)  # exact in bfloat16 and float16
+    for dtype in (torch.bfloat16, torch.float16, torch.float64):
+        a = env.step(TensorDict({GROUP: {"action": value.to(dtype)}}, [2]))
+        b = twin.step(TensorDict({GROUP: {"action": value}}, [2]))
+        _assert_same_td(a["next"], b["next"])
+    with pytest.raises(uav_env.InputTypeError, match=r"dtype torch.complex64, expected torch"):
+        env.step(TensorDict({GROUP: {"action": value.to(torch.complex64)}}, [2]))

@@ -54,6 +54,25 @@ def _find_batch(env: Any) -> FleetBatch | None:
     return None
 
 
+def stack_agent_obs(
+    obs: Mapping[str, ArrayLike], agents: list[str], width: int
+) -> NDArray[np.float32]:
+    """The observations of a PettingZoo dict ``{agent: (O,)}`` as rows (len(agents), O), or a
+    ShapeError naming the first agent whose observation is not (`width`,)."""
+    rows = [as_float32(obs[a], f"observation of {a!r}") for a in agents]
+    try:
+        out = np.stack(rows)
+    except ValueError:  # observations of different shapes: name one that is off
+        out = None
+    if out is None or out.shape[1:] != (width,):
+        bad = next(k for k, r in enumerate(rows) if r.shape != (width,))
+        raise ShapeError(
+            f"observation of {agents[bad]!r} has shape {rows[bad].shape}, expected "
+            f"({width},) (every agent's observation is one row of O = {width} values)"
+        )
+    return out
+
+
 class Expert:
     """A planner acting from local observations.
 
@@ -144,7 +163,7 @@ class Expert:
             agents = list(obs)
             if not agents:
                 return {}
-            rows = np.stack([as_float32(obs[a], f"observation of {a!r}") for a in agents])
+            rows = stack_agent_obs(obs, agents, self.observation_dim)
             acts = self._act_rows(rows)
             return {a: acts[k] for k, a in enumerate(agents)}
         x = as_float32(obs, "observations")
@@ -210,6 +229,11 @@ _EXPERTS: dict[str, type[Expert]] = {"pso": PSOExpert, "apf": APFExpert, "mpc": 
 
 def make_expert(name: str, env: Any = None, **kwargs: Any) -> Expert:
     """Build the expert called `name` (``"pso"``, ``"apf"`` or ``"mpc"``)."""
+    if not isinstance(name, str):
+        raise InputTypeError(
+            f"expert name must be a str, one of {', '.join(map(repr, _EXPERTS))}; got "
+            f"{name!r} ({type(name).__name__})"
+        )
     try:
         cls = _EXPERTS[name]
     except KeyError:

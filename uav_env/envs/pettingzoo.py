@@ -355,6 +355,23 @@ class UavAECEnv(parallel_to_aec_wrapper):
     when the cycle completes, blames the agent acting last and keeps the bad action, which
     made every later ``step`` raise until ``reset()``."""
 
+    def observe(self, agent: AgentID) -> ObsType:
+        """The agent's latest observation; UnknownAgentError for a name that is not one of
+        the env's agents, StateError for one without an observation now (done earlier)."""
+        try:
+            return self._observations[agent]
+        except (KeyError, TypeError):
+            pass
+        possible = self.env.possible_agents
+        if agent not in possible:
+            raise UnknownAgentError(
+                f"unknown agent {agent!r}; expected one of {possible}"
+            ) from None
+        raise StateError(
+            f"agent {agent!r} has no observation now: it is done and was removed; agents "
+            f"with one are {list(self._observations)}"
+        ) from None
+
     def step(self, action: ActionType | None) -> None:
         agent = self.agent_selection
         if not (self.terminations[agent] or self.truncations[agent]):

@@ -22,6 +22,7 @@ from uav_env.batch import (
     _new_seed,
     as_float32,
     check_config_keywords,
+    check_count,
     check_seed,
 )
 from uav_env.errors import (
@@ -52,6 +53,27 @@ def slot_indices(indices: VecEnvIndices, num_envs: int) -> list[int]:
             raise ShapeError(f"slot index {int(i)} is out of range [0, {num_envs})")
         out.append(int(i))
     return out
+
+
+def check_slot_actions(
+    actions: ArrayLike, num_slots: int, action_dim: int, slots: str
+) -> NDArray[np.float32]:
+    """`actions` as a float32 (num_slots, action_dim) array, or the uav_env error naming what
+    was wrong: not numeric (InputTypeError), another shape (ShapeError; `slots` says what the
+    rows are), NaN or inf (NonFiniteError, with the first bad slot and column)."""
+    a = as_float32(actions, "actions")
+    if a.shape != (num_slots, action_dim):
+        raise ShapeError(
+            f"actions have shape {a.shape}, expected ({num_slots}, {action_dim}) ({slots})"
+        )
+    if not np.isfinite(a).all():
+        bad = int(np.flatnonzero(~np.isfinite(a.ravel()))[0])
+        row, col = divmod(bad, action_dim)
+        raise NonFiniteError(
+            f"actions hold NaN or inf (first at flat index {bad}: slot {row}, column {col}); "
+            "expected finite values"
+        )
+    return a
 
 
 class ReadOnlyInfo(dict):
@@ -186,17 +208,12 @@ class UavSB3VecEnv(PicklesMidEpisode, FleetRenderMixin, VecEnv):
         if self._needs_reset:
             raise StateError("reset() was not called; call reset() before step()")
         b = self._batch
-        a = as_float32(actions, "actions")
-        if a.shape != (self.num_envs, b.action_dim):
-            raise ShapeError(
-                f"actions have shape {a.shape}, expected ({self.num_envs}, {b.action_dim}) "
-                f"(num_fleets={self.num_fleets} × n_agents={self.n_agents} slots)"
-            )
-        if not np.isfinite(a).all():
-            bad = int(np.flatnonzero(~np.isfinite(a.ravel()))[0])
-            raise NonFiniteError(
-                f"actions hold NaN or inf (first at flat index {bad}); expected finite values"
-            )
+        a = check_slot_actions(
+            actions,
+            self.num_envs,
+            b.action_dim,
+            f"num_fleets={self.num_fleets} × n_agents={self.n_agents} slots",
+        )
         self._actions = a.reshape(self.num_fleets, self.n_agents, b.action_dim)
 
     def step_wait(
@@ -392,12 +409,19 @@ class MixedVecEnv(VecEnv):
         return obs
 
     def step_async(self, actions: ArrayLike) -> None:
-        a = as_float32(actions, "actions")
-        if a.shape != (self.num_envs, *self.action_space.shape):
-            raise ShapeError(
-                f"actions have shape {a.shape}, expected "
-                f"({self.num_envs}, {self.action_space.shape[0]}) (slots of all parts)"
-            )
+        """Check the actions of every slot of every part, then hand each part its rows.
+
+        Everything a part would refuse (no reset yet, a shape, dtype or NaN/inf) is checked
+        here first, on the whole array, so a refused step leaves every part as it was (no
+        part keeps pending actions) and the error gives the slot in the whole array."""
+        for k, p in enumerate(self.parts):
+            if p._needs_reset:
+                raise StateError(
+                    f"reset() was not called (part {k} never was); call reset() before step()"
+                )
+        a = check_slot_actions(
+            actions, self.num_envs, self.action_space.shape[0], "slots of all parts"
+        )
         for p, part in zip(self.parts, self._split(a), strict=True):
             p.step_async(part)
 
@@ -483,8 +507,15 @@ def mixed_vec_env(
     the remainder), as one :class:`MixedVecEnv`; part k is seeded from (seed, k). `config`
     overrides apply to every part."""
     check_config_keywords(config, "mixed_vec_env")
+    if isinstance(scenarios, (str, bytes)) or not isinstance(scenarios, Iterable):
+        raise InputTypeError(
+            f"scenarios must be a list of scenario names, e.g. ['fixed_target', "
+            f"'disturbance'], got {scenarios!r} ({type(scenarios).__name__})"
+        )
+    scenarios = list(scenarios)
     if not scenarios:
         raise ConfigError("mixed_vec_env needs at least one scenario")
+    num_fleets = check_count(num_fleets, "num_fleets", 1, 1 << 20)
     if num_fleets < len(scenarios):
         raise ConfigError(
             f"num_fleets = {num_fleets} is fewer than the {len(scenarios)} scenarios; "

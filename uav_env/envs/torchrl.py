@@ -123,6 +123,35 @@ _FAST_KWARGS = frozenset(
 )
 
 
+# Action dtypes converted to float32 before a step: every real dtype (numpy cannot hold
+# bfloat16, and float16 or float64 would be converted by the batch anyway).
+_REAL_DTYPES = frozenset(
+    (
+        torch.float16,
+        torch.bfloat16,
+        torch.float64,
+        torch.uint8,
+        torch.int8,
+        torch.int16,
+        torch.int32,
+        torch.int64,
+        torch.bool,
+    )
+)
+
+
+def _as_float32_action(action: torch.Tensor) -> torch.Tensor:
+    """A real action tensor as float32 (exact for bfloat16 and float16), or InputTypeError
+    naming the dtype (complex, quantised, float8, ...)."""
+    if action.dtype not in _REAL_DTYPES:
+        names = ", ".join(sorted(str(d) for d in _REAL_DTYPES | {torch.float32}))
+        raise InputTypeError(
+            f"{_ACTION!r} has dtype {action.dtype}, expected torch.float32 (or a real dtype "
+            f"converted to it: {names})"
+        )
+    return action.to(torch.float32)
+
+
 def _bool_spec(shape: tuple[int, ...], device: torch.device) -> Categorical:
     return Categorical(n=2, shape=torch.Size(shape), dtype=torch.bool, device=device)
 
@@ -277,11 +306,33 @@ class FleetEnv(EnvBase):
         b = self._batch
         mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is not None:
-            mask = mask.reshape(b.num_fleets).cpu().numpy()
+            mask = self._check_reset_mask(mask)
         self._reset_fleets(mask)
         # Non-reset fleets' rows are discarded by TorchRL (it keeps their current values).
         no = np.zeros((b.num_fleets, b.n_agents), np.bool_)
         return self._output(None, no, no, np.zeros(b.num_fleets, np.bool_))
+
+    def _check_reset_mask(self, mask: Any) -> np.ndarray:
+        """A ``"_reset"`` entry as a bool array (E,), checked before any fleet is reset.
+
+        TorchRL's reset masks are boolean (the done spec's dtype; ``EnvBase.reset`` indexes
+        and inverts them after ``_reset``), so a float or integer 0/1 mask is refused here,
+        with nothing reset, rather than half-applied before TorchRL raises."""
+        e = self._batch.num_fleets
+        if not isinstance(mask, torch.Tensor):
+            raise InputTypeError(
+                f"'_reset' must be a bool tensor of shape ({e}, 1), got {type(mask).__name__}"
+            )
+        if mask.dtype != torch.bool:
+            raise InputTypeError(
+                f"'_reset' must be a bool tensor (TorchRL's reset masks are boolean), got "
+                f"dtype {mask.dtype}; pass e.g. mask.bool() for a 0/1 mask"
+            )
+        if tuple(mask.shape) not in ((e, 1), (e,)):
+            raise ShapeError(
+                f"'_reset' has shape {tuple(mask.shape)}, expected ({e}, 1) (one flag per fleet)"
+            )
+        return mask.reshape(e).cpu().numpy()
 
     def _reset_fleets(self, mask: np.ndarray | None) -> None:
         """Reset the fleets of `mask` (E,) (None: all); a full reset applies the next seed."""
@@ -312,6 +363,8 @@ class FleetEnv(EnvBase):
         expected = (b.num_fleets, b.n_agents, b.action_dim)
         if tuple(action.shape) != expected:
             raise ShapeError(f"actions have shape {tuple(action.shape)}, expected {expected}")
+        if action.dtype != torch.float32:
+            action = _as_float32_action(action)
         _, rew, term, trunc = b._step_buffers(action.detach().cpu().numpy())
         done = b._core.done
         # In place: assigning an attribute of an nn.Module costs ~20 µs.

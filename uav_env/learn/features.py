@@ -25,6 +25,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from uav_env import _core
+from uav_env.learn.policies import OBS_LIMIT, check_observations
 
 __all__ = [
     "BASIS",
@@ -835,7 +836,12 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         no near neighbour (:func:`keep_off`), then scaled back into the box along its own
         direction (which keeps it admissible). Where no neighbour is near, this is the
         clipped mean, the action the env would take anyway. Training samples around the
-        unclipped mean of :meth:`_distribution`, so the recipe's gradients are unchanged."""
+        unclipped mean of :meth:`_distribution`, so the recipe's gradients are unchanged.
+
+        Observations with NaN, inf or values beyond ±``OBS_LIMIT`` (where the float32
+        error vectors overflow to NaN actions) raise :class:`~uav_env.NonFiniteError`."""
+        if not bool((observation.abs() <= OBS_LIMIT).all()):  # False for NaN too
+            check_observations(observation.detach().cpu().numpy())
         if not deterministic or self.guard <= 0.0:
             return super()._predict(observation, deterministic)
         features = super(ActorCriticPolicy, self).extract_features(

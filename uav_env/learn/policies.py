@@ -28,10 +28,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from uav_env.batch import as_float32
-from uav_env.errors import ConfigError, ShapeError
+from uav_env.errors import ConfigError, InputTypeError, NonFiniteError, ShapeError
 
 __all__ = [
     "DEFAULT_SHIPPED",
+    "OBS_LIMIT",
     "SHIPPED_POLICIES",
     "SHIPPED_POLICY",
     "SB3Policy",
@@ -56,6 +57,32 @@ SHIPPED_POLICY = SHIPPED_POLICIES[DEFAULT_SHIPPED]
 
 _ALGOS = ("PPO", "A2C", "SAC", "TD3", "DDPG")
 
+#: The largest observation magnitude a policy takes (SI units: m, m/s, rad/s). A uav_env
+#: observation is metres to hundreds of metres; the float32 features of the error-basis
+#: policy multiply up to three entries, and overflowed from about 3e12 (1e20 m gave NaN
+#: actions), so larger values are refused rather than turned into NaN.
+OBS_LIMIT = 1e6
+
+
+def check_observations(x: NDArray[Any], what: str = "observations") -> None:
+    """NonFiniteError unless every entry of `x` (..., O) is finite and within ±OBS_LIMIT,
+    naming the first bad row (its index in the leading dimensions) and column. One
+    vectorised pass when the input is good."""
+    if (np.abs(x) <= OBS_LIMIT).all():  # False for NaN too
+        return
+    bad = ~(np.abs(x) <= OBS_LIMIT)
+    flat = int(np.flatnonzero(bad.ravel())[0])
+    where = np.unravel_index(flat, x.shape)
+    lead = tuple(int(i) for i in where[:-1])
+    row = lead[0] if len(lead) == 1 else lead
+    at = f"in row {row} of the leading shape {x.shape[:-1]}, " if lead else "in "
+    value = float(x.ravel()[flat])
+    kind = "NaN or inf" if not np.isfinite(value) else f"a value beyond ±{OBS_LIMIT:g}"
+    raise NonFiniteError(
+        f"{what} hold {kind} (first {value!r} {at}column {int(where[-1])}); expected finite "
+        f"values within ±{OBS_LIMIT:g} (SI units), as uav_env envs produce"
+    )
+
 
 def require_sb3() -> Any:
     """Import and return ``stable_baselines3``, or raise a clear ImportError."""
@@ -75,6 +102,27 @@ def _pools_slots(policy: Any) -> bool:
     names = ("features_extractor", "pi_features_extractor", "vf_features_extractor")
     found = [getattr(policy, k) for k in names if getattr(policy, k, None) is not None]
     return bool(found) and all(type(f).__name__ == "FormationFeatures" for f in found)
+
+
+def _float64(x: ArrayLike, what: str) -> NDArray[np.float64]:
+    """`x` as a float64 array, or InputTypeError/ShapeError (strings, ragged lists)."""
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError) as e:
+        raise ShapeError(f"{what} must be a rectangular numeric array: {e}") from e
+    if a.dtype.kind not in "fiub":
+        raise InputTypeError(f"{what} must be numeric, got dtype {a.dtype}")
+    return a.astype(np.float64)
+
+
+def _positive(value: Any, name: str, zero: bool) -> float:
+    """`value` as a finite float > 0 (≥ 0 with `zero`), or the uav_env error."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise InputTypeError(f"{name} must be a number, got {type(value).__name__}")
+    v = float(value)
+    if not (np.isfinite(v) and (v >= 0.0 if zero else v > 0.0)):
+        raise ConfigError(f"{name} = {v!r} must be a finite number {'>=' if zero else '>'} 0")
+    return v
 
 
 def _infer_algo(path: Path) -> str:
@@ -122,21 +170,36 @@ class SB3Policy:
         self.slot_invariant = _pools_slots(self.policy)
         self.name = name
         self.deterministic = deterministic
-        self.clip_obs = float(clip_obs)
-        self.epsilon = float(epsilon)
+        self.clip_obs = _positive(clip_obs, "clip_obs", zero=False)
+        self.epsilon = _positive(epsilon, "epsilon", zero=True)
         self.obs_mean: NDArray[np.float64] | None = None
         self.obs_std: NDArray[np.float64] | None = None
         if obs_mean is not None:
             self.set_normalization(obs_mean, obs_var)
 
     def set_normalization(self, obs_mean: ArrayLike, obs_var: ArrayLike | None) -> None:
-        """Use these observation statistics (mean and variance per observation entry)."""
-        mean = np.asarray(obs_mean, np.float64)
-        var = np.ones_like(mean) if obs_var is None else np.asarray(obs_var, np.float64)
+        """Use these observation statistics (mean and variance per observation entry).
+
+        Both must be finite numeric (O,) arrays and the variance ≥ 0 (with ``epsilon`` added,
+        > 0); otherwise the uav_env error says which, and the statistics in use are kept."""
+        mean = _float64(obs_mean, "obs_mean")
+        var = np.ones_like(mean) if obs_var is None else _float64(obs_var, "obs_var")
         if mean.shape != (self.observation_dim,) or var.shape != mean.shape:
             raise ShapeError(
                 f"normalisation statistics have shapes {mean.shape} and {var.shape}, "
                 f"expected ({self.observation_dim},)"
+            )
+        for what, v in (("obs_mean", mean), ("obs_var", var)):
+            if not np.isfinite(v).all():
+                k = int(np.flatnonzero(~np.isfinite(v))[0])
+                raise NonFiniteError(
+                    f"{what} holds {float(v[k])!r} at entry {k}; expected finite values"
+                )
+        if not (var + self.epsilon > 0.0).all():
+            k = int(np.flatnonzero(~(var + self.epsilon > 0.0))[0])
+            raise ConfigError(
+                f"obs_var holds {float(var[k])!r} at entry {k}; expected variances >= 0 "
+                f"(> 0 with epsilon = {self.epsilon:g})"
             )
         self.obs_mean = mean
         self.obs_std = np.sqrt(var + self.epsilon)
@@ -197,8 +260,14 @@ class SB3Policy:
             return "?"
 
     def normalize(self, obs: ArrayLike) -> NDArray[np.float32]:
-        """Observations (..., O') as the model sees them: :meth:`adapt`, then normalised."""
-        x = self.adapt(obs)
+        """Observations (..., O') as the model sees them: :meth:`adapt`, then normalised.
+
+        Raises :class:`~uav_env.NonFiniteError` for NaN, inf or values beyond
+        ±:data:`OBS_LIMIT`, naming the row."""
+        x = as_float32(obs, "observations")
+        if x.ndim:  # a scalar is refused by adapt
+            check_observations(x)
+        x = self.adapt(x)
         if self.obs_mean is None or self.obs_std is None:
             return x
         z = np.clip((x - self.obs_mean) / self.obs_std, -self.clip_obs, self.clip_obs)
@@ -210,7 +279,16 @@ class SB3Policy:
         lead = z.shape[:-1]
         flat = z.reshape(-1, self.observation_dim)
         act, _ = self.policy.predict(flat, deterministic=self.deterministic)
-        act = np.clip(np.asarray(act, np.float32), -1.0, 1.0)
+        act = np.asarray(act, np.float32)
+        if not np.isfinite(act).all():
+            # Observations were checked: only the model itself (e.g. weights gone NaN in
+            # training) can get here. Raise rather than hand NaN actions on.
+            row = int(np.flatnonzero(~np.isfinite(act).all(axis=1))[0])
+            raise NonFiniteError(
+                f"the model {type(self.model).__name__} returned NaN or inf actions for "
+                f"finite observations (first in flat row {row}); check its weights"
+            )
+        act = np.clip(act, -1.0, 1.0)
         return act.reshape(*lead, self.action_dim)
 
     def predict(
@@ -280,6 +358,11 @@ def load_policy(
 
 
 def _shipped_base(which: str) -> str:
+    if not isinstance(which, str):
+        raise InputTypeError(
+            f"the shipped policy's name must be a str, one of "
+            f"{', '.join(map(repr, SHIPPED_POLICIES))}; got {which!r} ({type(which).__name__})"
+        )
     if which == "ppo":  # the label older code passed: the default policy
         which = DEFAULT_SHIPPED
     if which not in SHIPPED_POLICIES:
