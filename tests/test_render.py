@@ -88,6 +88,33 @@ def test_record_needs_rgb_array(tmp_path: Path) -> None:
         write_video([np.zeros((8, 8, 3), np.uint8)], tmp_path / "x.avi")
 
 
+@pytest.mark.parametrize(
+    ("path", "kwargs", "err", "match"),
+    [
+        ("/dev/null/x.gif", {}, uav_env.ConfigError, "/dev/null is not a directory"),
+        ("{tmp}/missing/x.gif", {}, uav_env.ConfigError, "does not exist"),
+        ("{tmp}/x.txt", {}, uav_env.ConfigError, r"expected a \.gif or \.mp4"),
+        ("{tmp}/x.gif", {"fps": float("nan")}, uav_env.ConfigError, "finite number > 0"),
+        ("{tmp}/x.gif", {"fps": 0}, uav_env.ConfigError, "finite number > 0"),
+        ("{tmp}/x.gif", {"steps": 2.5}, uav_env.InputTypeError, "steps must be an int"),
+        ("{tmp}/x.gif", {"replay": "/dev/null/r.npz"}, uav_env.ConfigError, "replay"),
+    ],
+)
+def test_record_checks_its_outputs_before_it_flies(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, path: str, kwargs: dict, err: type, match: str
+) -> None:
+    # Writing is the last thing a recording does: a bad path or rate must not cost the episode.
+    e = parallel_env("moving_target", 3, seed=0, render_mode="rgb_array")
+
+    def no_flight(*_a: object, **_k: object) -> None:
+        raise AssertionError("the episode flew before the outputs were checked")
+
+    monkeypatch.setattr(e, "reset", no_flight)
+    with pytest.raises(err, match=match):
+        record_episode(e, path.format(tmp=tmp_path), **kwargs)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_human_mode_headless_and_no_mode() -> None:
     e = parallel_env(render_mode="human")
     e.reset()

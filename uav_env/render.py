@@ -330,13 +330,31 @@ class HumanWindow:
             self._im = None
 
 
+def _video_target(path: str | Path, fps: Any) -> tuple[Path, float]:
+    """`path` and `fps` checked before any frame is made: a .gif or .mp4 path (ffmpeg on PATH
+    for .mp4) in an existing, writable directory, and a finite frame rate > 0."""
+    from uav_env.eval._checks import check_out_file
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".gif", ".mp4"):
+        raise ConfigError(f"cannot write {path.name!r}: expected a .gif or .mp4 path")
+    if suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        raise StateError("writing .mp4 needs ffmpeg on PATH; install it or write a .gif")
+    check_out_file(path, "path")
+    if isinstance(fps, (bool, np.bool_)) or not isinstance(fps, (int, float, np.number)):
+        raise ConfigError(f"fps must be a number, got {fps!r} ({type(fps).__name__})")
+    fps = float(fps)
+    if not (math.isfinite(fps) and fps > 0):
+        raise ConfigError(f"fps = {fps} must be a finite number > 0")
+    return path, fps
+
+
 def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: float = 10.0) -> Path:
     """Write RGB frames (H, W, 3) uint8 to ``.gif`` (Pillow) or ``.mp4`` (ffmpeg on PATH)."""
-    path = Path(path)
+    path, fps = _video_target(path, fps)
     if not frames:
         raise StateError("no frames to write; expected at least one (H, W, 3) uint8 frame")
-    if fps <= 0:
-        raise ConfigError(f"fps = {fps} must be > 0")
     suffix = path.suffix.lower()
     if suffix == ".gif":
         images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
@@ -375,9 +393,13 @@ def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: floa
             str(path),
         ]
         data = b"".join(np.ascontiguousarray(f, dtype=np.uint8).tobytes() for f in frames)
-        subprocess.run(cmd, input=data, check=True)
-        return path
-    raise ConfigError(f"cannot write {path.name!r}: expected a .gif or .mp4 path")
+        done = subprocess.run(cmd, input=data, capture_output=True)
+        if done.returncode != 0:
+            raise StateError(
+                f"ffmpeg could not write {path} (exit {done.returncode}): "
+                f"{done.stderr.decode(errors='replace').strip()[-500:]}"
+            )
+    return path
 
 
 def record_episode(
@@ -410,13 +432,19 @@ def record_episode(
             "record_episode needs an env built with render_mode='rgb_array', got "
             f"render_mode={getattr(env, 'render_mode', None)!r}"
         )
-    if steps is not None and steps < 0:
-        raise ConfigError(f"steps = {steps} must be >= 0 (or None)")
-    fps = float(fps if fps is not None else env.metadata.get("render_fps", 10))
+    if steps is not None:
+        from uav_env.batch import check_count
+
+        steps = check_count(steps, "steps", 0)
+    # Every output is checked before the episode flies: writing them is the last thing done.
+    path, fps = _video_target(path, fps if fps is not None else env.metadata.get("render_fps", 10))
     parallel = hasattr(env, "possible_agents")
     if replay is not None:
         from uav_env.batch import _new_seed
+        from uav_env.eval._checks import check_out_file
         from uav_env.replay import Recorder, _policy_label
+
+        check_out_file(replay, "replay")
 
         seed = _new_seed() if seed is None else seed
     obs, _ = env.reset(seed=seed)
