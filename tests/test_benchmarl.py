@@ -135,3 +135,109 @@ def test_train_benchmarl_ci_sized(algorithm: str, tmp_path: Path) -> None:
     assert run["frames"] == 1280 and run["algorithm"] == algorithm
     assert math.isfinite(run["eval"]["policy"]["d_t_err"]) and run["eval"]["pso"]["d_t_err"] < 0.05
     assert (out / "report.md").read_text().count("| pso") == 1
+
+
+@pytest.mark.parametrize(
+    ("config", "error", "match"),
+    [
+        ({"reward_multiplier": float("inf")}, uav_env.ConfigError, "reward_multiplier = inf"),
+        ({"reward_multiplier": float("nan")}, uav_env.ConfigError, "reward_multiplier = nan"),
+        ({"reward_multiplier": 1e308}, uav_env.ConfigError, r"reward_multiplier = 1e\+308"),
+        ({"reward_multiplier": 1e-9}, uav_env.ConfigError, "reward_multiplier = 1e-09"),
+        ({"reward_multiplier": 0}, uav_env.ConfigError, "reward_multiplier = 0"),
+        ({"reward_multiplier": True}, uav_env.InputTypeError, "real number, got True"),
+        ({"reward_multiplier": "0.1"}, uav_env.InputTypeError, "real number"),
+        ({"max_steps": 2.5}, uav_env.InputTypeError, "max_steps must be an int"),
+        ({"max_steps": "7"}, uav_env.InputTypeError, "max_steps must be an int"),
+        ({"max_steps": "abc"}, uav_env.InputTypeError, "max_steps must be an int"),
+        ({"max_steps": 10**8}, uav_env.ConfigError, "max_steps = 100000000"),
+        ({"n_agents": 0}, uav_env.ConfigError, "n_agents = 0"),
+        ({"n_agents": -2}, uav_env.ConfigError, "n_agents = -2"),
+        ({"n_agents": "3"}, uav_env.InputTypeError, "n_agents must be an int"),
+        ({"n_agents": 2.5}, uav_env.InputTypeError, "n_agents must be an int"),
+        ({"num_threads": 0}, uav_env.ConfigError, "num_threads = 0"),
+        ({"num_threads": -1}, uav_env.ConfigError, "num_threads = -1"),
+        ({"observation": ["raw"]}, uav_env.ConfigError, "observation = "),
+        ({"bogus": 1}, uav_env.UnknownArgumentError, "unknown task field 'bogus'"),
+        ({"n_agnets": 4}, uav_env.UnknownArgumentError, "did you mean 'n_agents'"),
+        ({"config": None}, uav_env.InputTypeError, "config must be a mapping"),
+        ({"config": {"cost": {"rho": -1}}}, uav_env.ConfigError, "cost.rho"),
+        (
+            {"max_steps": 5, "config": {"sim": {"episode_time": 3.0}}},
+            uav_env.ConfigError,
+            "both set the episode length",
+        ),
+    ],
+    ids=str,
+)
+def test_task_fields_are_checked_when_the_task_is_made(config, error, match) -> None:
+    with pytest.raises(error, match=f"uav_env/disturbance: .*{match}"):
+        UavTask.DISTURBANCE.get_task(config)
+
+
+def test_task_config_values_are_normalised_and_kept() -> None:
+    import numpy as np
+
+    t = UavTask.FIXED_TARGET.get_task(
+        {"n_agents": np.int64(4), "max_steps": np.int32(20), "reward_multiplier": 2}
+    )
+    assert t.config["n_agents"] == 4 and type(t.config["n_agents"]) is int
+    assert t.config["max_steps"] == 20 and type(t.config["max_steps"]) is int
+    assert t.config["reward_multiplier"] == 2.0
+    with pytest.raises(uav_env.InputTypeError, match="must be a mapping of n_agents"):
+        UavTask.FIXED_TARGET.get_task([("n_agents", 3)])
+    assert UavTask.FIXED_TARGET.get_task(None) == UavTask.FIXED_TARGET.get_from_yaml()
+
+
+def test_edited_task_config_is_checked_again_when_the_env_is_built() -> None:
+    t = UavTask.FIXED_TARGET.get_task({"max_steps": 5})
+    t.config.update({"n_agents": 2.5})  # BenchMARL's way to edit a task
+    with pytest.raises(uav_env.InputTypeError, match="n_agents must be an int"):
+        t.get_env_fun(2, True, 0, "cpu")
+    t.config.pop("n_agents")
+    t.config["bogus"] = 1
+    with pytest.raises(uav_env.UnknownArgumentError, match="'bogus'"):
+        t.get_env_fun(2, True, 0, "cpu")
+
+
+@pytest.mark.parametrize(
+    ("text", "error", "match"),
+    [
+        ("- 1\n- 2\n", uav_env.ConfigError, "must hold a mapping of task fields .* got list"),
+        ("3\n", uav_env.ConfigError, "must hold a mapping of task fields .* got int"),
+        ("n_agents: [1, 2\n", uav_env.ConfigError, "is not valid YAML"),
+        ("n_agents: 0\n", uav_env.ConfigError, "n_agents = 0"),
+        ("max_steps: 2.5\n", uav_env.InputTypeError, "max_steps must be an int"),
+        ("config:\nn_agents: 3\n", uav_env.InputTypeError, "config must be a mapping"),
+    ],
+)
+def test_bad_task_files_name_the_file(tmp_path: Path, text, error, match) -> None:
+    f = tmp_path / "task.yaml"
+    f.write_text(text)
+    with pytest.raises(error, match=f"{f}.*{match}"):
+        UavTask.FIXED_TARGET.get_from_yaml(str(f))
+
+
+def test_missing_or_unreadable_task_file(tmp_path: Path) -> None:
+    missing = tmp_path / "nope.yaml"
+    with pytest.raises(uav_env.ConfigError, match=f"no task YAML file at {missing}"):
+        UavTask.FIXED_TARGET.get_from_yaml(str(missing))
+    with pytest.raises(uav_env.ConfigError, match="cannot read the task YAML file"):
+        UavTask.FIXED_TARGET.get_from_yaml(tmp_path)
+    with pytest.raises(uav_env.InputTypeError, match="path must be a str"):
+        UavTask.FIXED_TARGET.get_from_yaml(3)
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("defaults:\n  - x\n")  # BenchMARL: empty config, Hydra's defaults dropped
+    assert UavTask.FIXED_TARGET.get_from_yaml(empty).config["n_agents"] == 3
+
+
+def test_scaled_rewards_stay_finite_or_raise() -> None:
+    t = UavTask.FIXED_TARGET.get_task({"max_steps": 3, "reward_multiplier": 1e6})
+    base = t.get_env_fun(2, True, 0, "cpu")()
+    env = TransformedEnv(base, *t.get_env_transforms(base))
+    td = env.rollout(3, break_when_any_done=False)
+    assert torch.isfinite(td["next", GROUP, "reward"]).all()
+    # A factor in range on a reward near float32's maximum: refused, never inf.
+    (scaling,) = [x for x in t.get_env_transforms(base) if "Reward" in type(x).__name__]
+    with pytest.raises(uav_env.NonFiniteError, match="turns a reward of magnitude"):
+        scaling._apply_transform(torch.tensor([[-1.0], [-1e33]]))

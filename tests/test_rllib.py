@@ -13,9 +13,11 @@ pytest.importorskip("ray.rllib", reason="Ray RLlib not installed (pip install -e
 import ray
 from ray.rllib.utils.pre_checks.env import check_multiagent_environments
 
+import uav_env
 from uav_env.envs.rllib import (
     FleetMultiAgentEnv,
     PettingZooFleetEnv,
+    RLlibPolicy,
     is_checkpoint,
     load_policy,
     module_ids,
@@ -185,3 +187,178 @@ def test_per_agent_policies(local_ray, tmp_path) -> None:
     np.testing.assert_allclose(
         act[:, 1], policy._act(policy.modules["uav_1"], obs[:, 1].astype(np.float32))
     )
+
+
+# --- bad input: refused whole, with the uav_env error naming it ---------------------------
+
+BAD_ENV_CONFIGS = [
+    ({"n_agents": 2.7}, uav_env.InputTypeError, "n_agents must be an int"),
+    ({"n_agents": "3"}, uav_env.InputTypeError, "n_agents must be an int"),
+    ({"n_agents": 0}, uav_env.ConfigError, "n_agents = 0"),
+    ({"num_fleets": "abc"}, uav_env.InputTypeError, "num_fleets must be an int"),
+    ({"num_fleets": 1.5}, uav_env.InputTypeError, "num_fleets must be an int"),
+    ({"num_threads": 0}, uav_env.ConfigError, "num_threads = 0"),
+    ({"num_threads": 1.5}, uav_env.InputTypeError, "num_threads must be an int"),
+    ({"seed": -1}, uav_env.ConfigError, "seed = -1"),
+    ({"scenario": 3}, uav_env.InputTypeError, "scenario must be a str"),
+    ({"scenario": "bogus"}, uav_env.UnknownScenarioError, "bogus"),
+    ({"bogus": 1}, uav_env.UnknownArgumentError, "'bogus'"),
+]
+
+
+@pytest.mark.parametrize("cls", [FleetMultiAgentEnv, PettingZooFleetEnv])
+@pytest.mark.parametrize(("config", "error", "match"), BAD_ENV_CONFIGS, ids=str)
+def test_both_backends_check_env_config_alike(cls, config, error, match) -> None:
+    with pytest.raises(error, match=match):
+        cls(config)
+
+
+def test_env_config_must_be_a_dict_and_threads_are_passed_on() -> None:
+    for cls in (FleetMultiAgentEnv, PettingZooFleetEnv):
+        with pytest.raises(uav_env.InputTypeError, match="env_config must be a dict"):
+            cls([("n_agents", 2)])
+    assert FleetMultiAgentEnv({"num_fleets": 4, "num_threads": 2}).batch.num_threads == 2
+    # One fleet never runs a thread pool: more threads are refused, not dropped.
+    with pytest.raises(uav_env.ConfigError, match="num_threads = 2: the PettingZoo backend"):
+        PettingZooFleetEnv({"num_threads": 2})
+    with pytest.raises(uav_env.ConfigError, match="num_fleets = 2"):
+        PettingZooFleetEnv({"num_fleets": 2})
+    assert PettingZooFleetEnv({"num_threads": 1, "num_fleets": 1}).par_env.batch.num_fleets == 1
+
+
+def test_fleet_env_step_needs_a_live_episode() -> None:
+    env = FleetMultiAgentEnv({"n_agents": 2, "num_fleets": 2, "episode_time": 0.3})
+    with pytest.raises(uav_env.StateError, match="call reset"):
+        env.step({})
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, trunc, _ = env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    assert trunc["__all__"] and not env.agents
+    with pytest.raises(uav_env.StateError, match="call reset"):
+        env.step({a: np.zeros(2, np.float32) for a in env.possible_agents})
+
+
+def test_fleet_env_refused_actions_leave_it_unchanged() -> None:
+    """Every refused step leaves the env as it was: it then flies like a twin that never saw
+    the bad calls. Keys that are not live agents are refused, finished ones included."""
+    cfg = {**FAIL_CONFIG, "num_fleets": 2, "seed": 7}
+    env, twin = FleetMultiAgentEnv(cfg), FleetMultiAgentEnv(cfg)
+    env.reset(seed=7)
+    twin.reset(seed=7)
+    rng = np.random.default_rng(0)
+
+    def acts(e):
+        return {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in e.agents}
+
+    def bad_calls(good: dict) -> None:
+        some = next(iter(good))
+        cases = [
+            ({**good, "bogus": np.zeros(2)}, uav_env.UnknownAgentError, "unknown agent.*'bogus'"),
+            ({**good, 7: np.zeros(2)}, uav_env.UnknownAgentError, "unknown agent"),
+            ({k: v for k, v in good.items() if k != some}, uav_env.UnknownAgentError, some),
+            ({**good, some: np.array([np.nan, 0.0])}, uav_env.NonFiniteError, f"{some}.*NaN"),
+            ({**good, some: np.zeros(3)}, uav_env.ShapeError, f"{some}.*shape"),
+            ({**good, some: "up"}, uav_env.InputTypeError, f"{some}.*numeric"),
+        ]
+        if len(env.agents) < len(env.possible_agents):  # member 0 has failed
+            cases.append(
+                (
+                    {**good, "f0_uav_0": np.zeros(2)},
+                    uav_env.UnknownAgentError,
+                    "'f0_uav_0'.* already finished",
+                )
+            )
+        for bad, error, match in cases:
+            with pytest.raises(error, match=match):
+                env.step(bad)
+
+    for k in range(34):  # member 0 fails at step 30 and leaves
+        good = acts(env)
+        if k in (0, 31, 33):
+            bad_calls(good)
+        out, ref = env.step(good), twin.step(good)
+        assert env.agents == twin.agents
+        for a, b in zip(out, ref, strict=True):
+            assert a.keys() == b.keys()
+            for key in a:
+                np.testing.assert_array_equal(a[key], b[key])
+    assert "f0_uav_0" not in env.agents
+    assert env.batch.get_state() == twin.batch.get_state()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"num_fleets": 0}, uav_env.ConfigError, "num_fleets = 0"),
+        ({"num_fleets": 2.5}, uav_env.InputTypeError, "num_fleets must be an int"),
+        ({"n_agents": 0}, uav_env.ConfigError, "n_agents = 0"),
+        ({"n_agents": -1}, uav_env.ConfigError, "n_agents = -1"),
+        ({"n_agents": "3", "policies": "per_agent"}, uav_env.InputTypeError, "n_agents"),
+        ({"minibatch_size": "a"}, uav_env.InputTypeError, "minibatch_size must be an int"),
+        ({"train_batch_size": 0}, uav_env.ConfigError, "train_batch_size = 0"),
+        ({"train_batch_size": -5}, uav_env.ConfigError, "train_batch_size = -5"),
+        ({"train_batch_size": 100, "minibatch_size": 200}, uav_env.ConfigError, "<= train"),
+        ({"scenario": "bogus"}, uav_env.UnknownScenarioError, "bogus"),
+        ({"bogus": 1}, uav_env.UnknownArgumentError, "ppo_config.*'bogus'"),
+        ({"cost": {"rho": -1.0}}, uav_env.ConfigError, "cost.rho"),
+        ({"num_threads": 0}, uav_env.ConfigError, "num_threads = 0"),
+        ({"backend": "pettingzoo", "num_threads": 2}, uav_env.ConfigError, "num_threads = 2"),
+        ({"backend": "gym"}, uav_env.ConfigError, "backend = 'gym'"),
+        ({"policies": "each"}, uav_env.ConfigError, "policies = 'each'"),
+        ({"num_epochs": 0}, uav_env.ConfigError, "num_epochs = 0"),
+        ({"lr": float("nan")}, uav_env.ConfigError, "lr = nan"),
+        ({"gamma": 1.5}, uav_env.ConfigError, "gamma = 1.5"),
+        ({"seed": 1.5}, uav_env.InputTypeError, "seed"),
+        ({"hidden": (64, 0)}, uav_env.ConfigError, r"hidden\[1\] = 0"),
+        ({"rollout_fragment_length": "all"}, uav_env.ConfigError, "rollout_fragment_length"),
+        ({"num_env_runners": -1}, uav_env.ConfigError, "num_env_runners = -1"),
+    ],
+    ids=str,
+)
+def test_ppo_config_refuses_bad_arguments_up_front(kwargs, error, match) -> None:
+    with pytest.raises(error, match=match):
+        ppo_config(**kwargs)
+
+
+def test_ppo_config_keeps_good_arguments() -> None:
+    cfg = ppo_config(n_agents=2, num_fleets=3, num_threads=2, episode_time=5.0)
+    assert cfg.env_config == {
+        "scenario": "fixed_target",
+        "n_agents": 2,
+        "num_fleets": 3,
+        "num_threads": 2,
+        "episode_time": 5.0,
+    }
+    assert cfg.train_batch_size_per_learner == -(-8192 // 6)
+
+
+def _tiny_policy() -> tuple:
+    import torch
+    from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import (
+        DefaultPPOTorchRLModule,
+    )
+
+    env = FleetMultiAgentEnv({"n_agents": 2, "num_fleets": 1})
+    module = DefaultPPOTorchRLModule(
+        observation_space=env.observation_spaces["f0_uav_0"],
+        action_space=env.action_spaces["f0_uav_0"],
+        model_config={"fcnet_hiddens": [8]},
+    )
+    module.eval()
+    return RLlibPolicy({"shared": module}), module, torch
+
+
+def test_rllib_policy_refuses_non_finite_observations_and_actions() -> None:
+    policy, module, torch = _tiny_policy()
+    obs = np.zeros((2, 2, policy.observation_dim), np.float32)
+    assert np.isfinite(policy(obs)).all()
+    for value, kind in ((np.nan, "NaN or inf"), (np.inf, "NaN or inf"), (1e7, "beyond")):
+        bad = obs.copy()
+        bad[1, 0, 3] = value
+        with pytest.raises(uav_env.NonFiniteError, match=rf"{kind}.*row \(1, 0\).*column 3"):
+            policy(bad)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.fill_(float("nan"))
+    with pytest.raises(uav_env.NonFiniteError, match="returned NaN or inf actions"):
+        policy(obs)

@@ -27,7 +27,10 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from collections.abc import Callable
+import difflib
+import math
+import os
+from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -49,8 +52,20 @@ except ImportError as e:  # pragma: no cover - depends on the install
         "(or pip install -e '.[torchrl]' from a checkout)"
     ) from e
 
-from uav_env.batch import SCENARIOS, check_config_keywords
-from uav_env.errors import ConfigError
+from uav_env.batch import (
+    SCENARIOS,
+    check_config_keywords,
+    check_count,
+    check_threads,
+    resolved_config,
+)
+from uav_env.errors import (
+    ConfigError,
+    InputTypeError,
+    NonFiniteError,
+    UavEnvError,
+    UnknownArgumentError,
+)
 from uav_env.torchrl import GROUP, METRICS, FleetEnv, FormationObservation, formation_features
 
 __all__ = [
@@ -69,6 +84,14 @@ __all__ = [
 ENV_NAME = "uav_env"
 #: What a policy can read: the formation-error features or the raw observation.
 OBSERVATIONS: dict[str, str] = {"formation": "formation", "raw": "observation"}
+#: The range of ``reward_multiplier``. Below 1e-6 TorchRL's ``RewardScaling`` would silently
+#: clamp the factor to 1e-6; above 1e6 it is no rescaling of this env's rewards (O(0.1-10)
+#: per step) but a typo (1e308 · reward is inf in float32). The core keeps every reward
+#: finite in float32, not 1e6 times below its maximum, so the scaled rewards are checked
+#: as well (:class:`_CheckedRewardScaling`).
+REWARD_MULTIPLIER_RANGE: tuple[float, float] = (1e-6, 1e6)
+#: Upper bound of ``max_steps``: the core's limit of steps per episode (docs/LIMITS.md).
+MAX_STEPS_LIMIT = 10_000_000
 
 
 @dataclasses.dataclass
@@ -98,21 +121,76 @@ class UavTaskConfig:
     num_threads: int | None = None
 
     def __post_init__(self) -> None:
-        if self.observation not in OBSERVATIONS:
+        # Every field is checked (and normalised: numpy ints to int, the factor to float)
+        # here, when the task is made, rather than when BenchMARL builds the env.
+        if not isinstance(self.observation, str) or self.observation not in OBSERVATIONS:
             raise ConfigError(
                 f"observation = {self.observation!r} is not one of {sorted(OBSERVATIONS)}"
             )
-        if self.max_steps is not None and (
-            isinstance(self.max_steps, bool) or int(self.max_steps) < 1
-        ):
-            raise ConfigError(f"max_steps = {self.max_steps!r} must be an int >= 1 or null")
-        check_config_keywords(self.config, "UavTaskConfig(config=...)")
-        if not (isinstance(self.reward_multiplier, (int, float)) and self.reward_multiplier > 0):
-            raise ConfigError(
-                f"reward_multiplier = {self.reward_multiplier!r} must be a number > 0"
+        self.n_agents = check_count(self.n_agents, "n_agents", 1, 1024)
+        if self.max_steps is not None:
+            if isinstance(self.max_steps, (bool, np.bool_)) or not isinstance(
+                self.max_steps, (int, np.integer)
+            ):
+                raise InputTypeError(
+                    f"max_steps must be an int >= 1 or null, got {self.max_steps!r} "
+                    f"({type(self.max_steps).__name__})"
+                )
+            self.max_steps = check_count(self.max_steps, "max_steps", 1, MAX_STEPS_LIMIT)
+        if not isinstance(self.config, Mapping):
+            raise InputTypeError(
+                f"config must be a mapping of scenario overrides ({{}} for none), got "
+                f"{self.config!r} ({type(self.config).__name__})"
             )
-        if self.max_steps is not None and "episode_time" in self.config:
+        self.config = dict(self.config)
+        check_config_keywords(self.config, "UavTaskConfig(config=...)")
+        self.reward_multiplier = _check_multiplier(self.reward_multiplier)
+        self.num_threads = check_threads(self.num_threads)
+        sim = self.config.get("sim")
+        if self.max_steps is not None and (
+            "episode_time" in self.config or (isinstance(sim, Mapping) and "episode_time" in sim)
+        ):
             raise ConfigError("max_steps and config.episode_time both set the episode length")
+
+
+def _check_multiplier(value: Any) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise InputTypeError(
+            f"reward_multiplier must be a real number, got {value!r} ({type(value).__name__})"
+        )
+    v = float(value)
+    lo, hi = REWARD_MULTIPLIER_RANGE
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ConfigError(
+            f"reward_multiplier = {v!r} must be a finite number in [{lo:g}, {hi:g}] (a factor "
+            "on the rewards; 1 leaves them as they are)"
+        )
+    return v
+
+
+_TASK_FIELDS = tuple(f.name for f in dataclasses.fields(UavTaskConfig))
+
+
+def _task_config(config: Any, where: str) -> UavTaskConfig:
+    """`config` (a task's config dict) checked against :class:`UavTaskConfig`, or the
+    uav_env error naming `where` (the task or file) and the bad key."""
+    if not isinstance(config, Mapping):
+        raise InputTypeError(
+            f"{where}: a task config must be a mapping of {', '.join(_TASK_FIELDS)}; got "
+            f"{type(config).__name__}"
+        )
+    for key in config:
+        if key not in _TASK_FIELDS:
+            close = difflib.get_close_matches(str(key), _TASK_FIELDS, n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise UnknownArgumentError(
+                f"{where}: unknown task field {key!r}; {hint}the task fields are "
+                f"{', '.join(_TASK_FIELDS)} (scenario overrides go under config)"
+            )
+    try:
+        return UavTaskConfig(**config)
+    except UavEnvError as e:
+        raise type(e)(f"{where}: {e}") from None
 
 
 def task_yaml(scenario: str) -> Path:
@@ -139,7 +217,9 @@ class UavTaskClass(TaskClass):
         return self.name.lower()
 
     def _settings(self) -> UavTaskConfig:
-        return UavTaskConfig(**self.config)
+        # self.config is BenchMARL's plain dict, which callers may edit
+        # (task.config.update(...)): checked again each time it is read.
+        return _task_config(self.config, f"task {ENV_NAME}/{self.scenario}")
 
     def get_env_fun(
         self,
@@ -188,7 +268,7 @@ class UavTaskClass(TaskClass):
         if s.observation == "formation":
             out.append(FormationObservation())
         if s.reward_multiplier != 1.0:
-            out.append(RewardScaling(0.0, float(s.reward_multiplier), in_keys=[(GROUP, "reward")]))
+            out.append(_CheckedRewardScaling(0.0, s.reward_multiplier, in_keys=[(GROUP, "reward")]))
         return out
 
     def observation_spec(self, env: EnvBase) -> Composite:
@@ -229,6 +309,28 @@ class UavTaskClass(TaskClass):
         return out
 
 
+class _CheckedRewardScaling(RewardScaling):
+    """TorchRL's ``RewardScaling`` that refuses to hand on rewards the factor overflowed.
+
+    :data:`REWARD_MULTIPLIER_RANGE` bounds the factor, but the core only guarantees rewards
+    finite in float32 (docs/LIMITS.md), not a margin of 1e6 below its maximum: with the
+    widest documented weights (``reward.scale``, ``cost.rho``, ``cost.c / cost.sigma``) a
+    reward can be many orders beyond the defaults' O(1), and a large factor could then reach
+    inf. One vectorised check per step raises :class:`~uav_env.NonFiniteError` instead of
+    handing inf to the learner (the env's own rewards are finite, so nothing else can)."""
+
+    def _apply_transform(self, reward: torch.Tensor) -> torch.Tensor:
+        out = super()._apply_transform(reward)
+        if not bool(torch.isfinite(out).all()):
+            big = float(reward[~torch.isfinite(out)].abs().max())
+            raise NonFiniteError(
+                f"reward_multiplier = {float(self.scale):g} turns a reward of magnitude "
+                f"{big:g} into inf in {out.dtype}; use a smaller reward_multiplier or reward "
+                "weights (config.reward)"
+            )
+        return out
+
+
 def _base(env: EnvBase) -> FleetEnv:
     while not isinstance(env, FleetEnv) and hasattr(env, "base_env"):
         env = env.base_env
@@ -250,26 +352,59 @@ class UavTask(Task):
     def associated_class() -> type[UavTaskClass]:
         return UavTaskClass
 
-    def get_from_yaml(self, path: str | None = None) -> UavTaskClass:
+    def get_from_yaml(self, path: str | os.PathLike[str] | None = None) -> UavTaskClass:
         """The task with its defaults from ``uav_env/data/benchmarl/<scenario>.yaml`` (or
-        `path`), checked against :class:`UavTaskConfig`."""
+        `path`), checked against :class:`UavTaskConfig`. As in BenchMARL, an empty file is
+        an empty config and a top-level ``defaults`` key (Hydra's) is dropped; a missing,
+        unreadable or unparsable file, or one that does not hold a mapping, is a
+        :class:`~uav_env.ConfigError` naming it."""
+        if path is not None and not isinstance(path, (str, os.PathLike)):
+            raise InputTypeError(
+                f"path must be a str or path of a task YAML file, got {type(path).__name__}"
+            )
         file = Path(path) if path is not None else task_yaml(self.name.lower())
-        raw = yaml.safe_load(file.read_text()) or {}
-        raw.pop("defaults", None)
         try:
-            cfg = UavTaskConfig(**raw)
-        except TypeError as e:
-            fields = ", ".join(f.name for f in dataclasses.fields(UavTaskConfig))
-            raise ConfigError(f"{file}: {e}; the task fields are {fields}") from None
-        return self.get_task(config=dataclasses.asdict(cfg))
+            text = file.read_text()
+        except FileNotFoundError:
+            raise ConfigError(f"no task YAML file at {file}") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(f"cannot read the task YAML file {file}: {e}") from None
+        try:
+            raw = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{file} is not valid YAML: {e}") from None
+        if raw is None:
+            raw = {}
+        if not isinstance(raw, dict):
+            raise ConfigError(
+                f"{file} must hold a mapping of task fields ({', '.join(_TASK_FIELDS)}), got "
+                f"{type(raw).__name__}"
+            )
+        raw.pop("defaults", None)
+        cfg = _task_config(raw, str(file))
+        return UavTaskClass(name=self.name, config=_checked_for(cfg, self.name, str(file)))
 
     def get_task(self, config: dict[str, Any] | None = None) -> UavTaskClass:
-        """The task with `config` (checked against :class:`UavTaskConfig`), or its YAML
-        defaults when None."""
+        """The task with `config` (checked against :class:`UavTaskConfig`, and its scenario
+        overrides against the scenario), or its YAML defaults when None (BenchMARL's
+        convention)."""
         if config is None:
             return self.get_from_yaml()
-        cfg = UavTaskConfig(**config)
-        return UavTaskClass(name=self.name, config=dataclasses.asdict(cfg))
+        where = f"task {ENV_NAME}/{self.name.lower()}"
+        cfg = _task_config(config, where)
+        return UavTaskClass(name=self.name, config=_checked_for(cfg, self.name, where))
+
+
+def _checked_for(cfg: UavTaskConfig, name: str, where: str) -> dict[str, Any]:
+    """`cfg` as the task's config dict, once its overrides resolve for the scenario (their
+    values and max_steps' episode length checked by the core now, not when the env is
+    built)."""
+    d = dataclasses.asdict(cfg)
+    try:
+        resolved_config(name.lower(), cfg.n_agents, **_env_config(d, name.lower()))
+    except UavEnvError as e:
+        raise type(e)(f"{where}: {e}") from None
+    return d
 
 
 assert tuple(t.name.lower() for t in UavTask) == SCENARIOS  # one task per scenario
@@ -289,7 +424,9 @@ class BenchMARLPolicy:
 
     def __init__(self, experiment: Any, name: str = "benchmarl") -> None:
         self.policy = experiment.policy
-        self.reads = OBSERVATIONS[UavTaskConfig(**experiment.task.config).observation]
+        self.reads = OBSERVATIONS[
+            _task_config(experiment.task.config, "experiment.task").observation
+        ]
         self.device = next(self.policy.parameters()).device
         self.name = name
 

@@ -30,7 +30,9 @@ same seeded runs as PSO, APF and MPC. Needs ``pip install 'uav_env[rllib]'``.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,9 +50,25 @@ except ImportError as e:  # pragma: no cover - depends on the install
         "(or pip install -e '.[rllib]' from a checkout)"
     ) from e
 
-from uav_env.batch import FleetBatch, as_float32, check_count
-from uav_env.envs.pettingzoo import fleet_spaces, parallel_env
-from uav_env.errors import ConfigError, InputTypeError, ShapeError, UnknownAgentError
+from uav_env.batch import (
+    FleetBatch,
+    as_float32,
+    check_config_keywords,
+    check_count,
+    check_seed,
+    check_threads,
+    resolved_config,
+)
+from uav_env.envs.pettingzoo import check_agent_action, fleet_spaces, parallel_env
+from uav_env.errors import (
+    ConfigError,
+    InputTypeError,
+    NonFiniteError,
+    ShapeError,
+    StateError,
+    UnknownAgentError,
+)
+from uav_env.learn.policies import check_observations
 
 __all__ = [
     "BACKENDS",
@@ -89,10 +107,66 @@ METADATA_FILE = "uav_env_rllib.json"
 _ENV_KEYS = ("scenario", "n_agents", "num_fleets", "seed", "num_threads")
 
 
-def _split_env_config(config: Mapping[str, Any] | None) -> tuple[dict[str, Any], dict[str, Any]]:
-    cfg = dict(config or {})
+@dataclass(frozen=True)
+class _EnvSettings:
+    """An ``env_config`` checked: the env's own keys, and the scenario overrides."""
+
+    scenario: str
+    n_agents: int
+    num_fleets: int
+    seed: int | None
+    num_threads: int | None
+    overrides: dict[str, Any]
+
+
+def _env_settings(
+    config: Mapping[str, Any] | None, owner: str, *, one_fleet: bool, default_fleets: int = 8
+) -> _EnvSettings:
+    """`config` (RLlib's ``env_config``) checked the same way for both backends and for
+    :func:`ppo_config`, or the uav_env error naming the key: counts are ints (2.7 is refused,
+    not truncated; "3" is refused, not parsed), unknown keys are refused with the list of
+    config fields. `one_fleet`: the PettingZoo backend, one fleet on one thread."""
+    if config is None:
+        config = {}
+    if not isinstance(config, Mapping):
+        raise InputTypeError(
+            f"{owner} env_config must be a dict of {', '.join(_ENV_KEYS)} and scenario "
+            f"overrides, got {type(config).__name__}"
+        )
+    cfg = dict(config)
     own = {k: cfg.pop(k) for k in _ENV_KEYS if k in cfg}
-    return own, cfg
+    check_config_keywords(cfg, owner)
+    scenario = own.get("scenario", "fixed_target")
+    if not isinstance(scenario, str):
+        raise InputTypeError(
+            f"scenario must be a str, got {scenario!r} ({type(scenario).__name__})"
+        )
+    n_agents = check_count(own.get("n_agents", 3), "n_agents", 1, 1024)
+    num_fleets = check_count(
+        own.get("num_fleets", 1 if one_fleet else default_fleets), "num_fleets", 1, 1 << 20
+    )
+    seed = check_seed(own.get("seed"))
+    num_threads = check_threads(own.get("num_threads", 1))
+    if one_fleet and num_fleets != 1:
+        raise ConfigError(
+            f"num_fleets = {num_fleets}: the PettingZoo backend holds one fleet per env; use "
+            "num_envs_per_env_runner for more, or backend='fleet'"
+        )
+    if one_fleet and num_threads not in (None, 1):
+        # A batch only splits fleets across threads (from 4 fleets on): a one-fleet env's
+        # pool would never run, so a larger count would be dropped in effect.
+        raise ConfigError(
+            f"num_threads = {num_threads}: the PettingZoo backend steps its one fleet on one "
+            "thread (threads split fleets); give 1 or None, or use backend='fleet'"
+        )
+    return _EnvSettings(scenario, n_agents, num_fleets, seed, num_threads, cfg)
+
+
+def _names(ids: list[str], limit: int = 12) -> str:
+    """A list of agent names for a message, shortened beyond `limit`."""
+    if len(ids) <= limit:
+        return str(ids)
+    return f"{ids[:limit]} ... ({len(ids)} in all)"
 
 
 class FleetMultiAgentEnv(MultiAgentEnv):
@@ -120,15 +194,15 @@ class FleetMultiAgentEnv(MultiAgentEnv):
 
     def __init__(self, config: Mapping[str, Any] | None = None) -> None:
         super().__init__()
-        own, overrides = _split_env_config(config)
+        s = _env_settings(config, type(self).__name__, one_fleet=False)
         self._batch = FleetBatch(
-            check_count(own.get("num_fleets", 8), "num_fleets", 1, 1 << 20),
-            own.get("scenario", "fixed_target"),
-            check_count(own.get("n_agents", 3), "n_agents", 1, 1024),
-            seed=own.get("seed"),
-            num_threads=own.get("num_threads", 1),
+            s.num_fleets,
+            s.scenario,
+            s.n_agents,
+            seed=s.seed,
+            num_threads=s.num_threads,
             autoreset="disabled",
-            **overrides,
+            **s.overrides,
         )
         b = self._batch
         e, n = b.num_fleets, b.n_agents
@@ -154,7 +228,17 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         return dict(zip(self.agents, obs, strict=True)), {}
 
     def step(self, action_dict: Mapping[str, ArrayLike]) -> tuple[dict, dict, dict, dict, dict]:
+        """One step of every fleet with one action per live agent (:attr:`agents`).
+
+        Raises (and leaves the env unchanged) :class:`~uav_env.StateError` before
+        ``reset()`` or once the episode is over, :class:`~uav_env.UnknownAgentError` for a
+        missing live agent or a key that is not a live agent (an agent that finished earlier
+        in the episode, or not an agent at all)."""
         ids, live = self.agents, self._live
+        if not ids:
+            raise StateError(
+                "no live agents: the episode is over or reset() was not called; call reset()"
+            )
         if not isinstance(action_dict, Mapping):
             raise InputTypeError(
                 f"actions must be a dict {{agent: action}}, got {type(action_dict).__name__}"
@@ -162,12 +246,21 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         try:
             rows = [action_dict[a] for a in ids]
         except KeyError as err:
-            raise UnknownAgentError(f"no action for live agent {err.args[0]!r}") from None
+            raise UnknownAgentError(
+                f"no action for live agent {err.args[0]!r}; expected one for each of {_names(ids)}"
+            ) from None
+        if len(action_dict) != len(ids):
+            # Only keys beyond the live agents get here (every live one has an action). RLlib
+            # (>= 2.61, which [rllib] requires) never sends those: its env-to-module
+            # AgentToModuleMapping keeps only MultiAgentEpisode.get_agents_to_act(), the
+            # agents that got an observation and are not done, random actions are drawn for
+            # the same set, and UnbatchToIndividualItems raises if a done agent reaches the
+            # module-to-env pipeline (GH #61602). So an action for a finished agent is a
+            # caller's bug like a name that is not an agent, and is refused, not ignored.
+            self._refuse_extra_keys(action_dict)
+        a = self._check_actions(rows, ids)
         act = self._act
         act[:] = 0.0
-        a = as_float32(rows, "actions")
-        if a.shape != (len(ids), self._a_dim):
-            raise ShapeError(f"actions have shape {a.shape}, expected ({len(ids)}, {self._a_dim})")
         act[live] = a
         obs, rew, term, trunc = self._batch._step_buffers(
             act.reshape(self._e, self._n, self._a_dim)
@@ -192,6 +285,43 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         terminateds["__all__"] = over and not u.any()
         truncateds["__all__"] = over and bool(u.any())
         return observations, rewards, terminateds, truncateds, infos
+
+    def _check_actions(self, rows: list[Any], ids: list[str]) -> NDArray[np.float32]:
+        """The live agents' actions as one (k, A) float32 array (one vectorised check), or
+        the error naming the first bad agent's action."""
+        try:
+            arr = np.asarray(rows)
+        except (ValueError, TypeError):
+            arr = None
+        if (
+            arr is None
+            or arr.dtype.kind not in "fiub"
+            or arr.shape != (len(ids), self._a_dim)
+            or not np.isfinite(arr).all()
+        ):
+            # Slow path, only for a bad call: find the first bad action and say what is wrong.
+            return np.stack(
+                [check_agent_action(r, a, self._a_dim) for a, r in zip(ids, rows, strict=True)]
+            )
+        return as_float32(arr, "actions")
+
+    def _refuse_extra_keys(self, action_dict: Mapping[str, Any]) -> None:
+        live = set(self.agents)
+        extra = [k for k in action_dict if k not in live]
+        finished = [k for k in extra if isinstance(k, str) and k in self._index]
+        unknown = [k for k in extra if k not in finished]
+        parts = []
+        if unknown:
+            parts.append(
+                f"unknown agent(s) {unknown} (agents are f{{e}}_uav_{{i}}, e < "
+                f"{self._e}, i < {self._n})"
+            )
+        if finished:
+            parts.append(f"agent(s) {finished} that already finished this episode")
+        raise UnknownAgentError(
+            f"actions name {' and '.join(parts)}; give actions for the live agents only: "
+            f"{_names(self.agents)}"
+        )
 
     def _fleet_infos(self, ids: list[str], live: NDArray, done: NDArray[np.bool_]) -> dict:
         m = self._batch.metrics
@@ -224,23 +354,12 @@ class PettingZooFleetEnv(ParallelPettingZooEnv):
     """One fleet through RLlib's ``ParallelPettingZooEnv``, with ``"__all__"`` set when the
     fleet has no agent left (the wrapper alone misses an episode that ends with one agent
     terminated and the others truncated on the same step). `config` keys: ``scenario``,
-    ``n_agents``, ``seed`` and scenario overrides (``num_fleets`` must be 1 or absent)."""
+    ``n_agents``, ``seed`` and scenario overrides, checked as for :class:`FleetMultiAgentEnv`
+    (``num_fleets`` and ``num_threads`` must be 1 or absent: one fleet on one thread)."""
 
     def __init__(self, config: Mapping[str, Any] | None = None) -> None:
-        own, overrides = _split_env_config(config)
-        if int(own.get("num_fleets", 1)) != 1:
-            raise ConfigError(
-                f"num_fleets = {own['num_fleets']}: the PettingZoo backend holds one fleet per "
-                "env; use num_envs_per_env_runner for more, or backend='fleet'"
-            )
-        super().__init__(
-            parallel_env(
-                own.get("scenario", "fixed_target"),
-                int(own.get("n_agents", 3)),
-                seed=own.get("seed"),
-                **overrides,
-            )
-        )
+        s = _env_settings(config, type(self).__name__, one_fleet=True)
+        super().__init__(parallel_env(s.scenario, s.n_agents, seed=s.seed, **s.overrides))
         self.observation_spaces = dict(self.observation_space)
         self.action_spaces = dict(self.action_space)
 
@@ -363,22 +482,59 @@ def ppo_config(
             converted alike), num_epochs, lr, gamma: PPO's. hidden: the MLP's layer widths.
         num_cpus_per_env_runner, num_cpus_for_main_process: Ray resource requests (lower
             them to fit several runners on a small local Ray).
+
+    Every argument is checked before the config is built, the env config as the envs check
+    it (types, counts, unknown override keys, the scenario and its values): a bad one raises
+    the uav_env error naming it (counts must be ints: 2.5 fleets is refused, not truncated).
     """
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
-    if backend not in BACKENDS:
+    if not isinstance(backend, str) or backend not in BACKENDS:
         raise ConfigError(f"backend = {backend!r}; expected one of {', '.join(BACKENDS)}")
+    policy_mapping_fn(policies)
     env_config: dict[str, Any] = {"scenario": scenario, "n_agents": n_agents, **overrides}
+    num_fleets = check_count(num_fleets, "num_fleets", 1, 1 << 20)
     if backend == "fleet":
         env_config["num_fleets"] = num_fleets
-    creator = FleetMultiAgentEnv if backend == "fleet" else PettingZooFleetEnv
+    # The env's own check (types, counts, unknown keys), then the scenario's values, before
+    # anything is built: a bad scenario or override would otherwise fail in every runner.
+    env = _env_settings(env_config, "ppo_config", one_fleet=backend == "pettingzoo")
+    resolved_config(env.scenario, env.n_agents, **env.overrides)
+    n_agents = env.n_agents
     mids = module_ids(policies, n_agents)
+    creator = FleetMultiAgentEnv if backend == "fleet" else PettingZooFleetEnv
+    train_batch_size = check_count(train_batch_size, "train_batch_size", 1)
+    minibatch_size = check_count(minibatch_size, "minibatch_size", 1)
+    if minibatch_size > train_batch_size:
+        raise ConfigError(
+            f"minibatch_size = {minibatch_size} must be <= train_batch_size = {train_batch_size}"
+        )
+    check_count(num_epochs, "num_epochs", 1)
+    check_count(num_env_runners, "num_env_runners", 0)
+    check_count(num_envs_per_env_runner, "num_envs_per_env_runner", 1)
+    check_seed(seed)
+    _check_number(lr, "lr", lo=0.0, open_lo=True)
+    _check_number(gamma, "gamma", lo=0.0, hi=1.0)
+    _check_number(num_cpus_per_env_runner, "num_cpus_per_env_runner", lo=0.0)
+    _check_number(num_cpus_for_main_process, "num_cpus_for_main_process", lo=0.0)
+    if not (isinstance(rollout_fragment_length, str) and rollout_fragment_length == "auto"):
+        if isinstance(rollout_fragment_length, str):
+            raise ConfigError(
+                f"rollout_fragment_length = {rollout_fragment_length!r}; expected 'auto' or an "
+                "int >= 1"
+            )
+        check_count(rollout_fragment_length, "rollout_fragment_length", 1)
+    if isinstance(hidden, (str, bytes)) or not isinstance(hidden, (tuple, list)):
+        raise InputTypeError(
+            f"hidden must be a tuple of layer widths, got {hidden!r} ({type(hidden).__name__})"
+        )
+    hidden = tuple(check_count(h, f"hidden[{k}]", 1) for k, h in enumerate(hidden))
     per_env_step = n_agents * (num_fleets if backend == "fleet" else 1)
-    env_steps = max(1, -(-int(train_batch_size) // per_env_step))
-    mb_env_steps = max(1, min(env_steps, -(-int(minibatch_size) // per_env_step)))
+    env_steps = max(1, -(-train_batch_size // per_env_step))
+    mb_env_steps = max(1, min(env_steps, -(-minibatch_size // per_env_step)))
     model = DefaultModelConfig(fcnet_hiddens=list(hidden), fcnet_activation="tanh")
     return (
         PPOConfig()
@@ -407,6 +563,26 @@ def ppo_config(
         .callbacks(UavCallbacks)
         .debugging(seed=seed)
     )
+
+
+def _check_number(
+    value: Any,
+    name: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    open_lo: bool = False,
+) -> float:
+    """`value` as a finite float in its range, or the uav_env error naming it."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise InputTypeError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    v = float(value)
+    low_ok = lo is None or (v > lo if open_lo else v >= lo)
+    if not (math.isfinite(v) and low_ok and (hi is None or v <= hi)):
+        lo_s = "" if lo is None else f"{'>' if open_lo else '>='} {lo:g}"
+        hi_s = "" if hi is None else f"<= {hi:g}"
+        bound = " and ".join(x for x in (lo_s, hi_s) if x)
+        raise ConfigError(f"{name} = {v!r} must be a finite number {bound}".rstrip())
+    return v
 
 
 # --- checkpoints as batch policies ---------------------------------------------------------
@@ -467,27 +643,46 @@ class RLlibPolicy:
             else:
                 cls = module.get_inference_action_dist_cls()
                 act = cls.from_logits(dist_in).sample()
-        return np.clip(act.numpy().astype(np.float32), -1.0, 1.0)
+        act = act.numpy().astype(np.float32)
+        if not np.isfinite(act).all():
+            # Observations were checked: only the module itself (e.g. weights gone NaN in
+            # training) can get here. Raise rather than hand NaN actions on (np.clip keeps
+            # NaN), as SB3Policy does.
+            row = int(np.flatnonzero(~np.isfinite(act).reshape(len(act), -1).all(axis=1))[0])
+            raise NonFiniteError(
+                f"the RL module {type(module).__name__} returned NaN or inf actions for finite "
+                f"observations (first in flat row {row}); check its weights"
+            )
+        return np.clip(act, -1.0, 1.0)
 
     def __call__(self, obs: ArrayLike) -> NDArray[np.float32]:
-        """Actions (..., n, A) in [-1, 1] for raw observations (..., n, O)."""
+        """Actions (..., n, A) in [-1, 1] for raw observations (..., n, O).
+
+        Raises :class:`~uav_env.NonFiniteError` for NaN, inf or values beyond
+        ±:data:`uav_env.learn.policies.OBS_LIMIT` (naming the row), and for non-finite
+        actions of the module itself."""
         x = as_float32(obs, "observations")
         if x.ndim < 2 or x.shape[-1] != self.observation_dim:
             raise ShapeError(
                 f"observations have shape {x.shape}, expected (..., n, {self.observation_dim})"
             )
+        check_observations(x)
         lead = x.shape[:-1]
         if self.shared:
             flat = x.reshape(-1, self.observation_dim)
             return self._act(self.modules[SHARED_POLICY], flat).reshape(*lead, self.action_dim)
         n = x.shape[-2]
+        missing = [i for i in range(n) if f"uav_{i}" not in self.modules]
+        if missing:
+            raise ConfigError(
+                f"no module for member(s) {missing} of {n}; modules: {sorted(self.modules)}"
+            )
         out = np.zeros((*lead, self.action_dim), np.float32)
         for i in range(n):
-            mod = self.modules.get(f"uav_{i}")
-            if mod is None:
-                raise ConfigError(f"no module for member {i}; modules: {sorted(self.modules)}")
             xi = np.ascontiguousarray(x[..., i, :]).reshape(-1, self.observation_dim)
-            out[..., i, :] = self._act(mod, xi).reshape(*lead[:-1], self.action_dim)
+            out[..., i, :] = self._act(self.modules[f"uav_{i}"], xi).reshape(
+                *lead[:-1], self.action_dim
+            )
         return out
 
     def __repr__(self) -> str:
