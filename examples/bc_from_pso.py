@@ -39,6 +39,7 @@ from train_ppo import (
     add_common_args,
     add_ppo_args,
     build_training_env,
+    check_training_args,
     floor_obs_std,
     hyperparameters,
     make_ppo,
@@ -46,6 +47,12 @@ from train_ppo import (
     train,
 )
 
+from uav_env.eval._checks import (
+    finite_non_negative_float,
+    finite_positive_float,
+    non_negative_int,
+    positive_int,
+)
 from uav_env.eval.evaluate import final_errors
 from uav_env.eval.experiments import simulate
 from uav_env.experts import PSOExpert
@@ -139,16 +146,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--total-minutes",
-        type=float,
+        type=finite_non_negative_float,
         default=3.0,
-        help="wall-time budget of the whole script (cloning + fine-tuning)",
+        help="wall-time budget of the whole script (cloning + fine-tuning; 0: none)",
     )
-    p.add_argument("--dagger-rounds", type=int, default=4)
-    p.add_argument("--round-steps", type=int, default=300, help="env steps per round")
-    p.add_argument("--bc-epochs", type=int, default=30)
-    p.add_argument("--bc-lr", type=float, default=1e-3)
-    p.add_argument("--dagger-noise", type=float, default=0.1)
-    p.add_argument("--critic-steps", type=int, default=200_000)
+    p.add_argument("--dagger-rounds", type=non_negative_int, default=4)
+    p.add_argument("--round-steps", type=positive_int, default=300, help="env steps per round")
+    p.add_argument("--bc-epochs", type=positive_int, default=30)
+    p.add_argument("--bc-lr", type=finite_positive_float, default=1e-3)
+    p.add_argument("--dagger-noise", type=finite_non_negative_float, default=0.1)
+    p.add_argument("--critic-steps", type=non_negative_int, default=200_000)
     p.add_argument(
         "--no-freeze-obs-stats",
         dest="freeze_obs_stats",
@@ -159,9 +166,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.mix_scenarios:
         p.error("--mix-scenarios is not supported here: the PSO labels use --scenario's config")
     torch.set_num_threads(args.torch_threads)
-    hp = hyperparameters(args)
+    hp = hyperparameters(args, p)
     config = parse_config(args.config)
     out = args.out or Path("runs") / f"bc_ppo_{args.scenario}_n{args.n_agents}_s{args.seed}"
+    check_training_args(p, args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     env, timer, raw = build_training_env(args, hp)

@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 import uav_env.learn.features as features
+from uav_env.eval._checks import positive_int
 from uav_env.eval.evaluate import evaluate_seeds
 from uav_env.eval.experiments import leg_metrics, simulate
 
@@ -104,11 +105,20 @@ def probed(args: argparse.Namespace) -> Iterator[None]:
 
 
 def _seeds(text: str) -> list[int]:
-    """'10-19' or '0,3,5' or '7'."""
-    if "-" in text:
-        lo, hi = (int(v) for v in text.split("-", 1))
-        return list(range(lo, hi + 1))
-    return [int(v) for v in text.split(",")]
+    """'10-19' or '0,3,5' or '7' (argparse ``type=``): distinct seeds ≥ 0, a range's first
+    not above its last."""
+    expected = "expected seeds ≥ 0 as 'LO-HI' (LO ≤ HI), 'A,B,C' (distinct) or 'N'"
+    try:
+        if "-" in text:
+            lo, hi = (int(v) for v in text.split("-", 1))
+            seeds = list(range(lo, hi + 1))
+        else:
+            seeds = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: {expected}") from None
+    if not seeds or min(seeds) < 0 or max(seeds) >= 2**64 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"{text!r}: {expected}")
+    return seeds
 
 
 def _gain(text: str) -> tuple[str, float]:
@@ -119,15 +129,20 @@ def _gain(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"expected NAME=FACTOR, got {text!r}") from None
 
 
-def check_survivor_gains(ap: argparse.ArgumentParser, gains: Sequence[tuple[str, float]]) -> None:
-    """Refuse (a usage error) a ``--survivor-gain`` that names no basis vector or whose factor
-    is not finite and ≥ 0."""
+def check_gains(ap: argparse.ArgumentParser, flag: str, gains: Sequence[tuple[str, float]]) -> None:
+    """Refuse (a usage error) a `flag` item (``NAME=F``) that names no basis vector or whose
+    factor is not finite and ≥ 0."""
     for name, f in gains:
         if name not in features.BASIS or not (math.isfinite(f) and f >= 0.0):
             ap.error(
-                f"--survivor-gain needs a basis vector of {list(features.BASIS)} and a finite "
+                f"{flag} needs a basis vector of {list(features.BASIS)} and a finite "
                 f"factor ≥ 0, got {name}={f}"
             )
+
+
+def check_survivor_gains(ap: argparse.ArgumentParser, gains: Sequence[tuple[str, float]]) -> None:
+    """:func:`check_gains` of ``--survivor-gain``."""
+    check_gains(ap, "--survivor-gain", gains)
 
 
 def legs(policy: Any, scenario: str, seeds: Sequence[int], runs: int) -> str:
@@ -153,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS[:2]))
     ap.add_argument("--seeds", type=_seeds, default=list(range(10, 20)))
-    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--runs", type=positive_int, default=20)
     ap.add_argument("--gain", type=_gain, action="append", default=[], metavar="NAME=F")
     ap.add_argument("--split", nargs=3, metavar=("KIND", "A", "B"))
     ap.add_argument("--pull-boost", nargs=3, type=float, metavar=("G", "ONSET", "RAMP"))
@@ -164,8 +179,16 @@ def main(argv: list[str] | None = None) -> int:
         "--legs", action="store_true", help="also how the legs converged (the first 3 seeds)"
     )
     args = ap.parse_args(argv)
-    if args.runs < 1:
-        ap.error(f"--runs must be at least 1, got {args.runs}")
+    check_gains(ap, "--gain", args.gain)
+    for flag, value, none, check in (
+        ("--pull-boost", args.pull_boost, 1.0, features.check_pull_boost),
+        ("--fleet-radial", args.fleet_radial, 0.0, features.check_fleet_radial),
+    ):
+        if value is not None and value[0] != none:
+            try:
+                check(value)
+            except ValueError as e:
+                ap.error(f"{flag}: {e}")
     if args.split:
         if args.split[0] not in ("radial", "common"):
             ap.error(f"--split KIND must be 'radial' or 'common', got {args.split[0]!r}")

@@ -18,6 +18,9 @@ import sys
 
 import numpy as np
 
+from uav_env.batch import resolved_config
+from uav_env.errors import UavEnvError
+from uav_env.eval._checks import non_negative_int, positive_int
 from uav_env.eval.experiments import leg_metrics, markdown_table, run_metrics, simulate
 
 SCENARIOS = ("fixed_target", "switching_target", "disturbance", "moving_target", "member_failure")
@@ -59,15 +62,19 @@ def rows(planner: str, scenario: str, runs: int, seed: int, n_agents: int) -> li
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", choices=SCENARIOS, default="switching_target")
-    ap.add_argument("--runs", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--n-agents", type=int, default=3)
+    ap.add_argument("--runs", type=positive_int, default=20)
+    ap.add_argument("--seed", type=non_negative_int, default=0)
+    ap.add_argument("--n-agents", type=positive_int, default=3)
     ap.add_argument(
         "--planners", nargs="+", choices=("pso", "apf", "mpc", "ppo"), default=["pso", "ppo"]
     )
     args = ap.parse_args(argv)
-    if args.runs < 1:
-        ap.error(f"--runs must be at least 1, got {args.runs}")
+    try:
+        resolved_config(args.scenario, args.n_agents)
+    except UavEnvError as e:
+        ap.error(f"--n-agents: {e}")
+    if args.seed >= 2**64:
+        ap.error(f"--seed: expected a seed in [0, 2**64), got {args.seed}")
     table = [
         r
         for p in args.planners

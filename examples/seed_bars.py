@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uav_env.eval._checks import positive_int
 from uav_env.eval.experiments import Policy, RunMetrics, run_metrics, simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -135,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--seeds", type=gain_probe._seeds, default=list(range(10)), help="'0-29', '0,3,5' or '7'"
     )
-    ap.add_argument("--runs", type=int, default=20, help="runs per seed and configuration")
+    ap.add_argument("--runs", type=positive_int, default=20, help="runs per seed and configuration")
     ap.add_argument(
         "--gain",
         type=gain_probe._gain,
@@ -153,10 +154,9 @@ def main(argv: list[str] | None = None) -> int:
         help="one basis vector times F only for agents that see a failed member",
     )
     args = ap.parse_args(argv)
-    if args.runs < 1:
-        ap.error(f"--runs must be at least 1, got {args.runs}")
     if not args.seeds or min(args.seeds) < 0 or len(set(args.seeds)) != len(args.seeds):
         ap.error(f"--seeds must be distinct non-negative integers, got {args.seeds}")
+    gain_probe.check_gains(ap, "--gain", args.gain)
     gain_probe.check_survivor_gains(ap, args.survivor_gain)
     from uav_env.learn.policies import load_shipped_policy
 

@@ -35,7 +35,19 @@ from benchmarl.experiment import Callback, Experiment, ExperimentConfig
 from benchmarl.models import MlpConfig
 
 import uav_env
+from uav_env.batch import resolved_config
 from uav_env.envs.benchmarl import UavTask, policy_from_experiment
+from uav_env.errors import UavEnvError
+from uav_env.eval._checks import (
+    check_out_dir,
+    finite_non_negative_float,
+    finite_positive_float,
+    non_negative_int,
+    positive_int,
+    positive_unit_float,
+    seed_int,
+    unit_interval_float,
+)
 from uav_env.eval.evaluate import evaluate, final_errors
 
 ALGORITHMS = {"mappo": MappoConfig, "ippo": IppoConfig, "masac": MasacConfig}
@@ -53,6 +65,21 @@ DEFAULTS: dict[str, Any] = {
     "init_std": 0.5,
     "off_policy_steps": 200,
     "off_policy_batch": 1024,
+}
+
+#: The argparse ``type=`` of every :data:`DEFAULTS` number (a list: of each element).
+TYPES = {
+    "num_fleets": positive_int,
+    "frames_per_batch": positive_int,
+    "minibatch_size": positive_int,
+    "epochs": positive_int,
+    "lr": finite_positive_float,
+    "gamma": positive_unit_float,
+    "lmbda": unit_interval_float,
+    "hidden": positive_int,
+    "init_std": finite_positive_float,
+    "off_policy_steps": positive_int,
+    "off_policy_batch": positive_int,
 }
 
 
@@ -119,24 +146,36 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--algorithm", choices=sorted(ALGORITHMS), default="mappo")
     p.add_argument("--scenario", choices=uav_env.SCENARIOS, default="fixed_target")
-    p.add_argument("--n-agents", type=int, default=3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--frames", type=int, default=1_500_000, help="fleet steps of training")
-    p.add_argument("--max-minutes", type=float, default=None)
+    p.add_argument("--n-agents", type=positive_int, default=3)
+    p.add_argument("--seed", type=seed_int, default=0)
+    p.add_argument("--frames", type=positive_int, default=1_500_000, help="fleet steps of training")
+    p.add_argument(
+        "--max-minutes", type=finite_non_negative_float, default=None, help="0: no limit"
+    )
     p.add_argument("--observation", choices=["formation", "raw"], default="formation")
-    p.add_argument("--eval-runs", type=int, default=20)
-    p.add_argument("--eval-seed", type=int, default=0)
-    p.add_argument("--torch-threads", type=int, default=1)
+    p.add_argument("--eval-runs", type=positive_int, default=20)
+    p.add_argument("--eval-seed", type=non_negative_int, default=0)
+    p.add_argument("--torch-threads", type=positive_int, default=1)
     p.add_argument("--out", type=Path, default=None)
     for k, v in DEFAULTS.items():
         flag = "--" + k.replace("_", "-")
         if isinstance(v, list):
-            p.add_argument(flag, type=int, nargs="+", default=v)
+            p.add_argument(flag, type=TYPES[k], nargs="+", default=v)
         else:
-            p.add_argument(flag, type=type(v), default=v)
+            p.add_argument(flag, type=TYPES[k], default=v)
     args = p.parse_args(argv)
+    try:
+        resolved_config(args.scenario, args.n_agents)
+    except UavEnvError as e:
+        p.error(f"--n-agents: {e}")
+    if args.eval_seed >= 2**64:
+        p.error(f"--eval-seed: expected a seed in [0, 2**64), got {args.eval_seed}")
     torch.set_num_threads(args.torch_threads)
     out = args.out or Path("runs") / f"benchmarl_{args.algorithm}_{args.scenario}_s{args.seed}"
+    try:
+        check_out_dir(out, "--out")
+    except UavEnvError as e:
+        p.error(str(e))
     out = out.resolve()
     out.mkdir(parents=True, exist_ok=True)
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -37,6 +38,8 @@ from train_ppo import (
     EnvTimer,
     add_common_args,
     add_ppo_args,
+    check_resolves,
+    check_training_args,
     hyperparameters,
     make_ppo,
     parse_config,
@@ -46,6 +49,7 @@ from train_ppo import (
 
 import uav_env
 from uav_env.envs.sb3 import MixedVecEnv, _part_seed, vec_env
+from uav_env.eval._checks import finite_non_negative_float, non_negative_int, positive_int
 from uav_env.eval.evaluate import (
     CALIBRATION_BLOCK,
     CALIBRATION_FACTORS,
@@ -115,6 +119,40 @@ def parse_weights(items: list[str], key: Any = int) -> dict[Any, float]:
             raise SystemExit(f"weights are K=W items, got {item!r}")
         out[key(k)] = float(w)
     return out
+
+
+def check_weights(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """``--n-weight`` and ``--scenario-weight``: ``K=W`` items, each K once and one of
+    ``--n-list`` / ``--scenarios``, each W a finite number > 0 (a part has at least one fleet
+    whatever its weight, so a weight cannot drop one: leave it out of the list instead). The
+    default ``--n-weight`` (3=2) is left alone when ``--n-list`` has no 3."""
+    for flag, items, known in (
+        ("--n-weight", args.n_weight, [str(n) for n in args.n_list]),
+        ("--scenario-weight", args.scenario_weight, list(args.scenarios)),
+    ):
+        what = "--n-list" if flag == "--n-weight" else "--scenarios"
+        seen: set[str] = set()
+        for item in items:
+            k, sep, w = item.partition("=")
+            try:
+                weight = float(w)
+            except ValueError:
+                weight = math.nan
+            if not sep or not (math.isfinite(weight) and weight > 0.0):
+                p.error(f"{flag} takes K=W items with W a finite number > 0, got {item!r}")
+            key = k.strip()
+            if flag == "--n-weight":
+                try:
+                    key = str(int(key))
+                except ValueError:
+                    p.error(f"{flag} {item!r}: {k!r} is not a fleet size (an integer)")
+            if key not in known:
+                if items is p.get_default(flag[2:].replace("-", "_")):
+                    continue  # the default weight of a size this --n-list leaves out
+                p.error(f"{flag} {item!r}: {k} is not in {what} ({' '.join(known)})")
+            if key in seen:
+                p.error(f"{flag} gives {k} twice")
+            seen.add(key)
 
 
 def mixture(args: argparse.Namespace) -> list[dict[str, Any]]:
@@ -268,12 +306,12 @@ def reward_weight(n_agents: int, slots: int, per_term: bool) -> float:
     return 3.0 / (1 + min(n_agents - 1, slots))
 
 
-def build_general_env(
-    args: argparse.Namespace, hp: dict[str, Any]
-) -> tuple[VecNormalize, EnvTimer, MixedVecEnv, list[dict[str, Any]]]:
-    """The mixture as one VecEnv → EnvTimer → VecMonitor → VecNormalize (rewards only: the
-    formation features read raw SI units)."""
-    parts = mixture(args)
+def part_config(
+    args: argparse.Namespace,
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any], float]:
+    """The mixture's training overrides (``--config`` and the reward's) as every part gets
+    them: the other fields, the geometry (``--slots`` neighbour slots), the reward section
+    and its scale before a part's weight."""
     config = train_config(args)
     geometry = {**config.pop("geometry", {}), "neighbour_slots": args.slots}
     reward = dict(config.pop("reward", {}))
@@ -284,6 +322,48 @@ def build_general_env(
     if "reward_scale" in config:
         reward["scale"] = config.pop("reward_scale")
     base_scale = float(reward.get("scale", uav_env.resolved_config()["reward"]["scale"]))
+    return config, geometry, reward, base_scale
+
+
+def check_general_args(
+    p: argparse.ArgumentParser, args: argparse.Namespace, hp: dict[str, Any], out: Path
+) -> None:
+    """Everything :func:`main` builds resolves, before it builds anything: the fleet sizes,
+    the slot count, every part's configuration, the warm-up's and the evaluation's."""
+    if args.mix_scenarios:
+        p.error("--mix-scenarios is not used here; the mixture's scenarios are --scenarios")
+    check_weights(p, args)
+    for n in dict.fromkeys(args.n_list):
+        check_resolves(p, "--n-list", "fixed_target", n)
+    check_resolves(p, "--slots", "fixed_target", 3, geometry={"neighbour_slots": args.slots})
+    # --n-agents, --env-threads, --num-fleets, --config (evaluation) and --out.
+    check_training_args(p, args, hp, out, train_configs=False)
+    flag = "--config" if args.reward_config is None else "--config/--reward-config"
+    try:
+        config, geometry, reward, scale = part_config(args)
+    except (TypeError, ValueError) as e:  # e.g. a reward section that is not a dict
+        p.error(f"{flag}: {e}")
+    if not math.isfinite(scale):
+        p.error(f"{flag}: the reward scale must be a finite number, got {scale}")
+    for s in args.scenarios:
+        for n in dict.fromkeys(args.n_list):
+            weighted = scale * reward_weight(n, args.slots, args.per_term_reward)
+            check_resolves(
+                p, flag, s, n, geometry=geometry, reward={**reward, "scale": weighted}, **config
+            )
+    if args.warmup_timesteps > 0:
+        warm = train_config(args)
+        warm_geometry = {**warm.pop("geometry", {}), "neighbour_slots": args.slots}
+        check_resolves(p, flag, args.scenario, args.n_agents, geometry=warm_geometry, **warm)
+
+
+def build_general_env(
+    args: argparse.Namespace, hp: dict[str, Any]
+) -> tuple[VecNormalize, EnvTimer, MixedVecEnv, list[dict[str, Any]]]:
+    """The mixture as one VecEnv → EnvTimer → VecMonitor → VecNormalize (rewards only: the
+    formation features read raw SI units)."""
+    parts = mixture(args)
+    config, geometry, reward, base_scale = part_config(args)
     envs = []
     for p in parts:
         scale = base_scale * reward_weight(p["n_agents"], args.slots, args.per_term_reward)
@@ -369,10 +449,18 @@ def main(argv: list[str] | None = None) -> int:
         help="scenarios of the mixture",
     )
     p.add_argument(
-        "--n-list", type=int, nargs="+", default=list(N_AGENTS), help="fleet sizes of the mixture"
+        "--n-list",
+        type=positive_int,
+        nargs="+",
+        default=list(N_AGENTS),
+        help="fleet sizes of the mixture",
     )
-    p.add_argument("--slots", type=int, default=6, help="neighbour slots K of every part")
-    p.add_argument("--slots-per-part", type=int, default=12, help="agents per (scenario, n) part")
+    p.add_argument(
+        "--slots", type=non_negative_int, default=6, help="neighbour slots K of every part"
+    )
+    p.add_argument(
+        "--slots-per-part", type=positive_int, default=12, help="agents per (scenario, n) part"
+    )
     p.add_argument(
         "--n-weight",
         nargs="*",
@@ -432,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--warmup-timesteps",
-        type=int,
+        type=non_negative_int,
         default=0,
         help="curriculum: first train on --scenario with --n-agents alone for this many samples",
     )
@@ -446,20 +534,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--calibrate-seed",
-        type=int,
+        type=non_negative_int,
         default=CALIBRATION_SEED,
         help="the calibration's seed (default 10: not one the docs report)",
     )
     p.add_argument(
         "--calibrate-runs",
-        type=int,
+        type=positive_int,
         default=CALIBRATION_RUNS,
         help="its runs, judged in blocks of --calibrate-block",
     )
-    p.add_argument("--calibrate-block", type=int, default=CALIBRATION_BLOCK)
+    p.add_argument("--calibrate-block", type=positive_int, default=CALIBRATION_BLOCK)
     p.add_argument(
         "--calibrate-factors",
-        type=float,
+        type=finite_non_negative_float,
         nargs="+",
         default=list(CALIBRATION_FACTORS),
         help="the factors of the learned coefficient it tries",
@@ -484,9 +572,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     check_shaping(p, args)
     torch.set_num_threads(args.torch_threads)
-    hp = hyperparameters(args)
-    check_calibration(args, hp)
+    hp = hyperparameters(args, p)
+    check_calibration(p, args, hp)
     out = args.out or Path("runs") / f"general_s{args.seed}"
+    check_general_args(p, args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
     env, timer, raw, parts = build_general_env(args, hp)
     (out / "parts.json").write_text(json.dumps(parts, indent=1) + "\n")
@@ -549,24 +638,25 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def check_calibration(args: argparse.Namespace, hp: dict[str, Any]) -> None:
-    """Refuse a calibration that would fail after training, before it starts."""
+def check_calibration(
+    p: argparse.ArgumentParser, args: argparse.Namespace, hp: dict[str, Any]
+) -> None:
+    """Refuse a calibration that would fail after training, before it starts (a usage
+    error)."""
     if args.calibrate == "none":
         return
     if args.calibrate not in hp.get("basis", []):
-        raise SystemExit(
+        p.error(
             f"--calibrate {args.calibrate!r} is not a --basis vector of the policy "
             f"({' '.join(hp.get('basis', [])) or 'none: --head free'}); use --calibrate none"
         )
     if args.calibrate_seed < 0:
-        raise SystemExit(f"--calibrate-seed must be ≥ 0, got {args.calibrate_seed}")
+        p.error(f"--calibrate-seed must be ≥ 0, got {args.calibrate_seed}")
     if not all(np.isfinite(f) and f >= 0.0 for f in args.calibrate_factors):
-        raise SystemExit(
-            f"--calibrate-factors must be finite and ≥ 0, got {args.calibrate_factors}"
-        )
+        p.error(f"--calibrate-factors must be finite and ≥ 0, got {args.calibrate_factors}")
     runs, block = args.calibrate_runs, args.calibrate_block
     if block < 1 or runs < block or runs % block:
-        raise SystemExit(
+        p.error(
             "--calibrate-runs must be a positive multiple of --calibrate-block, got "
             f"{runs}, {block}"
         )

@@ -29,6 +29,7 @@ one torch thread plus one env thread so the two alternate on one core each.
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib.util
 import json
 import math
@@ -48,7 +49,20 @@ from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
 
 import uav_env
+from uav_env.batch import check_count, check_threads, config_fields, resolved_config
 from uav_env.envs.sb3 import mixed_vec_env, vec_env
+from uav_env.errors import UavEnvError
+from uav_env.eval._checks import (
+    check_out_dir,
+    finite_float,
+    finite_non_negative_float,
+    finite_positive_float,
+    non_negative_int,
+    positive_int,
+    positive_unit_float,
+    seed_int,
+    unit_interval_float,
+)
 from uav_env.eval.evaluate import comparison_callback
 from uav_env.learn.features import (
     BASIS,
@@ -85,6 +99,41 @@ TUNED: dict[str, Any] = {
     "lr_schedule": "constant",
     "head": "free",
 }
+
+
+def minibatch_int(text: str) -> int:
+    """An integer ≥ 2 (argparse ``type=``): SB3's PPO normalises advantages over a minibatch."""
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer ≥ 2")
+    return value
+
+
+#: The argparse ``type=`` of every :data:`TUNED` number (a list: of each element), and the
+#: choices of its strings: a bad value is a usage error before anything is built.
+TUNED_TYPES: dict[str, Callable[[str], Any]] = {
+    "num_fleets": positive_int,
+    "n_steps": positive_int,
+    "batch_size": minibatch_int,
+    "n_epochs": positive_int,
+    "learning_rate": finite_positive_float,
+    "gamma": positive_unit_float,
+    "gae_lambda": unit_interval_float,
+    "clip_range": finite_positive_float,
+    "ent_coef": finite_non_negative_float,
+    "net_arch": positive_int,
+    "log_std_init": finite_float,
+}
+TUNED_CHOICES: dict[str, tuple[str, ...]] = {
+    "extractor": ("formation", "mlp"),
+    "lr_schedule": ("constant", "linear"),
+    "head": ("free", "basis"),
+}
+
+
+class UsageError(ValueError):
+    """A bad combination of flags, found after parsing (:func:`hyperparameters`); the
+    scripts report it as an argparse usage error (exit 2)."""
 
 
 class EnvTimer(VecEnvWrapper):
@@ -192,6 +241,85 @@ def reward_items(args: argparse.Namespace) -> list[str]:
 def train_config(args: argparse.Namespace) -> dict[str, Any]:
     """The training env's overrides: ``--config``, then the reward overrides on top."""
     return deep_merge(parse_config(args.config), parse_config(reward_items(args)))
+
+
+def check_config_items(p: argparse.ArgumentParser, flag: str, items: Sequence[str]) -> None:
+    """Every ``--config``-style item is ``KEY=VALUE`` with KEY a configuration field."""
+    fields = config_fields()
+    for item in items:
+        key, sep, _ = item.partition("=")
+        if not sep or not key:
+            p.error(f"{flag} takes KEY=VALUE items, got {item!r}")
+        if key not in fields:
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            p.error(
+                f"{flag} {item!r}: {key!r} is not a configuration field{hint} (expected one of "
+                f"{', '.join(sorted(fields))})"
+            )
+
+
+def check_resolves(
+    p: argparse.ArgumentParser, flag: str, scenario: str, n_agents: int, **config: Any
+) -> None:
+    """The scenario's configuration with these overrides resolves; else a usage error naming
+    `flag`. Builds nothing."""
+    try:
+        resolved_config(scenario, n_agents, **config)
+    except UavEnvError as e:
+        p.error(f"{flag}: {e}")
+
+
+def check_uav(p: argparse.ArgumentParser, flag: str, check: Callable[[], Any]) -> None:
+    """`check()` raises no uav_env error; else a usage error naming `flag`."""
+    try:
+        check()
+    except UavEnvError as e:
+        p.error(f"{flag}: {e}")
+
+
+def check_out(p: argparse.ArgumentParser, out: Path) -> None:
+    """``--out`` is a writable directory or can be made there (nothing is created)."""
+    try:
+        check_out_dir(out, "--out")
+    except UavEnvError as e:
+        p.error(str(e))
+
+
+def check_training_args(
+    p: argparse.ArgumentParser,
+    args: argparse.Namespace,
+    hp: dict[str, Any],
+    out: Path | None,
+    train_configs: bool = True,
+) -> None:
+    """Refuse, as usage errors, the values argparse's types cannot judge alone: the counts'
+    upper bounds, the scenario overrides (``--config``, ``--reward-config``: fields and
+    values), fleets enough for the mixed scenarios and a writable ``--out``. Builds, writes
+    and trains nothing. With `train_configs` false the caller checks the training env's
+    configuration itself (train_general.py's parts)."""
+    check_uav(p, "--env-threads", lambda: check_threads(args.env_threads))
+    check_uav(p, "--num-fleets", lambda: check_count(hp["num_fleets"], "num_fleets", 1, 1 << 20))
+    check_resolves(p, "--n-agents", args.scenario, args.n_agents)
+    check_config_items(p, "--config", args.config)
+    if args.reward_config is not None:
+        check_config_items(p, "--reward-config", args.reward_config)
+    # Evaluation and the PSO reference fly --config alone, training --config plus the reward.
+    check_resolves(p, "--config", args.scenario, args.n_agents, **parse_config(args.config))
+    if train_configs:
+        flag = "--config" if args.reward_config is None else "--reward-config"
+        mix = list(getattr(args, "mix_scenarios", []))
+        for scenario in dict.fromkeys([args.scenario, *mix]):
+            check_resolves(p, flag, scenario, args.n_agents, **train_config(args))
+        if mix and hp["num_fleets"] < 1 + len(mix):
+            p.error(
+                f"--num-fleets {hp['num_fleets']} is fewer than the {1 + len(mix)} scenarios "
+                "of --scenario and --mix-scenarios; expected at least one fleet each"
+            )
+        if "n_steps" in hp and hp["n_steps"] * hp["num_fleets"] * args.n_agents < 2:
+            p.error("--n-steps × --num-fleets × --n-agents must be at least 2 (PPO's rollout)")
+    if out is not None:
+        check_out(p, out)
 
 
 def normalises_obs(hp: dict[str, Any]) -> bool:
@@ -495,16 +623,25 @@ def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
         metavar="SCENARIO",
         help="train on these scenarios too (fleets split evenly); evaluation stays on --scenario",
     )
-    p.add_argument("--n-agents", type=int, default=3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--timesteps", type=int, default=timesteps, help="agent samples")
+    p.add_argument("--n-agents", type=positive_int, default=3)
+    p.add_argument("--seed", type=seed_int, default=0)
+    p.add_argument("--timesteps", type=non_negative_int, default=timesteps, help="agent samples")
     p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
-    p.add_argument("--torch-threads", type=int, default=1)
-    p.add_argument("--env-threads", type=int, default=1)
-    p.add_argument("--eval-freq", type=int, default=250_000, help="0: no periodic evaluation")
-    p.add_argument("--eval-runs", type=int, default=8)
-    p.add_argument("--checkpoint-freq", type=int, default=1_000_000, help="0: no checkpoints")
+    p.add_argument(
+        "--max-minutes",
+        type=finite_non_negative_float,
+        default=None,
+        help="stop after this wall time (0: no limit)",
+    )
+    p.add_argument("--torch-threads", type=positive_int, default=1)
+    p.add_argument("--env-threads", type=positive_int, default=1)
+    p.add_argument(
+        "--eval-freq", type=non_negative_int, default=250_000, help="0: no periodic evaluation"
+    )
+    p.add_argument("--eval-runs", type=positive_int, default=8)
+    p.add_argument(
+        "--checkpoint-freq", type=non_negative_int, default=1_000_000, help="0: no checkpoints"
+    )
     p.add_argument(
         "--config",
         nargs="*",
@@ -529,7 +666,7 @@ def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
     )
     p.add_argument(
         "--obs-std-floor",
-        type=float,
+        type=finite_non_negative_float,
         default=0.05,
         help="lower bound of the observation normalisation std (SI units; 0: off)",
     )
@@ -540,12 +677,12 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
     """The tunable PPO hyperparameters (defaults: :data:`TUNED`)."""
     for k, v in TUNED.items():
         flag = "--" + k.replace("_", "-")
-        if isinstance(v, list):
-            p.add_argument(flag, type=int, nargs="+", default=v)
-        elif k == "head":
-            p.add_argument(flag, choices=("free", "basis"), default=v)
+        if k in TUNED_CHOICES:
+            p.add_argument(flag, choices=TUNED_CHOICES[k], default=v)
+        elif isinstance(v, list):
+            p.add_argument(flag, type=TUNED_TYPES[k], nargs="+", default=v)
         else:
-            p.add_argument(flag, type=type(v), default=v)
+            p.add_argument(flag, type=TUNED_TYPES[k], default=v)
     p.add_argument(
         "--basis",
         nargs="+",
@@ -556,7 +693,7 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--basis-init",
-        type=float,
+        type=finite_float,
         nargs="+",
         default=None,
         help="with --head basis: their starting coefficients (default: the recipe's for its "
@@ -564,7 +701,7 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--guard",
-        type=float,
+        type=finite_non_negative_float,
         default=None,
         help="with --head basis: drop the part of the mean action towards a neighbour closer "
         "than this, m (0: off; default: the script's recipe)",
@@ -625,7 +762,21 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
+def hyperparameters(
+    args: argparse.Namespace, parser: argparse.ArgumentParser | None = None
+) -> dict[str, Any]:
+    """The PPO hyperparameters of the parsed flags (keys of :data:`TUNED`, plus the basis
+    head's). A bad combination is ``parser``'s usage error (exit 2; without a parser,
+    ``SystemExit`` with the message)."""
+    try:
+        return _hyperparameters(args)
+    except UsageError as e:
+        if parser is None:
+            raise SystemExit(str(e)) from None
+        parser.error(str(e))
+
+
+def _hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     hp = {k: getattr(args, k) for k in TUNED}
     if hp["head"] != "basis":
         if (
@@ -638,7 +789,7 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
             or args.deploy_pull_boost
             or args.deploy_fleet_radial
         ):
-            raise SystemExit(
+            raise UsageError(
                 "--basis, --basis-init, --squash, --guard, --order-guard, --deploy-gain, "
                 "--deploy-pull-boost and --deploy-fleet-radial need --head basis"
             )
@@ -646,12 +797,12 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     basis = list(args.recipe_basis) if args.basis is None else list(args.basis)
     if args.basis_init is not None:
         if len(args.basis_init) != len(basis):
-            raise SystemExit(
+            raise UsageError(
                 f"--basis-init needs one coefficient per --basis vector ({len(basis)}: "
                 f"{' '.join(basis)}), got {len(args.basis_init)}"
             )
         if not np.isfinite(args.basis_init).all():
-            raise SystemExit(f"--basis-init must be finite numbers; got {args.basis_init}")
+            raise UsageError(f"--basis-init must be finite numbers; got {args.basis_init}")
         init = list(args.basis_init)
     elif args.basis is None and args.recipe_basis_init is not None:
         init = list(args.recipe_basis_init)
@@ -659,7 +810,7 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
         init = [BASIS[n] for n in basis]
     guard = args.recipe_guard if args.guard is None else args.guard
     if not (np.isfinite(guard) and guard >= 0.0):
-        raise SystemExit(f"--guard must be a distance ≥ 0 m; got {guard}")
+        raise UsageError(f"--guard must be a distance ≥ 0 m; got {guard}")
     hp["basis"] = basis
     hp["basis_init"] = init
     if guard > 0.0:
@@ -673,7 +824,7 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     )
     unknown = [n for n in gains if n not in basis]
     if unknown:
-        raise SystemExit(f"--deploy-gain names {unknown}, not --basis vectors ({' '.join(basis)})")
+        raise UsageError(f"--deploy-gain names {unknown}, not --basis vectors ({' '.join(basis)})")
     if gains:
         hp["deploy_gains"] = gains
     boost = _deploy_option(args, "pull_boost", check_pull_boost)
@@ -696,7 +847,7 @@ def _deploy_option(
     try:
         return check(value)
     except ValueError as e:
-        raise SystemExit(f"--deploy-{name.replace('_', '-')}: {e}") from None
+        raise UsageError(f"--deploy-{name.replace('_', '-')}: {e}") from None
 
 
 def parse_gains(items: list[str]) -> dict[str, float]:
@@ -709,7 +860,7 @@ def parse_gains(items: list[str]) -> dict[str, float]:
         except ValueError:
             factor = math.nan
         if not sep or not (math.isfinite(factor) and factor >= 0.0):
-            raise SystemExit(f"--deploy-gain takes VECTOR=FACTOR items (factor ≥ 0), got {item!r}")
+            raise UsageError(f"--deploy-gain takes VECTOR=FACTOR items (factor ≥ 0), got {item!r}")
         out[name] = factor
     return out
 
@@ -725,21 +876,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--benchmark-samples",
-        type=int,
+        type=positive_int,
         default=98_304,
         help="samples per configuration and run (4 default rollouts, 8 tuned ones)",
     )
-    p.add_argument("--benchmark-repeats", type=int, default=5, help="runs per configuration")
+    p.add_argument(
+        "--benchmark-repeats", type=positive_int, default=5, help="runs per configuration"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.torch_threads)
-    hp = hyperparameters(args)
+    hp = hyperparameters(args, p)
     if args.benchmark:
+        check_training_args(p, args, hp, args.out)
         res = benchmark(args, hp)
         if args.out:
             args.out.mkdir(parents=True, exist_ok=True)
             (args.out / "benchmark.json").write_text(json.dumps(res, indent=1) + "\n")
         return 0
     out = args.out or Path("runs") / f"ppo_{args.scenario}_n{args.n_agents}_s{args.seed}"
+    check_training_args(p, args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
     env, timer, _ = build_training_env(args, hp)
     model = make_ppo(env, args.seed, hp, str(out / "tb"))

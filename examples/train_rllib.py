@@ -33,7 +33,24 @@ from typing import Any
 import ray
 
 import uav_env
-from uav_env.envs.rllib import BACKENDS, POLICY_MODES, load_policy, ppo_config, save_checkpoint
+from uav_env.batch import check_count, resolved_config
+from uav_env.envs.rllib import (
+    BACKENDS,
+    POLICY_MODES,
+    is_checkpoint,
+    load_policy,
+    ppo_config,
+    save_checkpoint,
+)
+from uav_env.errors import UavEnvError
+from uav_env.eval._checks import (
+    check_out_dir,
+    finite_non_negative_float,
+    finite_positive_float,
+    non_negative_int,
+    positive_int,
+    seed_int,
+)
 
 
 def build_config(args: argparse.Namespace, **over: Any) -> Any:
@@ -185,34 +202,70 @@ def benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse, as usage errors, what argparse's types cannot judge alone, before Ray starts:
+    the env's bounds, the checkpoint to resume from and a writable ``--out``."""
+    try:
+        resolved_config(args.scenario, args.n_agents)
+    except UavEnvError as e:
+        p.error(f"--n-agents: {e}")
+    try:
+        check_count(args.num_fleets, "num_fleets", 1, 1 << 20)
+    except UavEnvError as e:
+        p.error(f"--num-fleets: {e}")
+    if args.restore is not None and not args.benchmark and not is_checkpoint(Path(args.restore)):
+        p.error(
+            f"--restore {args.restore!r} is not an RLlib algorithm checkpoint directory "
+            "(no learner_group/learner/rl_module in it)"
+        )
+    try:
+        check_out_dir(args.out, "--out")
+    except UavEnvError as e:
+        p.error(str(e))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--address", default=None, help="Ray cluster address (default: local Ray)")
-    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray")
+    p.add_argument("--num-cpus", type=positive_int, default=None, help="CPUs of the local Ray")
     p.add_argument("--scenario", choices=uav_env.SCENARIOS, default="fixed_target")
-    p.add_argument("--n-agents", type=int, default=3)
+    p.add_argument("--n-agents", type=positive_int, default=3)
     p.add_argument("--backend", choices=list(BACKENDS), default="fleet")
     p.add_argument("--policies", choices=POLICY_MODES, default="shared")
-    p.add_argument("--env-runners", type=int, default=1)
-    p.add_argument("--envs-per-runner", type=int, default=1)
-    p.add_argument("--num-fleets", type=int, default=16, help="fleets per env (fleet backend)")
-    p.add_argument("--cpus-per-runner", type=float, default=1)
-    p.add_argument("--cpus-main", type=float, default=1, help="CPUs of the driver (learner)")
-    p.add_argument("--iterations", type=int, default=100)
-    p.add_argument("--train-batch-size", type=int, default=24_576, help="agent steps")
-    p.add_argument("--minibatch-size", type=int, default=4096, help="agent steps")
-    p.add_argument("--num-epochs", type=int, default=5)
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--torch-threads", type=int, default=1, help="of the driver's learner")
+    p.add_argument(
+        "--env-runners", type=non_negative_int, default=1, help="0: sample in the driver"
+    )
+    p.add_argument("--envs-per-runner", type=positive_int, default=1)
+    p.add_argument(
+        "--num-fleets", type=positive_int, default=16, help="fleets per env (fleet backend)"
+    )
+    p.add_argument("--cpus-per-runner", type=finite_non_negative_float, default=1)
+    p.add_argument(
+        "--cpus-main",
+        type=finite_non_negative_float,
+        default=1,
+        help="CPUs of the driver (learner)",
+    )
+    p.add_argument("--iterations", type=non_negative_int, default=100)
+    p.add_argument("--train-batch-size", type=positive_int, default=24_576, help="agent steps")
+    p.add_argument("--minibatch-size", type=positive_int, default=4096, help="agent steps")
+    p.add_argument("--num-epochs", type=positive_int, default=5)
+    p.add_argument("--lr", type=finite_positive_float, default=3e-4)
+    p.add_argument("--seed", type=seed_int, default=0)
+    p.add_argument("--torch-threads", type=positive_int, default=1, help="of the driver's learner")
     p.add_argument("--out", default="runs/rllib")
-    p.add_argument("--checkpoint-every", type=int, default=10, help="0: only at the end")
+    p.add_argument(
+        "--checkpoint-every", type=non_negative_int, default=10, help="0: only at the end"
+    )
     p.add_argument("--restore", default=None, help="a checkpoint directory to resume from")
-    p.add_argument("--eval-runs", type=int, default=20)
-    p.add_argument("--experts", nargs="*", default=list(uav_env.EXPERTS))
+    p.add_argument("--eval-runs", type=non_negative_int, default=20, help="0: no evaluation")
+    p.add_argument(
+        "--experts", nargs="*", choices=list(uav_env.EXPERTS), default=list(uav_env.EXPERTS)
+    )
     p.add_argument("--benchmark", action="store_true", help="measure sampling and exit")
-    p.add_argument("--benchmark-steps", type=int, default=600, help="env steps per runner")
+    p.add_argument("--benchmark-steps", type=positive_int, default=600, help="env steps per runner")
     args = p.parse_args(argv)
+    check_args(p, args)
 
     import torch
 

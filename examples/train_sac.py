@@ -23,7 +23,14 @@ from stable_baselines3 import SAC
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_ppo import add_common_args, build_training_env, train
+from train_ppo import add_common_args, build_training_env, check_training_args, train
+
+from uav_env.eval._checks import (
+    finite_positive_float,
+    non_negative_int,
+    positive_int,
+    positive_unit_float,
+)
 
 #: Defaults (see the module docstring).
 SAC_DEFAULTS = {
@@ -40,19 +47,46 @@ SAC_DEFAULTS = {
 }
 
 
+def gradient_steps_int(text: str) -> int:
+    """-1 (as many gradient steps as env steps in the rollout, SB3's convention) or ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value != -1 and value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected -1 or an integer ≥ 1")
+    return value
+
+
+#: The argparse ``type=`` of every :data:`SAC_DEFAULTS` number (a list: of each element).
+SAC_TYPES = {
+    "num_fleets": positive_int,
+    "batch_size": positive_int,
+    "buffer_size": positive_int,
+    "learning_starts": non_negative_int,
+    "train_freq": positive_int,
+    "gradient_steps": gradient_steps_int,
+    "learning_rate": finite_positive_float,
+    "gamma": positive_unit_float,
+    "tau": positive_unit_float,
+    "net_arch": positive_int,
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_common_args(p, timesteps=1_000_000)
     for k, v in SAC_DEFAULTS.items():
         flag = "--" + k.replace("_", "-")
         if isinstance(v, list):
-            p.add_argument(flag, type=int, nargs="+", default=v)
+            p.add_argument(flag, type=SAC_TYPES[k], nargs="+", default=v)
         else:
-            p.add_argument(flag, type=type(v), default=v)
+            p.add_argument(flag, type=SAC_TYPES[k], default=v)
     args = p.parse_args(argv)
     torch.set_num_threads(args.torch_threads)
     hp = {k: getattr(args, k) for k in SAC_DEFAULTS}
     out = args.out or Path("runs") / f"sac_{args.scenario}_n{args.n_agents}_s{args.seed}"
+    check_training_args(p, args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
     env, timer, _ = build_training_env(args, hp)
     model = SAC(

@@ -494,10 +494,10 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
     [
         (["--basis-init", "1", "2"], "one coefficient per --basis vector"),
         (["--head", "free", "--squash"], "need --head basis"),
-        (["--basis-init", "nan", "1.25", "0", "0", "0", "0", "1", "1"], "must be finite"),
+        (["--basis-init", "nan", "1.25", "0", "0", "0", "0", "1", "1"], "--basis-init: 'nan'"),
         (["--basis", "pull", "--basis-init", "1", "2"], "one coefficient per --basis vector"),
-        (["--guard", "-1"], "must be a distance"),
-        (["--guard", "nan"], "must be a distance"),
+        (["--guard", "-1"], "argument --guard: '-1': expected a finite number ≥ 0"),
+        (["--guard", "nan"], "argument --guard: 'nan'"),
         (["--head", "free", "--guard", "1"], "need --head basis"),
         (["--head", "free", "--order-guard"], "need --head basis"),
         (["--head", "free", "--deploy-gain", "velocity=2"], "need --head basis"),
@@ -513,18 +513,23 @@ def test_fleet_band_bonus_pays_every_live_agent_of_a_fleet_inside_the_band() -> 
         (["--head", "free", "--deploy-fleet-radial", "1", "0.2", "0.6", "0.3"], "need --head"),
         (["--calibrate", "thrust"], "not a --basis vector"),
         (["--head", "free", "--calibrate", "velocity"], "not a --basis vector"),
-        (["--calibrate", "velocity", "--calibrate-seed", "-1"], "must be ≥ 0"),
+        (["--calibrate", "velocity", "--calibrate-seed", "-1"], "argument --calibrate-seed"),
         (["--calibrate", "velocity", "--calibrate-runs", "30"], "positive multiple"),
-        (["--calibrate", "velocity", "--calibrate-factors", "-1"], "finite and ≥ 0"),
-        (["--calibrate", "velocity", "--calibrate-runs", "0"], "positive multiple"),
+        (["--calibrate", "velocity", "--calibrate-factors", "-1"], "argument --calibrate-factors"),
+        (["--calibrate", "velocity", "--calibrate-runs", "0"], "argument --calibrate-runs"),
     ],
 )
 def test_train_general_refuses_a_bad_basis(
     flags: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     mod = _script("train_general")
-    with pytest.raises(SystemExit, match=message):
+    # A usage error (exit 2, the message on stderr), before the out directory is made.
+    with pytest.raises(SystemExit) as e:
         mod.main([*_offline(tmp_path / "x"), *flags])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "x").exists()
     with pytest.raises(SystemExit):
         mod.main(["--head", "wide", *_offline(tmp_path / "y")])
     assert "invalid choice: 'wide'" in capsys.readouterr().err

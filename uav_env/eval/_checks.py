@@ -18,9 +18,14 @@ from uav_env.errors import ConfigError
 __all__ = [
     "check_out_dir",
     "check_out_file",
+    "finite_float",
     "finite_non_negative_float",
+    "finite_positive_float",
     "non_negative_int",
     "positive_int",
+    "positive_unit_float",
+    "seed_int",
+    "unit_interval_float",
 ]
 
 
@@ -54,6 +59,59 @@ def finite_non_negative_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number ≥ 0") from None
     if not math.isfinite(value) or value < 0:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number ≥ 0")
+    return value
+
+
+def seed_int(text: str) -> int:
+    """A seed in [0, 2**32) (argparse ``type=``): what numpy's legacy seeding, and so SB3,
+    BenchMARL and RLlib, accept."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected an integer seed in [0, 2**32)"
+        ) from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer seed in [0, 2**32)")
+    return value
+
+
+def _finite(text: str, expected: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """A finite number (argparse ``type=``)."""
+    return _finite(text, "a finite number")
+
+
+def finite_positive_float(text: str) -> float:
+    """A finite number > 0 (argparse ``type=``)."""
+    value = _finite(text, "a finite number > 0")
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
+    return value
+
+
+def unit_interval_float(text: str) -> float:
+    """A number in [0, 1] (argparse ``type=``)."""
+    value = _finite(text, "a number in [0, 1]")
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number in [0, 1]")
+    return value
+
+
+def positive_unit_float(text: str) -> float:
+    """A number in (0, 1] (argparse ``type=``), e.g. a discount factor."""
+    value = _finite(text, "a number in (0, 1]")
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number in (0, 1]")
     return value
 
 
