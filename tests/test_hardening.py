@@ -271,6 +271,28 @@ def test_returned_arrays_cannot_break_the_batch() -> None:
     np.testing.assert_array_equal(kept, before)
 
 
+def test_a_second_thread_is_refused_while_the_batch_works() -> None:
+    # The batch releases the GIL while it plans: another thread's call meanwhile must be
+    # refused (PyO3's borrow check, documented on FleetBatch), never run alongside it.
+    import threading
+
+    b, twin = (FleetBatch(32, seed=0, num_threads=1) for _ in range(2))
+    before = b.get_state()
+    out: list[np.ndarray] = []
+    worker = threading.Thread(target=lambda: out.append(b.expert_actions("mpc")))
+    worker.start()
+    refused = []
+    while worker.is_alive():
+        try:
+            b.get_state()
+        except RuntimeError as e:
+            refused.append(str(e))
+    worker.join()
+    assert refused and set(refused) <= {"Already borrowed", "Already mutably borrowed"}
+    np.testing.assert_array_equal(out[0], twin.expert_actions("mpc"))
+    assert b.get_state() == before
+
+
 def test_every_output_buffer_is_handed_out_read_only() -> None:
     # Each is the batch's own buffer: a writable one would let a caller's write show up in
     # every later reader (the env facades included) until the next step.

@@ -233,6 +233,11 @@ class FleetBatch:
     Arrays returned by :meth:`reset` and :meth:`step`, and the info properties, are
     read-only views of the batch's own preallocated buffers, overwritten by the next call:
     copy what you keep (or pass ``copy=True``). A view cannot break the buffer behind it.
+
+    A batch serves one call at a time. It releases the GIL while it steps (its own threads
+    do the work), so a second Python thread calling into the same batch meanwhile is
+    refused by PyO3 with ``RuntimeError: Already borrowed`` (or ``Already mutably
+    borrowed``) and changes nothing: give each thread its own batch, or serialise the calls.
     """
 
     def __init__(
