@@ -8,7 +8,7 @@ import json
 import math
 import secrets
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -119,7 +119,10 @@ def check_threads(num_threads: Any) -> int | None:
     return check_count(num_threads, "num_threads", 1, 256)
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
+_Array = TypeVar("_Array", bound=np.ndarray)
+
+
+def _readonly(a: _Array) -> _Array:
     # A fresh read-only view: the caller can neither write into nor reshape, resize, retype
     # or freeze the batch's own buffer through it (those once broke every later step).
     v = a.view()
@@ -299,10 +302,10 @@ class FleetBatch:
             obs (E, n, O), rewards (E, n), terminated (E, n), truncated (E, n).
         """
         a = as_float32(actions, "actions")
-        out = self._core.step(a)
+        obs, rew, term, trunc = self._core.step(a)
         if copy:
-            return tuple(x.copy() for x in out)  # type: ignore[return-value]
-        return tuple(_readonly(x) for x in out)  # type: ignore[return-value]
+            return obs.copy(), rew.copy(), term.copy(), trunc.copy()
+        return _readonly(obs), _readonly(rew), _readonly(term), _readonly(trunc)
 
     def _step_buffers(
         self, actions: ArrayLike, obs_into: NDArray[np.float32] | None = None, t: int = 0

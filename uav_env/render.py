@@ -447,8 +447,11 @@ def record_episode(
         check_out_file(replay, "replay")
 
         seed = _new_seed() if seed is None else seed
-    obs, _ = env.reset(seed=seed)
-    rec = None if replay is None else Recorder(env, seed, _policy_label(policy))
+        obs, _ = env.reset(seed=seed)
+        rec: Recorder | None = Recorder(env, seed, _policy_label(policy))
+    else:
+        obs, _ = env.reset(seed=seed)
+        rec = None
     step = env.step if rec is None else rec.step
     frames = [env.render()]
     k = 0
@@ -468,6 +471,6 @@ def record_episode(
         k += 1
         if not parallel and (terminated or truncated):
             break
-    if rec is not None:
+    if rec is not None and replay is not None:  # rec is None exactly when replay is
         rec.replay().save(replay)
     return write_video(frames, path, fps)

@@ -35,7 +35,7 @@ import zipfile
 import zlib
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,8 +66,9 @@ FORMAT_VERSION = 1
 _ROW = 14
 
 #: Per-frame arrays (frame 0 is the state after reset, frame k the state after action k):
-#: name → (dtype, shape after the frame axis, with "n" for the drones).
-_FRAME_ARRAYS: dict[str, tuple[str, tuple[str | int, ...]]] = {
+#: name → (dtype, shape after the frame axis, with "n" for the drones and "a" for the action
+#: size).
+_FRAME_ARRAYS: dict[str, tuple[str, tuple[Literal["n", "a"] | int, ...]]] = {
     "time": ("float64", ()),
     "positions": ("float64", ("n", 3)),
     "velocities": ("float64", ("n", 3)),
@@ -80,7 +81,7 @@ _FRAME_ARRAYS: dict[str, tuple[str, tuple[str | int, ...]]] = {
     "cost": ("float64", ("n",)),
 }
 #: Per-step arrays (one per action).
-_STEP_ARRAYS: dict[str, tuple[str, tuple[str | int, ...]]] = {
+_STEP_ARRAYS: dict[str, tuple[str, tuple[Literal["n", "a"] | int, ...]]] = {
     "actions": ("float32", ("n", "a")),
     "rewards": ("float32", ("n",)),
     "terminated": ("bool", ("n",)),
@@ -179,6 +180,7 @@ class Recorder:
 
         from uav_env.experts import _find_batch
 
+        batch: FleetBatch | None
         if isinstance(env, FleetBatch):
             self._kind, batch = "batch", env
         elif isinstance(env, (ParallelEnv, GymEnv)):
@@ -195,9 +197,10 @@ class Recorder:
                 "env (uav_env.parallel_env), a Gymnasium env (uav_env.UavGymEnv) or a FleetBatch"
             )
         _check_fleet(fleet, batch.num_fleets)
-        seed = _check_seed(seed)
-        if seed is None:
+        checked = _check_seed(seed)
+        if checked is None:
             raise InputTypeError("seed must be the int the env was reset with, got None")
+        seed = checked
         self.env, self.batch, self.fleet = env, batch, int(fleet)
         if self._kind == "parallel":
             self._index = {a: i for i, a in enumerate(env.possible_agents)}
@@ -345,7 +348,8 @@ class Replay:
         """
         path = Path(path)
         meta = {**self.meta, "digest": _digest(self.arrays)}
-        entries = {
+        # Any: the arrays go to savez_compressed as keywords, beside its own bool allow_pickle.
+        entries: dict[str, Any] = {
             "meta": np.frombuffer(json.dumps(meta, sort_keys=True).encode(), np.uint8),
             **self.arrays,
         }
@@ -664,7 +668,7 @@ _META_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "digest": ("a SHA-256 hex digest", lambda x: isinstance(x, str)),
 }
 # The configuration sections a replay's readers use (re-simulation, the viewer).
-_SECTIONS = ("sim", "geometry")
+_SECTIONS: tuple[str, ...] = ("sim", "geometry")
 
 
 def _check_meta(meta: Mapping[str, Any], where: str) -> None:
@@ -811,8 +815,8 @@ def _record_parallel(
         elif kind == "batch":
             arr = _batch_actions(rec.batch, policy, f"actions of policy {label!r}")[0]
             act = {a: arr[index[a]] for a in live}
-        else:
-            act = policy(obs)
+        else:  # "native": _policy_kind checked that policy is callable
+            act = cast(Callable[[Any], Any], policy)(obs)
         obs, _, _, _, _ = rec.step(act)
         k += 1
     return rec.replay()
@@ -832,8 +836,8 @@ def _record_gym(
             action = b.expert_actions(str(policy)).reshape(-1)
         elif kind == "batch":
             action = _batch_actions(b, policy, f"actions of policy {label!r}").reshape(-1)
-        else:
-            action = policy(obs)
+        else:  # "native": _policy_kind checked that policy is callable
+            action = cast(Callable[[Any], Any], policy)(obs)
         obs, _, terminated, truncated, _ = rec.step(action)
         over = bool(terminated or truncated)
         k += 1

@@ -135,7 +135,7 @@ class RerunLogger:
             f"{p}/drones",
             rr.Boxes3D(
                 centers=np.asarray(positions, np.float32),
-                half_sizes=np.tile(np.float32([arm, arm, 0.25 * arm]), (n, 1)),
+                half_sizes=np.tile(np.array([arm, arm, 0.25 * arm], np.float32), (n, 1)),
                 # Rerun's quaternions are (x, y, z, w); the simulator's are (w, x, y, z).
                 quaternions=np.asarray(attitudes, np.float32)[:, [1, 2, 3, 0]],
                 colors=colours,

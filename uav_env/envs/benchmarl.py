@@ -30,10 +30,10 @@ import dataclasses
 import difflib
 import math
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -59,6 +59,7 @@ from uav_env.batch import (
     check_threads,
     resolved_config,
 )
+from uav_env.envs.torchrl import GROUP, METRICS, FleetEnv, FormationObservation, formation_features
 from uav_env.errors import (
     ConfigError,
     InputTypeError,
@@ -66,7 +67,6 @@ from uav_env.errors import (
     UavEnvError,
     UnknownArgumentError,
 )
-from uav_env.torchrl import GROUP, METRICS, FleetEnv, FormationObservation, formation_features
 
 __all__ = [
     "ENV_NAME",
@@ -407,12 +407,13 @@ def _checked_for(cfg: UavTaskConfig, name: str, where: str) -> dict[str, Any]:
     return d
 
 
-assert tuple(t.name.lower() for t in UavTask) == SCENARIOS  # one task per scenario
+# UavTask is an Enum (BenchMARL's Task is one), which mypy cannot see: benchmarl is Any to it.
+assert tuple(t.name.lower() for t in cast(Iterable[UavTask], UavTask)) == SCENARIOS
 
 
 def register() -> None:
     """List the tasks in BenchMARL's registry as ``"uav_env/<scenario>"`` (idempotent)."""
-    for task in UavTask:
+    for task in cast(Iterable[UavTask], UavTask):  # an Enum (see above)
         _benchmarl_envs.task_config_registry[f"{ENV_NAME}/{task.name.lower()}"] = task
 
 

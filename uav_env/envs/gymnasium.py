@@ -13,7 +13,7 @@ penalty on the step an agent crashes. ``terminated`` is true once every agent is
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -99,7 +99,11 @@ class UavGymEnv(
     tree and leaves the env unchanged.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": list(RENDER_MODES), "render_fps": 10}
+    # The class default; each instance sets its own, with its render_fps.
+    metadata: dict[str, Any] = {  # noqa: RUF012
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 10,
+    }
 
     def __init__(
         self,
@@ -215,7 +219,8 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
     envs where the bool (E,) `mask` is true; their random streams continue.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {
+    # The class default; each instance sets its own, with its render_fps.
+    metadata: dict[str, Any] = {  # noqa: RUF012
         "render_modes": list(RENDER_MODES),
         "render_fps": 10,
         "autoreset_mode": AutoresetMode.NEXT_STEP,
@@ -378,12 +383,14 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         """The underlying :class:`~uav_env.FleetBatch`."""
         return self._batch
 
+    # Gymnasium's VectorEnv.render returns a frame per env, not the mixin's single frame.
     def render(self) -> tuple[NDArray[np.uint8], ...] | None:  # type: ignore[override]
         """One frame per env (``"rgb_array"``), or env 0 in a window (``"human"``)."""
         if not self._check_can_render():
             return None
         if self.render_mode == "human":
-            return self._present(self._fleet_frame(0))
+            self._show(self._fleet_frame(0))
+            return None
         return tuple(self._fleet_frames())
 
     # Gymnasium's close() (it sets ``closed``, then calls close_extras), not the mixin's.

@@ -16,7 +16,7 @@ time runs out every live agent is *truncated*.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -109,7 +109,8 @@ class UavParallelEnv(
     the seed resolved: a copy starts fresh and needs ``reset()``.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {
+    # The class default; each instance sets its own, with its render_fps.
+    metadata: dict[str, Any] = {  # noqa: RUF012
         "name": "uav_env_v0",
         "render_modes": list(RENDER_MODES),
         "render_fps": 10,

@@ -212,7 +212,7 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         obs_space, act_space = fleet_spaces(b)
         self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, act_space)
-        self.agents = []
+        self.agents: list[str] = []
         self._live = np.zeros(0, np.int64)  # flat indices (f·n + i) of self.agents
         self._act = np.zeros((e * n, self._a_dim), np.float32)
         self._fleet_done = np.zeros(e, bool)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 from gymnasium import spaces
@@ -84,16 +84,14 @@ class ReadOnlyInfo(dict):
 
     __slots__ = ()
 
-    def _readonly(self, *args: Any, **kwargs: Any) -> None:
+    def _readonly(self, *args: Any, **kwargs: Any) -> NoReturn:
         raise TypeError(
             "this info is shared between slots and read-only; copy it first (dict(info))"
         )
 
-    __setitem__ = __delitem__ = update = pop = popitem = setdefault = clear = _readonly  # type: ignore[assignment]
-
-    def __ior__(self, other: Any) -> ReadOnlyInfo:  # type: ignore[override]
-        self._readonly()
-        return self
+    __setitem__ = __delitem__ = update = pop = popitem = setdefault = clear = _readonly
+    # Assigned rather than defined: a def would have to repeat the overloads of dict.__or__.
+    __ior__ = _readonly
 
     def __reduce__(self) -> tuple:
         return (dict, (dict(self),))
@@ -329,7 +327,7 @@ class UavSB3VecEnv(PicklesMidEpisode, FleetRenderMixin, VecEnv):
         frames = self._fleet_frames()
         return [frames[k // self.n_agents] for k in range(self.num_envs)]
 
-    def render(self, mode: str | None = None) -> NDArray[np.uint8] | None:  # type: ignore[override]
+    def render(self, mode: str | None = None) -> NDArray[np.uint8] | None:
         """Tile of the fleets' frames (``"rgb_array"``) or fleet 0 in a window (``"human"``)."""
         mode = mode or self.render_mode
         if self.render_mode is None or mode not in ("human", "rgb_array"):
@@ -521,7 +519,8 @@ def mixed_vec_env(
             f"num_fleets = {num_fleets} is fewer than the {len(scenarios)} scenarios; "
             "expected at least one fleet per scenario"
         )
-    base = check_seed(seed) if seed is not None else _new_seed()
+    checked = check_seed(seed)
+    base = _new_seed() if checked is None else checked
     q, r = divmod(num_fleets, len(scenarios))
     parts = [
         vec_env(q + (k < r), sc, n_agents, _part_seed(base, k), num_threads, **config)

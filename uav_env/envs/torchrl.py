@@ -56,7 +56,7 @@ import os
 import sys
 import threading
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -830,6 +830,8 @@ class _FastRollout:
       (the root flags prevail over the group's); the stack at the end is the arrays.
     """
 
+    last_action: torch.Tensor  # the policy's action at the last step (set from step 0 on)
+
     def __init__(
         self,
         env: FleetEnv,
@@ -883,6 +885,7 @@ class _FastRollout:
         split = not tap and b.num_threads > 1 and self.e > 1
         helper, h = (_helper(), self.e // 2) if split else (None, 0)
         t = 0
+        action: np.ndarray | None
         while True:
             if self.policy is None:
                 action = self.rand_action(t)
@@ -898,7 +901,7 @@ class _FastRollout:
                 _, rew, term, trunc = b._step_buffers(action)
             done = core.done
             np.logical_or(env._ended, done, out=env._ended)
-            if split:  # the observations in halves, one on the helper thread
+            if helper is not None:  # split: the observations in halves, one on the helper thread
                 obs = step.pop(_OBS)
                 half = helper.submit(np.copyto, obs[h:], core.obs[h:])
                 np.copyto(obs[:h], core.obs[:h])
@@ -974,7 +977,8 @@ class _FastRollout:
             td.set(_ACTION, prev)
         expected = {*td.keys(True, True), _ACTION}
         self.td = td
-        td.update(self.policy(td))
+        # run() calls this only with a policy.
+        td.update(cast(Callable[[TensorDictBase], TensorDictBase], self.policy)(td))
         # TorchRL's root shares the last "next" tensors: what the policy edits in place there
         # is in both.
         for k, v in shared.items():
@@ -1025,7 +1029,9 @@ class _FastRollout:
                 out = _empty(v.shape, v.dtype.type)
                 copies.add(out, v, split=True)
                 v = out
-            leaves[("next", *k)] = v
+            # Named first: mypy takes x[("next", *k)] for Python 3.11's x["next", *k].
+            key = ("next", *k)
+            leaves[key] = v
         copies.run()
         for t, rows, patch in self.patches:
             if t >= steps:
@@ -1044,7 +1050,8 @@ class _FastRollout:
         rest = EnvBase.rollout(
             self.env,
             self.max_steps - t,
-            _Replay(self.policy),
+            # run() hands over only with a policy.
+            _Replay(cast(Callable[[TensorDictBase], TensorDictBase], self.policy)),
             auto_reset=False,
             tensordict=self.td,
             break_when_any_done=self.break_any,

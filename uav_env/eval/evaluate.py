@@ -499,7 +499,7 @@ def calibrate_gain(
     from uav_env.errors import ConfigError
 
     net = getattr(policy, "policy", None)
-    if not hasattr(net, "set_gains"):
+    if net is None or not hasattr(net, "set_gains"):
         raise ConfigError(
             "calibrate_gain needs a policy whose network has gains (an SB3Policy over "
             f"uav_env.learn.features.ErrorBasisPolicy), got {type(policy).__name__}"

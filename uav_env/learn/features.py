@@ -774,7 +774,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         super()._build(lr_schedule)
         if not isinstance(self.action_dist, DiagGaussianDistribution):
             raise ValueError("ErrorBasisPolicy needs a continuous (Box) action space")
-        self.action_dim = int(self.action_space.shape[0])  # type: ignore[index]
+        self.action_dim = int(self.action_space.shape[0])
         if not 1 <= self.action_dim <= 3:
             raise ValueError(f"ErrorBasisPolicy acts in 1–3 dimensions, not {self.action_dim}")
         self.action_net = nn.Linear(self.mlp_extractor.latent_dim_pi, len(self.basis))
@@ -782,7 +782,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         with torch.no_grad():
             self.action_net.bias.copy_(torch.tensor(self.basis_init))
         # The optimiser was made over the replaced head: make it again over the new one.
-        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+        self.optimizer = self.optimizer_class(
             self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )
 
@@ -870,7 +870,7 @@ class ErrorBasisPolicy(ActorCriticPolicy):
         distribution = self._distribution(obs, latent_pi)
         actions = distribution.get_actions(deterministic=deterministic)
         log_prob = distribution.log_prob(actions)
-        return actions.reshape((-1, *self.action_space.shape)), self.value_net(latent_vf), log_prob  # type: ignore[misc]
+        return actions.reshape((-1, *self.action_space.shape)), self.value_net(latent_vf), log_prob
 
     def evaluate_actions(
         self, obs: torch.Tensor, actions: torch.Tensor

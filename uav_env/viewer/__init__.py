@@ -117,7 +117,7 @@ def _payload(r: Replay, label: str) -> dict[str, Any]:
     }
 
 
-def page(replays: Sequence[Replay], title: str | None = None) -> str:
+def page(replays: Sequence[Replay] | Replay, title: str | None = None) -> str:
     """The viewer page of `replays` (side by side, shared timeline) as an HTML string."""
     from uav_env.replay import Replay
 
