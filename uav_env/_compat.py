@@ -61,6 +61,7 @@ class _AliasLoader(importlib.abc.Loader):
         spec = importlib.util.find_spec(self.target)
         if spec is None or spec.loader is None:
             return None
+        # get_code is InspectLoader's, not Loader's; the loaders find_spec gives here have it.
         return spec.loader.get_code(self.target)  # type: ignore[attr-defined]
 
     def is_package(self, fullname: str) -> bool:

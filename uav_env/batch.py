@@ -387,6 +387,7 @@ class FleetBatch:
         }
 
     def __setstate__(self, d: dict[str, Any]) -> None:
+        # Unpickling rebuilds the batch in place; mypy refuses any call of __init__ on an instance.
         self.__init__(**d["init"])  # type: ignore[misc]
         self.set_state(d["state"])
 
