@@ -71,6 +71,27 @@ def check_agent_action(value: Any, agent: str, action_dim: int) -> NDArray[np.fl
     return a
 
 
+def check_agent_actions(rows: list[Any], agents: list[str], action_dim: int) -> NDArray[np.float32]:
+    """The agents' actions (one row each, in `agents` order) as one (k, A) float32 array: one
+    vectorised check when every action is good, otherwise the error of
+    :func:`check_agent_action` for the first bad one, naming its agent."""
+    try:
+        arr = np.asarray(rows)
+    except (ValueError, TypeError):
+        arr = None
+    if (
+        arr is None
+        or arr.dtype.kind not in "fiub"
+        or arr.shape != (len(agents), action_dim)
+        or not np.isfinite(arr).all()
+    ):
+        # Slow path, only for a bad call: find the first bad action and say what is wrong.
+        return np.stack(
+            [check_agent_action(r, a, action_dim) for a, r in zip(agents, rows, strict=True)]
+        )
+    return as_float32(arr, "actions")
+
+
 def fleet_spaces(batch: FleetBatch) -> tuple[spaces.Box, spaces.Box]:
     """Per-agent observation and action spaces of a batch."""
     obs = spaces.Box(-np.inf, np.inf, (batch.obs_dim,), np.float32)
@@ -221,7 +242,7 @@ class UavParallelEnv(
         live = self.agents
         idx = [self.agent_name_mapping[a] for a in live]
         act = np.zeros((1, self._n, self._a_dim), np.float32)
-        act[0, idx] = self._check_actions(actions, live)
+        act[0, idx] = check_agent_actions([actions[a] for a in live], live, self._a_dim)
         obs_b, rew_b, term_b, trunc_b = b._step_buffers(act)
         obs = obs_b[0].copy()
         rew = rew_b[0].tolist()
@@ -238,25 +259,6 @@ class UavParallelEnv(
         else:
             self.agents = [a for a, i in pairs if not (term[i] or trunc[i])]
         return observations, rewards, terminations, truncations, infos
-
-    def _check_actions(self, actions: Mapping[AgentID, Any], live: list[AgentID]) -> NDArray:
-        """The live agents' actions as one (k, A) array; exact per-agent errors otherwise."""
-        rows = [actions[a] for a in live]
-        try:
-            arr = np.asarray(rows)
-        except (ValueError, TypeError):
-            arr = None
-        if (
-            arr is None
-            or arr.dtype.kind not in "fiub"
-            or arr.shape != (len(live), self._a_dim)
-            or not np.isfinite(arr).all()
-        ):
-            # Slow path: find the first bad action and say what is wrong with it.
-            return np.stack(
-                [check_agent_action(r, a, self._a_dim) for a, r in zip(live, rows, strict=True)]
-            )
-        return as_float32(arr, "actions")
 
     def _infos(self, agents: list[AgentID]) -> dict[AgentID, dict[str, Any]]:
         b = self._batch

@@ -59,7 +59,7 @@ from uav_env.batch import (
     check_threads,
     resolved_config,
 )
-from uav_env.envs.pettingzoo import check_agent_action, fleet_spaces, parallel_env
+from uav_env.envs.pettingzoo import check_agent_actions, fleet_spaces, parallel_env
 from uav_env.errors import (
     ConfigError,
     InputTypeError,
@@ -258,7 +258,7 @@ class FleetMultiAgentEnv(MultiAgentEnv):
             # module-to-env pipeline (GH #61602). So an action for a finished agent is a
             # caller's bug like a name that is not an agent, and is refused, not ignored.
             self._refuse_extra_keys(action_dict)
-        a = self._check_actions(rows, ids)
+        a = check_agent_actions(rows, ids, self._a_dim)
         act = self._act
         act[:] = 0.0
         act[live] = a
@@ -285,25 +285,6 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         terminateds["__all__"] = over and not u.any()
         truncateds["__all__"] = over and bool(u.any())
         return observations, rewards, terminateds, truncateds, infos
-
-    def _check_actions(self, rows: list[Any], ids: list[str]) -> NDArray[np.float32]:
-        """The live agents' actions as one (k, A) float32 array (one vectorised check), or
-        the error naming the first bad agent's action."""
-        try:
-            arr = np.asarray(rows)
-        except (ValueError, TypeError):
-            arr = None
-        if (
-            arr is None
-            or arr.dtype.kind not in "fiub"
-            or arr.shape != (len(ids), self._a_dim)
-            or not np.isfinite(arr).all()
-        ):
-            # Slow path, only for a bad call: find the first bad action and say what is wrong.
-            return np.stack(
-                [check_agent_action(r, a, self._a_dim) for a, r in zip(ids, rows, strict=True)]
-            )
-        return as_float32(arr, "actions")
 
     def _refuse_extra_keys(self, action_dict: Mapping[str, Any]) -> None:
         live = set(self.agents)
