@@ -154,8 +154,6 @@ def main(argv: list[str] | None = None) -> int:
         help="one basis vector times F only for agents that see a failed member",
     )
     args = ap.parse_args(argv)
-    if not args.seeds or min(args.seeds) < 0 or len(set(args.seeds)) != len(args.seeds):
-        ap.error(f"--seeds must be distinct non-negative integers, got {args.seeds}")
     gain_probe.check_gains(ap, "--gain", args.gain)
     gain_probe.check_survivor_gains(ap, args.survivor_gain)
     from uav_env.learn.policies import load_shipped_policy

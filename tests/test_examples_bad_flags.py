@@ -8,17 +8,15 @@ import argparse
 import importlib.util
 import json
 import shlex
-import sys
 import time
 from pathlib import Path
 from types import ModuleType
 
 import pytest
+from _examples import EXAMPLES, load_example
 
 import uav_env.learn.policies as policies
 from uav_env.batch import FleetBatch
-
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 #: What each script needs installed to be imported.
 NEEDS = {
@@ -46,18 +44,11 @@ _loaded: dict[str, ModuleType] = {}
 
 
 def _script(name: str) -> ModuleType:
-    """Import examples/<name>.py once (scripts import each other, e.g. train_ppo)."""
+    """Import examples/<name>.py once."""
     if name in NEEDS:
         pytest.importorskip(NEEDS[name])
     if name not in _loaded:
-        if str(EXAMPLES) not in sys.path:
-            sys.path.insert(0, str(EXAMPLES))
-        spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
-        assert spec is not None and spec.loader is not None
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-        _loaded[name] = mod
+        _loaded[name] = load_example(name)
     return _loaded[name]
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import sys
@@ -16,6 +15,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 import torch
+from _examples import load_example
 
 from uav_env.eval.evaluate import evaluate, final_errors, summary_row
 from uav_env.eval.experiments import simulate
@@ -27,8 +27,6 @@ from uav_env.learn.policies import (
     shipped_policy_path,
 )
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-
 
 @pytest.fixture(autouse=True)
 def _quiet() -> None:
@@ -38,14 +36,7 @@ def _quiet() -> None:
 
 def _script(name: str):
     """Import examples/<name>.py (scripts import each other, e.g. train_ppo)."""
-    if str(EXAMPLES) not in sys.path:
-        sys.path.insert(0, str(EXAMPLES))
-    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_example(name)
 
 
 SMALL = [

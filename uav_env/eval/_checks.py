@@ -10,8 +10,9 @@ from __future__ import annotations
 import argparse
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TypeVar
 
 from uav_env.errors import ConfigError
 
@@ -29,90 +30,61 @@ __all__ = [
 ]
 
 
+_N = TypeVar("_N", int, float)
+
+
+def _number(text: str, parse: Callable[[str], _N], ok: Callable[[_N], bool], expected: str) -> _N:
+    """`text` parsed by `parse` (int or float), finite and passing `ok`, or the argparse
+    error saying what was expected."""
+    try:
+        value: _N | None = parse(text)
+    except ValueError:
+        value = None
+    finite = not isinstance(value, float) or math.isfinite(value)
+    if value is None or not finite or not ok(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}")
+    return value
+
+
 def positive_int(text: str) -> int:
     """An integer ≥ 1 (argparse ``type=``)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive integer (≥ 1)")
-    return value
+    return _number(text, int, lambda v: v >= 1, "a positive integer (≥ 1)")
 
 
 def non_negative_int(text: str) -> int:
     """An integer ≥ 0 (argparse ``type=``)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a non-negative integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a non-negative integer (≥ 0)")
-    return value
-
-
-def finite_non_negative_float(text: str) -> float:
-    """A finite number ≥ 0 (argparse ``type=``)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number ≥ 0") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number ≥ 0")
-    return value
+    return _number(text, int, lambda v: v >= 0, "a non-negative integer (≥ 0)")
 
 
 def seed_int(text: str) -> int:
     """A seed in [0, 2**32) (argparse ``type=``): what numpy's legacy seeding, and so SB3,
     BenchMARL and RLlib, accept."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: expected an integer seed in [0, 2**32)"
-        ) from None
-    if not 0 <= value < 2**32:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer seed in [0, 2**32)")
-    return value
-
-
-def _finite(text: str, expected: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}")
-    return value
+    return _number(text, int, lambda v: 0 <= v < 2**32, "an integer seed in [0, 2**32)")
 
 
 def finite_float(text: str) -> float:
     """A finite number (argparse ``type=``)."""
-    return _finite(text, "a finite number")
+    return _number(text, float, lambda v: True, "a finite number")
+
+
+def finite_non_negative_float(text: str) -> float:
+    """A finite number ≥ 0 (argparse ``type=``)."""
+    return _number(text, float, lambda v: v >= 0, "a finite number ≥ 0")
 
 
 def finite_positive_float(text: str) -> float:
     """A finite number > 0 (argparse ``type=``)."""
-    value = _finite(text, "a finite number > 0")
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
-    return value
+    return _number(text, float, lambda v: v > 0, "a finite number > 0")
 
 
 def unit_interval_float(text: str) -> float:
     """A number in [0, 1] (argparse ``type=``)."""
-    value = _finite(text, "a number in [0, 1]")
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number in [0, 1]")
-    return value
+    return _number(text, float, lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]")
 
 
 def positive_unit_float(text: str) -> float:
     """A number in (0, 1] (argparse ``type=``), e.g. a discount factor."""
-    value = _finite(text, "a number in (0, 1]")
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number in (0, 1]")
-    return value
+    return _number(text, float, lambda v: 0.0 < v <= 1.0, "a number in (0, 1]")
 
 
 def _writable_dir(d: Path, flag: str, value: str | Path) -> None:
