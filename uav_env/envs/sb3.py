@@ -212,7 +212,11 @@ class UavSB3VecEnv(PicklesMidEpisode, FleetRenderMixin, VecEnv):
             b.action_dim,
             f"num_fleets={self.num_fleets} × n_agents={self.n_agents} slots",
         )
-        self._actions = a.reshape(self.num_fleets, self.n_agents, b.action_dim)
+        self._take_checked(a)
+
+    def _take_checked(self, a: NDArray[np.float32]) -> None:
+        # Actions already checked by step_async here, or by a MixedVecEnv on its whole array.
+        self._actions = a.reshape(self.num_fleets, self.n_agents, self._batch.action_dim)
 
     def step_wait(
         self,
@@ -421,7 +425,7 @@ class MixedVecEnv(VecEnv):
             actions, self.num_envs, self.action_space.shape[0], "slots of all parts"
         )
         for p, part in zip(self.parts, self._split(a), strict=True):
-            p.step_async(part)
+            p._take_checked(part)
 
     def step_wait(
         self,
