@@ -11,6 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
+import uav_env
 from uav_env.envs.gymnasium import UavGymEnv, UavGymVectorEnv
 from uav_env.envs.registration import GYM_IDS, register_envs
 
@@ -190,3 +191,31 @@ def test_public_exports_and_registration_on_import() -> None:
     code = "import uav_env, gymnasium as g; print(sorted(i for i in g.registry if 'uav_env' in i))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == str(sorted(GYM_IDS))
+
+
+@pytest.mark.parametrize(("k", "config", "length"), [(4, {}, 4), (8, {"episode_time": 0.5}, 5)])
+def test_make_vec_max_episode_steps_is_a_time_limit(k: int, config: dict, length: int) -> None:
+    """make_vec hands max_episode_steps to the vector entry point (it raised
+    UnknownArgumentError); env 0 then follows the "sync" mode's TimeLimit-wrapped env 0,
+    which only shortens an episode."""
+    kw = {"num_envs": 2, "seed": 0, "max_episode_steps": k, **config}
+    native = make_vec("uav_env/MemberFailure-v0", **kw)
+    sync = gym.make_vec("uav_env/MemberFailure-v0", vectorization_mode="sync", **kw)
+    assert native.unwrapped.batch.max_steps == length
+    np.testing.assert_array_equal(native.reset(seed=3)[0][0], sync.reset(seed=3)[0][0])
+    rng = np.random.default_rng(0)
+    ends = []
+    for t in range(2 * length + 2):
+        a = rng.uniform(-1, 1, native.action_space.shape).astype(np.float32)
+        obs, rew, term, trunc, _ = native.step(a)
+        s_obs, s_rew, s_term, s_trunc, _ = sync.step(a)
+        np.testing.assert_array_equal(obs[0], s_obs[0])
+        assert rew[0] == pytest.approx(s_rew[0])
+        assert (term[0], trunc[0]) == (s_term[0], s_trunc[0])
+        if trunc[0]:
+            ends.append(t)
+    assert ends == [length - 1, 2 * length]  # NEXT_STEP: a reset step between episodes
+    clone = pickle.loads(pickle.dumps(native.unwrapped))
+    assert clone.batch.max_steps == length
+    with pytest.raises(uav_env.ConfigError, match="max_episode_steps = 0"):
+        make_vec(max_episode_steps=0)

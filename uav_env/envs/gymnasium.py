@@ -28,7 +28,9 @@ from uav_env.batch import (
     PicklesMidEpisode,
     as_float32,
     check_config_keywords,
+    check_count,
     check_seed,
+    resolved_config,
 )
 from uav_env.errors import ConfigError, InputTypeError, NonFiniteError, ShapeError, StateError
 from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
@@ -185,6 +187,24 @@ def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
     raise ConfigError(f"autoreset_mode = {mode!r} is not one of {names} (or their names)")
 
 
+def _with_max_episode_steps(
+    scenario: str, n_agents: int, max_episode_steps: int | None, config: dict[str, Any]
+) -> dict[str, Any]:
+    """`config` with the episode cut to `max_episode_steps` steps where the scenario's
+    ``episode_time`` is longer (what Gymnasium's ``TimeLimit`` does to each env of a
+    ``"sync"`` vector env), or unchanged."""
+    if max_episode_steps is None:
+        return config
+    k = check_count(max_episode_steps, "max_episode_steps")
+    sim = resolved_config(scenario, n_agents, **config)["sim"]
+    plan_dt = float(sim["plan_dt"])
+    if k * plan_dt >= float(sim["episode_time"]):
+        return config  # the scenario's own limit comes first: TimeLimit never lengthens
+    if "episode_time" in config or "episode_time" not in (config.get("sim") or {}):
+        return {**config, "episode_time": k * plan_dt}
+    return {**config, "sim": {**config["sim"], "episode_time": k * plan_dt}}
+
+
 _CORE_MODE = {
     AutoresetMode.NEXT_STEP: "next_step",
     AutoresetMode.SAME_STEP: "same_step",
@@ -203,6 +223,10 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         num_envs: number of fleets E.
         scenario, n_agents, seed, render_mode, **config: as for :class:`UavGymEnv`.
         num_threads: worker threads of the batch (None: one per core).
+        max_episode_steps: truncate every episode after this many steps (None: the
+            scenario's ``episode_time``), as ``gymnasium.make_vec(id, ...,
+            max_episode_steps=k)`` passes it; like the ``TimeLimit`` that ``gym.make``
+            and the ``"sync"`` mode add, it only shortens episodes.
         autoreset_mode: ``AutoresetMode.NEXT_STEP`` (default; the step after an episode ends
             returns the reset observation with reward 0 and both flags false),
             ``SAME_STEP`` (the ending step returns the reset observation; the last one is in
@@ -235,6 +259,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         num_threads: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
+        max_episode_steps: int | None = None,
         **config: Any,
     ) -> None:
         check_config_keywords(config, type(self).__name__)
@@ -247,7 +272,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             seed=seed,
             num_threads=num_threads,
             autoreset=_CORE_MODE[mode],
-            **config,
+            **_with_max_episode_steps(scenario, n_agents, max_episode_steps, config),
         )
         b = self._batch
         self._init_kwargs: dict[str, Any] = {
@@ -258,6 +283,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             "num_threads": num_threads,
             "autoreset_mode": mode,
             "render_mode": render_mode,
+            "max_episode_steps": max_episode_steps,
             **config,
         }
         self.num_envs = b.num_fleets
