@@ -115,11 +115,51 @@ def test_record_checks_its_outputs_before_it_flies(
     assert list(tmp_path.iterdir()) == []
 
 
-def test_human_mode_headless_and_no_mode() -> None:
-    e = parallel_env(render_mode="human")
-    e.reset()
+def _step_zero(e: object) -> None:
+    if isinstance(e, uav_env.UavParallelEnv):
+        e.step(_zero(e))
+    else:
+        e.step(np.zeros(e.action_space.shape, np.float32))  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: parallel_env("fixed_target", 3, seed=0, render_mode="human"),
+        lambda: gym.make("uav_env/FixedTarget-v0", seed=0, render_mode="human").unwrapped,
+        lambda: gym.make_vec(
+            "uav_env/FixedTarget-v0", 2, "vector_entry_point", seed=0, render_mode="human"
+        ),
+    ],
+    ids=["pettingzoo", "gymnasium", "vector"],
+)
+def test_human_mode_draws_in_reset_and_step(make) -> None:
+    """Gymnasium's and PettingZoo's "human" mode: reset() and step() show the frame
+    themselves (a loop that never called render() showed nothing)."""
+    import matplotlib
+
+    if matplotlib.get_backend().lower() != "agg":
+        pytest.skip("not the headless Agg backend")
+    e = make()
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
+        e.reset(seed=0)
+    assert any("interactive matplotlib backend" in str(x.message) for x in w)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(3):
+            _step_zero(e)
+    # Env 0's renderer drew the reset and every step: one trail point each.
+    renderer = e.unwrapped._renderers()[0]
+    assert [len(t) for t in renderer._trails] == [4, 4, 4]
+    e.close()
+
+
+def test_human_mode_headless_and_no_mode() -> None:
+    e = parallel_env(render_mode="human")
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        e.reset()  # "human": reset() and step() draw the frame themselves
         assert e.render() is None
     if not any("interactive" in str(x.message) for x in w):
         pytest.skip("an interactive matplotlib backend is available")

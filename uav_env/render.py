@@ -213,8 +213,10 @@ class FleetRenderMixin:
     The host sets ``render_mode`` (checked by :func:`check_render_mode`), ``_batch`` and
     ``metadata["render_fps"]``. The mixin gives single-fleet envs their ``render()`` (fleet
     0's frame, or shown in a window) and ``close()``; vector envs override ``render`` and use
-    the helpers. Renderers (one per fleet, each keeps its fleet's trails) and the window are
-    created on first use, so an env that never renders pays nothing.
+    the helpers. Gymnasium's and PettingZoo's envs call ``_render_if_human()`` at the end of
+    ``reset()`` and ``step()``: in ``"human"`` mode those show the frame themselves.
+    Renderers (one per fleet, each keeps its fleet's trails) and the window are created on
+    first use, so an env that never renders pays nothing.
     """
 
     render_mode: str | None
@@ -230,6 +232,12 @@ class FleetRenderMixin:
     def close(self) -> None:
         """Close the render window, if any (safe to call twice)."""
         self._close_window()
+
+    def _render_if_human(self) -> None:
+        # Gymnasium's and PettingZoo's "human" mode: reset() and step() draw the window
+        # themselves, render() need not be called.
+        if self.render_mode == "human":
+            self.render()
 
     def _check_can_render(self) -> bool:
         if self.render_mode is None:

@@ -88,7 +88,8 @@ class UavGymEnv(
         n_agents: number of drones n.
         seed: seed of every random stream (None: fresh). ``reset(seed=s)`` restarts the
             streams from `s`; ``reset()`` continues them.
-        render_mode: None, ``"rgb_array"`` or ``"human"``.
+        render_mode: None, ``"rgb_array"`` or ``"human"`` (a window that ``reset()`` and
+            ``step()`` draw, as Gymnasium specifies; the vector env shows env 0).
         **config: scenario overrides, see :func:`uav_env.resolved_config`.
 
     Info (arrays over agents): ``position`` (n, 3), ``velocity`` (n, 3), ``target_position``
@@ -138,6 +139,7 @@ class UavGymEnv(
         self._needs_reset = False
         b = self._batch
         info = self._info(np.zeros(b.n_agents, np.float32), np.zeros(b.n_agents, np.bool_))
+        self._render_if_human()
         return obs, info
 
     def step(
@@ -155,7 +157,9 @@ class UavGymEnv(
         if terminated or truncated:
             self._needs_reset = True
         reward = float(rew[0].sum(dtype=np.float64))
-        return obs.reshape(-1).copy(), reward, terminated, truncated, self._info(rew[0], term[0])
+        info = self._info(rew[0], term[0])
+        self._render_if_human()
+        return obs.reshape(-1).copy(), reward, terminated, truncated, info
 
     def _info(self, rew: NDArray[np.float32], term: NDArray[np.bool_]) -> dict[str, Any]:
         d = _infos(self._batch, rew[None], term[None])
@@ -348,7 +352,9 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         )
         for k in list(infos):
             infos[f"_{k}"] = reset.copy()
-        return obs.reshape(self.num_envs, -1).copy(), infos
+        out = obs.reshape(self.num_envs, -1).copy()
+        self._render_if_human()
+        return out, infos
 
     def step(
         self, actions: ArrayLike
@@ -392,6 +398,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             infos["_final_info"] = done.copy()
         elif self.autoreset_mode == AutoresetMode.DISABLED:
             self._ended |= done
+        self._render_if_human()
         return (
             obs.reshape(self.num_envs, -1).copy(),
             reward,

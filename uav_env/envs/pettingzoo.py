@@ -110,7 +110,7 @@ class UavParallelEnv(
         seed: seed of every random stream (None: a fresh random seed). ``reset(seed=s)``
             restarts the streams from `s`; ``reset()`` continues them.
         render_mode: None, ``"rgb_array"`` (``render()`` returns an (480, 480, 3) uint8 frame)
-            or ``"human"`` (a matplotlib window).
+            or ``"human"`` (a matplotlib window that ``reset()`` and ``step()`` draw).
         max_cycles: episode length in steps (planning periods), after which every live agent
             is truncated, as in PettingZoo's MPE; None keeps the scenario's ``episode_time``.
             It sets ``episode_time = max_cycles · plan_dt``, so the two cannot both be given.
@@ -207,6 +207,7 @@ class UavParallelEnv(
             for i, a in enumerate(self.possible_agents):
                 self.action_spaces[a].seed(seed + i)
         self.agents = self.possible_agents[:]
+        self._render_if_human()
         return {a: obs[i] for i, a in enumerate(self.agents)}, self._infos(self.agents)
 
     def step(
@@ -258,6 +259,7 @@ class UavParallelEnv(
             self.agents = []
         else:
             self.agents = [a for a, i in pairs if not (term[i] or trunc[i])]
+        self._render_if_human()
         return observations, rewards, terminations, truncations, infos
 
     def _infos(self, agents: list[AgentID]) -> dict[AgentID, dict[str, Any]]:
