@@ -28,7 +28,9 @@ from uav_env.batch import (
     PicklesMidEpisode,
     as_float32,
     check_config_keywords,
+    check_count,
     check_seed,
+    resolved_config,
 )
 from uav_env.errors import ConfigError, InputTypeError, NonFiniteError, ShapeError, StateError
 from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
@@ -86,7 +88,8 @@ class UavGymEnv(
         n_agents: number of drones n.
         seed: seed of every random stream (None: fresh). ``reset(seed=s)`` restarts the
             streams from `s`; ``reset()`` continues them.
-        render_mode: None, ``"rgb_array"`` or ``"human"``.
+        render_mode: None, ``"rgb_array"`` or ``"human"`` (a window that ``reset()`` and
+            ``step()`` draw, as Gymnasium specifies; the vector env shows env 0).
         **config: scenario overrides, see :func:`uav_env.resolved_config`.
 
     Info (arrays over agents): ``position`` (n, 3), ``velocity`` (n, 3), ``target_position``
@@ -136,6 +139,7 @@ class UavGymEnv(
         self._needs_reset = False
         b = self._batch
         info = self._info(np.zeros(b.n_agents, np.float32), np.zeros(b.n_agents, np.bool_))
+        self._render_if_human()
         return obs, info
 
     def step(
@@ -153,7 +157,9 @@ class UavGymEnv(
         if terminated or truncated:
             self._needs_reset = True
         reward = float(rew[0].sum(dtype=np.float64))
-        return obs.reshape(-1).copy(), reward, terminated, truncated, self._info(rew[0], term[0])
+        info = self._info(rew[0], term[0])
+        self._render_if_human()
+        return obs.reshape(-1).copy(), reward, terminated, truncated, info
 
     def _info(self, rew: NDArray[np.float32], term: NDArray[np.bool_]) -> dict[str, Any]:
         d = _infos(self._batch, rew[None], term[None])
@@ -185,6 +191,24 @@ def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
     raise ConfigError(f"autoreset_mode = {mode!r} is not one of {names} (or their names)")
 
 
+def _with_max_episode_steps(
+    scenario: str, n_agents: int, max_episode_steps: int | None, config: dict[str, Any]
+) -> dict[str, Any]:
+    """`config` with the episode cut to `max_episode_steps` steps where the scenario's
+    ``episode_time`` is longer (what Gymnasium's ``TimeLimit`` does to each env of a
+    ``"sync"`` vector env), or unchanged."""
+    if max_episode_steps is None:
+        return config
+    k = check_count(max_episode_steps, "max_episode_steps")
+    sim = resolved_config(scenario, n_agents, **config)["sim"]
+    plan_dt = float(sim["plan_dt"])
+    if k * plan_dt >= float(sim["episode_time"]):
+        return config  # the scenario's own limit comes first: TimeLimit never lengthens
+    if "episode_time" in config or "episode_time" not in (config.get("sim") or {}):
+        return {**config, "episode_time": k * plan_dt}
+    return {**config, "sim": {**config["sim"], "episode_time": k * plan_dt}}
+
+
 _CORE_MODE = {
     AutoresetMode.NEXT_STEP: "next_step",
     AutoresetMode.SAME_STEP: "same_step",
@@ -203,6 +227,10 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         num_envs: number of fleets E.
         scenario, n_agents, seed, render_mode, **config: as for :class:`UavGymEnv`.
         num_threads: worker threads of the batch (None: one per core).
+        max_episode_steps: truncate every episode after this many steps (None: the
+            scenario's ``episode_time``), as ``gymnasium.make_vec(id, ...,
+            max_episode_steps=k)`` passes it; like the ``TimeLimit`` that ``gym.make``
+            and the ``"sync"`` mode add, it only shortens episodes.
         autoreset_mode: ``AutoresetMode.NEXT_STEP`` (default; the step after an episode ends
             returns the reset observation with reward 0 and both flags false),
             ``SAME_STEP`` (the ending step returns the reset observation; the last one is in
@@ -235,6 +263,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         num_threads: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
+        max_episode_steps: int | None = None,
         **config: Any,
     ) -> None:
         check_config_keywords(config, type(self).__name__)
@@ -247,7 +276,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             seed=seed,
             num_threads=num_threads,
             autoreset=_CORE_MODE[mode],
-            **config,
+            **_with_max_episode_steps(scenario, n_agents, max_episode_steps, config),
         )
         b = self._batch
         self._init_kwargs: dict[str, Any] = {
@@ -258,6 +287,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             "num_threads": num_threads,
             "autoreset_mode": mode,
             "render_mode": render_mode,
+            "max_episode_steps": max_episode_steps,
             **config,
         }
         self.num_envs = b.num_fleets
@@ -322,7 +352,9 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         )
         for k in list(infos):
             infos[f"_{k}"] = reset.copy()
-        return obs.reshape(self.num_envs, -1).copy(), infos
+        out = obs.reshape(self.num_envs, -1).copy()
+        self._render_if_human()
+        return out, infos
 
     def step(
         self, actions: ArrayLike
@@ -366,6 +398,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             infos["_final_info"] = done.copy()
         elif self.autoreset_mode == AutoresetMode.DISABLED:
             self._ended |= done
+        self._render_if_human()
         return (
             obs.reshape(self.num_envs, -1).copy(),
             reward,
