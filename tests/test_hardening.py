@@ -422,6 +422,50 @@ def test_sb3_seed_survives_copies_and_indices_are_checked() -> None:
     assert v.get_attr("render_mode", indices=[0, 5]) == [None, None]
 
 
+def _first_obs(make, seed_in_reset: bool) -> np.ndarray:
+    env = make(None if seed_in_reset else 7)
+    out = env.reset(seed=7) if seed_in_reset else env.reset()
+    obs = out[0] if isinstance(out, tuple) else out
+    if isinstance(obs, dict):
+        return np.stack([obs[k] for k in sorted(obs)])
+    return np.asarray(obs)
+
+
+def test_the_constructor_seed_is_the_first_resets_seed_in_every_facade() -> None:
+    # env(seed=s).reset() is env().reset(seed=s) in every facade: PettingZoo, Gymnasium
+    # (single and vector) and RLlib started the second episode of s there, while SB3 and
+    # TorchRL started the first.
+    import gymnasium as gym
+
+    from uav_env.envs.rllib import FleetMultiAgentEnv
+    from uav_env.torchrl import FleetEnv
+
+    gid = "uav_env/FixedTarget-v0"
+    makers = {
+        "pettingzoo": lambda s: uav_env.parallel_env(seed=s),
+        "gymnasium": lambda s: gym.make(gid, seed=s),
+        "vector": lambda s: gym.make_vec(gid, 3, "vector_entry_point", seed=s),
+        "rllib": lambda s: FleetMultiAgentEnv({"num_fleets": 2, "seed": s}),
+    }
+    for name, make in makers.items():
+        np.testing.assert_array_equal(_first_obs(make, False), _first_obs(make, True), err_msg=name)
+    # AEC: the first agent's observation after either reset.
+    a, b = uav_env.env(seed=7), uav_env.env()
+    a.reset()
+    b.reset(seed=7)
+    np.testing.assert_array_equal(a.observe("uav_1"), b.observe("uav_1"))
+    # ... the same first episode as the facades that already did so.
+    ref = uav_env.parallel_env(seed=7).reset()[0]["uav_0"]
+    np.testing.assert_array_equal(uav_env.vec_env(1, seed=7).reset()[0], ref)
+    np.testing.assert_array_equal(
+        FleetEnv(1, seed=7).reset()["uav", "observation"][0, 0].numpy(), ref
+    )
+    # Later resets without a seed still continue the streams.
+    e = uav_env.parallel_env(seed=7)
+    e.reset()
+    assert not np.array_equal(e.reset()[0]["uav_0"], ref)
+
+
 def test_every_error_class_is_a_uav_env_error() -> None:
     for name in uav_env.errors.__all__:
         assert issubclass(getattr(uav_env.errors, name), UavEnvError)

@@ -86,8 +86,10 @@ class UavGymEnv(
     Args:
         scenario: one of :data:`uav_env.SCENARIOS`.
         n_agents: number of drones n.
-        seed: seed of every random stream (None: fresh). ``reset(seed=s)`` restarts the
-            streams from `s`; ``reset()`` continues them.
+        seed: seed of every random stream (None: fresh). The first ``reset()`` starts from
+            it (``make(id, seed=s).reset()`` is ``make(id).reset(seed=s)``);
+            ``reset(seed=s)`` restarts the streams from `s`; later ``reset()`` calls continue
+            them.
         render_mode: None, ``"rgb_array"`` or ``"human"`` (a window that ``reset()`` and
             ``step()`` draw, as Gymnasium specifies; the vector env shows env 0).
         **config: scenario overrides, see :func:`uav_env.resolved_config`.
@@ -118,6 +120,7 @@ class UavGymEnv(
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self._batch = b = self._single_fleet(scenario, n_agents, seed, render_mode, config)
+        self._next_seed: int | None = b.seed  # the first reset() starts from it
         self.n_agents = b.n_agents
         self.observation_space = spaces.Box(-np.inf, np.inf, (b.n_agents * b.obs_dim,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (b.n_agents * b.action_dim,), np.float32)
@@ -134,6 +137,9 @@ class UavGymEnv(
         seed = check_seed(seed)
         if options is not None and not isinstance(options, Mapping):
             raise InputTypeError(f"options must be a dict or None, got {type(options).__name__}")
+        if seed is None:
+            seed = self._next_seed
+        self._next_seed = None
         super().reset(seed=seed)
         obs = self._batch.reset(seed).reshape(-1).copy()
         self._needs_reset = False
@@ -243,8 +249,10 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
     ``agent_terminated`` excepted).
 
     ``reset(seed=s)`` reseeds every fleet (fleet k's streams derive from (s, k)); a list of
-    per-env seeds is not supported. ``reset(options={"reset_mask": mask})`` resets only the
-    envs where the bool (E,) `mask` is true; their random streams continue.
+    per-env seeds is not supported. The first full ``reset()`` without a seed starts from the
+    constructor's `seed`, as ``reset(seed=seed)`` would. ``reset(options={"reset_mask":
+    mask})`` resets only the envs where the bool (E,) `mask` is true; their random streams
+    continue.
     """
 
     # The class default; each instance sets its own, with its render_fps.
@@ -279,6 +287,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             **_with_max_episode_steps(scenario, n_agents, max_episode_steps, config),
         )
         b = self._batch
+        self._next_seed: int | None = b.seed  # the first full reset() starts from it
         self._init_kwargs: dict[str, Any] = {
             "num_envs": num_envs,
             "scenario": scenario,
@@ -341,6 +350,9 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             obs = b.reset_fleets(mask)
             reset = mask.copy()
         else:
+            if seed is None:
+                seed = self._next_seed
+            self._next_seed = None
             super().reset(seed=seed)
             obs = b.reset(seed)
             reset = np.ones(self.num_envs, np.bool_)

@@ -107,8 +107,10 @@ class UavParallelEnv(
     Args:
         scenario: one of :data:`uav_env.SCENARIOS`.
         n_agents: number of drones n.
-        seed: seed of every random stream (None: a fresh random seed). ``reset(seed=s)``
-            restarts the streams from `s`; ``reset()`` continues them.
+        seed: seed of every random stream (None: a fresh random seed). The first
+            ``reset()`` starts from it (``env(seed=s).reset()`` is ``env().reset(seed=s)``);
+            ``reset(seed=s)`` restarts the streams from `s`; later ``reset()`` calls continue
+            them.
         render_mode: None, ``"rgb_array"`` (``render()`` returns an (480, 480, 3) uint8 frame)
             or ``"human"`` (a matplotlib window that ``reset()`` and ``step()`` draw).
         max_cycles: episode length in steps (planning periods), after which every live agent
@@ -151,6 +153,7 @@ class UavParallelEnv(
         check_config_keywords(config, type(self).__name__)
         fleet_config = _with_max_cycles(scenario, n_agents, max_cycles, config)
         self._batch = b = self._single_fleet(scenario, n_agents, seed, render_mode, fleet_config)
+        self._next_seed: int | None = b.seed  # the first reset() starts from it
         # Rebuilt (pickling) from max_cycles, not from the episode_time it resolved to.
         self._init_kwargs = {**self._init_kwargs, "max_cycles": max_cycles}
         if max_cycles is not None:
@@ -202,6 +205,9 @@ class UavParallelEnv(
         seed = check_seed(seed)
         if options is not None and not isinstance(options, Mapping):
             raise InputTypeError(f"options must be a dict or None, got {type(options).__name__}")
+        if seed is None:
+            seed = self._next_seed
+        self._next_seed = None
         obs = self._batch.reset(seed)[0].copy()
         if seed is not None:
             for i, a in enumerate(self.possible_agents):

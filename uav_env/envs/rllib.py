@@ -176,7 +176,8 @@ class FleetMultiAgentEnv(MultiAgentEnv):
     Args (the keys of `config`, RLlib's ``env_config``):
         scenario, n_agents: as for :func:`uav_env.parallel_env`.
         num_fleets: fleets E in this env (default 8).
-        seed: seed of every stream (None: fresh); ``reset(seed=s)`` restarts them from s.
+        seed: seed of every stream (None: fresh); the first ``reset()`` starts from it, as
+            ``reset(seed=seed)`` would; ``reset(seed=s)`` restarts them from s.
         num_threads: batch threads (default 1: one env runner, one core).
         any other key: a scenario override, see :func:`uav_env.resolved_config`.
 
@@ -205,6 +206,7 @@ class FleetMultiAgentEnv(MultiAgentEnv):
             **s.overrides,
         )
         b = self._batch
+        self._next_seed: int | None = b.seed  # the first reset() starts from it
         e, n = b.num_fleets, b.n_agents
         self._e, self._n, self._a_dim, self._o_dim = e, n, b.action_dim, b.obs_dim
         self.possible_agents = [f"f{f}_uav_{i}" for f in range(e) for i in range(n)]
@@ -221,6 +223,10 @@ class FleetMultiAgentEnv(MultiAgentEnv):
     def reset(
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[dict[str, NDArray[np.float32]], dict[str, dict]]:
+        seed = check_seed(seed)
+        if seed is None:
+            seed = self._next_seed
+        self._next_seed = None
         obs = self._batch.reset(seed).reshape(-1, self._o_dim).copy()
         self.agents = list(self.possible_agents)
         self._live = np.arange(len(self.agents))
