@@ -97,7 +97,7 @@ class UavGymEnv(
     Info (arrays over agents): ``position`` (n, 3), ``velocity`` (n, 3), ``target_position``
     (3,), ``cost`` (n,), ``alive`` (n,), ``status`` (n,) codes of :data:`uav_env.STATUS`,
     ``agent_reward`` (n,), ``agent_terminated`` (n,); scalars ``time``, ``d_t``, ``d_i``,
-    ``d_min``, ``collisions``.
+    ``d_min``, ``collisions``, ``e_f`` (the formation error E_F, SPEC §10).
 
     Stepping before ``reset()`` or after the episode ended raises
     :class:`~uav_env.StateError`; a bad action raises the matching error of the exception

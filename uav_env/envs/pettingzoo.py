@@ -128,8 +128,8 @@ class UavParallelEnv(
     ``target_position`` (3,) m; ``cost`` Λ_i(0) (0 once not active); ``alive`` (bool);
     ``status`` (an int code, named by :data:`uav_env.STATUS_NAMES`); ``time`` s.
 
-    The env pickles (and deep-copies) by being rebuilt from its constructor arguments, with
-    the seed resolved: a copy starts fresh and needs ``reset()``.
+    The env pickles (and deep-copies) mid-episode: a copy has the batch's state, the agents
+    and the spaces' generators, and continues exactly as the original would.
     """
 
     # The class default; each instance sets its own, with its render_fps.
