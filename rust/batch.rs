@@ -108,6 +108,9 @@ pub struct Fleet {
     /// The integrate stage's parameter packs of the group this fleet leads (see
     /// `stages::PackCache`); any content gives the same results.
     packs: PackCache,
+    /// The streams are fresh (built or reseeded) and no episode has started on them: the next
+    /// episode keeps the comm key of (seed, fleet); every other one moves it on.
+    fresh_streams: bool,
 }
 
 impl Fleet {
@@ -121,6 +124,7 @@ impl Fleet {
             res: Results::new(n, sh.obs_dim()),
             scratch: Scratch::new(n, sh.layout.slots),
             packs: PackCache::default(),
+            fresh_streams: true,
         };
         f.reset(sh);
         f
@@ -129,6 +133,7 @@ impl Fleet {
     /// Restart every stream of this fleet from `seed`.
     pub fn reseed(&mut self, seed: u64) {
         self.state.rng = crate::state::Streams::new(seed, self.index, self.state.n());
+        self.fresh_streams = true;
     }
 
     /// Start a new episode (drawing from the fleet's continuing scenario stream) and clear the
@@ -142,6 +147,13 @@ impl Fleet {
     }
 
     fn start_episode(&mut self, sh: &Shared) {
+        // The step count restarts with the episode: with the same comm key every episode of
+        // this fleet would lose the same links at the same steps. (Perfect communication draws
+        // nothing; its key, part of snapshots, stays as it always was.)
+        if !self.fresh_streams && sh.cfg.comm.draws() {
+            self.state.rng.comm = crate::rng::next_episode(self.state.rng.comm);
+        }
+        self.fresh_streams = false;
         stages::reset_episode(sh, &mut self.state, &mut self.params);
         self.stamp = stages::next_stamp();
         self.observe(sh);
@@ -1053,6 +1065,8 @@ impl Batch {
         let f = &mut self.fleets[i];
         f.state = state;
         f.res = res;
+        // A restored state has had its episode: the next one moves its comm key on.
+        f.fresh_streams = false;
         f.state
             .drones
             .params_into(&sh.cfg, &sh.airframe, &mut f.params);
@@ -1143,6 +1157,47 @@ mod tests {
         b.set_state(&snap, &mut out.view()).unwrap();
         let mut r = rng_at_snap.clone();
         assert_eq!(run(&mut b, &mut out, 250, &mut r), first);
+    }
+
+    #[test]
+    fn every_episode_of_a_fleet_draws_its_comm_from_another_key() {
+        let keys = |cfg: &Config| {
+            let mut b = Batch::new(cfg.clone(), 2, 5, Some(1), AutoReset::SameStep).unwrap();
+            let mut out = OwnedOutputs::new(2, b.dims());
+            let first = rng::key(5, 1, rng::FLEET, Stream::Comm);
+            assert_eq!(
+                b.fleets[1].state.rng.comm, first,
+                "the first episode's is (seed, fleet)'s"
+            );
+            let mut seen = vec![first];
+            // Autoresets (episodes of 5 steps) and resets that continue the streams.
+            for _ in 0..12 {
+                b.step(&vec![0.0; b.shared.n() * 2 * 2], &mut out.view())
+                    .unwrap();
+                seen.push(b.fleets[1].state.rng.comm);
+            }
+            b.reset_mask(&[true, true], &mut out.view()).unwrap();
+            seen.push(b.fleets[1].state.rng.comm);
+            // A reset with the seed restarts them: the first episode's key again.
+            b.reset(5, &mut out.view()).unwrap();
+            assert_eq!(b.fleets[1].state.rng.comm, first);
+            seen.sort_unstable();
+            seen.dedup();
+            seen.len()
+        };
+        let mut cfg = crate::scenario::config("fixed_target", 3).unwrap();
+        cfg.sim.episode_time = 0.5;
+        // Perfect communication draws nothing: its key (in snapshots) never moves.
+        assert_eq!(keys(&cfg), 1);
+        for (dropout, noise) in [(0.2, 0.0), (0.0, 0.1)] {
+            cfg.comm.dropout = dropout;
+            cfg.comm.range_noise = noise;
+            assert_eq!(
+                keys(&cfg),
+                1 + 2 + 1,
+                "two autoresets and a reset: four episodes"
+            );
+        }
     }
 
     #[test]

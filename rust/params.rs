@@ -599,6 +599,11 @@ impl Default for Comm {
 pub const MAX_LATENCY: usize = 100;
 
 impl Comm {
+    /// Whether the model draws random numbers (dropout or range noise).
+    pub fn draws(&self) -> bool {
+        self.dropout > 0.0 || self.range_noise > 0.0
+    }
+
     pub fn validate(&self) -> Result<()> {
         check("comm.range", self.range)?;
         check("comm.dropout", self.dropout)?;

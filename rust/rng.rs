@@ -54,6 +54,14 @@ pub fn unit(key: u64, a: u64, b: u64, c: u64) -> f64 {
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
+/// The communication key of a fleet's next episode (a SplitMix64 increment of the last one).
+/// The comm draws are hashes of (key, step, receiver, sender) and the step count restarts with
+/// each episode, so without a new key every episode of a fleet would lose the same links at the
+/// same steps.
+pub fn next_episode(comm: u64) -> u64 {
+    comm.wrapping_add(0x9E37_79B9_7F4A_7C15)
+}
+
 /// Fleet-wide agent index for `stream`.
 pub const FLEET: u64 = u64::MAX;
 

@@ -100,9 +100,10 @@ pub struct Streams {
     pub disturbance: Vec<Rng>,
     /// One per agent: the planner's (PSO particles).
     pub planner: Vec<Rng>,
-    /// Key of the communication model's counter-based draws (dropout, noise): a draw is a hash
-    /// of (key, step, receiver, sender), so it needs no stream position and no draw depends on
-    /// how many neighbours another agent has.
+    /// Key of the communication model's counter-based draws (dropout, noise) in this episode:
+    /// a draw is a hash of (key, step, receiver, sender), so it needs no stream position and no
+    /// draw depends on how many neighbours another agent has. Fresh streams hold the key of
+    /// (seed, fleet); every later episode start moves it on ([`rng::next_episode`]).
     pub comm: u64,
 }
 

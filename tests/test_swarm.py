@@ -290,3 +290,31 @@ def test_parallel_api_with_a_swarm_and_lossy_comm() -> None:
         n_agents=24, comm={"dropout": 0.2, "latency": 1, "range_noise": 0.02}
     )
     parallel_api_test(env, num_cycles=300)
+
+
+def _heard_counts(b: FleetBatch, steps: int) -> np.ndarray:
+    """Per step, per fleet and agent: how many neighbours are heard, under zero actions."""
+    f = b.obs_fields
+    out = []
+    for _ in range(steps):
+        b.step(np.zeros((b.num_fleets, b.n_agents, 2), np.float32))
+        out.append(sum(b.obs[..., f[f"neighbour_{k}.valid"]][..., 0] for k in range(3)))
+    return np.array(out)
+
+
+def test_each_episode_loses_other_links() -> None:
+    """Dropout is drawn per link and period; the step count restarts with every episode, so
+    the draws must not repeat from one episode to the next (they did: every episode of a fleet
+    lost the same links at the same steps). Everyone is within the range, so only dropout
+    decides who is heard. The first episode keeps its draws, and a reset with the seed
+    restarts them."""
+    comm = {"dropout": 0.5, "range": 60.0}
+    b = FleetBatch(2, n_agents=4, seed=7, num_threads=1, autoreset="disabled", comm=comm)
+    first = _heard_counts(b, 25)
+    b.reset_fleets(np.array([True, True]))
+    second = _heard_counts(b, 25)
+    assert (first != second).mean() > 0.25, "the second episode repeated the first's losses"
+    fresh = FleetBatch(2, n_agents=4, seed=7, num_threads=1, autoreset="disabled", comm=comm)
+    np.testing.assert_array_equal(_heard_counts(fresh, 25), first)
+    b.reset(seed=7)
+    np.testing.assert_array_equal(_heard_counts(b, 25), first)
