@@ -731,10 +731,30 @@ fn candidates<'g>(grid: &'g mut Grid, n: usize, p: &Vector3<f64>, radius: f64) -
     }
 }
 
+/// Where agent i sees neighbour j, relative to itself: `rel` (x_j − x_i as heard) plus the
+/// configured noise of this link and period.
+#[inline]
+fn reported(
+    sh: &Shared,
+    st: &FleetState,
+    i: usize,
+    j: usize,
+    mut rel: Vector3<f64>,
+) -> Vector3<f64> {
+    let comm = &sh.cfg.comm;
+    if comm.range_noise > 0.0 {
+        let (step, link) = (st.clock.step_count as u64, (i * sh.n() + j) as u64);
+        for (axis, x) in rel.iter_mut().enumerate() {
+            *x += comm.range_noise * comm_gauss(st.rng.comm, step, link, axis as u64);
+        }
+    }
+    rel
+}
+
 /// The K nearest neighbours agent i hears (SPEC §10: within range l of its position `pi`, not
-/// dropped this period), nearest first with ties broken by index, as (distance, index) into
-/// the scratch's `candidates`. The result depends neither on the grid's visiting order nor on
-/// the search radius tried first.
+/// dropped this period, and reported within l), nearest first with ties broken by index, as
+/// (distance, index) into the scratch's `candidates`. The result depends neither on the grid's
+/// visiting order nor on the search radius tried first.
 fn nearest_heard(sh: &Shared, st: &FleetState, i: usize, pi: &Vector3<f64>, sc: &mut Scratch) {
     let comm = &sh.cfg.comm;
     let range = comm.range;
@@ -743,13 +763,19 @@ fn nearest_heard(sh: &Shared, st: &FleetState, i: usize, pi: &Vector3<f64>, sc: 
     let (hp, cand) = (&sc.heard_p, &mut sc.candidates);
     // Whether j is heard within `radius`, at distance d. Written as "not within" so that a
     // NaN distance is out of range; a lost message (per link, per period) hides the
-    // neighbour this period.
+    // neighbour this period. With range noise, a neighbour reported beyond l is out of E_i
+    // (eq. 1) as every planner's cost sees it, so it takes no slot either.
     let heard = |j: usize, radius: f64| {
-        let d = metrics::dist(&(hp[j] - pi), sh.planar);
+        let rel = hp[j] - pi;
+        let d = metrics::dist(&rel, sh.planar);
         let lost = |j: usize| {
             comm.dropout > 0.0 && rng::unit(st.rng.comm, step, i as u64, j as u64) < comm.dropout
         };
-        (j != i && d <= radius && !lost(j)).then_some(d)
+        let reported_near = |j: usize| {
+            comm.range_noise == 0.0
+                || metrics::dist(&reported(sh, st, i, j, rel), sh.planar) <= range
+        };
+        (j != i && d <= radius && !lost(j) && reported_near(j)).then_some(d)
     };
     cand.clear();
     if k > SORTED_SLOTS_MAX {
@@ -821,11 +847,9 @@ fn nearest_heard(sh: &Shared, st: &FleetState, i: usize, pi: &Vector3<f64>, sc: 
 /// fresh stores, it stalled on store forwarding.
 fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch, slots: &mut [f32]) {
     let n = sh.n();
-    let comm = &sh.cfg.comm;
     let rigid = &st.drones.rigid;
     let pi = rigid[i].p;
     let vi = rigid[i].v;
-    let step = st.clock.step_count as u64;
     nearest_heard(sh, st, i, &pi, scratch);
     let v = &mut scratch.view;
     let target = &st.world.target;
@@ -836,15 +860,8 @@ fn build_view(sh: &Shared, st: &FleetState, i: usize, scratch: &mut Scratch, slo
     v.last_h = st.cmd.last_h[i];
     v.neighbours.clear();
     for &(_, j) in &scratch.candidates {
-        let mut rel_pos = scratch.heard_p[j] - pi;
-        if comm.range_noise > 0.0 {
-            let link = (i * n + j) as u64;
-            for (axis, x) in rel_pos.iter_mut().enumerate() {
-                *x += comm.range_noise * comm_gauss(st.rng.comm, step, link, axis as u64);
-            }
-        }
         let nb = Neighbour {
-            rel_pos,
+            rel_pos: reported(sh, st, i, j, scratch.heard_p[j] - pi),
             rel_vel: scratch.heard_v[j] - vi,
             desired: sh.desired[i * n + j],
             alive: scratch.heard_active[j],

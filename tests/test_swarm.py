@@ -318,3 +318,31 @@ def test_each_episode_loses_other_links() -> None:
     np.testing.assert_array_equal(_heard_counts(fresh, 25), first)
     b.reset(seed=7)
     np.testing.assert_array_equal(_heard_counts(b, 25), first)
+
+
+def test_a_neighbour_reported_beyond_the_range_takes_no_slot() -> None:
+    """With range noise, a neighbour within l can be reported beyond it: every planner's cost
+    (eq. 1, on the reported position) leaves it out, so the observation must not show it as a
+    valid slot either (about 1 % of the valid slots here were beyond l, each costed by
+    nobody). The reward's Λ_i(0) is then the cost over exactly the observed slots."""
+    b = FleetBatch(16, n_agents=9, seed=3, num_threads=1, comm={"range": 2.5, "range_noise": 0.2})
+    d_p = b.config["geometry"]["target_distance"]
+    rho, sigma, c = (b.config["cost"][k] for k in ("rho", "sigma", "c"))
+    rng = np.random.default_rng(2)
+    near_edge = 0
+    for _ in range(15):
+        b.step(rng.uniform(-1, 1, (16, 9, 2)).astype(np.float32))
+        for e in range(16):
+            for i in range(9):
+                seen = _slots(b, e, i)
+                dist = [float(np.linalg.norm(r[:2])) for r, _ in seen]
+                assert all(d <= 2.5 + 1e-5 for d in dist), dist
+                near_edge += sum(d > 2.3 for d in dist)
+                p = b.position[e, i, :2]
+                e_t = np.linalg.norm(b.target_position[e, :2] - p) - d_p
+                lam = rho * e_t**2 + sum(
+                    (1 + np.exp((c - d) / sigma)) * (d - dij) ** 2
+                    for d, (_, dij) in zip(dist, seen, strict=True)
+                )
+                assert b.cost[e, i] == pytest.approx(float(lam), rel=1e-4, abs=1e-6)
+    assert near_edge > 50, "the test needs neighbours reported near the range"
