@@ -290,3 +290,59 @@ def test_parallel_api_with_a_swarm_and_lossy_comm() -> None:
         n_agents=24, comm={"dropout": 0.2, "latency": 1, "range_noise": 0.02}
     )
     parallel_api_test(env, num_cycles=300)
+
+
+def _heard_counts(b: FleetBatch, steps: int) -> np.ndarray:
+    """Per step, per fleet and agent: how many neighbours are heard, under zero actions."""
+    f = b.obs_fields
+    out = []
+    for _ in range(steps):
+        b.step(np.zeros((b.num_fleets, b.n_agents, 2), np.float32))
+        out.append(sum(b.obs[..., f[f"neighbour_{k}.valid"]][..., 0] for k in range(3)))
+    return np.array(out)
+
+
+def test_each_episode_loses_other_links() -> None:
+    """Dropout is drawn per link and period; the step count restarts with every episode, so
+    the draws must not repeat from one episode to the next (they did: every episode of a fleet
+    lost the same links at the same steps). Everyone is within the range, so only dropout
+    decides who is heard. The first episode keeps its draws, and a reset with the seed
+    restarts them."""
+    comm = {"dropout": 0.5, "range": 60.0}
+    b = FleetBatch(2, n_agents=4, seed=7, num_threads=1, autoreset="disabled", comm=comm)
+    first = _heard_counts(b, 25)
+    b.reset_fleets(np.array([True, True]))
+    second = _heard_counts(b, 25)
+    assert (first != second).mean() > 0.25, "the second episode repeated the first's losses"
+    fresh = FleetBatch(2, n_agents=4, seed=7, num_threads=1, autoreset="disabled", comm=comm)
+    np.testing.assert_array_equal(_heard_counts(fresh, 25), first)
+    b.reset(seed=7)
+    np.testing.assert_array_equal(_heard_counts(b, 25), first)
+
+
+def test_a_neighbour_reported_beyond_the_range_takes_no_slot() -> None:
+    """With range noise, a neighbour within l can be reported beyond it: every planner's cost
+    (eq. 1, on the reported position) leaves it out, so the observation must not show it as a
+    valid slot either (about 1 % of the valid slots here were beyond l, each costed by
+    nobody). The reward's Λ_i(0) is then the cost over exactly the observed slots."""
+    b = FleetBatch(16, n_agents=9, seed=3, num_threads=1, comm={"range": 2.5, "range_noise": 0.2})
+    d_p = b.config["geometry"]["target_distance"]
+    rho, sigma, c = (b.config["cost"][k] for k in ("rho", "sigma", "c"))
+    rng = np.random.default_rng(2)
+    near_edge = 0
+    for _ in range(15):
+        b.step(rng.uniform(-1, 1, (16, 9, 2)).astype(np.float32))
+        for e in range(16):
+            for i in range(9):
+                seen = _slots(b, e, i)
+                dist = [float(np.linalg.norm(r[:2])) for r, _ in seen]
+                assert all(d <= 2.5 + 1e-5 for d in dist), dist
+                near_edge += sum(d > 2.3 for d in dist)
+                p = b.position[e, i, :2]
+                e_t = np.linalg.norm(b.target_position[e, :2] - p) - d_p
+                lam = rho * e_t**2 + sum(
+                    (1 + np.exp((c - d) / sigma)) * (d - dij) ** 2
+                    for d, (_, dij) in zip(dist, seen, strict=True)
+                )
+                assert b.cost[e, i] == pytest.approx(float(lam), rel=1e-4, abs=1e-6)
+    assert near_edge > 50, "the test needs neighbours reported near the range"
