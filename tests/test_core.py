@@ -435,6 +435,29 @@ def test_domain_randomisation_is_seeded_and_changes_the_dynamics() -> None:
     assert np.ptp(speed_p) < 1e-9 < np.ptp(speed_r)
 
 
+def test_overshoot_is_measured_past_the_ring_from_the_side_a_fleet_starts() -> None:
+    # SPEC §7: the overshoot of D_T past d_p. One drone per fleet: a start inside the ring is
+    # common (runs 26 and 39 of these 40). The metric took d_p − min D_T from the first
+    # sample with D_T <= d_p, so a drone that started 0.66 m from the target and flew out to
+    # 1.85 m (never reaching the ring) "overshot" by 1.24 m: its start.
+    from uav_env.eval.experiments import run_metrics, simulate
+
+    tr = simulate("pso", "fixed_target", 40, 0, n_agents=1, num_threads=1, episode_time=15.0)
+    m = run_metrics(tr)
+    dp = tr.target_distance
+    inside = tr.d_t[0] < dp
+    assert inside.sum() >= 2 and (~inside).sum() >= 30
+    for k in np.flatnonzero(inside):
+        d = tr.d_t[:, k]
+        assert d[0] < dp - 0.5 and d.max() < dp, k  # from well inside, never out past d_p
+        assert m.overshoot[k] == 0.0, (k, m.overshoot[k])
+    for k in np.flatnonzero(~inside):
+        d = tr.d_t[:, k]
+        first = np.flatnonzero(d <= dp)
+        expected = dp - d[first[0] :].min() if len(first) else 0.0
+        assert m.overshoot[k] == pytest.approx(max(0.0, expected), abs=1e-12), k
+
+
 def test_motor_lag_still_flies_the_formation() -> None:
     b = FleetBatch(4, seed=2, num_threads=1, autoreset="disabled", motor_tau=0.03)
     for _ in range(b.max_steps):

@@ -179,7 +179,7 @@ class RunMetrics:
     final_e_f: NDArray[np.float64]
     min_d_min: NDArray[np.float64]
     collisions: NDArray[np.float64]  # colliding pair-steps
-    overshoot: NDArray[np.float64]  # max(0, d_p − min D_T) after first reaching the ring, m
+    overshoot: NDArray[np.float64]  # how far D_T passes d_p after first reaching it, m
     oscillation: NDArray[np.float64]  # std of D_T after t_c, m
     tracking: NDArray[np.float64]  # mean |D_T − d_p| over the second half, m
     path_length: NDArray[np.float64]  # mean per live agent, m
@@ -193,6 +193,17 @@ def _convergence(t: NDArray, ok: NDArray) -> float:
         return math.nan
     bad = np.flatnonzero(~ok)
     return float(t[0] if len(bad) == 0 else t[bad[-1] + 1])
+
+
+def _overshoot(d_t: NDArray[np.float64], dp: float) -> float:
+    """How far D_T passes d_p after first reaching it (SPEC §7), on the far side from where it
+    started: below d_p for a fleet that starts outside the ring (the usual approach), above
+    it for one that starts inside; 0 if it never reaches d_p or does not pass it."""
+    if not d_t[0] < dp:
+        reached = np.flatnonzero(d_t <= dp)
+        return max(0.0, dp - float(np.nanmin(d_t[reached[0] :]))) if len(reached) else 0.0
+    reached = np.flatnonzero(d_t >= dp)
+    return max(0.0, float(np.nanmax(d_t[reached[0] :])) - dp) if len(reached) else 0.0
 
 
 def _in_band(tr: Trace) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -235,12 +246,11 @@ def run_metrics(tr: Trace) -> RunMetrics:
             per_leg.append(c - tr.time[sel[0]])
             if not math.isnan(c):
                 settled.append(tr.d_t[sel[first:], k])
+            # Per leg, the largest over them: each switch of the target is a new approach.
+            over[k] = max(over[k], _overshoot(tr.d_t[sel, k], dp))
         t_c[k] = float(np.mean(per_leg))
         if settled and not math.isnan(t_c[k]):
             osc[k] = float(np.nanstd(np.concatenate(settled)))
-        reached = np.flatnonzero(tr.d_t[:, k] <= dp)
-        if len(reached):
-            over[k] = max(0.0, dp - float(np.nanmin(tr.d_t[reached[0] :, k])))
     steps = np.linalg.norm(np.diff(tr.position, axis=0), axis=-1)  # (T, E, n)
     live = tr.alive[:-1] | tr.alive[1:]
     path = (steps * live).sum(0).sum(-1) / np.maximum(tr.alive[0].sum(-1), 1)
