@@ -1092,6 +1092,7 @@ impl Config {
             f.validate(k, n)?;
         }
         self.randomize.validate()?;
+        self.validate_hover()?;
         self.reward.validate()?;
         self.termination.validate(self.sim.altitude)?;
         self.comm.validate()?;
@@ -1104,6 +1105,29 @@ impl Config {
 
     pub fn timing(&self) -> Result<Timing> {
         self.sim.timing()
+    }
+
+    /// Every drone the randomisation can draw must be able to hover: the weakest thrust
+    /// T_max·(1 − randomize.thrust) over the heaviest weight m·g·(1 + randomize.mass) above 1,
+    /// the rule `airframe.thrust_to_weight` > 1 applies to the nominal drone. Each spread alone
+    /// is bounded (docs/LIMITS.md), but together they reached a thrust/weight of 0.8 (ardrone2,
+    /// 0.5 and 0.4): about 2 % of the drones then sank to the floor from the first step.
+    fn validate_hover(&self) -> Result<()> {
+        let af = Airframe::by_name(&self.sim.airframe)?;
+        let r = &self.randomize;
+        let worst = af.thrust_to_weight * (1.0 - r.thrust) / (1.0 + r.mass);
+        if worst <= 1.0 {
+            return Err(Error::config(format!(
+                "randomize.mass = {} with randomize.thrust = {} can draw a drone of {} with \
+                 thrust/weight {worst:.3} (airframe thrust_to_weight {} · (1 − thrust) / \
+                 (1 + mass)), which cannot hover: it must stay > 1",
+                short(r.mass),
+                short(r.thrust),
+                self.sim.airframe,
+                af.thrust_to_weight
+            )));
+        }
+        Ok(())
     }
 
     /// What can be flown at all (SPEC §10): ring neighbours farther apart than two bodies, and
@@ -1286,6 +1310,28 @@ fn check2(name: &str, v: &[f64; 2]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn randomisation_that_cannot_hover_is_refused() {
+        // Each spread inside its own range, but together: ardrone2 at 2·0.6/1.5 = 0.8.
+        let mut c = Config::default();
+        c.randomize.mass = 0.5;
+        c.randomize.thrust = 0.4;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("randomize.mass") && e.contains("cannot hover"),
+            "{e}"
+        );
+        // cf2x (thrust/weight 2.25) at 0.5 and 0.3: 2.25·0.7/1.5 = 1.05, flies.
+        c.sim.airframe = "cf2x".into();
+        c.randomize.thrust = 0.3;
+        c.validate().unwrap();
+        // ardrone2 at the same spreads: 2·0.7/1.5 = 0.93, refused.
+        c.sim.airframe = "ardrone2".into();
+        assert!(c.validate().is_err());
+        c.randomize.mass = 0.3;
+        c.validate().unwrap();
+    }
 
     #[test]
     fn a_stored_config_without_a_precision_is_the_f64_kernels() {
