@@ -31,7 +31,10 @@ pub fn step_events(d: &Disturbance, gust: &mut Gust, dt: f64, rng: &mut Rng) -> 
         kick = Vector3::new(nx, ny, 0.0) * d.impulse_std;
     }
     gust.remaining -= dt;
-    if gust.remaining <= 0.0 {
+    // Within a billionth of a step of zero is zero: the countdown accumulates rounding, and
+    // 1.0 − 10 × 0.1 = 1.4e-16 held a 1 s gust for an eleventh step (1.5 s happened to end on
+    // −1.9e-16, so the default's 15 steps stand).
+    if gust.remaining <= 1e-9 * dt {
         gust.accel = Vector3::zeros();
         gust.remaining = 0.0;
     }
@@ -78,6 +81,48 @@ mod tests {
             (kicks as f64 - expected).abs() < 0.05 * expected,
             "{kicks} vs {expected}"
         );
+    }
+
+    /// Steps in which one gust of `duration` acts, at planning period `dt`.
+    fn gust_steps(duration: f64, dt: f64) -> usize {
+        let mut d = Disturbance {
+            gust_rate: 1e3,
+            gust_accel: 2.0,
+            gust_duration: duration,
+            ..Disturbance::default()
+        };
+        let mut rng = stream(3, 0, 0, Stream::Disturbance);
+        let mut g = Gust::default();
+        step_events(&d, &mut g, dt, &mut rng);
+        assert!(g.accel.norm() > 0.0, "the first step draws a gust");
+        d.gust_rate = 0.0;
+        let mut steps = 1;
+        while {
+            step_events(&d, &mut g, dt, &mut rng);
+            g.accel.norm() > 0.0
+        } {
+            steps += 1;
+            assert!(steps < 100_000, "the gust never ends");
+        }
+        steps
+    }
+
+    #[test]
+    fn a_gust_acts_for_its_duration_in_whole_steps() {
+        // A duration that is a whole number of steps acts for exactly that many, whatever the
+        // rounding of the countdown (1.0 s at 0.1 s acted for 11 steps, 0.7 s for 8).
+        for (duration, dt, steps) in [
+            (1.5, 0.1, 15),
+            (1.0, 0.1, 10),
+            (0.7, 0.1, 7),
+            (0.3, 0.1, 3),
+            (2.0, 0.05, 40),
+            (0.6, 0.2, 3),
+        ] {
+            assert_eq!(gust_steps(duration, dt), steps, "{duration} s at {dt} s");
+        }
+        // Otherwise it acts over the steps that cover it.
+        assert_eq!(gust_steps(0.25, 0.1), 3);
     }
 
     #[test]
