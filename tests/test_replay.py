@@ -139,6 +139,42 @@ def test_recorder_in_a_loop_of_your_own(tmp_path: Path) -> None:
     assert r.resimulate().differences(r) == []
 
 
+def test_recorder_keeps_one_episode_across_an_autoreset() -> None:
+    # A batch that autoresets on the next step starts the fleet's next episode; the replay
+    # ends with the first one (it used to go on into the second, which re-simulated wrong).
+    b = uav_env.FleetBatch(2, "fixed_target", seed=1, num_threads=1, sim={"episode_time": 1.0})
+    assert b.autoreset == "next_step"
+    b.reset(seed=4)
+    rec = Recorder(b, 4, "pso", fleet=1)
+    for _ in range(15):
+        rec.step(b.expert_actions("pso"))
+    assert b.time[1] == pytest.approx(0.4)  # the batch flew on into its next episode
+    r = rec.replay()
+    assert r.steps == 10 and r.time[-1] == pytest.approx(1.0) and r.truncated[-1].all()
+    assert np.all(np.diff(r.time) > 0)
+    assert r.resimulate().differences(r) == []
+    with pytest.raises(uav_env.ConfigError, match="same_step"):
+        Recorder(uav_env.FleetBatch(1, autoreset="same_step"), 0)
+
+
+def test_recorder_refuses_an_env_changed_behind_its_back() -> None:
+    env = uav_env.UavGymEnv("fixed_target")
+    env.reset(seed=1)
+    rec = Recorder(env, 1, "zero")
+    for _ in range(5):
+        rec.step(np.zeros(env.action_space.shape, np.float32))
+    env.reset(seed=1)  # mid-episode: the frames would jump back to t = 0
+    with pytest.raises(uav_env.StateError, match="reset or stepped other than through"):
+        rec.step(np.zeros(env.action_space.shape, np.float32))
+    b = uav_env.FleetBatch(2, "fixed_target", num_threads=1)
+    b.reset(seed=0)
+    rec = Recorder(b, 0)
+    b.step(b.expert_actions("pso"))  # not through the recorder: its action is not recorded
+    with pytest.raises(uav_env.StateError, match=r"t = 0\.00 s, now 0\.10 s"):
+        rec.step(b.expert_actions("pso"))
+    assert rec.replay().steps == 0
+
+
 # --- broken, foreign and old files -----------------------------------------------------------
 
 

@@ -51,7 +51,14 @@ from uav_env.batch import (
     as_float32,
 )
 from uav_env.batch import check_seed as _check_seed
-from uav_env.errors import ConfigError, InputTypeError, ReplayError, ReplayVersionError, ShapeError
+from uav_env.errors import (
+    ConfigError,
+    InputTypeError,
+    ReplayError,
+    ReplayVersionError,
+    ShapeError,
+    StateError,
+)
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "Recorder", "Replay", "record", "record_planners"]
 
@@ -165,6 +172,14 @@ class Recorder:
             obs, *_ = rec.step(my_actions(obs))
         rec.replay().save("mine.npz")
 
+    A replay holds one episode: once the recorded fleet's episode has ended (:attr:`done`),
+    :meth:`step` still steps the env (a batch's other fleets fly on, and a batch with
+    ``autoreset="next_step"`` starts the fleet's next episode) but records nothing more. An
+    env reset or stepped other than through :meth:`step` mid-recording raises
+    :class:`~uav_env.StateError`: the frames would not follow from the recorded actions.
+    A batch with ``autoreset="same_step"`` is refused (its ending step's state is overwritten
+    by the reset).
+
     Args:
         env: a uav_env PettingZoo parallel env, a single-fleet Gymnasium env (wrapped or not)
             or a :class:`~uav_env.FleetBatch` (fleet `fleet` is recorded).
@@ -197,6 +212,11 @@ class Recorder:
                 "env (uav_env.parallel_env), a Gymnasium env (uav_env.UavGymEnv) or a FleetBatch"
             )
         _check_fleet(fleet, batch.num_fleets)
+        if batch.autoreset == "same_step":
+            raise ConfigError(
+                "cannot record a batch with autoreset='same_step': its ending step's state is "
+                "overwritten by the reset; build it with autoreset='disabled' or 'next_step'"
+            )
         checked = _check_seed(seed)
         if checked is None:
             raise InputTypeError("seed must be the int the env was reset with, got None")
@@ -227,10 +247,16 @@ class Recorder:
         }
         self._frames = [_capture(batch, self.fleet)]
         self._steps: list[dict[str, Any]] = []
+        # The recorded fleet's episode has ended: later steps are not part of the replay.
+        self._ended = bool(batch.done[self.fleet])
 
     def step(self, action: Any) -> Any:
         """Step the env with `action` (its own action type) and record the step; returns what
-        the env's ``step`` returns."""
+        the env's ``step`` returns. After the recorded fleet's episode has ended the env is
+        stepped and nothing is recorded."""
+        if self._ended:
+            return self.batch.step(action) if self._kind == "batch" else self.env.step(action)
+        self._check_unchanged()
         n, a_dim = self.batch.n_agents, self.batch.action_dim
         if self._kind == "batch":
             out = self.batch.step(action)
@@ -259,6 +285,19 @@ class Recorder:
             }
         )
         self._frames.append(_capture(self.batch, i))
+        self._ended = bool(self.batch.done[i])
+
+    def _check_unchanged(self) -> None:
+        """The fleet is where the last recorded frame left it (not reset or stepped since)."""
+        b, i, last = self.batch, self.fleet, self._frames[-1]
+        if b.time[i] != last["time"] or b.position[i].tobytes() != last["positions"].tobytes():
+            raise StateError(
+                f"the recorded fleet changed since the Recorder's last frame (t = "
+                f"{float(last['time']):.2f} s, now {float(b.time[i]):.2f} s): the env was reset "
+                "or stepped other than through Recorder.step, so the frames would not follow "
+                "from the recorded actions; save rec.replay() before, and start a new Recorder "
+                "after resetting"
+            )
 
     @property
     def done(self) -> bool:
