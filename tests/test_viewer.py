@@ -158,6 +158,23 @@ def test_page_in_chromium(browser: Browser, page: Path, fixed_target: Replay) ->
     assert browser.evaluate("uavViewer.time()") == pytest.approx(12.5)
 
 
+def test_hud_shows_the_frame_of_the_time_asked_for(browser: Browser, tmp_path: Path) -> None:
+    # Seeking a frame's own time (t = k·dt, as typed or in #t=) shows that frame's metrics and
+    # status. The float times are a hair above k·dt for about 40 % of the frames, and the HUD
+    # showed the frame before for those (frame 2's D_T at t = 0.3 s).
+    r = Replay.record(uav_env.parallel_env("member_failure", 3), "pso", 40, seed=0)
+    path = r.to_html(tmp_path / "hud.html")
+    _open(browser, path)
+    ahead = [k for k in range(1, 41) if float(np.float32(r.time[k])) > round(0.1 * k, 1)]
+    assert len(ahead) >= 5  # the case the test is about occurs
+    for k in range(1, 41):
+        browser.evaluate(f"uavViewer.seek({round(0.1 * k, 1)})")
+        hud = browser.evaluate("document.getElementById('hud').textContent")
+        m = r.metrics[k].astype(np.float32)
+        assert f"D_T {m[0]:.3f}  D_I {m[1]:.3f}  d_min {m[2]:.3f} m" in hud, (k, hud)
+        assert ("uav_0 failing" in hud) == (r.status[k, 0] == 1), (k, hud)
+
+
 def test_side_by_side_in_chromium(browser: Browser, tmp_path: Path) -> None:
     env = uav_env.parallel_env("member_failure", 3)
     pso = Replay.record(env, "pso", 300, seed=1)

@@ -110,6 +110,14 @@ function frameAt(r, t) {
   return [lo, (t - T[lo]) / (T[hi] - T[lo])];
 }
 
+// The frame nearest to time t: the one whose status the drones are drawn with and whose
+// metrics the HUD shows. (The frame before t would do for neither: a seek to a frame's own
+// time, t = k·dt, lands a hair before time[k] whenever the float time is above k·dt.)
+function nearestFrame(r, t) {
+  const [k, a] = frameAt(r, t);
+  return a < 0.5 ? k : Math.min(k + 1, r.frames - 1);
+}
+
 // A round axis step near `raw`: 1, 2 or 5 × 10^k.
 function niceStep(raw) {
   if (!(raw > 0)) return 1;
@@ -307,6 +315,7 @@ async function main() {
       const r = v.r;
       const [k, a] = frameAt(r, t);
       const k1 = Math.min(k + 1, r.frames - 1);
+      const kn = nearestFrame(r, t);
       const tb = 3 * k, tb1 = 3 * k1;
       const tx = r.tgt[tb] + a * (r.tgt[tb1] - r.tgt[tb]);
       const ty = r.tgt[tb + 1] + a * (r.tgt[tb1 + 1] - r.tgt[tb + 1]);
@@ -327,7 +336,7 @@ async function main() {
         tmpA.set(r.att[q + 1], r.att[q + 2], r.att[q + 3], r.att[q]);
         tmpB.set(r.att[q1 + 1], r.att[q1 + 2], r.att[q1 + 3], r.att[q1]);
         d.group.quaternion.slerpQuaternions(tmpA, tmpB, a);
-        const s = r.status[(a < 0.5 ? k : k1) * r.n + j];
+        const s = r.status[kn * r.n + j];
         d.bodyMat.color.setHex(s === 0 ? d.colour : STATUS_COLOURS[s]);
         d.discMat.opacity = s === 0 || s === 1 ? 0.45 : 0.15;
         d.cross.group.visible = s !== 0 && d.group.visible;
@@ -470,7 +479,7 @@ async function main() {
   function describe() {
     views.forEach((v, i) => {
       const r = v.r;
-      const [k] = frameAt(r, t);
+      const k = nearestFrame(r, t);
       const m = r.metrics.subarray(METRICS.length * k, METRICS.length * (k + 1));
       let text = `${r.label}  ·  D_T ${fmt(m[0])}  D_I ${fmt(m[1])}  d_min ${fmt(m[2])} m`;
       const gone = [];
