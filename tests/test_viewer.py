@@ -190,6 +190,38 @@ def test_side_by_side_in_chromium(browser: Browser, tmp_path: Path) -> None:
     assert hud.count("uav_0 landed") == 2 and "pso" in hud and "apf" in hud
 
 
+def test_side_by_side_plot_draws_each_replays_desired_distance(
+    browser: Browser, tmp_path: Path
+) -> None:
+    # n = 3 and n = 10 have different desired radii d_p (SPEC §10): the D_T plot draws each
+    # replay's, dashed in its colour. It drew the first replay's only, so the 10 drones seemed
+    # to settle 1.2 m off their ring.
+    small = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "pso", 40)
+    big = Replay.record(uav_env.FleetBatch(1, "fixed_target", 10, num_threads=1), "pso", 40)
+    d_p = big.config["geometry"]["target_distance"]
+    assert d_p > 3.0 and np.all(big.metrics[:, 0] > d_p + 0.05)  # its curve is off its line
+    _open(browser, small.to_html(tmp_path / "sizes.html", big))
+    panel = browser.evaluate("uavViewer.plotPanels()")[0]
+    assert panel["name"] == "D_T"
+    plot = _rect(browser, "#plot")
+    shot = _png(browser.screenshot())
+    x0, x1 = int(plot["x"] + panel["x0"]) + 2, int(plot["x"] + panel["x1"]) - 2
+
+    def row(value: float) -> np.ndarray:
+        frac = (value - panel["lo"]) / (panel["hi"] - panel["lo"])
+        y = int(plot["y"] + panel["y1"] - (panel["y1"] - panel["y0"]) * frac)
+        return shot[y - 1 : y + 2, x0:x1]
+
+    def red(px: np.ndarray) -> float:  # replay 1's colour, #d62728
+        return float(((px[..., 0] - px[..., 1]) > 60).any(axis=0).mean())
+
+    def blue(px: np.ndarray) -> float:  # replay 0's colour, #1f77b4
+        return float(((px[..., 2] - px[..., 0]) > 60).any(axis=0).mean())
+
+    assert red(row(d_p)) > 0.4  # a dashed line across the panel (4 px on, 3 off)
+    assert blue(row(1.9)) > 0.4 and red(row(1.9)) < 0.05
+
+
 def test_browser_reports_page_errors(browser: Browser, tmp_path: Path) -> None:
     # The console-error checks above are only worth something if errors are seen.
     page = tmp_path / "broken.html"

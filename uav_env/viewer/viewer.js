@@ -7,7 +7,7 @@
 //
 // window.uavViewer is a small scripting interface (used by the tests and handy in the
 // console): ready, readyMs, duration, time(), seek(t), play(), pause(), setSpeed(x),
-// project(), setDronesVisible(bool), errors.
+// project(), plotPanels(), setDronesVisible(bool), errors.
 
 const api = { ready: false, readyMs: null, errors: [] };
 window.uavViewer = api;
@@ -403,19 +403,29 @@ async function main() {
       for (let m = 0; m * tick <= duration + 1e-9; m++) {
         c.fillText(String(+(m * tick).toPrecision(6)), X(m * tick) - 4, p.y1 + 4);
       }
-      const dashed = (ys) => {
+      const dashed = (ys, colour) => {
         c.save();
         c.setLineDash([4, 3]);
-        c.strokeStyle = '#333';
+        c.strokeStyle = colour;
         c.beginPath();
         ys.forEach(([tt, v], i) => (i ? c.lineTo(X(tt), Y(v)) : c.moveTo(X(tt), Y(v))));
         c.stroke();
         c.restore();
       };
-      const r0 = replays[0];
-      if (p.key === 0) dashed([[0, r0.target_distance], [duration, r0.target_distance]]);
-      if (p.key === 1) dashed(Array.from(r0.time, (tt, k) => [tt, r0.desiredDI[k]]).filter(([, v]) => Number.isFinite(v)));
-      if (p.key === 2) dashed([[0, r0.collision_distance], [duration, r0.collision_distance]]);
+      // Each replay's own reference (desired d_p and D_I, collision distance): replays of
+      // different fleet sizes or airframes have different ones. One shared by every replay is
+      // drawn once in dark grey; otherwise each is drawn in its replay's colour.
+      const refs = replays.map((r) => {
+        if (p.key === 0) return [[0, r.target_distance], [duration, r.target_distance]];
+        if (p.key === 1) return Array.from(r.time, (tt, k) => [tt, r.desiredDI[k]]).filter(([, v]) => Number.isFinite(v));
+        return [[0, r.collision_distance], [duration, r.collision_distance]];
+      });
+      const keys = refs.map((ys) => JSON.stringify(ys));
+      const shared = keys.every((k) => k === keys[0]);
+      refs.forEach((ys, i) => {
+        if (shared && i > 0) return;
+        dashed(ys, shared ? '#333' : REPLAY_COLOURS[i % REPLAY_COLOURS.length]);
+      });
       replays.forEach((r, i) => {
         c.strokeStyle = REPLAY_COLOURS[i % REPLAY_COLOURS.length];
         c.lineWidth = 1.5;
@@ -596,6 +606,8 @@ async function main() {
     pause: () => setPlaying(false),
     setSpeed,
     playing: () => playing,
+    // The metric panels of the plot: their CSS-pixel box on the plot canvas and value range.
+    plotPanels: () => panels.map(({ name, x0, x1, y0, y1, lo, hi }) => ({ name, x0, x1, y0, y1, lo, hi })),
     // Where each drone is drawn now, in CSS pixels of the viewport.
     project() {
       const rect = canvas.getBoundingClientRect();
