@@ -72,6 +72,29 @@ def test_record_gif(tmp_path: Path) -> None:
         assert im.n_frames == 6  # reset + 5 steps until truncation
 
 
+def _gif_delays(path: Path) -> tuple[list[int], int]:
+    """The frame delays (ms) of a GIF and the grey level of its last frame."""
+    with Image.open(path) as im:
+        delays = []
+        for k in range(im.n_frames):
+            im.seek(k)
+            delays.append(im.info["duration"])
+        return delays, int(np.asarray(im.convert("RGB"))[0, 0, 0])
+
+
+@pytest.mark.parametrize(("fps", "count"), [(10, 30), (30, 30), (7, 21), (60, 60)])
+def test_gif_plays_at_the_frame_rate_asked_for(tmp_path: Path, fps: int, count: int) -> None:
+    # GIF delays are whole centiseconds (browsers show one under 2 cs as 10 cs): 30 fps was
+    # written as 30 ms a frame and played 10 % fast, 60 fps as 10 ms and played 6× slow.
+    frames = [np.full((16, 16, 3), 4 * k, np.uint8) for k in range(count)]
+    delays, last = _gif_delays(write_video(frames, tmp_path / "x.gif", fps))
+    assert abs(sum(delays) - 1000 * count / fps) <= 10  # the clip lasts count / fps
+    assert min(delays) >= 20 and all(d % 10 == 0 for d in delays)
+    assert max(delays) - min(delays) <= 10  # evenly spread
+    assert last == 4 * (count - 1)  # the last frame is kept
+    assert len(delays) == (count if fps <= 50 else 50)
+
+
 def test_record_mp4(tmp_path: Path) -> None:
     frames = [np.zeros((48, 64, 3), np.uint8)] * 3
     if shutil.which("ffmpeg") is None:

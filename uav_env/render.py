@@ -358,19 +358,39 @@ def _video_target(path: str | Path, fps: Any) -> tuple[Path, float]:
     return path, fps
 
 
+def _gif_timing(count: int, fps: float) -> tuple[list[int], list[int]]:
+    """Frame delays (ms) and the frames kept for a GIF of `count` frames at `fps`.
+
+    A GIF's delays are whole centiseconds, and browsers show a delay under 2 cs as 10 cs. So
+    each frame gets the delay that keeps its start on the clock (30 fps: 30, 40, 30, 30, 40,
+    … ms, not 30 ms each, which played 10 % fast), and above 50 fps one frame per 20 ms is
+    kept (a 60 fps GIF of 10 ms delays played 6× slow). The last frame is always kept."""
+    grid = 10.0 if fps <= 50.0 else 20.0
+    starts = np.round(np.arange(count + 1) * (1000.0 / fps) / grid) * grid
+    delays = np.diff(starts)
+    if delays[-1] <= 0:
+        delays[-1] = grid
+    keep = [k for k in range(count) if delays[k] > 0]
+    return [int(delays[k]) for k in keep], keep
+
+
 def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: float = 10.0) -> Path:
-    """Write RGB frames (H, W, 3) uint8 to ``.gif`` (Pillow) or ``.mp4`` (ffmpeg on PATH)."""
+    """Write RGB frames (H, W, 3) uint8 to ``.gif`` (Pillow) or ``.mp4`` (ffmpeg on PATH).
+
+    A GIF plays at `fps` to within its 10 ms clock; above 50 fps (faster than browsers play
+    GIFs) it keeps one frame per 20 ms."""
     path, fps = _video_target(path, fps)
     if not frames:
         raise StateError("no frames to write; expected at least one (H, W, 3) uint8 frame")
     suffix = path.suffix.lower()
     if suffix == ".gif":
-        images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+        durations, keep = _gif_timing(len(frames), fps)
+        images = [Image.fromarray(np.asarray(frames[k], dtype=np.uint8)) for k in keep]
         images[0].save(
             path,
             save_all=True,
             append_images=images[1:],
-            duration=max(1, round(1000.0 / fps)),
+            duration=durations if len(durations) > 1 else durations[0],
             loop=0,
         )
         return path
