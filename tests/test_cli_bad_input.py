@@ -125,6 +125,9 @@ def test_view_refuses_bad_outputs_before_writing(
         (["--screenshot", str(tmp_path / "missing" / "x.png")], "--screenshot"),
         (["--screenshot", str(tmp_path / "x.png"), "--size", "0x300"], "--size"),
         (["--screenshot", str(tmp_path / "x.png"), "--size", "big"], "--size"),
+        # The replay ends at 0.3 s: a later screenshot would show the last frame instead.
+        (["--screenshot", str(tmp_path / "x.png"), "--at", "10"], "the replays end at 0.3 s"),
+        (["--at", "0.2"], "needs --screenshot"),  # the page itself opens at 0 whatever --at
     ]:
         assert flag in _refused(["view", str(rp), *argv], capsys)
         assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npz"]  # no page either

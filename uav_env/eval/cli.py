@@ -206,12 +206,22 @@ def _view(args: argparse.Namespace) -> int:
             raise ConfigError(
                 f"--size {args.size!r}: expected WxH of positive integers, e.g. 1000x800"
             )
+    elif args.at is not None:
+        raise ConfigError(
+            f"--at {args.at:g} is the time of the screenshot and needs --screenshot; to open "
+            f"the page at a time, add #t={args.at:g} to its address"
+        )
     replays = [Replay.load(f) for f in args.files]
+    at = 0.0 if args.at is None else args.at
+    end = max(float(r.time[-1]) for r in replays)
+    if at > end + 1e-6:  # (the float end time of "30 s" may be a hair below 30)
+        # The page would show its last frame, labelled with the end time, not the one asked for.
+        raise ConfigError(f"--at {at:g}: the replays end at {end:g} s; expected 0 to {end:g}")
     out = args.out or args.files[0].with_suffix(".html")
     page = viewer.write_html(replays, out, title=args.title)
     print(f"wrote {page} ({page.stat().st_size / 1e6:.2f} MB)")
     if args.screenshot is not None:
-        print(f"wrote {viewer.screenshot(page, args.screenshot, args.at, w, h)}")
+        print(f"wrote {viewer.screenshot(page, args.screenshot, at, w, h)}")
     return 0
 
 
@@ -264,7 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--title", default=None)
     v.add_argument("--screenshot", type=Path, default=None, help="also save a PNG (Chromium)")
     v.add_argument(
-        "--at", type=finite_non_negative_float, default=0.0, help="time of the screenshot, s"
+        "--at",
+        type=finite_non_negative_float,
+        default=None,
+        help="time of the screenshot, s (default 0)",
     )
     v.add_argument("--size", default="1000x800", help="screenshot size WxH, px")
     v.set_defaults(func=_view)
