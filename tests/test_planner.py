@@ -87,6 +87,23 @@ def test_leg_metrics_make_up_the_convergence_time_and_the_oscillation(pso_fixed)
     np.testing.assert_allclose(one.t_c[:, 0], fixed.t_c, rtol=1e-12)
 
 
+@pytest.mark.parametrize("n", [3, 4])
+def test_paper_report_states_its_criterion_and_tabulates_the_runs(tmp_path, n: int) -> None:
+    # Beyond three agents t_c is judged on E_F (SPEC §10); the report said D_I for every n.
+    from uav_env.eval.cli import main
+    from uav_env.eval.experiments import markdown_table, summarise
+
+    args = ["paper", "--runs", "2", "--n-agents", str(n), "--scenarios", "fixed_target"]
+    assert (
+        main([*args, "--planners", "pso", "--no-figures", "--quiet", "--out", str(tmp_path)]) == 0
+    )
+    text = (tmp_path / "report.md").read_text()
+    criterion = text.split("t_c is the time after which", 1)[1].split("hold to the end", 1)[0]
+    assert ("E_F" in criterion) == (n > 3) and ("D_I" in criterion) == (n <= 3), criterion
+    row = markdown_table([summarise(simulate("pso", "fixed_target", runs=2, n_agents=n))])
+    assert row.splitlines()[-1] in text.splitlines()
+
+
 def test_paired_difference_interval_covers_the_true_mean() -> None:
     from uav_env.eval.evaluate import CONFIDENCE, paired_difference
 

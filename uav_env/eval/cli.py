@@ -141,12 +141,18 @@ def _paper(args: argparse.Namespace) -> int:
     jobs = [(s, p) for s in args.scenarios for p in planners]
     probe = {s: FleetBatch(1, s, args.n_agents, 0, num_threads=1).max_steps for s in args.scenarios}
     total = sum(probe[s] for s, _ in jobs)
+    # The formation condition of t_c (SPEC §10): D_I up to three agents, E_F beyond.
+    formation = (
+        "|D_I − d_ij| ≤ 0.1 m"
+        if args.n_agents <= 3
+        else "the formation error E_F (ring neighbours, SPEC §10) ≤ 0.1 m"
+    )
     report = [
         f"# uav_env {uav_env.__version__}: the paper's experiments",
         "",
         f"{args.runs} seeded runs per scenario (the same initial conditions for every planner), "
         f"{args.n_agents} agents, seed {args.seed}. Mean ± std over runs; t_c is the time after "
-        "which |D_T − d_p| ≤ 0.1 m and |D_I − d_ij| ≤ 0.1 m hold to the end (per leg for the "
+        f"which |D_T − d_p| ≤ 0.1 m and {formation} hold to the end (per leg for the "
         "switching target); min d_min over all runs; collisions in colliding pair-steps; "
         "tracking = mean |D_T − d_p| over the second half.",
     ]
