@@ -201,6 +201,8 @@ def test_side_by_side_plot_draws_each_replays_desired_distance(
     d_p = big.config["geometry"]["target_distance"]
     assert d_p > 3.0 and np.all(big.metrics[:, 0] > d_p + 0.05)  # its curve is off its line
     _open(browser, small.to_html(tmp_path / "sizes.html", big))
+    # Two animation frames: any resize after the first frame has been drawn.
+    browser.evaluate("new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)))")
     panel = browser.evaluate("uavViewer.plotPanels()")[0]
     assert panel["name"] == "D_T"
     plot = _rect(browser, "#plot")
@@ -218,8 +220,25 @@ def test_side_by_side_plot_draws_each_replays_desired_distance(
     def blue(px: np.ndarray) -> float:  # replay 0's colour, #1f77b4
         return float(((px[..., 2] - px[..., 0]) > 60).any(axis=0).mean())
 
-    assert red(row(d_p)) > 0.4  # a dashed line across the panel (4 px on, 3 off)
-    assert blue(row(1.9)) > 0.4 and red(row(1.9)) < 0.05
+    assert red(row(d_p)) > 0.4, panel  # a dashed line across the panel (4 px on, 3 off)
+    assert blue(row(1.9)) > 0.4 and red(row(1.9)) < 0.05, panel
+
+
+def test_side_by_side_of_different_lengths(browser: Browser, tmp_path: Path) -> None:
+    # The shorter replay holds its last frame; the HUD says it ended rather than passing its
+    # last values off as those of the time shown.
+    long = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "pso", 40)
+    short = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "apf", 20)
+    _open(browser, short.to_html(tmp_path / "lengths.html", long))
+    assert browser.evaluate("uavViewer.duration") == pytest.approx(4.0)
+    hud = "document.getElementById('hud').textContent"
+    browser.evaluate("uavViewer.seek(2)")
+    assert "ended" not in browser.evaluate(hud)
+    browser.evaluate("uavViewer.seek(3)")
+    text = browser.evaluate(hud)
+    m = short.metrics[-1].astype(np.float32)
+    assert f"apf  ·  D_T {m[0]:.3f}  D_I {m[1]:.3f}  d_min {m[2]:.3f} m  (ended at 2.0 s)" in text
+    assert text.count("ended") == 1
 
 
 def test_browser_reports_page_errors(browser: Browser, tmp_path: Path) -> None:

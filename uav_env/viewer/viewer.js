@@ -413,19 +413,18 @@ async function main() {
         c.restore();
       };
       // Each replay's own reference (desired d_p and D_I, collision distance): replays of
-      // different fleet sizes or airframes have different ones. One shared by every replay is
-      // drawn once in dark grey; otherwise each is drawn in its replay's colour.
+      // different fleet sizes or airframes have different ones. One shared by every replay
+      // (a shorter replay's being the start of the longest's) is drawn once in dark grey;
+      // otherwise each is drawn in its replay's colour.
       const refs = replays.map((r) => {
         if (p.key === 0) return [[0, r.target_distance], [duration, r.target_distance]];
         if (p.key === 1) return Array.from(r.time, (tt, k) => [tt, r.desiredDI[k]]).filter(([, v]) => Number.isFinite(v));
         return [[0, r.collision_distance], [duration, r.collision_distance]];
       });
-      const keys = refs.map((ys) => JSON.stringify(ys));
-      const shared = keys.every((k) => k === keys[0]);
-      refs.forEach((ys, i) => {
-        if (shared && i > 0) return;
-        dashed(ys, shared ? '#333' : REPLAY_COLOURS[i % REPLAY_COLOURS.length]);
-      });
+      const longest = refs.reduce((a, b) => (b.length > a.length ? b : a));
+      const shared = refs.every((ys) => ys.every(([tt, v], k) => longest[k][0] === tt && longest[k][1] === v));
+      if (shared) dashed(longest, '#333');
+      else refs.forEach((ys, i) => dashed(ys, REPLAY_COLOURS[i % REPLAY_COLOURS.length]));
       replays.forEach((r, i) => {
         c.strokeStyle = REPLAY_COLOURS[i % REPLAY_COLOURS.length];
         c.lineWidth = 1.5;
@@ -492,6 +491,9 @@ async function main() {
       const k = nearestFrame(r, t);
       const m = r.metrics.subarray(METRICS.length * k, METRICS.length * (k + 1));
       let text = `${r.label}  ·  D_T ${fmt(m[0])}  D_I ${fmt(m[1])}  d_min ${fmt(m[2])} m`;
+      // A shorter replay stays on its last frame: say so, its values are not those of now.
+      const end = r.time[r.frames - 1];
+      if (t > end + 1e-6) text += `  (ended at ${end.toFixed(1)} s)`;
       const gone = [];
       for (let j = 0; j < r.n; j++) {
         const s = r.status[k * r.n + j];
