@@ -158,6 +158,23 @@ def test_page_in_chromium(browser: Browser, page: Path, fixed_target: Replay) ->
     assert browser.evaluate("uavViewer.time()") == pytest.approx(12.5)
 
 
+def test_hud_shows_the_frame_of_the_time_asked_for(browser: Browser, tmp_path: Path) -> None:
+    # Seeking a frame's own time (t = k·dt, as typed or in #t=) shows that frame's metrics and
+    # status. The float times are a hair above k·dt for about 40 % of the frames, and the HUD
+    # showed the frame before for those (frame 2's D_T at t = 0.3 s).
+    r = Replay.record(uav_env.parallel_env("member_failure", 3), "pso", 40, seed=0)
+    path = r.to_html(tmp_path / "hud.html")
+    _open(browser, path)
+    ahead = [k for k in range(1, 41) if float(np.float32(r.time[k])) > round(0.1 * k, 1)]
+    assert len(ahead) >= 5  # the case the test is about occurs
+    for k in range(1, 41):
+        browser.evaluate(f"uavViewer.seek({round(0.1 * k, 1)})")
+        hud = browser.evaluate("document.getElementById('hud').textContent")
+        m = r.metrics[k].astype(np.float32)
+        assert f"D_T {m[0]:.3f}  D_I {m[1]:.3f}  d_min {m[2]:.3f} m" in hud, (k, hud)
+        assert ("uav_0 failing" in hud) == (r.status[k, 0] == 1), (k, hud)
+
+
 def test_side_by_side_in_chromium(browser: Browser, tmp_path: Path) -> None:
     env = uav_env.parallel_env("member_failure", 3)
     pso = Replay.record(env, "pso", 300, seed=1)
@@ -171,6 +188,57 @@ def test_side_by_side_in_chromium(browser: Browser, tmp_path: Path) -> None:
     assert left < right  # side by side, in order
     hud = browser.evaluate("document.getElementById('hud').textContent")
     assert hud.count("uav_0 landed") == 2 and "pso" in hud and "apf" in hud
+
+
+def test_side_by_side_plot_draws_each_replays_desired_distance(
+    browser: Browser, tmp_path: Path
+) -> None:
+    # n = 3 and n = 10 have different desired radii d_p (SPEC §10): the D_T plot draws each
+    # replay's, dashed in its colour. It drew the first replay's only, so the 10 drones seemed
+    # to settle 1.2 m off their ring.
+    small = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "pso", 40)
+    big = Replay.record(uav_env.FleetBatch(1, "fixed_target", 10, num_threads=1), "pso", 40)
+    d_p = big.config["geometry"]["target_distance"]
+    assert d_p > 3.0 and np.all(big.metrics[:, 0] > d_p + 0.05)  # its curve is off its line
+    _open(browser, small.to_html(tmp_path / "sizes.html", big))
+    # Two animation frames: any resize after the first frame has been drawn.
+    browser.evaluate("new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)))")
+    panel = browser.evaluate("uavViewer.plotPanels()")[0]
+    assert panel["name"] == "D_T"
+    plot = _rect(browser, "#plot")
+    shot = _png(browser.screenshot())
+    x0, x1 = int(plot["x"] + panel["x0"]) + 2, int(plot["x"] + panel["x1"]) - 2
+
+    def row(value: float) -> np.ndarray:
+        frac = (value - panel["lo"]) / (panel["hi"] - panel["lo"])
+        y = int(plot["y"] + panel["y1"] - (panel["y1"] - panel["y0"]) * frac)
+        return shot[y - 1 : y + 2, x0:x1]
+
+    def red(px: np.ndarray) -> float:  # replay 1's colour, #d62728
+        return float(((px[..., 0] - px[..., 1]) > 60).any(axis=0).mean())
+
+    def blue(px: np.ndarray) -> float:  # replay 0's colour, #1f77b4
+        return float(((px[..., 2] - px[..., 0]) > 60).any(axis=0).mean())
+
+    assert red(row(d_p)) > 0.4, panel  # a dashed line across the panel (4 px on, 3 off)
+    assert blue(row(1.9)) > 0.4 and red(row(1.9)) < 0.05, panel
+
+
+def test_side_by_side_of_different_lengths(browser: Browser, tmp_path: Path) -> None:
+    # The shorter replay holds its last frame; the HUD says it ended rather than passing its
+    # last values off as those of the time shown.
+    long = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "pso", 40)
+    short = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "apf", 20)
+    _open(browser, short.to_html(tmp_path / "lengths.html", long))
+    assert browser.evaluate("uavViewer.duration") == pytest.approx(4.0)
+    hud = "document.getElementById('hud').textContent"
+    browser.evaluate("uavViewer.seek(2)")
+    assert "ended" not in browser.evaluate(hud)
+    browser.evaluate("uavViewer.seek(3)")
+    text = browser.evaluate(hud)
+    m = short.metrics[-1].astype(np.float32)
+    assert f"apf  ·  D_T {m[0]:.3f}  D_I {m[1]:.3f}  d_min {m[2]:.3f} m  (ended at 2.0 s)" in text
+    assert text.count("ended") == 1
 
 
 def test_browser_reports_page_errors(browser: Browser, tmp_path: Path) -> None:

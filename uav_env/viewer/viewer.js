@@ -7,7 +7,7 @@
 //
 // window.uavViewer is a small scripting interface (used by the tests and handy in the
 // console): ready, readyMs, duration, time(), seek(t), play(), pause(), setSpeed(x),
-// project(), setDronesVisible(bool), errors.
+// project(), plotPanels(), setDronesVisible(bool), errors.
 
 const api = { ready: false, readyMs: null, errors: [] };
 window.uavViewer = api;
@@ -108,6 +108,14 @@ function frameAt(r, t) {
     else hi = mid;
   }
   return [lo, (t - T[lo]) / (T[hi] - T[lo])];
+}
+
+// The frame nearest to time t: the one whose status the drones are drawn with and whose
+// metrics the HUD shows. (The frame before t would do for neither: a seek to a frame's own
+// time, t = k·dt, lands a hair before time[k] whenever the float time is above k·dt.)
+function nearestFrame(r, t) {
+  const [k, a] = frameAt(r, t);
+  return a < 0.5 ? k : Math.min(k + 1, r.frames - 1);
 }
 
 // A round axis step near `raw`: 1, 2 or 5 × 10^k.
@@ -307,6 +315,7 @@ async function main() {
       const r = v.r;
       const [k, a] = frameAt(r, t);
       const k1 = Math.min(k + 1, r.frames - 1);
+      const kn = nearestFrame(r, t);
       const tb = 3 * k, tb1 = 3 * k1;
       const tx = r.tgt[tb] + a * (r.tgt[tb1] - r.tgt[tb]);
       const ty = r.tgt[tb + 1] + a * (r.tgt[tb1 + 1] - r.tgt[tb + 1]);
@@ -327,7 +336,7 @@ async function main() {
         tmpA.set(r.att[q + 1], r.att[q + 2], r.att[q + 3], r.att[q]);
         tmpB.set(r.att[q1 + 1], r.att[q1 + 2], r.att[q1 + 3], r.att[q1]);
         d.group.quaternion.slerpQuaternions(tmpA, tmpB, a);
-        const s = r.status[(a < 0.5 ? k : k1) * r.n + j];
+        const s = r.status[kn * r.n + j];
         d.bodyMat.color.setHex(s === 0 ? d.colour : STATUS_COLOURS[s]);
         d.discMat.opacity = s === 0 || s === 1 ? 0.45 : 0.15;
         d.cross.group.visible = s !== 0 && d.group.visible;
@@ -394,19 +403,28 @@ async function main() {
       for (let m = 0; m * tick <= duration + 1e-9; m++) {
         c.fillText(String(+(m * tick).toPrecision(6)), X(m * tick) - 4, p.y1 + 4);
       }
-      const dashed = (ys) => {
+      const dashed = (ys, colour) => {
         c.save();
         c.setLineDash([4, 3]);
-        c.strokeStyle = '#333';
+        c.strokeStyle = colour;
         c.beginPath();
         ys.forEach(([tt, v], i) => (i ? c.lineTo(X(tt), Y(v)) : c.moveTo(X(tt), Y(v))));
         c.stroke();
         c.restore();
       };
-      const r0 = replays[0];
-      if (p.key === 0) dashed([[0, r0.target_distance], [duration, r0.target_distance]]);
-      if (p.key === 1) dashed(Array.from(r0.time, (tt, k) => [tt, r0.desiredDI[k]]).filter(([, v]) => Number.isFinite(v)));
-      if (p.key === 2) dashed([[0, r0.collision_distance], [duration, r0.collision_distance]]);
+      // Each replay's own reference (desired d_p and D_I, collision distance): replays of
+      // different fleet sizes or airframes have different ones. One shared by every replay
+      // (a shorter replay's being the start of the longest's) is drawn once in dark grey;
+      // otherwise each is drawn in its replay's colour.
+      const refs = replays.map((r) => {
+        if (p.key === 0) return [[0, r.target_distance], [duration, r.target_distance]];
+        if (p.key === 1) return Array.from(r.time, (tt, k) => [tt, r.desiredDI[k]]).filter(([, v]) => Number.isFinite(v));
+        return [[0, r.collision_distance], [duration, r.collision_distance]];
+      });
+      const longest = refs.reduce((a, b) => (b.length > a.length ? b : a));
+      const shared = refs.every((ys) => ys.every(([tt, v], k) => longest[k][0] === tt && longest[k][1] === v));
+      if (shared) dashed(longest, '#333');
+      else refs.forEach((ys, i) => dashed(ys, REPLAY_COLOURS[i % REPLAY_COLOURS.length]));
       replays.forEach((r, i) => {
         c.strokeStyle = REPLAY_COLOURS[i % REPLAY_COLOURS.length];
         c.lineWidth = 1.5;
@@ -470,9 +488,12 @@ async function main() {
   function describe() {
     views.forEach((v, i) => {
       const r = v.r;
-      const [k] = frameAt(r, t);
+      const k = nearestFrame(r, t);
       const m = r.metrics.subarray(METRICS.length * k, METRICS.length * (k + 1));
       let text = `${r.label}  ·  D_T ${fmt(m[0])}  D_I ${fmt(m[1])}  d_min ${fmt(m[2])} m`;
+      // A shorter replay stays on its last frame: say so, its values are not those of now.
+      const end = r.time[r.frames - 1];
+      if (t > end + 1e-6) text += `  (ended at ${end.toFixed(1)} s)`;
       const gone = [];
       for (let j = 0; j < r.n; j++) {
         const s = r.status[k * r.n + j];
@@ -587,6 +608,8 @@ async function main() {
     pause: () => setPlaying(false),
     setSpeed,
     playing: () => playing,
+    // The metric panels of the plot: their CSS-pixel box on the plot canvas and value range.
+    plotPanels: () => panels.map(({ name, x0, x1, y0, y1, lo, hi }) => ({ name, x0, x1, y0, y1, lo, hi })),
     // Where each drone is drawn now, in CSS pixels of the viewport.
     project() {
       const rect = canvas.getBoundingClientRect();
