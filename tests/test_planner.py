@@ -160,6 +160,16 @@ def test_evaluation_over_seeds_compares_on_the_same_starts(tmp_path) -> None:
     lo, hi = (float(x) for x in interval.split(","))
     assert runs == "8)" and 0 < lo <= float(mean) <= hi
     assert "| apf | 8/8 |" in (tmp_path / "seeds.md").read_text()
+    # A comparison's interval is its own: another planner in the run (drawn first) leaves it
+    # as it was (one shared stream gave [+1.14, +5.21] alone and [+1.14, +5.32] here).
+    more = evaluate_seeds(
+        {"pso": "pso", "apf0": "apf", "apf": "apf"},
+        ["fixed_target"],
+        seeds=[0, 4],
+        runs=4,
+        num_threads=1,
+    )
+    assert more.rows["fixed_target"][2] == apf
 
 
 def test_evaluation_over_seeds_refuses_bad_input(tmp_path, capsys) -> None:

@@ -19,6 +19,7 @@ import argparse
 import math
 import sys
 import time
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -306,6 +307,11 @@ def paired_difference(
     return float(d.mean()), float(lo), float(hi), len(d)
 
 
+def _bootstrap_rng(scenario: str, label: str, reference: str) -> np.random.Generator:
+    """The resampling stream of one comparison in :func:`evaluate_seeds`, fixed by its names."""
+    return np.random.default_rng([zlib.crc32(f"{scenario}/{label}/{reference}".encode())])
+
+
 def _interval(diff: tuple[float, float, float, int], scale: float, digits: int) -> str:
     mean, lo, hi, k = diff
     if k == 0:
@@ -376,7 +382,6 @@ def evaluate_seeds(
     metrics: dict[tuple[str, str, int], RunMetrics] = {}
     rows: dict[str, list[dict[str, str]]] = {}
     labels = list(policies)
-    rng = np.random.default_rng(0)
     report = [
         "# Planners over several seeds",
         "",
@@ -424,6 +429,9 @@ def evaluate_seeds(
                 k = len(seeds)
                 n_conv = [int(m.converged.sum()) for m in ms]
                 conv = sum(c >= int(r.converged.sum()) for c, r in zip(n_conv, ref, strict=True))
+                # Each comparison draws its resamples from its own stream, so its interval
+                # does not depend on which other planners and scenarios share the run.
+                rng = _bootstrap_rng(s, label, reference)
                 d_tc = paired_difference(_pooled(ms, "t_c"), _pooled(ref, "t_c"), rng)
                 d_osc = paired_difference(
                     _pooled(ms, "oscillation"), _pooled(ref, "oscillation"), rng
