@@ -195,6 +195,29 @@ def test_expert_from_observations_matches_the_batch() -> None:
         b.step(b.expert_actions("apf"))
 
 
+def test_expert_on_agent_dicts_keeps_each_agents_stream_after_a_failure() -> None:
+    # PettingZoo drops a failed agent from the observation dict; the survivors must keep
+    # planning from their own streams (as the env's expert_actions does), not shift a row up
+    # into the failed agent's.
+    env = uav_env.parallel_env(scenario="member_failure", seed=0)
+    obs, _ = env.reset(seed=0)
+    e = PSOExpert(env, seed=0)
+    after = 0
+    for _ in range(60):
+        a, ref = e.act(obs), env.expert_actions("pso")
+        for k in ref:
+            np.testing.assert_array_equal(a[k], ref[k], err_msg=f"{k} with agents {list(obs)}")
+        after += len(ref) < 3
+        obs = env.step(a)[0]
+    assert after > 20, "the failure did not happen within the test's steps"
+    # The same from rows given out of order or without the first fleet's agents (RLlib ids).
+    b = uav_env.FleetBatch(2, seed=4, num_threads=1)
+    full = PSOExpert(b, seed=4).act(b.obs)
+    part = PSOExpert(b, seed=4).act({"f1_uav_2": b.obs[1, 2], "f0_uav_1": b.obs[0, 1]})
+    np.testing.assert_array_equal(part["f1_uav_2"], full[1, 2])
+    np.testing.assert_array_equal(part["f0_uav_1"], full[0, 1])
+
+
 def test_expert_act_accepts_dicts_rows_and_single_observations() -> None:
     env = uav_env.FleetBatch(1, seed=0)
     e = APFExpert(env)

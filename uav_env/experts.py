@@ -16,6 +16,7 @@ with SB3 models::
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -71,6 +72,22 @@ def stack_agent_obs(
             f"({width},) (every agent's observation is one row of O = {width} values)"
         )
     return out
+
+
+_AGENT_ID = re.compile(r"(?:f(\d+)_)?uav_(\d+)")
+
+
+def _stream_indices(agents: list[Any], n_agents: int) -> list[int] | None:
+    """The planner stream of each agent id: ``uav_{i}`` (PettingZoo) → i, ``f{e}_uav_{i}``
+    (RLlib) → e·n + i, as the env's own ``expert_actions`` draws; None unless every id is one
+    of those (then rows take streams 0, 1, ... in order)."""
+    out = []
+    for a in agents:
+        m = _AGENT_ID.fullmatch(a) if isinstance(a, str) else None
+        if m is None or int(m[2]) >= n_agents:
+            return None
+        out.append(int(m[1] or 0) * n_agents + int(m[2]))
+    return out if len(set(out)) == len(out) else None
 
 
 class Expert:
@@ -156,7 +173,9 @@ class Expert:
         """Actions for observations.
 
         Args:
-            obs: a PettingZoo observation dict ``{agent: (O,)}`` (→ action dict), an array
+            obs: a PettingZoo observation dict ``{agent: (O,)}`` (→ action dict; agent
+                ``uav_{i}`` / ``f{e}_uav_{i}`` plans from its own stream whichever agents are
+                present), an array
                 (B, O) (→ (B, A)), (E, n, O) (→ (E, n, A)) or (O,) (→ (A,)).
         """
         if isinstance(obs, Mapping):
@@ -164,7 +183,9 @@ class Expert:
             if not agents:
                 return {}
             rows = stack_agent_obs(obs, agents, self.observation_dim)
-            acts = self._act_rows(rows)
+            # Each agent plans from its own stream: after an agent is done (PettingZoo drops
+            # it from the dict) the others keep theirs rather than shifting up a row.
+            acts = self._act_rows(rows, _stream_indices(agents, self.n_agents))
             return {a: acts[k] for k, a in enumerate(agents)}
         x = as_float32(obs, "observations")
         if x.ndim == 1:
@@ -179,12 +200,16 @@ class Expert:
             f"O = {self.observation_dim}"
         )
 
-    def _act_rows(self, rows: NDArray[np.float32]) -> NDArray[np.float32]:
+    def _act_rows(
+        self, rows: NDArray[np.float32], streams: list[int] | None = None
+    ) -> NDArray[np.float32]:
         if rows.ndim != 2 or rows.shape[1] != self.observation_dim:
             raise ShapeError(
                 f"observations have shape {rows.shape}, expected (B, {self.observation_dim})"
             )
-        return self._core.act(np.ascontiguousarray(rows))
+        if streams is None:
+            return self._core.act(np.ascontiguousarray(rows))
+        return self._core.act(np.ascontiguousarray(rows), streams)
 
     def predict(
         self,

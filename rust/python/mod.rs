@@ -614,6 +614,9 @@ impl PyFleetBatch {
     }
 }
 
+/// The bound on the stream indices [`PyExpert::act`] takes (2²² agent rows).
+const MAX_EXPERT_STREAMS: usize = 1 << 22;
+
 /// A planner acting from observation rows, batched over rayon. Row b draws from the planner
 /// stream of (fleet b / n_agents, agent b % n_agents) under `seed`, so on the same seed it
 /// reproduces `FleetBatch.expert_actions` exactly.
@@ -689,11 +692,16 @@ impl PyExpert {
         self.rngs.clear();
     }
 
-    /// Actions (B, A) for observation rows (B, O), float32 C-contiguous.
+    /// Actions (B, A) for observation rows (B, O), float32 C-contiguous. Row b draws from
+    /// stream b, or from stream `streams[b]` (distinct indices, one per row) when given: the
+    /// stream of (fleet s / n_agents, agent s % n_agents), so an agent keeps its own stream
+    /// when the rows of others are absent (PettingZoo drops the agents that are done).
+    #[pyo3(signature = (obs, streams=None))]
     fn act<'py>(
         &mut self,
         py: Python<'py>,
         obs: PyReadonlyArrayDyn<'_, f32>,
+        streams: Option<Vec<usize>>,
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let o = self.layout.dim();
         let shape = obs.shape().to_vec();
@@ -716,7 +724,36 @@ impl PyExpert {
             }
             .into());
         }
-        self.grow(rows);
+        if let Some(ix) = &streams {
+            if ix.len() != rows {
+                return Err(Error::Shape {
+                    what: "stream indices".into(),
+                    expected: format!("({rows},): one per observation row"),
+                    got: format!("({},)", ix.len()),
+                }
+                .into());
+            }
+            let mut seen = std::collections::HashSet::with_capacity(rows);
+            for &i in ix {
+                if i >= MAX_EXPERT_STREAMS || !seen.insert(i) {
+                    return Err(Error::config(format!(
+                        "stream index {i} is repeated or not below {MAX_EXPERT_STREAMS}; \
+                         expected distinct indices, one per row"
+                    ))
+                    .into());
+                }
+            }
+        }
+        // The rows' streams: the first `rows` in place, or copies of the indexed ones that are
+        // written back after planning.
+        let mut picked: Vec<crate::rng::Rng> = Vec::new();
+        match &streams {
+            Some(ix) => {
+                self.grow(ix.iter().max().map_or(0, |m| m + 1));
+                picked.extend(ix.iter().map(|&i| self.rngs[i].clone()));
+            }
+            None => self.grow(rows),
+        }
         let a = self.act_dim;
         let out = PyArray2::<f32>::zeros(py, [rows, a], false);
         {
@@ -725,7 +762,11 @@ impl PyExpert {
                 .as_slice_mut()
                 .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
             let (planner, layout, h_box) = (&*self.planner, &self.layout, self.config.cost.h_box);
-            let rngs = &mut self.rngs[..rows];
+            let rngs: &mut [crate::rng::Rng] = if streams.is_some() {
+                &mut picked
+            } else {
+                &mut self.rngs[..rows]
+            };
             let run = move |((row, act), rng): ((&[f32], &mut [f32]), &mut crate::rng::Rng)| {
                 let view = crate::planner::LocalView::from_obs(row, layout);
                 let h = planner.plan(&view, rng);
@@ -768,6 +809,11 @@ impl PyExpert {
                     Ok(())
                 })
             })??;
+        }
+        if let Some(ix) = &streams {
+            for (&i, rng) in ix.iter().zip(picked) {
+                self.rngs[i] = rng;
+            }
         }
         Ok(out)
     }
