@@ -218,6 +218,25 @@ def test_expert_on_agent_dicts_keeps_each_agents_stream_after_a_failure() -> Non
     np.testing.assert_array_equal(part["f0_uav_1"], full[0, 1])
 
 
+def test_expert_acts_on_the_gymnasium_envs_centralised_observations() -> None:
+    import gymnasium as gym
+
+    env = gym.make("uav_env/MemberFailure-v0", n_agents=4)
+    obs, _ = env.reset(seed=2)
+    e = PSOExpert(env, seed=2)
+    for _ in range(5):
+        a, state = e.predict(obs)
+        assert state is None and a.shape == (8,) and a.dtype == np.float32
+        np.testing.assert_array_equal(a, env.unwrapped.expert_actions("pso"))
+        obs = env.step(a)[0]
+    venv = gym.make_vec(
+        "uav_env/FixedTarget-v0", num_envs=3, vectorization_mode="vector_entry_point"
+    )
+    obs, _ = venv.reset(seed=1)
+    e = APFExpert(venv)
+    np.testing.assert_array_equal(e.act(obs), venv.expert_actions("apf"))
+
+
 def test_expert_act_accepts_dicts_rows_and_single_observations() -> None:
     env = uav_env.FleetBatch(1, seed=0)
     e = APFExpert(env)

@@ -141,6 +141,15 @@ def test_evaluate_policy_with_experts(name: str) -> None:
     assert np.isfinite(mean)
 
 
+def test_evaluate_policy_with_an_expert_on_the_gymnasium_env() -> None:
+    # SB3 wraps the centralised env in a DummyVecEnv: observations (1, n·O), actions (1, n·A).
+    from stable_baselines3.common.monitor import Monitor
+
+    env = gym.make("uav_env/FixedTarget-v0", n_agents=4, episode_time=5.0)
+    mean, _ = evaluate_policy(make_expert("pso", env), Monitor(env), n_eval_episodes=2)
+    assert np.isfinite(mean)
+
+
 def test_shared_infos_are_read_only_and_done_infos_writable() -> None:
     v = uav_env.vec_env(2, "fixed_target", n_agents=3, seed=0, episode_time=0.3)
     v.reset()

@@ -176,7 +176,8 @@ class Expert:
             obs: a PettingZoo observation dict ``{agent: (O,)}`` (→ action dict; agent
                 ``uav_{i}`` / ``f{e}_uav_{i}`` plans from its own stream whichever agents are
                 present), an array
-                (B, O) (→ (B, A)), (E, n, O) (→ (E, n, A)) or (O,) (→ (A,)).
+                (B, O) (→ (B, A)), (E, n, O) (→ (E, n, A)) or (O,) (→ (A,)), or a Gymnasium
+                env's (n·O,) (→ (n·A,)) or (E, n·O) (→ (E, n·A)).
         """
         if isinstance(obs, Mapping):
             agents = list(obs)
@@ -188,6 +189,12 @@ class Expert:
             acts = self._act_rows(rows, _stream_indices(agents, self.n_agents))
             return {a: acts[k] for k, a in enumerate(agents)}
         x = as_float32(obs, "observations")
+        n, o = self.n_agents, self.observation_dim
+        if x.ndim in (1, 2) and n > 1 and x.shape[-1] == n * o:
+            # A Gymnasium observation: the fleet's n rows side by side, (n·O,) or (E, n·O);
+            # the actions side by side as the Gymnasium env takes them, (n·A,) or (E, n·A).
+            acts = self._act_rows(x.reshape(-1, o))
+            return acts.reshape(*x.shape[:-1], n * self.action_dim)
         if x.ndim == 1:
             return self._act_rows(x[None])[0]
         if x.ndim == 2:
