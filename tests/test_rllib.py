@@ -91,6 +91,16 @@ def test_fleet_env_matches_pettingzoo_env() -> None:
         assert {k[3:]: v for k, v in ra.items() if k.startswith("f0_")} == rb
 
 
+def test_experts_act_on_both_backends() -> None:
+    from uav_env.experts import PSOExpert
+
+    for env in (FleetMultiAgentEnv({"num_fleets": 2, "seed": 0}), PettingZooFleetEnv({})):
+        obs, _ = env.reset(seed=0)
+        acts = PSOExpert(env).act(obs)
+        assert set(acts) == set(obs) and all(a.shape == (2,) for a in acts.values())
+        env.step(acts)
+
+
 def test_policy_mapping() -> None:
     assert policy_mapping_fn("shared")("f3_uav_2") == "shared"
     assert policy_mapping_fn("per_agent")("f3_uav_2") == "uav_2"

@@ -150,6 +150,24 @@ def test_evaluate_policy_with_an_expert_on_the_gymnasium_env() -> None:
     assert np.isfinite(mean)
 
 
+def test_experts_find_the_batch_behind_a_mixture_and_a_dummy_vec_env() -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from uav_env.envs.sb3 import MixedVecEnv, mixed_vec_env
+
+    mix = mixed_vec_env(["fixed_target", "member_failure"], 2, seed=0, num_threads=1)
+    obs = mix.reset()
+    # APF draws nothing: on the parts' shared configuration it is the parts' own expert.
+    np.testing.assert_array_equal(make_expert("apf", mix).act(obs), mix.expert_actions("apf"))
+    pso = make_expert("pso", mix)
+    mean, _ = evaluate_policy(pso, VecMonitor(mix), n_eval_episodes=4)
+    assert np.isfinite(mean)
+    with pytest.raises(uav_env.ConfigError, match="part 1 differs from part 0"):
+        make_expert("apf", MixedVecEnv([vec_env(1, seed=0), vec_env(1, seed=0, cost={"rho": 9.0})]))
+    dummy = DummyVecEnv([lambda: gym.make("uav_env/FixedTarget-v0", n_agents=2)] * 2)
+    assert make_expert("apf", dummy).act(dummy.reset()).shape == (2, 4)
+
+
 def test_shared_infos_are_read_only_and_done_infos_writable() -> None:
     v = uav_env.vec_env(2, "fixed_target", n_agents=3, seed=0, episode_time=0.3)
     v.reset()

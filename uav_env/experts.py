@@ -37,6 +37,30 @@ from uav_env.errors import ConfigError, InputTypeError, ShapeError
 __all__ = ["APFExpert", "Expert", "MPCExpert", "PSOExpert", "make_expert"]
 
 
+def _common_batch(envs: list[Any], what: str) -> FleetBatch | None:
+    """The FleetBatch of the first of `envs` (the parts of a MixedVecEnv, the envs of a
+    DummyVecEnv), or a ConfigError unless they all plan alike."""
+    batches = [_find_batch(e) for e in envs]
+    if not batches or any(b is None for b in batches):
+        return None
+    first = batches[0]
+    assert first is not None
+
+    def plans(b: FleetBatch) -> tuple[Any, ...]:
+        pc = json.loads(_core.planner_config(b._core.config_json, "{}"))
+        return pc, b.n_agents, b.neighbour_slots, b.action_dim
+
+    for k, b in enumerate(batches[1:], 1):
+        assert b is not None
+        if plans(b) != plans(first):
+            raise ConfigError(
+                f"{what} {k} differs from {what} 0 in its agents, neighbour slots, action "
+                "dimension or planner/cost configuration; an expert adopts one configuration "
+                "(build one expert per part)"
+            )
+    return first
+
+
 def _find_batch(env: Any) -> FleetBatch | None:
     """The FleetBatch behind a uav_env env, wrapper or vector env, if there is one."""
     for _ in range(16):
@@ -45,7 +69,15 @@ def _find_batch(env: Any) -> FleetBatch | None:
         b = getattr(env, "batch", None)
         if isinstance(b, FleetBatch):
             return b
+        # Several uav_env envs side by side: a MixedVecEnv's parts, the envs of SB3's
+        # DummyVecEnv or Gymnasium's SyncVectorEnv.
+        for attr, what in (("parts", "part"), ("envs", "env")):
+            many = getattr(env, attr, None)
+            if isinstance(many, (list, tuple)) and many:
+                return _common_batch(list(many), what)
+        # RLlib's ParallelPettingZooEnv keeps the PettingZoo env as par_env.
         nxt = getattr(env, "env", None) or getattr(env, "venv", None)
+        nxt = nxt or getattr(env, "par_env", None)
         if nxt is None:
             u = getattr(env, "unwrapped", None)
             nxt = u if u is not env else None
@@ -94,7 +126,8 @@ class Expert:
     """A planner acting from local observations.
 
     Args:
-        env: a uav_env env (PettingZoo, Gymnasium, vector env, SB3 VecEnv) or a FleetBatch, whose
+        env: a uav_env env (PettingZoo, Gymnasium, vector env, SB3 VecEnv, MixedVecEnv, RLlib
+            env, or a wrapper of one) or a FleetBatch, whose
             configuration (cost, planning dimension, observation layout) the expert adopts; or
             ``None`` to build from `scenario`, `n_agents` and `config`.
         seed: seed of the planner streams (PSO's particles); row b of a batch draws from the
