@@ -252,6 +252,28 @@ def test_expert_act_accepts_dicts_rows_and_single_observations() -> None:
     assert (np.abs(rows) <= 1).all()
 
 
+@pytest.mark.parametrize("cls", [PSOExpert, MPCExpert])
+def test_expert_pickles_and_copies_with_its_streams(cls) -> None:
+    import copy
+    import pickle
+
+    b = uav_env.FleetBatch(2, seed=1, num_threads=1)
+    e = cls(b, seed=7, num_threads=1, planner={"pso": {"particles": 20}})
+    e.act(b.obs)
+    e.act({"uav_2": b.obs[1, 2]})  # streams used out of order
+    e.reset(9)
+    e.act(b.obs[0])
+    copies = [copy.deepcopy(e), pickle.loads(pickle.dumps(e))]
+    want = [e.act(b.obs), e.act(b.obs[1])]
+    for c in copies:
+        assert c.planner_config == e.planner_config and repr(c) == repr(e)
+        np.testing.assert_array_equal(c.act(b.obs), want[0])
+        np.testing.assert_array_equal(c.act(b.obs[1]), want[1])
+        c.reset()  # the construction seed, as for the original
+    e.reset()
+    np.testing.assert_array_equal(copies[0].act(b.obs), e.act(b.obs))
+
+
 def test_expert_bad_input() -> None:
     e = MPCExpert(scenario="fixed_target", n_agents=3)
     with pytest.raises(uav_env.ShapeError, match=r"expected \(B, 38\)"):

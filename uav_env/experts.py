@@ -180,6 +180,8 @@ class Expert:
         )
         self.n_agents = batch.n_agents
         self._seed = check_seed(seed) or 0
+        self._num_threads = num_threads
+        self._slots = batch.neighbour_slots
         self._core = _core.Expert(
             self.name,
             json.dumps(pc),
@@ -264,6 +266,28 @@ class Expert:
 
     def __call__(self, obs: Any) -> Any:
         return self.act(obs)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickles (and deep-copies) with its planner streams where they are: a copy acts
+        exactly as the original would from here."""
+        state = self.__dict__.copy()
+        core = state.pop("_core")
+        state["_core_state"] = (core.config_json, core.streams_json())
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        config, streams = state.pop("_core_state")
+        self.__dict__.update(state)
+        self._core = _core.Expert(
+            self.name,
+            config,
+            self._slots,
+            self.action_dim,
+            self.n_agents,
+            self._seed,
+            self._num_threads,
+        )
+        self._core.set_streams_json(streams)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_agents={self.n_agents}, action_dim={self.action_dim})"

@@ -818,6 +818,21 @@ impl PyExpert {
         Ok(out)
     }
 
+    /// The position of every stream used so far (JSON), for pickling.
+    fn streams_json(&self) -> PyResult<String> {
+        serde_json::to_string(&(self.seed, &self.rngs))
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// Restore what [`Self::streams_json`] returned.
+    fn set_streams_json(&mut self, state: &str) -> PyResult<()> {
+        let (seed, rngs): (u64, Vec<crate::rng::Rng>) = serde_json::from_str(state)
+            .map_err(|e| Error::config(format!("expert stream state: {e}")))?;
+        self.seed = seed;
+        self.rngs = rngs;
+        Ok(())
+    }
+
     #[getter]
     fn name(&self) -> &'static str {
         PlannerKind::NAMES[self.kind as usize]
