@@ -370,6 +370,23 @@ def test_expert_bad_names_and_observation_dicts() -> None:
     assert set(acts) == {"a", "b"} and acts["a"].shape == (2,)
 
 
+def test_expert_from_an_env_refuses_the_arguments_it_would_ignore() -> None:
+    env = parallel_env("disturbance", 4, seed=0)
+    for kwargs, match in [
+        ({"pso": {"particles": 40}}, r"planner=\{'pso': \.\.\.\}"),
+        ({"cost": {"rho": 9.0}}, r"cost=\.\.\.\): configuration keywords apply only with env=None"),
+        ({"scenario": "member_failure"}, "the env flies 'disturbance'"),
+        ({"n_agents": 6}, "the env has 4 agents"),
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            make_expert("pso", env, **kwargs)
+    # Arguments that agree with the env are fine.
+    e = make_expert(
+        "pso", env, scenario="disturbance", n_agents=4, planner={"pso": {"particles": 40}}
+    )
+    assert e.planner_config["pso"]["particles"] == 40 and e.n_agents == 4
+
+
 def test_errors_are_builtin_subclasses() -> None:
     assert issubclass(uav_env.ShapeError, ValueError)
     assert issubclass(uav_env.InputTypeError, TypeError)

@@ -122,6 +122,35 @@ def _stream_indices(agents: list[Any], n_agents: int) -> list[int] | None:
     return out if len(set(out)) == len(out) else None
 
 
+def _check_env_overrides(
+    cls: str, batch: FleetBatch, scenario: str, n_agents: int, config: Mapping[str, Any]
+) -> None:
+    """ConfigError for construction arguments that an expert built from an env would ignore:
+    a scenario or agent count other than the env's, or configuration keywords."""
+    if config:
+        keys = ", ".join(f"{k}=..." for k in sorted(config))
+        sections = [k for k in config if k in ("pso", "apf", "mpc")]
+        hint = (
+            f"; planner sections go in planner={{{', '.join(repr(k) + ': ...' for k in sections)}}}"
+            if sections
+            else "; the cost and the rest of the configuration are the env's (build the env "
+            "with them, or pass env=None)"
+        )
+        raise ConfigError(
+            f"{cls}(env, {keys}): configuration keywords apply only with env=None{hint}"
+        )
+    if scenario != "fixed_target" and scenario != batch.scenario:
+        raise ConfigError(
+            f"{cls}(env, scenario={scenario!r}): the env flies {batch.scenario!r}; the expert "
+            "adopts the env's configuration (pass env=None to build from a scenario)"
+        )
+    if n_agents != 3 and n_agents != batch.n_agents:
+        raise ConfigError(
+            f"{cls}(env, n_agents={n_agents!r}): the env has {batch.n_agents} agents; the "
+            "expert adopts the env's (pass env=None to build for another count)"
+        )
+
+
 class Expert:
     """A planner acting from local observations.
 
@@ -136,7 +165,9 @@ class Expert:
         num_threads: threads for batched planning (None: one per core).
         planner: overrides of the env's planner sections ``pso``, ``apf``, ``mpc``, e.g.
             ``{"pso": {"particles": 40}}``; the cost is the env's own (it is also the reward's).
-        scenario, n_agents, config: used when `env` is None.
+        scenario, n_agents, config: used when `env` is None (with an env they must be left
+            out: the env's own configuration is the one its rewards and observations follow,
+            so a ConfigError says so rather than ignoring them).
     """
 
     name: str = ""
@@ -159,6 +190,8 @@ class Expert:
                 f"cannot find a uav_env FleetBatch behind {type(env).__name__}; pass a uav_env "
                 "env, vector env or FleetBatch, or None with scenario/n_agents/config"
             )
+        if batch is not None:
+            _check_env_overrides(type(self).__name__, batch, scenario, n_agents, config)
         if batch is None:
             batch = FleetBatch(
                 1, scenario=scenario, n_agents=n_agents, seed=0, num_threads=1, **config
