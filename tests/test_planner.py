@@ -222,6 +222,48 @@ def test_expert_from_observations_matches_the_batch() -> None:
         b.step(b.expert_actions("apf"))
 
 
+def test_expert_on_agent_dicts_keeps_each_agents_stream_after_a_failure() -> None:
+    # PettingZoo drops a failed agent from the observation dict; the survivors must keep
+    # planning from their own streams (as the env's expert_actions does), not shift a row up
+    # into the failed agent's.
+    env = uav_env.parallel_env(scenario="member_failure", seed=0)
+    obs, _ = env.reset(seed=0)
+    e = PSOExpert(env, seed=0)
+    after = 0
+    for _ in range(60):
+        a, ref = e.act(obs), env.expert_actions("pso")
+        for k in ref:
+            np.testing.assert_array_equal(a[k], ref[k], err_msg=f"{k} with agents {list(obs)}")
+        after += len(ref) < 3
+        obs = env.step(a)[0]
+    assert after > 20, "the failure did not happen within the test's steps"
+    # The same from rows given out of order or without the first fleet's agents (RLlib ids).
+    b = uav_env.FleetBatch(2, seed=4, num_threads=1)
+    full = PSOExpert(b, seed=4).act(b.obs)
+    part = PSOExpert(b, seed=4).act({"f1_uav_2": b.obs[1, 2], "f0_uav_1": b.obs[0, 1]})
+    np.testing.assert_array_equal(part["f1_uav_2"], full[1, 2])
+    np.testing.assert_array_equal(part["f0_uav_1"], full[0, 1])
+
+
+def test_expert_acts_on_the_gymnasium_envs_centralised_observations() -> None:
+    import gymnasium as gym
+
+    env = gym.make("uav_env/MemberFailure-v0", n_agents=4)
+    obs, _ = env.reset(seed=2)
+    e = PSOExpert(env, seed=2)
+    for _ in range(5):
+        a, state = e.predict(obs)
+        assert state is None and a.shape == (8,) and a.dtype == np.float32
+        np.testing.assert_array_equal(a, env.unwrapped.expert_actions("pso"))
+        obs = env.step(a)[0]
+    venv = gym.make_vec(
+        "uav_env/FixedTarget-v0", num_envs=3, vectorization_mode="vector_entry_point"
+    )
+    obs, _ = venv.reset(seed=1)
+    e = APFExpert(venv)
+    np.testing.assert_array_equal(e.act(obs), venv.expert_actions("apf"))
+
+
 def test_expert_act_accepts_dicts_rows_and_single_observations() -> None:
     env = uav_env.FleetBatch(1, seed=0)
     e = APFExpert(env)
@@ -235,6 +277,28 @@ def test_expert_act_accepts_dicts_rows_and_single_observations() -> None:
     act, state = e.predict(obs)
     assert state is None and np.array_equal(act, rows)
     assert (np.abs(rows) <= 1).all()
+
+
+@pytest.mark.parametrize("cls", [PSOExpert, MPCExpert])
+def test_expert_pickles_and_copies_with_its_streams(cls) -> None:
+    import copy
+    import pickle
+
+    b = uav_env.FleetBatch(2, seed=1, num_threads=1)
+    e = cls(b, seed=7, num_threads=1, planner={"pso": {"particles": 20}})
+    e.act(b.obs)
+    e.act({"uav_2": b.obs[1, 2]})  # streams used out of order
+    e.reset(9)
+    e.act(b.obs[0])
+    copies = [copy.deepcopy(e), pickle.loads(pickle.dumps(e))]
+    want = [e.act(b.obs), e.act(b.obs[1])]
+    for c in copies:
+        assert c.planner_config == e.planner_config and repr(c) == repr(e)
+        np.testing.assert_array_equal(c.act(b.obs), want[0])
+        np.testing.assert_array_equal(c.act(b.obs[1]), want[1])
+        c.reset()  # the construction seed, as for the original
+    e.reset()
+    np.testing.assert_array_equal(copies[0].act(b.obs), e.act(b.obs))
 
 
 def test_expert_bad_input() -> None:

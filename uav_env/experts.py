@@ -16,6 +16,7 @@ with SB3 models::
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -36,6 +37,30 @@ from uav_env.errors import ConfigError, InputTypeError, ShapeError
 __all__ = ["APFExpert", "Expert", "MPCExpert", "PSOExpert", "make_expert"]
 
 
+def _common_batch(envs: list[Any], what: str) -> FleetBatch | None:
+    """The FleetBatch of the first of `envs` (the parts of a MixedVecEnv, the envs of a
+    DummyVecEnv), or a ConfigError unless they all plan alike."""
+    batches = [_find_batch(e) for e in envs]
+    if not batches or any(b is None for b in batches):
+        return None
+    first = batches[0]
+    assert first is not None
+
+    def plans(b: FleetBatch) -> tuple[Any, ...]:
+        pc = json.loads(_core.planner_config(b._core.config_json, "{}"))
+        return pc, b.n_agents, b.neighbour_slots, b.action_dim
+
+    for k, b in enumerate(batches[1:], 1):
+        assert b is not None
+        if plans(b) != plans(first):
+            raise ConfigError(
+                f"{what} {k} differs from {what} 0 in its agents, neighbour slots, action "
+                "dimension or planner/cost configuration; an expert adopts one configuration "
+                "(build one expert per part)"
+            )
+    return first
+
+
 def _find_batch(env: Any) -> FleetBatch | None:
     """The FleetBatch behind a uav_env env, wrapper or vector env, if there is one."""
     for _ in range(16):
@@ -44,7 +69,15 @@ def _find_batch(env: Any) -> FleetBatch | None:
         b = getattr(env, "batch", None)
         if isinstance(b, FleetBatch):
             return b
+        # Several uav_env envs side by side: a MixedVecEnv's parts, the envs of SB3's
+        # DummyVecEnv or Gymnasium's SyncVectorEnv.
+        for attr, what in (("parts", "part"), ("envs", "env")):
+            many = getattr(env, attr, None)
+            if isinstance(many, (list, tuple)) and many:
+                return _common_batch(list(many), what)
+        # RLlib's ParallelPettingZooEnv keeps the PettingZoo env as par_env.
         nxt = getattr(env, "env", None) or getattr(env, "venv", None)
+        nxt = nxt or getattr(env, "par_env", None)
         if nxt is None:
             u = getattr(env, "unwrapped", None)
             nxt = u if u is not env else None
@@ -73,11 +106,57 @@ def stack_agent_obs(
     return out
 
 
+_AGENT_ID = re.compile(r"(?:f(\d+)_)?uav_(\d+)")
+
+
+def _stream_indices(agents: list[Any], n_agents: int) -> list[int] | None:
+    """The planner stream of each agent id: ``uav_{i}`` (PettingZoo) → i, ``f{e}_uav_{i}``
+    (RLlib) → e·n + i, as the env's own ``expert_actions`` draws; None unless every id is one
+    of those (then rows take streams 0, 1, ... in order)."""
+    out = []
+    for a in agents:
+        m = _AGENT_ID.fullmatch(a) if isinstance(a, str) else None
+        if m is None or int(m[2]) >= n_agents:
+            return None
+        out.append(int(m[1] or 0) * n_agents + int(m[2]))
+    return out if len(set(out)) == len(out) else None
+
+
+def _check_env_overrides(
+    cls: str, batch: FleetBatch, scenario: str, n_agents: int, config: Mapping[str, Any]
+) -> None:
+    """ConfigError for construction arguments that an expert built from an env would ignore:
+    a scenario or agent count other than the env's, or configuration keywords."""
+    if config:
+        keys = ", ".join(f"{k}=..." for k in sorted(config))
+        sections = [k for k in config if k in ("pso", "apf", "mpc")]
+        hint = (
+            f"; planner sections go in planner={{{', '.join(repr(k) + ': ...' for k in sections)}}}"
+            if sections
+            else "; the cost and the rest of the configuration are the env's (build the env "
+            "with them, or pass env=None)"
+        )
+        raise ConfigError(
+            f"{cls}(env, {keys}): configuration keywords apply only with env=None{hint}"
+        )
+    if scenario != "fixed_target" and scenario != batch.scenario:
+        raise ConfigError(
+            f"{cls}(env, scenario={scenario!r}): the env flies {batch.scenario!r}; the expert "
+            "adopts the env's configuration (pass env=None to build from a scenario)"
+        )
+    if n_agents != 3 and n_agents != batch.n_agents:
+        raise ConfigError(
+            f"{cls}(env, n_agents={n_agents!r}): the env has {batch.n_agents} agents; the "
+            "expert adopts the env's (pass env=None to build for another count)"
+        )
+
+
 class Expert:
     """A planner acting from local observations.
 
     Args:
-        env: a uav_env env (PettingZoo, Gymnasium, vector env, SB3 VecEnv) or a FleetBatch, whose
+        env: a uav_env env (PettingZoo, Gymnasium, vector env, SB3 VecEnv, MixedVecEnv, RLlib
+            env, or a wrapper of one) or a FleetBatch, whose
             configuration (cost, planning dimension, observation layout) the expert adopts; or
             ``None`` to build from `scenario`, `n_agents` and `config`.
         seed: seed of the planner streams (PSO's particles); row b of a batch draws from the
@@ -86,7 +165,9 @@ class Expert:
         num_threads: threads for batched planning (None: one per core).
         planner: overrides of the env's planner sections ``pso``, ``apf``, ``mpc``, e.g.
             ``{"pso": {"particles": 40}}``; the cost is the env's own (it is also the reward's).
-        scenario, n_agents, config: used when `env` is None.
+        scenario, n_agents, config: used when `env` is None (with an env they must be left
+            out: the env's own configuration is the one its rewards and observations follow,
+            so a ConfigError says so rather than ignoring them).
     """
 
     name: str = ""
@@ -109,6 +190,8 @@ class Expert:
                 f"cannot find a uav_env FleetBatch behind {type(env).__name__}; pass a uav_env "
                 "env, vector env or FleetBatch, or None with scenario/n_agents/config"
             )
+        if batch is not None:
+            _check_env_overrides(type(self).__name__, batch, scenario, n_agents, config)
         if batch is None:
             batch = FleetBatch(
                 1, scenario=scenario, n_agents=n_agents, seed=0, num_threads=1, **config
@@ -130,6 +213,8 @@ class Expert:
         )
         self.n_agents = batch.n_agents
         self._seed = check_seed(seed) or 0
+        self._num_threads = num_threads
+        self._slots = batch.neighbour_slots
         self._core = _core.Expert(
             self.name,
             json.dumps(pc),
@@ -156,17 +241,28 @@ class Expert:
         """Actions for observations.
 
         Args:
-            obs: a PettingZoo observation dict ``{agent: (O,)}`` (→ action dict), an array
-                (B, O) (→ (B, A)), (E, n, O) (→ (E, n, A)) or (O,) (→ (A,)).
+            obs: a PettingZoo observation dict ``{agent: (O,)}`` (→ action dict; agent
+                ``uav_{i}`` / ``f{e}_uav_{i}`` plans from its own stream whichever agents are
+                present), an array
+                (B, O) (→ (B, A)), (E, n, O) (→ (E, n, A)) or (O,) (→ (A,)), or a Gymnasium
+                env's (n·O,) (→ (n·A,)) or (E, n·O) (→ (E, n·A)).
         """
         if isinstance(obs, Mapping):
             agents = list(obs)
             if not agents:
                 return {}
             rows = stack_agent_obs(obs, agents, self.observation_dim)
-            acts = self._act_rows(rows)
+            # Each agent plans from its own stream: after an agent is done (PettingZoo drops
+            # it from the dict) the others keep theirs rather than shifting up a row.
+            acts = self._act_rows(rows, _stream_indices(agents, self.n_agents))
             return {a: acts[k] for k, a in enumerate(agents)}
         x = as_float32(obs, "observations")
+        n, o = self.n_agents, self.observation_dim
+        if x.ndim in (1, 2) and n > 1 and x.shape[-1] == n * o:
+            # A Gymnasium observation: the fleet's n rows side by side, (n·O,) or (E, n·O);
+            # the actions side by side as the Gymnasium env takes them, (n·A,) or (E, n·A).
+            acts = self._act_rows(x.reshape(-1, o))
+            return acts.reshape(*x.shape[:-1], n * self.action_dim)
         if x.ndim == 1:
             return self._act_rows(x[None])[0]
         if x.ndim == 2:
@@ -179,12 +275,16 @@ class Expert:
             f"O = {self.observation_dim}"
         )
 
-    def _act_rows(self, rows: NDArray[np.float32]) -> NDArray[np.float32]:
+    def _act_rows(
+        self, rows: NDArray[np.float32], streams: list[int] | None = None
+    ) -> NDArray[np.float32]:
         if rows.ndim != 2 or rows.shape[1] != self.observation_dim:
             raise ShapeError(
                 f"observations have shape {rows.shape}, expected (B, {self.observation_dim})"
             )
-        return self._core.act(np.ascontiguousarray(rows))
+        if streams is None:
+            return self._core.act(np.ascontiguousarray(rows))
+        return self._core.act(np.ascontiguousarray(rows), streams)
 
     def predict(
         self,
@@ -199,6 +299,28 @@ class Expert:
 
     def __call__(self, obs: Any) -> Any:
         return self.act(obs)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickles (and deep-copies) with its planner streams where they are: a copy acts
+        exactly as the original would from here."""
+        state = self.__dict__.copy()
+        core = state.pop("_core")
+        state["_core_state"] = (core.config_json, core.streams_json())
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        config, streams = state.pop("_core_state")
+        self.__dict__.update(state)
+        self._core = _core.Expert(
+            self.name,
+            config,
+            self._slots,
+            self.action_dim,
+            self.n_agents,
+            self._seed,
+            self._num_threads,
+        )
+        self._core.set_streams_json(streams)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_agents={self.n_agents}, action_dim={self.action_dim})"
