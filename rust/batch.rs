@@ -273,7 +273,7 @@ impl Fleet {
             }
             let view = LocalView::from_obs(&self.res.obs[i * o_dim..(i + 1) * o_dim], &sh.layout);
             let h = p.plan(&view, &mut self.state.rng.planner[i]);
-            planner::action_of(&h, sh.cfg.cost.h_box, a);
+            planner::action_of(&h, sh.cfg.cost.h_box, sh.cfg.cost.h_max, a);
         }
     }
 

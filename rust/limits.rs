@@ -110,6 +110,12 @@ pub const LIMITS: &[Limit] = &[
     ),
     pos("sim.altitude", 0.0, ARENA, WHY_LEN),
     real(
+        "sim.min_altitude",
+        0.0,
+        ARENA,
+        "m; 3-D planning's floor clearance of the position reference, below termination.ceiling",
+    ),
+    real(
         "sim.heading",
         -1e3,
         1e3,

@@ -10,7 +10,7 @@ use crate::limits::{check, check_count, short, MAX_C_OVER_SIGMA, MAX_EPISODE_STE
 use crate::planner::apf::ApfParams;
 use crate::planner::mpc::MpcParams;
 use crate::planner::pso::PsoParams;
-use crate::planner::PlannerConfig;
+use crate::planner::{Floor, PlannerConfig};
 pub use crate::simd::Precision;
 
 /// Standard gravity, m/s². World gravity is (0, 0, −G) (SPEC §1).
@@ -440,6 +440,13 @@ pub struct Simulation {
     /// 3-D planning (h_z free) instead of the paper's 2-D planning. The planners' `planar`
     /// switch is derived from it.
     pub planning_3d: bool,
+    /// Floor clearance of 3-D planning, m [SPEC §4 choice]: every planner only considers
+    /// displacements whose position reference is at least this high, and the env holds every
+    /// reference at least this high (a learned policy's too). A failing member still descends.
+    /// Unused in 2-D planning (the altitude is held). A stored configuration without the field
+    /// has the default, which changes nothing in 2-D.
+    #[serde(default = "default_min_altitude")]
+    pub min_altitude: f64,
     pub action_mode: ActionMode,
     /// Body-rate scale of the `thrust_rates` mode, rad/s.
     pub max_rate: f64,
@@ -463,12 +470,18 @@ impl Default for Simulation {
             altitude: 1.0,
             heading: 0.0,
             planning_3d: false,
+            min_altitude: default_min_altitude(),
             action_mode: ActionMode::Displacement,
             max_rate: 3.0,
             motor_tau: 0.0,
             precision: Precision::default(),
         }
     }
+}
+
+/// `sim.min_altitude`'s default, m: half the default flight altitude.
+fn default_min_altitude() -> f64 {
+    0.5
 }
 
 impl Simulation {
@@ -497,6 +510,7 @@ impl Simulation {
             )));
         }
         check("sim.altitude", self.altitude)?;
+        check("sim.min_altitude", self.min_altitude)?;
         check("sim.heading", self.heading)?;
         check("sim.max_rate", self.max_rate)?;
         check("sim.motor_tau", self.motor_tau)?;
@@ -902,7 +916,7 @@ impl Default for Termination {
 }
 
 impl Termination {
-    pub fn validate(&self, altitude: f64) -> Result<()> {
+    pub fn validate(&self, altitude: f64, min_altitude: f64) -> Result<()> {
         check("termination.crash_tilt_deg", self.crash_tilt_deg)?;
         check("termination.arena_half_width", self.arena_half_width)?;
         check("termination.ceiling", self.ceiling)?;
@@ -911,6 +925,14 @@ impl Termination {
                 "termination.ceiling = {} must be above sim.altitude = {}",
                 short(self.ceiling),
                 short(altitude)
+            )));
+        }
+        if self.ceiling <= min_altitude {
+            return Err(Error::config(format!(
+                "termination.ceiling = {} must be above sim.min_altitude = {} (the floor \
+                 clearance of 3-D planning)",
+                short(self.ceiling),
+                short(min_altitude)
             )));
         }
         check("termination.landing_speed", self.landing_speed)?;
@@ -1099,7 +1121,8 @@ impl Config {
         self.randomize.validate()?;
         self.validate_hover()?;
         self.reward.validate()?;
-        self.termination.validate(self.sim.altitude)?;
+        self.termination
+            .validate(self.sim.altitude, self.sim.min_altitude)?;
         self.comm.validate()?;
         self.validate_geometry()?;
         self.pso.validate()?;
@@ -1208,6 +1231,10 @@ impl Config {
             apf: self.apf.clone(),
             mpc: self.mpc.clone(),
             loop_gains: [self.gains.kp(), self.gains.kv()],
+            floor: Some(Floor {
+                min_altitude: self.sim.min_altitude,
+                target_altitude: self.sim.altitude,
+            }),
         }
     }
 

@@ -232,6 +232,21 @@ pub fn broadcast(drones: &Drones, heard: &mut std::collections::VecDeque<Broadca
     heard.push_back(b);
 }
 
+/// The displacement of a 3-D action (a_x, a_y, a_z), each in [−1, 1] [SPEC §4 choice]:
+/// (a_x·h_box, a_y·h_box, a_z·h_max), scaled down to ‖h‖ = h_max if it is longer (no h_min rule:
+/// a policy may stand still). Every h a planner bounds is an action (`planner::action_of`) that
+/// maps back to it.
+pub fn displacement_3d(cfg: &Config, ax: f64, ay: f64, az: f64) -> Vector3<f64> {
+    let c = &cfg.cost;
+    let h = Vector3::new(ax * c.h_box, ay * c.h_box, az * c.h_max);
+    let n = h.norm();
+    if n > c.h_max {
+        h * (c.h_max / n)
+    } else {
+        h
+    }
+}
+
 /// Stage 1 — act: turn each live agent's action into the reference it holds for one planning
 /// period (eq. 6), or into thrust/rate commands; a failing member's reference descends.
 pub fn act(
@@ -258,14 +273,21 @@ pub fn act(
                 ActionMode::Displacement => {
                     let hb = cfg.cost.h_box;
                     let mut h = Vector3::new(clip(0) * hb, clip(1) * hb, 0.0);
-                    let mut y = s.p + h;
-                    if sh.planar {
+                    let y = if sh.planar {
                         // 2-D planning: altitude held at the flight altitude (SPEC §3).
+                        let mut y = s.p + h;
                         y.z = cfg.sim.altitude;
+                        y
                     } else {
-                        h.z = clip(2) * hb;
-                        y.z = s.p.z + h.z;
-                    }
+                        h = displacement_3d(cfg, clip(0), clip(1), clip(2));
+                        let mut y = s.p + h;
+                        // The floor clearance [SPEC §4 choice], for any policy.
+                        if y.z < cfg.sim.min_altitude {
+                            y.z = cfg.sim.min_altitude;
+                            h.z = y.z - s.p.z;
+                        }
+                        y
+                    };
                     cmd.last_h[i] = h;
                     cmd.reference[i] = y;
                 }
@@ -1371,6 +1393,88 @@ mod tests {
         assert!((cost[0] - want).abs() < 1e-6 * want.max(1.0));
         assert_eq!(cost[3], 0.0, "no cost for a crashed agent");
         assert_eq!(band, [cost[0] < 0.1, cost[1] < 0.1, cost[2] < 0.1, false]);
+    }
+
+    /// A 3-D planning fleet with drone 1 at `z1`, the others at the flight altitude.
+    fn fleet_3d(z1: f64) -> (Shared, FleetState, Vec<DroneParams>) {
+        let mut cfg = scenario::config("fixed_target", 3).unwrap();
+        cfg.sim.planning_3d = true;
+        let sh = Shared::new(cfg).unwrap();
+        let (mut st, params) = fleet(&sh, 0);
+        st.drones.rigid[1].p.z = z1;
+        (sh, st, params)
+    }
+
+    #[test]
+    fn act_in_3d_scales_a_z_by_h_max_caps_the_norm_and_holds_the_clearance() {
+        let (sh, mut st, params) = fleet_3d(0.6);
+        let (h_max, floor) = (sh.cfg.cost.h_max, sh.cfg.sim.min_altitude);
+        assert_eq!((h_max, floor), (0.7, 0.5));
+        // (1, 1, 1) → (0.4, 0.4, 0.7), norm 0.906, scaled down to h_max; a_z = −1 from 0.6 m
+        // would go to −0.1 m: held at the clearance; a_z = 1 climbs h_max (not 0.4 m).
+        let actions = [1.0, 1.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0];
+        act(&sh, &actions, &st.drones, &params, &mut st.cmd);
+        let (p, cmd) = (|i: usize| st.drones.rigid[i].p, &st.cmd);
+        let h0 = cmd.last_h[0];
+        assert!((h0.norm() - h_max).abs() < 1e-12, "{h0}");
+        assert!(
+            (h0.z / h0.x - h_max / 0.4).abs() < 1e-12 && h0.x == h0.y,
+            "{h0}"
+        );
+        assert!((cmd.reference[0] - (p(0) + h0)).norm() < 1e-12);
+        assert_eq!(cmd.reference[1].z, floor);
+        assert!((cmd.last_h[1] - Vector3::new(0.0, 0.0, floor - 0.6)).norm() < 1e-12);
+        assert!((cmd.last_h[2] - Vector3::new(0.0, 0.0, h_max)).norm() < 1e-12);
+        assert!((cmd.reference[2].z - (p(2).z + h_max)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn experts_3d_actions_round_trip_to_the_displacement_they_chose() {
+        use crate::planner::{action_of, build, PlannerKind};
+        use rand::SeedableRng;
+        // Drone 1 inside the target's sphere, below it and just above the clearance: every
+        // planner moves it out and down, so the floor binds.
+        let (sh, mut st, params) = fleet_3d(0.55);
+        st.world.target.position = Vector3::new(2.0, -1.0, sh.cfg.sim.altitude);
+        st.drones.rigid[1].p = Vector3::new(2.3, -1.0, 0.55);
+        let (n, o) = (sh.n(), sh.obs_dim());
+        let mut obs = vec![0.0; n * o];
+        let (mut cost, mut band) = (vec![0.0; n], vec![false; n]);
+        let mut sc = Scratch::new(n, sh.layout.slots);
+        observe(&sh, &st, &mut obs, &mut cost, &mut band, &mut sc);
+        let c = &sh.cfg.cost;
+        let mut lowest = f64::INFINITY;
+        for kind in [PlannerKind::Pso, PlannerKind::Apf, PlannerKind::Mpc] {
+            let planner = build(kind, &sh.planner).unwrap();
+            let mut chosen = Vec::new();
+            let mut actions = vec![0.0f32; n * 3];
+            for i in 0..n {
+                let view = LocalView::from_obs(&obs[i * o..(i + 1) * o], &sh.layout);
+                let h = planner.plan(&view, &mut crate::rng::Rng::seed_from_u64(i as u64));
+                action_of(&h, c.h_box, c.h_max, &mut actions[i * 3..(i + 1) * 3]);
+                chosen.push(h);
+            }
+            let mut cmd = st.cmd.clone();
+            act(&sh, &actions, &st.drones, &params, &mut cmd);
+            for (i, h) in chosen.iter().enumerate() {
+                // Equal up to the f32 action (and the f32 observation the floor is read from).
+                let err = (cmd.last_h[i] - h).norm();
+                assert!(
+                    err < 1e-6,
+                    "{kind:?} agent {i}: chose {h}, the env holds {}",
+                    cmd.last_h[i]
+                );
+                assert!(h.norm() <= c.h_max + 1e-12, "{kind:?}: {h}");
+                let y = st.drones.rigid[i].p.z + h.z;
+                assert!(
+                    y >= sh.cfg.sim.min_altitude - 1e-6,
+                    "{kind:?} agent {i}: {y}"
+                );
+                lowest = lowest.min(y);
+            }
+        }
+        // The target pulls drone 1 down to the clearance: some planner presses against it.
+        assert!(lowest < sh.cfg.sim.min_altitude + 1e-6, "{lowest}");
     }
 
     #[test]

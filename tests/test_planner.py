@@ -314,3 +314,61 @@ def test_one_cost_serves_reward_metrics_and_every_planner() -> None:
     assert c.config["pso"]["particles"] == 40 and c.planner_config["mpc"]["horizon"] == 5
     assert c.planner_config["planar"] is True
     assert uav_env.FleetBatch(1, planning_3d=True).planner_config["planar"] is False
+
+
+# --- 3-D planning (SPEC §4 [choice]: h_z bounded by the norm cap, the floor clearance) -------
+
+
+def _held_h(b: uav_env.FleetBatch) -> np.ndarray:
+    """The displacement each agent holds (E, n, 3), from the observation's last_h."""
+    return b.obs[..., b.obs_fields["last_h"]].astype(np.float64)
+
+
+def test_3d_action_maps_a_z_to_h_max_and_caps_the_norm() -> None:
+    b = uav_env.FleetBatch(1, seed=0, planning_3d=True)
+    h_max = b.config["cost"]["h_max"]
+    b.step(np.array([[[1, 1, 1], [0, 0, 1], [0.5, -0.5, 0]]], np.float32))
+    h = _held_h(b)[0]
+    np.testing.assert_allclose(np.linalg.norm(h[0]), h_max, rtol=1e-6)  # (0.4, 0.4, 0.7) capped
+    np.testing.assert_allclose(h[1], [0, 0, h_max], atol=1e-7)  # a_z = 1 climbs h_max, not 0.4
+    np.testing.assert_allclose(h[2], [0.2, -0.2, 0], atol=1e-7)  # x/y keep ±0.4·a
+
+
+def test_3d_pso_steps_reach_h_max_and_keep_the_floor_clearance() -> None:
+    # The audit's case: fixed_target, seed 0, where 3-D planning landed 6 of 24 drones.
+    b = uav_env.FleetBatch(8, seed=0, planning_3d=True, autoreset="disabled")
+    h_max, floor = b.config["cost"]["h_max"], b.config["sim"]["min_altitude"]
+    assert floor == 0.5
+    longest, lowest = 0.0, np.inf
+    for _ in range(150):
+        b.step(b.expert_actions("pso"))
+        live = b.status == 0
+        longest = max(longest, float(np.linalg.norm(_held_h(b), axis=-1)[live].max()))
+        lowest = min(lowest, float(b.position[..., 2][live].min()))
+    assert h_max - 1e-3 < longest <= h_max + 1e-6, longest
+    assert (b.status == 0).all(), "a drone touched down"
+    # The position loop overshoots the held reference by a few mm at most.
+    assert lowest >= floor - 0.02, lowest
+
+
+def test_floor_clearance_is_validated_and_changes_nothing_in_2d() -> None:
+    assert uav_env.resolved_config()["sim"]["min_altitude"] == 0.5
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(uav_env.ConfigError, match=r"sim\.min_altitude"):
+            uav_env.FleetBatch(1, sim={"min_altitude": bad})
+    with pytest.raises(uav_env.ConfigError, match=r"above sim\.min_altitude"):
+        uav_env.FleetBatch(1, sim={"min_altitude": 12.0})
+    # 2-D planning holds the altitude: a clearance even above it changes no trajectory.
+    a = uav_env.FleetBatch(2, seed=1, num_threads=1)
+    c = uav_env.FleetBatch(2, seed=1, num_threads=1, sim={"min_altitude": 3.0})
+    for _ in range(40):
+        act = a.expert_actions("pso")
+        np.testing.assert_array_equal(act, c.expert_actions("pso"))
+        a.step(act)
+        c.step(act)
+        np.testing.assert_array_equal(a.position, c.position)
+    # In 3-D the same clearance lifts every reference: the drones climb.
+    d = uav_env.FleetBatch(1, seed=1, planning_3d=True, sim={"min_altitude": 3.0})
+    for _ in range(30):
+        d.step(np.zeros((1, 3, 3), np.float32))
+    assert (d.position[..., 2] > 2.5).all(), d.position[..., 2]

@@ -15,7 +15,9 @@
 //! - Distances are horizontal in planar mode, as in the PSO cost.
 //! - Bounds: the per-axis box and the h_max cap of eq. 11, but not the h_min floor
 //!   ([`cap_displacement`]): the gradient step shrinks as the fleet converges, and a forced
-//!   0.2 m minimum step would make it overshoot and circle instead of settling.
+//!   0.2 m minimum step would make it overshoot and circle instead of settling. In 3-D
+//!   planning h_z is bounded by h_max and the reference kept above the floor clearance
+//!   (`sim.min_altitude`), as for the PSO (SPEC §4).
 //! - Dead-band (`dead_band`, on by default): the PSO's test, Λ_i(0) < Λ_min ⇒ h = 0, with the
 //!   PSO's cost Λ_i. The gradient step alone only creeps towards the formation (ever smaller
 //!   steps); the dead-band makes APF stop as PSO does, with PSO's final accuracy. The price: once
@@ -34,7 +36,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use super::cost::{cap_displacement, in_dead_band, project};
-use super::{LocalView, Planner, PlannerConfig};
+use super::{lowest_h_z, Floor, LocalView, Planner, PlannerConfig};
 use crate::error::Result;
 use crate::limits::check;
 use crate::params::CostParams;
@@ -87,16 +89,19 @@ pub struct Apf {
     cost: CostParams,
     planar: bool,
     params: ApfParams,
+    /// 3-D planning's floor clearance (`PlannerConfig::floor`).
+    floor: Option<Floor>,
 }
 
 impl Apf {
     pub fn new(cfg: &PlannerConfig) -> Result<Self> {
-        cfg.cost.validate()?;
+        cfg.validate_shared()?;
         cfg.apf.validate()?;
         Ok(Self {
             cost: cfg.cost.clone(),
             planar: cfg.planar,
             params: cfg.apf.clone(),
+            floor: cfg.floor,
         })
     }
 
@@ -141,7 +146,8 @@ impl Planner for Apf {
         if !u.iter().all(|c| c.is_finite()) {
             return Vector3::zeros();
         }
-        cap_displacement(&(self.params.gain_time * u), &self.cost, self.planar)
+        let floor = lowest_h_z(self.floor.as_ref(), self.planar, view);
+        cap_displacement(&(self.params.gain_time * u), &self.cost, self.planar, floor)
     }
 }
 

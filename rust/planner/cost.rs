@@ -496,10 +496,13 @@ pub fn in_dead_band(view: &LocalView, cost: &CostParams, planar: bool) -> bool {
     local_cost(view, &Vector3::zeros(), cost, planar) < cost.lambda_min
 }
 
+/// The floor of an unbounded search: every h_z down to −h_max is allowed.
+pub const NO_FLOOR: f64 = f64::NEG_INFINITY;
+
 /// Per-axis box ±h_box (eq. 11); z = 0 in planar mode; NaN components become 0 so a bad
-/// candidate can never leave the planner.
+/// candidate can never leave the planner. Planar only: 3-D bounds are [`bound3`]'s.
 #[inline]
-fn clip_box(h: &Vector3<f64>, h_box: f64, planar: bool) -> Vector3<f64> {
+fn clip_box(h: &Vector3<f64>, h_box: f64) -> Vector3<f64> {
     let c = |x: f64| {
         if x.is_nan() {
             0.0
@@ -507,27 +510,40 @@ fn clip_box(h: &Vector3<f64>, h_box: f64, planar: bool) -> Vector3<f64> {
             x.clamp(-h_box, h_box)
         }
     };
-    Vector3::new(c(h.x), c(h.y), if planar { 0.0 } else { c(h.z) })
+    Vector3::new(c(h.x), c(h.y), 0.0)
 }
 
 /// The displacement bounds of eq. 11 [handling: SPEC §4 choice]. First the per-axis box
-/// |h_k| ≤ h_box on every planned axis (z too in 3-D, so every bounded h is representable as an
-/// action, see `action_of`); then the norm into [h_min, h_max]: a nonzero h shorter than h_min is
-/// scaled up to h_min, one longer than h_max down to h_max, and exactly 0 stays 0 (the dead-band's
-/// answer). Scaling down never leaves the box; scaling up can only when h_min > h_box, and then
-/// the box is re-applied and wins, because the box is the action space.
-pub fn clamp_displacement(h: &Vector3<f64>, cost: &CostParams, planar: bool) -> Vector3<f64> {
+/// |h_x|, |h_y| ≤ h_box (in 3-D planning h_z is bounded by the norm cap only, |h_z| ≤ h_max, and
+/// from below by `floor`, see [`bound3`]); then the norm into [h_min, h_max]: a nonzero h
+/// shorter than h_min is scaled up to h_min, one longer than h_max down to h_max, and exactly 0
+/// stays 0 (the dead-band's answer). Scaling down never leaves the box; scaling up can only when
+/// h_min > h_box, and then the box is re-applied and wins, because the box is the action space.
+/// `floor` is the lowest h_z (3-D planning's floor clearance, [`super::Floor`]; [`NO_FLOOR`]
+/// for none); planar planning ignores it.
+pub fn clamp_displacement(
+    h: &Vector3<f64>,
+    cost: &CostParams,
+    planar: bool,
+    floor: f64,
+) -> Vector3<f64> {
     if planar {
-        let [x, y] = clamp_axes(&[h.x, h.y], cost);
+        let [x, y] = clamp_axes(&[h.x, h.y], cost, floor);
         Vector3::new(x, y, 0.0)
     } else {
-        Vector3::from(clamp_axes(&[h.x, h.y, h.z], cost))
+        Vector3::from(clamp_axes(&[h.x, h.y, h.z], cost, floor))
     }
 }
 
-/// [`clamp_displacement`] on the planned axes only (D = 2 planar, 3 otherwise).
+/// [`clamp_displacement`] on the planned axes only (D = 2 planar, 3 otherwise; `floor` only
+/// applies to the third).
 #[inline]
-pub fn clamp_axes<const D: usize>(h: &[f64; D], cost: &CostParams) -> [f64; D] {
+pub fn clamp_axes<const D: usize>(h: &[f64; D], cost: &CostParams, floor: f64) -> [f64; D] {
+    if D == 3 {
+        let v: [f64; 3] = std::array::from_fn(|k| if k < D { h[k] } else { 0.0 });
+        let b = bound3(&v, cost.h_box, cost.h_min, cost.h_max, floor);
+        return std::array::from_fn(|k| b[k]);
+    }
     let hb = cost.h_box;
     let clip = |v: &[f64; D]| v.map(|x| if x.is_nan() { 0.0 } else { x.clamp(-hb, hb) });
     let v = clip(h);
@@ -546,11 +562,65 @@ pub fn clamp_axes<const D: usize>(h: &[f64; D], cost: &CostParams) -> [f64; D] {
     }
 }
 
-/// Eq. 11 without the h_min floor: the box and the h_max cap. For the baselines (APF, MPC),
-/// whose displacement shrinks smoothly as they converge; a forced minimum step would make them
-/// overshoot and circle instead of settling.
-pub fn cap_displacement(h: &Vector3<f64>, cost: &CostParams, planar: bool) -> Vector3<f64> {
-    let v = clip_box(h, cost.h_box, planar);
+/// The eq. 11 region in 3-D planning [SPEC §4 choice]: |h_x|, |h_y| ≤ `h_box`, h_z in
+/// [max(floor, −h_max), h_max] (the norm cap is h_z's only bound besides the floor, so the cap
+/// binds: the box alone would allow 0.4·√3 = 0.69 m), then the norm into [h_min, h_max] as in
+/// [`clamp_axes`], exactly 0 staying 0. Where scaling the norm would take h_z past the floor,
+/// h_z stays on the floor and the horizontal part takes the rest of the norm (re-boxed). A floor
+/// above h_max (an agent far below its clearance) climbs by h_max. NaN components become 0.
+pub fn bound3(h: &[f64; 3], h_box: f64, h_min: f64, h_max: f64, floor: f64) -> [f64; 3] {
+    let z_lo = if floor.is_nan() {
+        -h_max
+    } else {
+        floor.clamp(-h_max, h_max)
+    };
+    let nan0 = |x: f64| if x.is_nan() { 0.0 } else { x };
+    let clip = |v: [f64; 3]| {
+        [
+            nan0(v[0]).clamp(-h_box, h_box),
+            nan0(v[1]).clamp(-h_box, h_box),
+            nan0(v[2]).clamp(z_lo, h_max),
+        ]
+    };
+    let v = clip(*h);
+    let n2 = v.iter().map(|x| x * x).sum::<f64>();
+    let norm = if n2 == 0.0 {
+        return v;
+    } else if n2 < h_min * h_min {
+        h_min
+    } else if n2 > h_max * h_max {
+        h_max
+    } else {
+        return v;
+    };
+    let k = norm / n2.sqrt();
+    let z = v[2] * k;
+    if z >= z_lo {
+        return clip([v[0] * k, v[1] * k, z]);
+    }
+    // Scaled, h_z would pass the floor: it stays there, the horizontal part takes the rest.
+    let xy = v[0].hypot(v[1]);
+    if xy == 0.0 {
+        return [0.0, 0.0, z_lo];
+    }
+    let kxy = (norm * norm - z_lo * z_lo).max(0.0).sqrt() / xy;
+    clip([v[0] * kxy, v[1] * kxy, z_lo])
+}
+
+/// Eq. 11 without the h_min floor: the box and the h_max cap (in 3-D, [`bound3`] with h_min = 0
+/// and the floor clearance `floor`). For the baselines (APF, MPC), whose displacement shrinks
+/// smoothly as they converge; a forced minimum step would make them overshoot and circle
+/// instead of settling.
+pub fn cap_displacement(
+    h: &Vector3<f64>,
+    cost: &CostParams,
+    planar: bool,
+    floor: f64,
+) -> Vector3<f64> {
+    if !planar {
+        return Vector3::from(bound3(&[h.x, h.y, h.z], cost.h_box, 0.0, cost.h_max, floor));
+    }
+    let v = clip_box(h, cost.h_box);
     let n = v.norm();
     if n > cost.h_max {
         v * (cost.h_max / n)
@@ -587,6 +657,7 @@ pub(crate) mod testkit {
             apf: apf::ApfParams::default(),
             mpc: mpc::MpcParams::default(),
             loop_gains: [4.0, 3.2],
+            floor: None,
         }
     }
 
@@ -992,46 +1063,92 @@ mod tests {
     fn bounds_box_and_norm() {
         let p = params();
         // Box: each axis to ±0.4, then the norm 0.566 is within [0.2, 0.7].
-        let h = clamp_displacement(&v(1.0, -2.0), &p, true);
+        let h = clamp_displacement(&v(1.0, -2.0), &p, true, NO_FLOOR);
         assert_eq!(h, v(0.4, -0.4));
         // Scaled up to h_min = 0.2 along its direction.
-        let h = clamp_displacement(&v(0.03, 0.04), &p, true);
+        let h = clamp_displacement(&v(0.03, 0.04), &p, true, NO_FLOOR);
         assert!((h - v(0.12, 0.16)).norm() < 1e-12);
         // Exactly zero stays zero (the dead-band's answer).
         assert_eq!(
-            clamp_displacement(&Vector3::zeros(), &p, true),
+            clamp_displacement(&Vector3::zeros(), &p, true, NO_FLOOR),
             Vector3::zeros()
         );
         // Inside the bounds: unchanged.
-        assert_eq!(clamp_displacement(&v(0.3, 0.1), &p, true), v(0.3, 0.1));
-        // 3-D: the box (0.4, 0.4, 0.4) has norm 0.693 < 0.7, so h_max only binds with a
-        // smaller cap: h_max = 0.5 scales (0.4, 0.4, 0.4) down to norm 0.5.
-        let mut q = params();
-        q.h_max = 0.5;
-        let h = clamp_displacement(&Vector3::new(3.0, 3.0, 3.0), &q, false);
-        assert!((h.norm() - 0.5).abs() < 1e-12);
-        assert!((h.x - h.z).abs() < 1e-12);
+        assert_eq!(
+            clamp_displacement(&v(0.3, 0.1), &p, true, NO_FLOOR),
+            v(0.3, 0.1)
+        );
+        // 3-D: h_z is bounded by the norm cap only (SPEC §4), so h_max binds: (3, 3, 3) boxes
+        // to (0.4, 0.4, 0.7), norm 0.906, scaled down to norm 0.7.
+        let h = clamp_displacement(&Vector3::new(3.0, 3.0, 3.0), &p, false, NO_FLOOR);
+        assert!((h.norm() - 0.7).abs() < 1e-12, "{h}");
+        assert!((h.z / h.x - 0.7 / 0.4).abs() < 1e-12, "{h}");
         // Planar drops z.
         assert_eq!(
-            clamp_displacement(&Vector3::new(0.3, 0.1, 0.2), &p, true),
+            clamp_displacement(&Vector3::new(0.3, 0.1, 0.2), &p, true, NO_FLOOR),
             v(0.3, 0.1)
         );
         // h_min beyond the box: the box wins.
         let mut big = params();
         big.h_min = 0.5;
-        assert_eq!(clamp_displacement(&v(0.1, 0.0), &big, true), v(0.4, 0.0));
+        assert_eq!(
+            clamp_displacement(&v(0.1, 0.0), &big, true, NO_FLOOR),
+            v(0.4, 0.0)
+        );
         // NaN never leaves.
         assert_eq!(
-            clamp_displacement(&v(f64::NAN, 0.0), &p, true),
+            clamp_displacement(&v(f64::NAN, 0.0), &p, true, NO_FLOOR),
             Vector3::zeros()
         );
     }
 
     #[test]
+    fn bounds_in_3d_cap_the_norm_and_keep_the_floor() {
+        let p = params();
+        let c3 = |h: [f64; 3], floor: f64| clamp_displacement(&Vector3::from(h), &p, false, floor);
+        let near = |a: Vector3<f64>, b: [f64; 3]| (a - Vector3::from(b)).norm() < 1e-12;
+        // A vertical step reaches h_max, not the ±0.4 m box, up and down.
+        assert!(near(c3([0.0, 0.0, 3.0], NO_FLOOR), [0.0, 0.0, 0.7]));
+        assert!(near(c3([0.0, 0.0, -3.0], NO_FLOOR), [0.0, 0.0, -0.7]));
+        // x and y keep the box.
+        assert!(near(c3([3.0, 0.0, 0.1], NO_FLOOR), [0.4, 0.0, 0.1]));
+        // The floor: h_z no lower than it, the rest unchanged while in bounds.
+        assert!(near(c3([0.3, 0.0, -0.5], -0.1), [0.3, 0.0, -0.1]));
+        // Scaling down would take h_z below a floor above 0: h_z stays on it and the
+        // horizontal part takes the rest of the norm.
+        let h = c3([0.4, 0.4, 0.7], 0.6);
+        assert!((h.norm() - 0.7).abs() < 1e-12 && h.z == 0.6 && (h.x - h.y).abs() < 1e-15);
+        // Scaling up to h_min would take h_z below the floor: the same.
+        let h = c3([0.05, 0.0, -0.1], -0.1);
+        assert!(
+            (h.norm() - 0.2).abs() < 1e-12 && h.z == -0.1 && h.x > 0.0,
+            "{h}"
+        );
+        // A floor beyond one step climbs by h_max.
+        assert!(near(c3([0.1, 0.0, 0.0], 2.0), [0.0, 0.0, 0.7]));
+        // Zero stays zero unless the floor lifts it.
+        assert_eq!(c3([0.0; 3], NO_FLOOR), Vector3::zeros());
+        assert_eq!(c3([0.0; 3], -0.3), Vector3::zeros());
+        // The baselines' cap: no h_min, the same z bounds and floor.
+        let cap = |h: [f64; 3], floor: f64| cap_displacement(&Vector3::from(h), &p, false, floor);
+        assert!(near(cap([0.0, 0.0, -3.0], NO_FLOOR), [0.0, 0.0, -0.7]));
+        assert!(near(cap([0.01, 0.0, -3.0], -0.2), [0.01, 0.0, -0.2]));
+        assert!((cap([3.0, 3.0, 3.0], NO_FLOOR) - c3([3.0, 3.0, 3.0], NO_FLOOR)).norm() < 1e-12);
+        // The planar bounds ignore the floor.
+        assert_eq!(clamp_displacement(&v(0.3, 0.1), &p, true, 5.0), v(0.3, 0.1));
+    }
+
+    #[test]
     fn cap_has_no_floor() {
         let p = params();
-        assert_eq!(cap_displacement(&v(0.03, 0.04), &p, true), v(0.03, 0.04));
-        assert_eq!(cap_displacement(&v(1.0, -2.0), &p, true), v(0.4, -0.4));
+        assert_eq!(
+            cap_displacement(&v(0.03, 0.04), &p, true, NO_FLOOR),
+            v(0.03, 0.04)
+        );
+        assert_eq!(
+            cap_displacement(&v(1.0, -2.0), &p, true, NO_FLOOR),
+            v(0.4, -0.4)
+        );
     }
 
     /// Agent i on the ring at angle 0 (D_P from the target), its neighbours given as (angle in
@@ -1195,16 +1312,69 @@ mod tests {
         use crate::planner::{build, PlannerKind};
         let mut cfg = super::testkit::config();
         cfg.planar = false;
-        // Target 3 m ahead and 1 m above: every planner climbs towards it.
+        // Target 3 m ahead and 1 m above: every planner climbs towards it, within the box in x
+        // and y and the norm cap h_max (h_z's only bound, SPEC §4).
         let w = view(Vector3::new(3.0, 0.0, 1.0), vec![]);
         for name in PlannerKind::NAMES {
             let planner = build(PlannerKind::by_name(name).unwrap(), &cfg).unwrap();
             let h = planner.plan(&w, &mut rng(0));
-            assert!(h.x > 0.0 && h.z > 0.0 && h.amax() <= 0.4, "{name}: {h}");
+            assert!(h.x > 0.0 && h.z > 0.0, "{name}: {h}");
+            assert!(
+                h.x <= 0.4 && h.y.abs() <= 0.4 && h.norm() <= 0.7 + 1e-12,
+                "{name}: {h}"
+            );
         }
-        // PSO finds the box corner nearest to the target, (0.4, 0, 0.4).
+        // PSO finds the point of the region nearest to the target: x on the box, the norm on
+        // the cap, (0.4, 0, √(0.7² − 0.4²)) = (0.4, 0, 0.574) (the old ±0.4 m z box: (0.4, 0, 0.4)).
         let h = build(PlannerKind::Pso, &cfg).unwrap().plan(&w, &mut rng(0));
-        assert!((h - Vector3::new(0.4, 0.0, 0.4)).norm() < 1e-4, "{h}");
+        assert!(
+            (h - Vector3::new(0.4, 0.0, 0.33f64.sqrt())).norm() < 1e-3,
+            "{h}"
+        );
+    }
+
+    #[test]
+    fn every_planner_keeps_the_reference_above_the_floor_clearance_in_3d() {
+        use crate::planner::{build, Floor, PlannerKind};
+        let mut cfg = super::testkit::config();
+        cfg.planar = false;
+        // The target flies at 1 m; the agent is at 2 m (P_d − x_i = (3, 0, −1)), the clearance
+        // 1.8 m: h_z ≥ −0.2 although the target pulls the agent 1 m down.
+        cfg.floor = Some(Floor {
+            min_altitude: 1.8,
+            target_altitude: 1.0,
+        });
+        let w = view(Vector3::new(3.0, 0.0, -1.0), vec![]);
+        for name in PlannerKind::NAMES {
+            let planner = build(PlannerKind::by_name(name).unwrap(), &cfg).unwrap();
+            let h = planner.plan(&w, &mut rng(0));
+            assert!(h.x > 0.0 && h.z >= -0.2 - 1e-12 && h.z < 0.0, "{name}: {h}");
+            assert!(h.norm() <= 0.7 + 1e-12, "{name}: {h}");
+        }
+        // The PSO's optimum presses against the clearance: (0.4, 0, −0.2).
+        let h = build(PlannerKind::Pso, &cfg).unwrap().plan(&w, &mut rng(0));
+        assert!((h - Vector3::new(0.4, 0.0, -0.2)).norm() < 1e-4, "{h}");
+        // Without the clearance it goes down towards the target; in 2-D the floor changes
+        // nothing.
+        cfg.floor = None;
+        let h = build(PlannerKind::Pso, &cfg).unwrap().plan(&w, &mut rng(0));
+        assert!(h.z < -0.5, "{h}");
+        let mut flat = super::testkit::config();
+        let w2 = view(v(3.0, 1.0), vec![neighbour(v(0.5, 2.5), 3.0, true)]);
+        for name in PlannerKind::NAMES {
+            let kind = PlannerKind::by_name(name).unwrap();
+            flat.floor = None;
+            let free = build(kind, &flat).unwrap().plan(&w2, &mut rng(3));
+            flat.floor = Some(Floor {
+                min_altitude: 5.0,
+                target_altitude: 1.0,
+            });
+            assert_eq!(
+                build(kind, &flat).unwrap().plan(&w2, &mut rng(3)),
+                free,
+                "{name}"
+            );
+        }
     }
 
     #[test]

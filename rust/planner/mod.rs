@@ -119,6 +119,50 @@ pub struct PlannerConfig {
     /// The position loop's (K_p, K_v) from `gains` (SPEC §3): the MPC plans that loop's
     /// references, so it must model the same loop.
     pub loop_gains: [f64; 2],
+    /// 3-D planning's floor clearance [SPEC §4 choice] from `sim.min_altitude`; ignored in
+    /// planar planning. `None` (a planner configuration written without it): no clearance.
+    #[serde(default)]
+    pub floor: Option<Floor>,
+}
+
+/// The floor clearance of 3-D planning [SPEC §4 choice]: every planner only considers
+/// displacements whose reference altitude x_i,z + h_z is at least `min_altitude`. The
+/// observation holds no absolute position; the target flies at the flight altitude, so an agent
+/// reads its own altitude as `target_altitude` − (P_d − x_i)_z.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Floor {
+    /// The lowest position reference altitude, m (`sim.min_altitude`).
+    pub min_altitude: f64,
+    /// The target's altitude, m (`sim.altitude`).
+    pub target_altitude: f64,
+}
+
+impl Floor {
+    pub fn validate(&self) -> Result<()> {
+        crate::limits::check("sim.min_altitude", self.min_altitude)?;
+        crate::limits::check("sim.altitude", self.target_altitude)
+    }
+}
+
+/// The lowest h_z the floor clearance allows an agent with `view`: [`cost::NO_FLOOR`] in
+/// planar planning or without a floor.
+pub fn lowest_h_z(floor: Option<&Floor>, planar: bool, view: &LocalView) -> f64 {
+    match floor {
+        Some(f) if !planar => f.min_altitude - f.target_altitude + view.to_target.z,
+        _ => cost::NO_FLOOR,
+    }
+}
+
+impl PlannerConfig {
+    /// Check what every planner shares: the cost and the floor clearance.
+    pub fn validate_shared(&self) -> Result<()> {
+        self.cost.validate()?;
+        if let Some(f) = &self.floor {
+            f.validate()?;
+        }
+        Ok(())
+    }
 }
 
 /// A planner: one agent's view in, displacement h (m) out. `rng` is the agent's own seeded
@@ -136,11 +180,13 @@ pub fn build(kind: PlannerKind, cfg: &PlannerConfig) -> Result<Box<dyn Planner>>
     }
 }
 
-/// The normalised action of a displacement h: h / h_box per axis, clipped to [−1, 1], the first
-/// `dim` components (2 in planar planning).
-pub fn action_of(h: &Vector3<f64>, h_box: f64, out: &mut [f32]) {
+/// The normalised action of a displacement h, the first `out.len()` components (2 in planar
+/// planning): h_x / h_box and h_y / h_box, and in 3-D h_z / h_max (SPEC §4 [choice]: h_z is
+/// bounded by the norm cap only), each clipped to [−1, 1]. The env maps it back
+/// (`stages::act`), so a planner's bounded h round-trips.
+pub fn action_of(h: &Vector3<f64>, h_box: f64, h_max: f64, out: &mut [f32]) {
     for (k, a) in out.iter_mut().enumerate() {
-        let x = h[k] / h_box;
+        let x = h[k] / if k == 2 { h_max } else { h_box };
         // A planner that diverged (pso.allow_divergent) must not hand NaN to the env: hold.
         *a = if x.is_finite() {
             x.clamp(-1.0, 1.0) as f32

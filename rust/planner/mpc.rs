@@ -63,7 +63,8 @@
 //!
 //! # Output
 //! h through the box and h_max cap of eq. 11 without the h_min floor, as for the APF (a forced
-//! minimum step would make the MPC overshoot). The dead-band Λ_i(0) < Λ_min ⇒ h = 0 is shared
+//! minimum step would make the MPC overshoot); in 3-D planning, also above the floor clearance
+//! (`sim.min_altitude`, SPEC §4), clamped on the output as for the APF. The dead-band Λ_i(0) < Λ_min ⇒ h = 0 is shared
 //! with the PSO (`dead_band`, on by default).
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -74,7 +75,7 @@ use nalgebra::{Matrix2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::cost::{cap_displacement, in_dead_band, project};
-use super::{LocalView, Planner, PlannerConfig};
+use super::{lowest_h_z, Floor, LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
 use crate::limits::{check, check_count};
 use crate::params::CostParams;
@@ -250,6 +251,8 @@ pub struct Mpc {
     dt: f64,
     params: MpcParams,
     model: Model,
+    /// 3-D planning's floor clearance (`PlannerConfig::floor`).
+    floor: Option<Floor>,
 }
 
 /// Someone agent i keeps a distance from: q_k = q0 + k·τ·vel.
@@ -312,7 +315,7 @@ impl Qp {
 
 impl Mpc {
     pub fn new(cfg: &PlannerConfig) -> Result<Self> {
-        cfg.cost.validate()?;
+        cfg.validate_shared()?;
         cfg.mpc.validate()?;
         if !(cfg.plan_dt > 0.0 && cfg.plan_dt.is_finite()) {
             return Err(Error::config(format!(
@@ -339,6 +342,7 @@ impl Mpc {
             dt: cfg.plan_dt,
             model: Model::new(&params, cfg.plan_dt),
             params,
+            floor: cfg.floor,
         })
     }
 
@@ -541,17 +545,23 @@ impl Mpc {
                 qp.row(&e, -nv.dot(&q) - self.cost.c);
             }
         }
-        // Eq. 11 box on every planned reference of the position loop: |u_k − p_k| ≤ h_box.
+        // Eq. 11 box on every planned reference of the position loop: |u_k − p_k| ≤ h_box
+        // (for h_z in 3-D, h_max: the norm cap is its bound, SPEC §4).
         if p.model == MpcModel::PositionLoop {
             for k in 0..n {
                 for a in 0..d {
+                    let half = if a == 2 {
+                        self.cost.h_max
+                    } else {
+                        self.cost.h_box
+                    };
                     for sign in [1.0, -1.0] {
                         e.clear();
                         e.push((iu(k, a), sign));
                         if k > 0 {
                             e.push((ip(k, a), -sign));
                         }
-                        qp.row(&e, self.cost.h_box);
+                        qp.row(&e, half);
                     }
                 }
             }
@@ -649,7 +659,8 @@ impl Planner for Mpc {
             MpcModel::PositionLoop => pred.inputs[0],
             MpcModel::Acceleration => pred.positions[self.params.reference_step - 1],
         };
-        cap_displacement(&h, &self.cost, self.planar)
+        let floor = lowest_h_z(self.floor.as_ref(), self.planar, view);
+        cap_displacement(&h, &self.cost, self.planar, floor)
     }
 }
 

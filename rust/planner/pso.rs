@@ -16,7 +16,10 @@
 //!
 //! Bounds: after every move the position is put back into the eq. 11 region
 //! ([`clamp_displacement`]) and the velocity is set to the move actually made, so a particle
-//! pressed against the box does not keep an outward velocity it can never use.
+//! pressed against the box does not keep an outward velocity it can never use. In 3-D planning
+//! [SPEC §4 choice] h_z is bounded by the norm cap h_max (not the ±h_box box) and from below by
+//! the floor clearance (`sim.min_altitude`): the reference altitude x_i,z + h_z of every
+//! candidate is at least the clearance before it is evaluated.
 //!
 //! Seeding [SPEC §5 choice]: particles start uniformly in the box (then bounded) with zero
 //! velocity; particle 0 starts at the previous h* (when it was nonzero) and particle 1 at the
@@ -54,7 +57,7 @@ use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
 use super::cost::{clamp_axes, project, CostModel};
-use super::{LocalView, Planner, PlannerConfig};
+use super::{lowest_h_z, Floor, LocalView, Planner, PlannerConfig};
 use crate::error::{Error, Result};
 use crate::limits::{check, check_count, MAX_PSO_EVALUATIONS};
 use crate::params::CostParams;
@@ -188,6 +191,8 @@ pub struct Pso {
     settle_cost: CostParams,
     planar: bool,
     params: PsoParams,
+    /// 3-D planning's floor clearance (`PlannerConfig::floor`).
+    floor: Option<Floor>,
 }
 
 /// Particle storage, reused across plans (thread-local). Positions on the planned axes only.
@@ -228,7 +233,7 @@ fn uniform_quad(rng: &mut Rng) -> [f64; 4] {
 
 impl Pso {
     pub fn new(cfg: &PlannerConfig) -> Result<Self> {
-        cfg.cost.validate()?;
+        cfg.validate_shared()?;
         cfg.pso.validate()?;
         Ok(Self {
             cost: cfg.cost.clone(),
@@ -238,13 +243,18 @@ impl Pso {
             },
             planar: cfg.planar,
             params: cfg.pso.clone(),
+            floor: cfg.floor,
         })
     }
 
-    fn random_particle<const D: usize>(rng: &mut Rng, bounds: &CostParams) -> [f64; D] {
-        let hb = bounds.h_box;
-        let h: [f64; D] = std::array::from_fn(|_| hb * (2.0 * rng.random::<f64>() - 1.0));
-        clamp_axes(&h, bounds)
+    /// Uniform in the box ±h_box (in 3-D, h_z in ±h_max: the norm cap is its bound, SPEC §4),
+    /// then bounded.
+    fn random_particle<const D: usize>(rng: &mut Rng, bounds: &CostParams, floor: f64) -> [f64; D] {
+        let h: [f64; D] = std::array::from_fn(|k| {
+            let half = if k == 2 { bounds.h_max } else { bounds.h_box };
+            half * (2.0 * rng.random::<f64>() - 1.0)
+        });
+        clamp_axes(&h, bounds, floor)
     }
 
     /// Whether a settled agent can keep holding: the quadratic model of Λ_i around h = 0 (central
@@ -287,11 +297,13 @@ impl Pso {
     }
 
     /// The swarm search on the planned axes (D = 2 planar, 3 otherwise) within the eq. 11
-    /// region of `bounds`: the best h found and its Λ_i.
+    /// region of `bounds` and above the lowest h_z `floor` (3-D only): the best h found and its
+    /// Λ_i. Every candidate is bounded before it is evaluated, so the optimum respects both.
     fn search<const D: usize>(
         &self,
         model: &CostModel,
         bounds: &CostParams,
+        floor: f64,
         view: &LocalView,
         rng: &mut Rng,
         s: &mut Swarm<D>,
@@ -307,15 +319,15 @@ impl Pso {
         let mut g = [0.0; D];
         let mut g_cost = f64::INFINITY;
         let seeds = [
-            clamp_axes(&axes(&view.last_h), bounds),
-            clamp_axes(&axes(&ring_step(view, self.planar)), bounds),
+            clamp_axes(&axes(&view.last_h), bounds, floor),
+            clamp_axes(&axes(&ring_step(view, self.planar)), bounds, floor),
         ];
         for k in 0..n {
             // h = 0 is the dead-band's answer only: a zero seed would let the swarm stop an
             // agent outside the dead-band, so it is replaced by a random particle.
             let x = match seeds.get(k) {
                 Some(h) if *h != [0.0; D] => *h,
-                _ => Self::random_particle(rng, bounds),
+                _ => Self::random_particle(rng, bounds, floor),
             };
             let c = model.eval_axes(&x);
             s.x[k] = x;
@@ -345,7 +357,7 @@ impl Pso {
                     moved[d] += vel[d];
                 }
                 // Back into the eq. 11 region; the velocity becomes the move actually made.
-                let moved = clamp_axes(&moved, bounds);
+                let moved = clamp_axes(&moved, bounds, floor);
                 for d in 0..D {
                     vel[d] = moved[d] - x[d];
                 }
@@ -420,9 +432,12 @@ impl Planner for Pso {
             &self.cost
         };
         let (h, best) = if self.planar {
-            SWARM2.with_borrow_mut(|s| self.search::<2>(&model, bounds, view, rng, s))
+            SWARM2.with_borrow_mut(|s| {
+                self.search::<2>(&model, bounds, super::cost::NO_FLOOR, view, rng, s)
+            })
         } else {
-            SWARM3.with_borrow_mut(|s| self.search::<3>(&model, bounds, view, rng, s))
+            let floor = lowest_h_z(self.floor.as_ref(), false, view);
+            SWARM3.with_borrow_mut(|s| self.search::<3>(&model, bounds, floor, view, rng, s))
         };
         if in_band && here - best < self.params.settle * self.cost.lambda_min {
             return Vector3::zeros();

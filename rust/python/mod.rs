@@ -724,12 +724,13 @@ impl PyExpert {
             let dst = w
                 .as_slice_mut()
                 .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-            let (planner, layout, h_box) = (&*self.planner, &self.layout, self.config.cost.h_box);
+            let (planner, layout) = (&*self.planner, &self.layout);
+            let (h_box, h_max) = (self.config.cost.h_box, self.config.cost.h_max);
             let rngs = &mut self.rngs[..rows];
             let run = move |((row, act), rng): ((&[f32], &mut [f32]), &mut crate::rng::Rng)| {
                 let view = crate::planner::LocalView::from_obs(row, layout);
                 let h = planner.plan(&view, rng);
-                crate::planner::action_of(&h, h_box, act);
+                crate::planner::action_of(&h, h_box, h_max, act);
             };
             let pool = self.pool.as_ref();
             // Rows per chunk between interruption checks: ~10⁶ cost evaluations.

@@ -5,7 +5,8 @@ Agents are ``uav_0 … uav_{n-1}``. Each sees its own local observation (the lay
 frame) and acts with a float32 vector in [-1, 1] (values outside are clipped):
 
 * 2 values (default): planar displacement h = a·h_box of the position reference (eq. 6);
-* 3 values with ``planning_3d=True``: the same in 3-D;
+* 3 values with ``planning_3d=True``: the same in 3-D, with h_z = a_z·h_max, h scaled down to
+  ‖h‖ ≤ h_max and the reference held at least ``sim.min_altitude`` high (SPEC §4);
 * 4 values with ``action_mode="thrust_rates"``: collective thrust and body rates.
 
 A drone that fails (``member_failure``), crashes or lands is *terminated* on that step and
