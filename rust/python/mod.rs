@@ -222,10 +222,18 @@ pub fn resolve_config(
         ));
     }
     let user = sectioned(user)?;
+    let settle_given = user.pointer("/pso/settle").is_some();
     let mut v = serde_json::to_value(&base).map_err(|e| Error::config(e.to_string()))?;
     overlay(&mut v, user);
     // The path names the offending field (e.g. `gains.zeta: invalid type ...`).
-    let cfg = config_from_value(v)?;
+    let mut cfg = config_from_value(v)?;
+    if cfg.sim.planning_3d && !settle_given {
+        // SPEC §4 [choice]: in 3-D the formation's plane is free to tilt about the target, and
+        // a tilted triangle rests against the floor clearance short of its spacing; stopping on
+        // entering the dead-band (the paper's n ≤ 3 rule) then leaves it there, so 3-D fleets
+        // of any size settle as swarms do.
+        cfg.pso.settle = crate::params::SWARM_SETTLE;
+    }
     cfg.validate()?;
     Ok(cfg)
 }
@@ -761,7 +769,8 @@ impl PyExpert {
             let dst = w
                 .as_slice_mut()
                 .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-            let (planner, layout, h_box) = (&*self.planner, &self.layout, self.config.cost.h_box);
+            let (planner, layout) = (&*self.planner, &self.layout);
+            let (h_box, h_max) = (self.config.cost.h_box, self.config.cost.h_max);
             let rngs: &mut [crate::rng::Rng] = if streams.is_some() {
                 &mut picked
             } else {
@@ -770,7 +779,7 @@ impl PyExpert {
             let run = move |((row, act), rng): ((&[f32], &mut [f32]), &mut crate::rng::Rng)| {
                 let view = crate::planner::LocalView::from_obs(row, layout);
                 let h = planner.plan(&view, rng);
-                crate::planner::action_of(&h, h_box, act);
+                crate::planner::action_of(&h, h_box, h_max, act);
             };
             let pool = self.pool.as_ref();
             // Rows per chunk between interruption checks: ~10⁶ cost evaluations.
