@@ -245,6 +245,34 @@ def test_expert_on_agent_dicts_keeps_each_agents_stream_after_a_failure() -> Non
     np.testing.assert_array_equal(part["f0_uav_1"], full[0, 1])
 
 
+def test_expert_in_an_aec_loop_plans_each_agent_from_its_own_stream() -> None:
+    # PettingZoo AEC hands one agent's (O,) observation at a time: with agent=..., the expert
+    # plans the cycle exactly as on the parallel env's dict; without it every agent drew
+    # from stream 0.
+    def aec_positions(with_agent: bool) -> np.ndarray:
+        aec = uav_env.env("member_failure", 3, seed=5)
+        aec.reset(seed=5)
+        ex = PSOExpert(aec)
+        batch = aec.unwrapped._batch
+        while batch.time[0] < 3.6 - 1e-9:  # 36 cycles: the member fails at 3 s
+            obs, _, term, trunc, _ = aec.last()
+            agent = aec.agent_selection if with_agent else None
+            aec.step(None if term or trunc else ex.act(obs, agent=agent))
+        return batch.position.copy()
+
+    par = uav_env.parallel_env("member_failure", 3, seed=5)
+    obs, _ = par.reset(seed=5)
+    ex = PSOExpert(par)
+    for _ in range(36):
+        obs = par.step(ex.act(obs))[0]
+    np.testing.assert_array_equal(aec_positions(True), par._batch.position)
+    assert not np.array_equal(aec_positions(False), par._batch.position)
+    with pytest.raises(uav_env.UnknownAgentError, match="uav_i"):
+        ex.act(np.zeros(ex.observation_dim, np.float32), agent="uav_7")
+    with pytest.raises(uav_env.ShapeError, match="agent's"):
+        ex.act(np.zeros((2, ex.observation_dim), np.float32), agent="uav_0")
+
+
 def test_expert_acts_on_the_gymnasium_envs_centralised_observations() -> None:
     import gymnasium as gym
 

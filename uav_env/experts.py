@@ -32,7 +32,7 @@ from uav_env.batch import (
     check_seed,
     check_threads,
 )
-from uav_env.errors import ConfigError, InputTypeError, ShapeError
+from uav_env.errors import ConfigError, InputTypeError, ShapeError, UnknownAgentError
 
 __all__ = ["APFExpert", "Expert", "MPCExpert", "PSOExpert", "make_expert"]
 
@@ -237,7 +237,7 @@ class Expert:
         s = check_seed(seed)
         self._core.reset(self._seed if s is None else s)
 
-    def act(self, obs: Mapping[str, ArrayLike] | ArrayLike) -> Any:
+    def act(self, obs: Mapping[str, ArrayLike] | ArrayLike, agent: str | None = None) -> Any:
         """Actions for observations.
 
         Args:
@@ -246,7 +246,23 @@ class Expert:
                 present), an array
                 (B, O) (→ (B, A)), (E, n, O) (→ (E, n, A)) or (O,) (→ (A,)), or a Gymnasium
                 env's (n·O,) (→ (n·A,)) or (E, n·O) (→ (E, n·A)).
+            agent: with one agent's (O,) observation, e.g. PettingZoo AEC's
+                ``env.observe(agent)``, that agent's id: it plans from the agent's own stream,
+                as the env's ``expert_actions`` does (without it, from stream 0).
         """
+        if agent is not None:
+            x = as_float32(obs, "observations")
+            streams = _stream_indices([agent], self.n_agents)
+            if streams is None:
+                raise UnknownAgentError(
+                    f"agent {agent!r} is not uav_i or f<e>_uav_i with i < {self.n_agents}"
+                )
+            if x.shape != (self.observation_dim,):
+                raise ShapeError(
+                    f"with agent=..., the observation is that agent's (O,) = "
+                    f"({self.observation_dim},), got shape {x.shape}"
+                )
+            return self._act_rows(x[None], streams)[0]
         if isinstance(obs, Mapping):
             agents = list(obs)
             if not agents:
