@@ -251,6 +251,10 @@ class Expert:
                 as the env's ``expert_actions`` does (without it, from stream 0).
         """
         if agent is not None:
+            if isinstance(obs, Mapping):
+                raise InputTypeError(
+                    "with agent=..., pass that agent's (O,) observation, not a dict"
+                )
             x = as_float32(obs, "observations")
             streams = _stream_indices([agent], self.n_agents)
             if streams is None:
