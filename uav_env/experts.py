@@ -168,6 +168,10 @@ class Expert:
         scenario, n_agents, config: used when `env` is None (with an env they must be left
             out: the env's own configuration is the one its rewards and observations follow,
             so a ConfigError says so rather than ignoring them).
+
+    An expert reads observations in SI units, as the envs return them. Behind SB3's
+    ``VecNormalize`` it needs the raw ones (``venv.get_original_obs()``): normalised
+    observations look like valid ones and would be planned on as metres.
     """
 
     name: str = ""
