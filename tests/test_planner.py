@@ -245,6 +245,22 @@ def test_expert_on_agent_dicts_keeps_each_agents_stream_after_a_failure() -> Non
     np.testing.assert_array_equal(part["f0_uav_1"], full[0, 1])
 
 
+def test_expert_built_from_an_env_draws_the_envs_planner_streams() -> None:
+    # PSOExpert(env) takes the env's seed: its actions are expert_actions' bit for bit (with a
+    # fixed seed 0 they drifted from them by ~1e-6 m within 7 steps on seed 5).
+    for scenario in ("fixed_target", "member_failure"):
+        a, b = (uav_env.parallel_env(scenario, 3) for _ in range(2))
+        obs, _ = a.reset(seed=5)
+        b.reset(seed=5)
+        ex = PSOExpert(a)
+        for _ in range(40):
+            obs = a.step(ex.act(obs))[0]
+            acts = b._batch.expert_actions("pso")[0]
+            b.step({k: acts[b.agent_name_mapping[k]] for k in b.agents})
+            np.testing.assert_array_equal(a._batch.position, b._batch.position)
+    assert PSOExpert(a, seed=0)._seed == 0 and PSOExpert()._seed == 0
+
+
 def test_expert_in_an_aec_loop_plans_each_agent_from_its_own_stream() -> None:
     # PettingZoo AEC hands one agent's (O,) observation at a time: with agent=..., the expert
     # plans the cycle exactly as on the parallel env's dict; without it every agent drew

@@ -161,7 +161,9 @@ class Expert:
             ``None`` to build from `scenario`, `n_agents` and `config`.
         seed: seed of the planner streams (PSO's particles); row b of a batch draws from the
             stream of (fleet b // n_agents, agent b % n_agents), as the env's own
-            ``expert_actions`` does.
+            ``expert_actions`` does. None: the env's seed, so that from the env's first
+            episode the expert acts as ``expert_actions`` does, bit for bit (0 without an
+            env).
         num_threads: threads for batched planning (None: one per core).
         planner: overrides of the env's planner sections ``pso``, ``apf``, ``mpc``, e.g.
             ``{"pso": {"particles": 40}}``; the cost is the env's own (it is also the reward's).
@@ -180,7 +182,7 @@ class Expert:
         self,
         env: Any = None,
         *,
-        seed: int = 0,
+        seed: int | None = None,
         num_threads: int | None = None,
         planner: Mapping[str, Any] | None = None,
         scenario: str = "fixed_target",
@@ -216,7 +218,9 @@ class Expert:
             _core.planner_config(batch._core.config_json, _config_json(dict(planner or {})))
         )
         self.n_agents = batch.n_agents
-        self._seed = check_seed(seed) or 0
+        seed = check_seed(seed)
+        # With an env, its own planner streams' seed: the expert's draws are then the env's.
+        self._seed = batch.seed if seed is None else seed
         self._num_threads = num_threads
         self._slots = batch.neighbour_slots
         self._core = _core.Expert(
