@@ -198,8 +198,11 @@ def test_side_by_side_plot_draws_each_replays_desired_distance(
     # n = 3 and n = 10 have different desired radii d_p (SPEC §10): the D_T plot draws each
     # replay's, dashed in its colour. It drew the first replay's only, so the 10 drones seemed
     # to settle 1.2 m off their ring.
-    small = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "pso", 40)
-    big = Replay.record(uav_env.FleetBatch(1, "fixed_target", 10, num_threads=1), "pso", 40)
+    # Seeded: on some seeds the 10 drones come within 0.06 m of their line in 40 steps.
+    small = Replay.record(
+        uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "pso", 40, seed=3
+    )
+    big = Replay.record(uav_env.FleetBatch(1, "fixed_target", 10, num_threads=1), "pso", 40, seed=3)
     d_p = big.config["geometry"]["target_distance"]
     assert d_p > 3.0 and np.all(big.metrics[:, 0] > d_p + 0.05)  # its curve is off its line
     _open(browser, small.to_html(tmp_path / "sizes.html", big))
@@ -229,8 +232,10 @@ def test_side_by_side_plot_draws_each_replays_desired_distance(
 def test_side_by_side_of_different_lengths(browser: Browser, tmp_path: Path) -> None:
     # The shorter replay holds its last frame; the HUD says it ended rather than passing its
     # last values off as those of the time shown.
-    long = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "pso", 40)
-    short = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "apf", 20)
+    long = Replay.record(uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "pso", 40, seed=0)
+    short = Replay.record(
+        uav_env.FleetBatch(1, "fixed_target", 3, num_threads=1), "apf", 20, seed=0
+    )
     _open(browser, short.to_html(tmp_path / "lengths.html", long))
     assert browser.evaluate("uavViewer.duration") == pytest.approx(4.0)
     hud = "document.getElementById('hud').textContent"
