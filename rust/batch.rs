@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::metrics::Metrics;
-use crate::outputs::{final_info_dim, Dims, Outputs, N_METRICS};
+use crate::outputs::{final_info_dim, v3_final_info_dim, Dims, Outputs, N_METRICS};
 use crate::params::{ActionMode, Config, DroneParams};
 use crate::planner::{self, LocalView, Planner, PlannerKind};
 use crate::stages::{self, Flight, PackCache, Scratch, Shared};
@@ -259,6 +259,13 @@ impl Fleet {
         }
         f[5 * n..5 * n + N_METRICS].copy_from_slice(&self.res.metrics.as_array());
         f[5 * n + N_METRICS] = self.state.clock.time;
+        let kin = v3_final_info_dim(n);
+        for i in 0..n {
+            let v = self.state.drones.rigid[i].v.as_slice();
+            f[kin + 3 * i..kin + 3 * i + 3].copy_from_slice(v);
+        }
+        f[kin + 3 * n..kin + 3 * n + 3]
+            .copy_from_slice(self.state.world.target.position.as_slice());
     }
 
     /// The planner's actions for every agent of this fleet, from their observations.
@@ -321,9 +328,10 @@ pub const STATE_FORMAT: &str = "uav_env.state";
 /// Bumped whenever [`FleetState`], [`Results`] or [`Config`] change shape, except for a field
 /// added with a serde default that reproduces how older snapshots ran (`sim.precision`: absent
 /// means the f64 kernel), which older snapshots still load with; and when the framing changes
-/// (3: the checksum after the snapshot).
-pub const STATE_VERSION: u32 = 3;
-/// Version 2 is version 3 without the checksum: it still restores, its values checked.
+/// (3: the checksum after the snapshot; 4: velocities and target in `final_info`).
+pub const STATE_VERSION: u32 = 4;
+/// Version 2 is version 3 without the checksum; version 3 is version 4 with a shorter
+/// `final_info`. Both still restore, their values checked.
 pub const OLDEST_STATE_VERSION: u32 = 2;
 
 #[derive(Serialize, Deserialize)]
@@ -372,7 +380,7 @@ fn decode(bytes: &[u8]) -> Result<Snapshot> {
         )));
     }
     let mut rest = bytes;
-    let s: Snapshot = ciborium::from_reader(&mut rest).map_err(|e| bad(&e))?;
+    let mut s: Snapshot = ciborium::from_reader(&mut rest).map_err(|e| bad(&e))?;
     if h.version >= 3 {
         let body = &bytes[..bytes.len() - rest.len()];
         let crc: u32 = ciborium::from_reader(&mut rest)
@@ -383,6 +391,15 @@ fn decode(bytes: &[u8]) -> Result<Snapshot> {
                  bytes from get_state or get_fleet_state, unedited)"
                     .into(),
             ));
+        }
+    }
+    if h.version < 4 {
+        // Their final_info ends before the velocities and the target, which restore as zeros.
+        // Only a state taken right after a same-step reset held live values there (what
+        // `final_infos` reads); no step reads them.
+        let extra = 3 * s.config.n_agents + 3;
+        for (_, r) in &mut s.fleets {
+            r.final_info.resize(r.final_info.len() + extra, 0.0);
         }
     }
     Ok(s)
@@ -1374,7 +1391,7 @@ mod tests {
     }
 
     #[test]
-    fn version_2_states_without_a_checksum_still_restore() {
+    fn version_2_and_3_states_still_restore() {
         let (mut b, mut out) = batch("member_failure", 3, 2, 1);
         let mut rng = rng::stream(5, 0, 0, Stream::Scenario);
         let steps: Vec<Vec<f32>> = (0..40).map(|_| actions(&b, &mut rng)).collect();
@@ -1383,10 +1400,19 @@ mod tests {
         }
         let mut s = decode(&b.get_state().unwrap()).unwrap();
         s.version = 2;
+        for (_, r) in &mut s.fleets {
+            r.final_info.truncate(v3_final_info_dim(3)); // as versions 2 and 3 wrote it
+        }
         let mut v2 = Vec::new();
         ciborium::into_writer(&s, &mut v2).unwrap();
         let (mut c, mut out_c) = batch("member_failure", 3, 2, 1);
         c.set_state(&v2, &mut out_c.view()).unwrap();
+        // Version 3: version 2 with the checksum.
+        s.version = 3;
+        let (mut d, mut out_d) = batch("member_failure", 3, 2, 1);
+        d.set_state(&encode(&s).unwrap(), &mut out_d.view())
+            .unwrap();
+        assert_eq!(d.get_state().unwrap(), c.get_state().unwrap());
         for a in &steps[20..] {
             b.step(a, &mut out.view()).unwrap();
             c.step(a, &mut out_c.view()).unwrap();

@@ -9,8 +9,14 @@ use crate::error::{Error, Result};
 pub const N_METRICS: usize = 5;
 
 /// Length of one fleet's packed final info: per agent position (3), Λ_i (1), status (1); then
-/// the metrics and the episode time.
+/// the metrics and the episode time; then per agent velocity (3) and the target (3). The last
+/// two came later (state version 4): an older state's prefix keeps its layout.
 pub fn final_info_dim(n: usize) -> usize {
+    v3_final_info_dim(n) + 3 * n + 3
+}
+
+/// [`final_info_dim`] in state versions 2 and 3.
+pub fn v3_final_info_dim(n: usize) -> usize {
     5 * n + N_METRICS + 1
 }
 
@@ -272,7 +278,7 @@ mod tests {
         let d = Dims::new(3, 38);
         let mut o = OwnedOutputs::new(2, d);
         assert_eq!(o.obs.len(), 2 * 3 * 38);
-        assert_eq!(o.final_info.len(), 2 * (5 * 3 + N_METRICS + 1));
+        assert_eq!(o.final_info.len(), 2 * (8 * 3 + N_METRICS + 4));
         assert_eq!(o.time.len(), 2);
         assert_eq!(o.metrics.len(), 2 * N_METRICS);
         assert!(o.view().check(2, d).is_ok());

@@ -356,15 +356,21 @@ def test_same_step_autoreset_keeps_the_final_observation() -> None:
 
 
 def test_same_step_autoreset_keeps_the_ending_infos() -> None:
-    b = FleetBatch(2, seed=8, num_threads=1, episode_time=1.0, autoreset="same_step")
-    twin = FleetBatch(2, seed=8, num_threads=1, episode_time=1.0, autoreset="disabled")
+    # A moving target: the reset puts it back at its start, so its ending position is kept.
+    kw = {"seed": 8, "num_threads": 1, "episode_time": 1.0}
+    b = FleetBatch(2, "moving_target", autoreset="same_step", **kw)
+    twin = FleetBatch(2, "moving_target", autoreset="disabled", **kw)
     a = np.full((2, 3, 2), 0.5, np.float32)
     for _ in range(10):
         b.step(a)
         twin.step(a)
     f = b.final_infos()
     assert b.done.all() and (b.time == 0).all()
+    assert f.keys() == b.infos().keys()
     assert np.array_equal(f["position"], twin.position)
+    assert np.array_equal(f["velocity"], twin.velocity)
+    assert np.array_equal(f["target_position"], twin.target_position)
+    assert not np.array_equal(b.target_position, twin.target_position)
     assert np.array_equal(f["cost"], twin.cost)
     assert np.array_equal(f["status"], twin.status)
     assert np.allclose(f["time"], 1.0)
@@ -504,6 +510,6 @@ def test_the_stubs_declare_every_output_of_the_table() -> None:
         assert (name, dtype[dt]) in declared, f"_core.pyi lacks the output {name}: {dt}"
         assert getattr(b._core, name).dtype == np.dtype(dt)
     assert b._core.obs.shape == (2, 4, b.obs_dim)
-    assert b._core.final_info.shape == (2, 5 * 4 + _core.N_METRICS + 1)
+    assert b._core.final_info.shape == (2, 8 * 4 + 3 + _core.N_METRICS + 1)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         _ = b._core.nope

@@ -125,6 +125,12 @@ def test_same_step_autoreset_matches_next_step() -> None:
     np.testing.assert_array_equal(np.stack(info["final_obs"]), nxt[10][0])
     np.testing.assert_array_equal(r, nxt[10][1])
     np.testing.assert_array_equal(obs, nxt[11][0])  # the reset observation, one step early
+    # final_info is the ending step's info, every key of it (velocities and target included).
+    final, ending = info["final_info"], nxt[10][4]
+    assert info["_final_info"].all()
+    assert final.keys() == {k for k in ending if not k.startswith("_")}
+    for k, value in final.items():
+        np.testing.assert_array_equal(value, ending[k], err_msg=k)
     for k in range(1, 10):
         assert "final_obs" not in same[k][4]
         np.testing.assert_array_equal(same[k][0], nxt[k][0])

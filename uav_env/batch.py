@@ -414,13 +414,17 @@ class FleetBatch:
     def final_infos(self) -> dict[str, np.ndarray]:
         """The ending step's infos (copies) of the fleets whose episode ended on the last step,
         in same-step autoreset mode, where the reset has already overwritten :meth:`infos`.
-        Rows of fleets that did not end are stale. Keys: ``position`` (E, n, 3), ``cost``,
+        Rows of fleets that did not end are stale. The keys are those of :meth:`infos`:
+        ``position``, ``velocity`` (E, n, 3), ``target_position`` (E, 3), ``cost``,
         ``status``, ``alive`` (E, n), the metrics and ``time`` (E,)."""
         f = self._core.final_info
         e, n = self.num_fleets, self.n_agents
         status = f[:, 4 * n : 5 * n].astype(np.uint8)
+        kin = 5 * n + len(METRIC_NAMES) + 1  # the velocities and the target come last
         out = {
             "position": f[:, : 3 * n].reshape(e, n, 3).copy(),
+            "velocity": f[:, kin : kin + 3 * n].reshape(e, n, 3).copy(),
+            "target_position": f[:, kin + 3 * n : kin + 3 * n + 3].copy(),
             "cost": f[:, 3 * n : 4 * n].copy(),
             "status": status,
             "alive": status == 0,

@@ -406,7 +406,11 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             infos["final_obs"] = final
             infos["_final_obs"] = done.copy()
             # The ending step's infos: the reset has overwritten this step's for those envs.
-            infos["final_info"] = b.final_infos()
+            final_info = b.final_infos()
+            # The step's own rewards and terminations stand (only the observation is reset's).
+            final_info["agent_reward"] = infos["agent_reward"].copy()
+            final_info["agent_terminated"] = infos["agent_terminated"].copy()
+            infos["final_info"] = final_info
             infos["_final_info"] = done.copy()
         elif self.autoreset_mode == AutoresetMode.DISABLED:
             self._ended |= done
