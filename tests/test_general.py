@@ -615,6 +615,9 @@ def test_gain_probe_flies_the_probed_policy_and_refuses_bad_flags(
 
     from uav_env.learn.features import _Errors
 
+    # Seeded: on 3 draws in 200 the random "valid" entries sum to about −1, v̄ = v + Σ/(live + 1)
+    # is in the hundreds and float32 rounding in A·v̄ + B·(v − v̄) exceeds assert_close's 1e-5.
+    torch.manual_seed(0)
     rows_ = torch.randn(5, int(mod.features.OWN_DIM + 2 * mod.features.SLOT_DIM))
     x = _Errors(rows_)
     v = torch.randn(5, 3)

@@ -182,14 +182,20 @@ def test_vector_render() -> None:
 
 
 def test_public_exports_and_registration_on_import() -> None:
+    import os
     import subprocess
     import sys
+    from pathlib import Path
 
     import uav_env
 
     assert uav_env.parallel_env is not None and uav_env.UavGymVectorEnv is UavGymVectorEnv
     code = "import uav_env, gymnasium as g; print(sorted(i for i in g.registry if 'uav_env' in i))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # The child imports the uav_env under test, not whichever the current directory holds.
+    env = {**os.environ, "PYTHONPATH": str(Path(uav_env.__file__).resolve().parents[1])}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    )
     assert out.stdout.strip() == str(sorted(GYM_IDS))
 
 

@@ -506,7 +506,9 @@ def test_the_readme_python_blocks_run(k: int, tmp_path: Path) -> None:
         [sys.executable, "-c", block],
         capture_output=True,
         text=True,
-        timeout=300,
+        # Only a hang guard: block 3 (1024 fleets × 300 PSO steps) takes ~80 s on a shared
+        # 2-core machine, where 300 s was less than 4× that.
+        timeout=900,
         env=env,
         cwd=tmp_path,
     )

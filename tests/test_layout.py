@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import importlib
 import io
+import os
 import pickle
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import pytest
@@ -103,8 +105,14 @@ def test_import_stays_light_and_old_cli_path_runs() -> None:
         "heavy = [m for m in ('stable_baselines3', 'torch', 'ray') if m in sys.modules]\n"
         "assert not heavy, heavy\n"
     )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    # The children import the uav_env under test, not whichever the current directory holds.
+    env = {**os.environ, "PYTHONPATH": str(Path(uav_env.__file__).resolve().parents[1])}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
     out = subprocess.run(
-        [sys.executable, "-m", "uav_env.cli", "--help"], check=True, capture_output=True, text=True
+        [sys.executable, "-m", "uav_env.cli", "--help"],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
     ).stdout
     assert "paper" in out and "eval" in out

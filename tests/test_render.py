@@ -68,7 +68,9 @@ def test_record_gif(tmp_path: Path) -> None:
     with Image.open(out) as im:
         assert im.n_frames == 21 and im.size == (480, 480)
     g = gym.make("uav_env/FixedTarget-v0", render_mode="rgb_array", episode_time=0.5)
-    with Image.open(record_episode(g, tmp_path / "g.gif", policy=lambda o: np.zeros(6))) as im:
+    # Seeded like the first recording: the episode is not a fresh draw of record_episode's.
+    gif = record_episode(g, tmp_path / "g.gif", policy=lambda o: np.zeros(6), seed=0)
+    with Image.open(gif) as im:
         assert im.n_frames == 6  # reset + 5 steps until truncation
 
 

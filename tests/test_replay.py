@@ -364,6 +364,8 @@ def test_paper_replays_are_run_0(tmp_path: Path) -> None:
 def test_record_episode_writes_the_same_episode_as_a_replay(tmp_path: Path) -> None:
     from uav_env.render import record_episode
 
+    # Unseeded on purpose: record_episode draws a fresh seed and the replay must record it, so
+    # that it re-simulates whatever the draw (checked on 20 drawn seeds).
     env = uav_env.parallel_env("member_failure", render_mode="rgb_array")
     pso = PSOExpert(env)
     record_episode(env, tmp_path / "ep.gif", policy=pso.act, steps=40, replay=tmp_path / "ep.npz")

@@ -22,7 +22,8 @@ def test_the_ring_grows_so_that_neighbours_keep_their_spacing() -> None:
         d = b.pair_distances
         ring = [d[i, (i + 1) % n] for i in range(n)]
         assert min(ring) >= 1.9 - 1e-9
-        # The starts fit 1 m apart and the arena holds the ring and the starts.
+        # The starts fit 1 m apart (any seed: they are rejection-sampled to
+        # start.min_separation) and the arena holds the ring and the starts.
         assert c["termination"]["arena_half_width"] > radius + 5
         p = b.position[0, :, :2]
         gaps = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(n) * 9

@@ -47,6 +47,9 @@ def test_pettingzoo_wrapper(scenario: str) -> None:
         use_mask=True,
         done_on_any=False,
     )
+    # The random actions come from torch's global generator: seeded, so the episode ends and
+    # statuses asserted below do not depend on the draws (nor on the tests run before).
+    torch.manual_seed(0)
     check_env_specs(env)
     td = env.rollout(300, break_when_any_done=False)
     assert td.batch_size == (300,) and _ends(td[None]).sum() == 2  # steps 120 and 240
@@ -58,7 +61,10 @@ def test_pettingzoo_wrapper(scenario: str) -> None:
 
 @pytest.mark.parametrize("env_id", sorted(uav_env.GYM_IDS))
 def test_gym_env(env_id: str) -> None:
-    env = GymEnv(env_id, episode_time=12.0)  # built through the frameskip probe
+    # Built through the frameskip probe. Seeded, env and torch's generator (the random
+    # actions): the episode ends counted below are those of one trajectory, not a fresh draw.
+    env = GymEnv(env_id, episode_time=12.0, seed=0)
+    torch.manual_seed(0)
     check_env_specs(env)
     td = env.rollout(300, break_when_any_done=False)
     assert td.batch_size == (300,) and td["next", "done"].sum() == 2
@@ -70,6 +76,7 @@ def test_gym_env(env_id: str) -> None:
 @pytest.mark.parametrize(("scenario", "n"), [("fixed_target", 3), ("member_failure", 5)])
 def test_fleet_env_specs_and_autoreset_rollout(scenario: str, n: int) -> None:
     env = FleetEnv(64, scenario, n, seed=0, num_threads=1, episode_time=12.0)
+    torch.manual_seed(0)  # the random actions: the ends and terminations below are one run's
     check_env_specs(env)
     td = env.rollout(300, break_when_any_done=False)
     assert td.batch_size == (64, 300)
@@ -417,6 +424,9 @@ def test_rollouts_reuse_only_buffers_nobody_holds() -> None:
     # it) must never be written by a later rollout, and a dropped one is reused.
     from uav_env.envs import torchrl as tr
 
+    # The random actions come from torch's global generator: seeded, so the env states
+    # compared at the end do not depend on the draws of the tests run before.
+    torch.manual_seed(0)
     env = FleetEnv(256, n_agents=3, seed=0, num_threads=1)
     first = env.rollout(40, break_when_any_done=False)
     kept = first.clone()
