@@ -438,18 +438,22 @@ class FleetBatch:
 
     @property
     def num_fleets(self) -> int:
+        """Number of fleets E in the batch."""
         return self._core.num_fleets
 
     @property
     def n_agents(self) -> int:
+        """Drones per fleet n."""
         return self._core.n_agents
 
     @property
     def obs_dim(self) -> int:
+        """Length O of one agent's observation row (see :attr:`obs_fields`)."""
         return self._core.obs_dim
 
     @property
     def action_dim(self) -> int:
+        """Length A of one agent's action: 2 (planar), 3 with ``planning_3d``."""
         return self._core.action_dim
 
     @property
@@ -459,10 +463,12 @@ class FleetBatch:
 
     @property
     def state_dim(self) -> int:
+        """Length of one fleet's :meth:`global_state` row (n·14 + 6)."""
         return self._core.state_dim
 
     @property
     def num_threads(self) -> int:
+        """Worker threads stepping the fleets (the results do not depend on it)."""
         return self._core.num_threads
 
     @property
@@ -477,14 +483,17 @@ class FleetBatch:
 
     @property
     def scenario(self) -> str:
+        """The scenario name, one of :data:`SCENARIOS`."""
         return self._core.scenario
 
     @property
     def seed(self) -> int:
+        """The seed of the last :meth:`reset` (the constructor's until then)."""
         return self._core.seed
 
     @property
     def autoreset(self) -> str:
+        """``"next_step"``, ``"same_step"`` or ``"disabled"``."""
         return self._core.autoreset
 
     @property
@@ -499,6 +508,7 @@ class FleetBatch:
 
     @property
     def planner_config(self) -> dict[str, Any]:
+        """The resolved settings the experts plan with (PSO, APF, MPC sections)."""
         return json.loads(self._core.planner_config_json)
 
     @property
@@ -519,6 +529,7 @@ class FleetBatch:
     # Info buffers (read-only views, overwritten by the next step).
     @property
     def obs(self) -> NDArray[np.float32]:
+        """Observations of the last step (E, n, O)."""
         return _readonly(self._core.obs)
 
     @property
@@ -528,10 +539,12 @@ class FleetBatch:
 
     @property
     def terminated(self) -> NDArray[np.bool_]:
+        """(E, n): the agent is no longer active (failed, landed or crashed; see :attr:`status`)."""
         return _readonly(self._core.terminated)
 
     @property
     def truncated(self) -> NDArray[np.bool_]:
+        """(E, n): the time limit ended the episode of this still-active agent on the last step."""
         return _readonly(self._core.truncated)
 
     @property
@@ -541,6 +554,7 @@ class FleetBatch:
 
     @property
     def velocity(self) -> NDArray[np.float64]:
+        """Drone velocities (E, n, 3), world frame, m/s."""
         return _readonly(self._core.velocity)
 
     @property
@@ -563,6 +577,7 @@ class FleetBatch:
 
     @property
     def alive(self) -> NDArray[np.bool_]:
+        """(E, n): the agent is active (``status == 0``)."""
         return _readonly(self._core.alive)
 
     @property
@@ -578,6 +593,7 @@ class FleetBatch:
 
     @property
     def time(self) -> NDArray[np.float64]:
+        """(E,): each fleet's episode time, s."""
         return _readonly(self._core.time)
 
     @property

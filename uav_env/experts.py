@@ -326,6 +326,7 @@ class Expert:
         return self.act(observation), None
 
     def __call__(self, obs: Any) -> Any:
+        """The same as :meth:`act`: an expert is a callable policy."""
         return self.act(obs)
 
     def __getstate__(self) -> dict[str, Any]:

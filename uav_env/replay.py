@@ -564,10 +564,12 @@ class Replay:
 
     @property
     def scenario(self) -> str:
+        """The scenario flown, one of :data:`uav_env.SCENARIOS`."""
         return str(self.meta["scenario"])
 
     @property
     def n_agents(self) -> int:
+        """Drones in the fleet n."""
         return int(self.meta["n_agents"])
 
     @property
@@ -669,10 +671,12 @@ class Replay:
 
     @property
     def terminated(self) -> NDArray[np.bool_]:
+        """(steps, n) the batch's ``terminated`` after each step."""
         return self.arrays["terminated"]
 
     @property
     def truncated(self) -> NDArray[np.bool_]:
+        """(steps, n) the batch's ``truncated`` after each step."""
         return self.arrays["truncated"]
 
     def __repr__(self) -> str:

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -376,7 +376,7 @@ def register_envs() -> None:
     register_env(PETTINGZOO_ENV_NAME, PettingZooFleetEnv)
 
 
-def policy_mapping_fn(policies: str = "shared"):
+def policy_mapping_fn(policies: str = "shared") -> Callable[..., str]:
     """RLlib's ``policy_mapping_fn`` for a policy mode: every agent → ``"shared"``, or
     ``f{e}_uav_{i}`` / ``uav_{i}`` → ``"uav_{i}"``."""
     if policies == "shared":

@@ -232,6 +232,7 @@ def _view(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``uav-env`` argument parser, with one subcommand per job."""
     p = argparse.ArgumentParser(prog="uav-env", description="uav_env command line")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="fly one fleet with an expert and print its metrics")
@@ -296,6 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``uav-env`` with `argv` (default: the command line) and return its exit code: 2 for
+    input uav_env refuses, reported on stderr without a traceback (argparse's usage errors
+    exit with 2 themselves)."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
