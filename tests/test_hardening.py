@@ -283,14 +283,33 @@ def test_a_second_thread_is_refused_while_the_batch_works() -> None:
     worker.start()
     refused = []
     while worker.is_alive():
-        try:
-            b.get_state()
-        except RuntimeError as e:
-            refused.append(str(e))
+        # A reading call, a buffer, and a writing call that changes nothing when it runs.
+        for call in (b.get_state, lambda: b.obs, lambda: b.set_state(before)):
+            try:
+                call()
+            except uav_env.StateError as e:
+                refused.append(str(e))
     worker.join()
-    assert refused and set(refused) <= {"Already borrowed", "Already mutably borrowed"}
+    # Refused with a message that says what happened and what to do, not PyO3's bare
+    # "Already borrowed".
+    assert refused and all("busy with another thread's call" in m for m in refused), refused[:3]
+    assert all("its own" in m for m in refused)
     np.testing.assert_array_equal(out[0], twin.expert_actions("mpc"))
     assert b.get_state() == before
+    # An expert object too.
+    expert, twin_expert = (uav_env.experts.MPCExpert(b, num_threads=1) for _ in range(2))
+    obs = b.obs.reshape(-1, b.obs_dim).copy()
+    worker = threading.Thread(target=lambda: out.append(expert.act(obs)))
+    worker.start()
+    refused = []
+    while worker.is_alive():
+        try:
+            expert.act(obs)
+        except uav_env.StateError as e:
+            refused.append(str(e))
+    worker.join()
+    assert refused and all("MPCExpert is busy" in m for m in refused), refused[:3]
+    np.testing.assert_array_equal(out[1], twin_expert.act(obs))
 
 
 def test_every_output_buffer_is_handed_out_read_only() -> None:

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import difflib
 import functools
+import inspect
 import json
 import math
 import secrets
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 import numpy as np
@@ -120,6 +121,8 @@ def check_threads(num_threads: Any) -> int | None:
 
 
 _Array = TypeVar("_Array", bound=np.ndarray)
+_F = TypeVar("_F", bound=Callable[..., Any])
+_C = TypeVar("_C", bound=type)
 
 
 def _readonly(a: _Array) -> _Array:
@@ -219,6 +222,45 @@ def check_config_keywords(config: Mapping[str, Any], owner: str) -> None:
         )
 
 
+# PyO3's refusal of a second borrow of a pyclass, by its whole message.
+_BORROWED = frozenset({"Already borrowed", "Already mutably borrowed"})
+
+
+def _refusing_concurrent_calls(fn: _F) -> _F:
+    """`fn`, with PyO3's bare refusal of a call made while another thread's call is inside
+    the core (which runs with the GIL released) raised as a :class:`StateError` that says
+    what happened and what to do."""
+
+    @functools.wraps(fn)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except RuntimeError as e:
+            if str(e) not in _BORROWED:
+                raise
+            owner = type(args[0]).__name__ if args else "object"
+            raise StateError(
+                f"this {owner} is busy with another thread's call (it releases the GIL while "
+                "it works) and serves one call at a time: nothing was done; give each thread "
+                "its own, or serialise the calls with a lock"
+            ) from None
+
+    return call  # type: ignore[return-value]
+
+
+def one_call_at_a_time(cls: _C) -> _C:
+    """Class decorator: every method and property getter of `cls` refuses a concurrent call
+    with :func:`_refusing_concurrent_calls`' :class:`StateError` (a ``RuntimeError``, as
+    PyO3's own was)."""
+    for name, attr in list(vars(cls).items()):
+        if isinstance(attr, property) and attr.fget is not None:
+            setattr(cls, name, attr.getter(_refusing_concurrent_calls(attr.fget)))
+        elif inspect.isfunction(attr) and name != "__init__":  # no call before it returns
+            setattr(cls, name, _refusing_concurrent_calls(attr))
+    return cls
+
+
+@one_call_at_a_time
 class FleetBatch:
     """E independent fleets of n quadrotors, simulated in Rust in parallel.
 
@@ -239,8 +281,8 @@ class FleetBatch:
 
     A batch serves one call at a time. It releases the GIL while it steps (its own threads
     do the work), so a second Python thread calling into the same batch meanwhile is
-    refused by PyO3 with ``RuntimeError: Already borrowed`` (or ``Already mutably
-    borrowed``) and changes nothing: give each thread its own batch, or serialise the calls.
+    refused with a :class:`StateError` (a ``RuntimeError``) and changes nothing: give each
+    thread its own batch, or serialise the calls.
     """
 
     def __init__(

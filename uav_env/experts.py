@@ -31,6 +31,7 @@ from uav_env.batch import (
     check_config_keywords,
     check_seed,
     check_threads,
+    one_call_at_a_time,
 )
 from uav_env.errors import ConfigError, InputTypeError, ShapeError, UnknownAgentError
 
@@ -151,6 +152,7 @@ def _check_env_overrides(
         )
 
 
+@one_call_at_a_time
 class Expert:
     """A planner acting from local observations.
 
