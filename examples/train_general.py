@@ -552,8 +552,8 @@ def main(argv: list[str] | None = None) -> int:
         default=list(CALIBRATION_FACTORS),
         help="the factors of the learned coefficient it tries",
     )
-    # The general recipe (docs/TRAINING.md, "One policy for every scenario and any n"): the
-    # learning rate decays to 0, and the training reward is φ = |e| without the effort term
+    # The general recipe (docs/TRAINING.md, "One policy for every scenario and any fleet size"):
+    # the learning rate decays to 0, and the training reward is φ = |e| without the effort term
     # (it slowed the approach at every n; t_c is one of the bars).
     # The actor's mean action is a learned combination of the cost's error vectors
     # (uav_env.learn.features.ErrorBasisPolicy): exactly still in the formation, which took
