@@ -1099,10 +1099,7 @@ impl Batch {
             self.install(i, st, r);
         }
         self.poisoned = None;
-        let same = self.autoreset == AutoReset::SameStep;
-        self.for_each(out, usize::MAX, |_, fl, o, k, d| {
-            fl.emit(o, k, d, same && fl.state.clock.done);
-        })
+        self.emit_restored(out)
     }
 
     /// Restore fleet `i` from [`Batch::get_fleet_state`] bytes (of any fleet of a batch with
@@ -1113,10 +1110,17 @@ impl Batch {
         let s = self.load(bytes, None)?;
         let (st, r) = s.fleets.into_iter().next().expect("checked: one fleet");
         self.install(i, st, r);
+        self.emit_restored(out)
+    }
+
+    /// Rewrite every output from the fleets after a restore. In same-step mode that includes
+    /// the final rows of the fleets whose episode did not just end: a step leaves such a row
+    /// as it was (what the fleet's last ending wrote, kept in its `Results`), so a batch that
+    /// never ran (a pickled copy, `set_state` into a fresh batch) showed zeros there while the
+    /// uninterrupted run showed the last ending's values.
+    fn emit_restored(&mut self, out: &mut Outputs<'_>) -> Result<()> {
         let same = self.autoreset == AutoReset::SameStep;
-        self.for_each(out, usize::MAX, |_, fl, o, k, d| {
-            fl.emit(o, k, d, same && fl.state.clock.done);
-        })
+        self.for_each(out, usize::MAX, |_, fl, o, k, d| fl.emit(o, k, d, same))
     }
 }
 
@@ -1174,6 +1178,33 @@ mod tests {
         b.set_state(&snap, &mut out.view()).unwrap();
         let mut r = rng_at_snap.clone();
         assert_eq!(run(&mut b, &mut out, 250, &mut r), first);
+    }
+
+    #[test]
+    fn a_restore_shows_the_final_rows_of_fleets_between_endings() {
+        // Same-step mode writes a fleet's final rows when it ends; until its next ending they
+        // show that one. A restore into a batch that never ran rewrote them only for fleets
+        // that had just ended, so its outputs differed from the source's.
+        let mut cfg = crate::scenario::config("disturbance", 3).unwrap();
+        cfg.sim.episode_time = 1.0;
+        let mut b = Batch::new(cfg.clone(), 3, 2, Some(1), AutoReset::SameStep).unwrap();
+        let mut out = OwnedOutputs::new(3, b.dims());
+        let mut rng = rng::stream(4, 0, 0, Stream::Action);
+        run(&mut b, &mut out, 13, &mut rng); // an ending at step 10, then mid-episode
+        assert!(!out.done.iter().any(|d| *d));
+        assert!(out.final_obs.iter().any(|x| *x != 0.0));
+        let (snap, one) = (b.get_state().unwrap(), b.get_fleet_state(2).unwrap());
+        let mut c = Batch::new(cfg.clone(), 3, 9, Some(2), AutoReset::SameStep).unwrap();
+        let mut cout = OwnedOutputs::new(3, c.dims());
+        c.set_state(&snap, &mut cout.view()).unwrap();
+        assert_eq!(cout, out);
+        let mut d = Batch::new(cfg, 3, 9, Some(1), AutoReset::SameStep).unwrap();
+        let mut dout = OwnedOutputs::new(3, d.dims());
+        d.set_fleet_state(2, &one, &mut dout.view()).unwrap();
+        let f = out.final_obs.len() / 3;
+        assert_eq!(dout.final_obs[2 * f..], out.final_obs[2 * f..]);
+        let fi = out.final_info.len() / 3;
+        assert_eq!(dout.final_info[2 * fi..], out.final_info[2 * fi..]);
     }
 
     #[test]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import hashlib
+import pickle
 
 import numpy as np
 import pytest
@@ -67,6 +69,130 @@ def test_fleets_are_independent_of_batch_size() -> None:
         small.step(acts[:2])
         big.step(acts)
     assert np.array_equal(small.obs, big.obs[:2])
+
+
+# Configurations off the default path, each with 3 s episodes (two autoresets in 70 steps) and
+# the policy it is flown with: PSO draws from the planner streams, which copies must carry; the
+# thrust_rates mode takes no expert; APF keeps the 192-drone swarm fast.
+_OFF_DEFAULT = {
+    "comm": (
+        {"n_agents": 6, "comm": {"range": 4.0, "dropout": 0.2, "latency": 2, "range_noise": 0.1}},
+        "pso",
+    ),
+    "planning_3d_f64": ({"sim": {"planning_3d": True, "precision": "f64"}}, "pso"),
+    "randomised_gusts": (
+        {
+            "scenario": "disturbance",
+            "randomize": {"mass": 0.3, "inertia": 0.3, "thrust": 0.2},
+            "disturbance": {"impulse_rate": 1.0, "gust_rate": 0.5, "wind_std": 1.0},
+        },
+        "pso",
+    ),
+    "failures_same_step": (
+        {
+            "scenario": "member_failure",
+            "n_agents": 5,
+            "autoreset": "same_step",
+            "failures": [
+                {"agent": 0, "time": 1.0},
+                {"agent": 3, "time": 2.5},
+                {"agent": 4, "time": 0.0},
+            ],
+        },
+        "pso",
+    ),
+    "random_walk_target": (
+        {
+            "scenario": "moving_target",
+            "target": {"kind": "random_walk", "speed": 0.5, "tau": 2.0, "radius": 3.0},
+        },
+        "pso",
+    ),
+    "thrust_rates_lag_yaw": (
+        {"sim": {"action_mode": "thrust_rates", "motor_tau": 0.03}, "start": {"random_yaw": True}},
+        "random",
+    ),
+    "swarm_192": ({"n_agents": 192, "comm": {"dropout": 0.2, "range_noise": 0.1}}, "apf"),
+}
+
+
+def _fleet_digests(
+    config: dict, policy: str, fleets: int, threads: int, steps: int, perturb: bool = False
+) -> tuple[list[list[str]], list[str]]:
+    """Per step, a digest of each fleet's actions and outputs; and, with `perturb`, the same
+    run read, copied and restored on the way (what must not change it), plus fleet 3 moved
+    into a batch of one at step 35 (its digests are the second result)."""
+    kw = dict(config)
+    scenario, n = kw.pop("scenario", "fixed_target"), kw.pop("n_agents", 3)
+    kw["sim"] = {**kw.get("sim", {}), "episode_time": 3.0}
+
+    def make(e: int, seed: int, t: int) -> FleetBatch:
+        return FleetBatch(e, scenario, n, seed=seed, num_threads=t, **kw)
+
+    def act(b: FleetBatch, rngs: list[np.random.Generator]) -> np.ndarray:
+        if policy != "random":
+            return b.expert_actions(policy)
+        # One generator per fleet, so a fleet's actions do not depend on the batch size.
+        return np.stack([r.uniform(-1.1, 1.1, (n, b.action_dim)) for r in rngs]).astype(np.float32)
+
+    def digest(b: FleetBatch, a: np.ndarray, i: int) -> str:
+        h = hashlib.sha256()
+        final = b.final_obs[i] if b.done[i] else b""
+        for x in (a[i], b.obs[i], b.reward[i], b.terminated[i], b.truncated[i], b.position[i]):
+            h.update(np.ascontiguousarray(x).tobytes())
+        h.update(final)
+        h.update(np.ascontiguousarray(b.metrics[i]).tobytes())
+        return h.hexdigest()
+
+    b = make(fleets, 3, threads)
+    rngs = [np.random.default_rng([7, f]) for f in range(fleets)]
+    out: list[list[str]] = []
+    clone: list[str] = []
+    one: FleetBatch | None = None
+    one_rngs: list[np.random.Generator] = []
+    for t in range(steps):
+        if perturb:
+            # Reads, snapshots and (deterministic) expert calls between steps draw from no
+            # stream the trajectory uses.
+            for read in (b.infos, b.final_infos, b.global_state, b.get_state):
+                read()
+            _ = (b.config, b.planner_config, b.metrics, b.dead_band, b.get_fleet_state(0))
+            if policy != "random":
+                b.expert_actions("apf")
+            if t == 25:
+                b = pickle.loads(pickle.dumps(b))
+            if t == 50:
+                c = make(fleets, 99, 2)
+                c.set_state(b.get_state())
+                b = c
+            if t == 35:
+                one = make(1, 99, 1)
+                one.set_fleet_state(0, b.get_fleet_state(3))
+                one_rngs = [copy.deepcopy(rngs[3])]
+        if one is not None:
+            a1 = act(one, one_rngs)
+            one.step(a1)
+            clone.append(digest(one, a1, 0))
+        a = act(b, rngs)
+        b.step(a)
+        out.append([digest(b, a, i) for i in range(fleets)])
+    return out, clone
+
+
+@pytest.mark.parametrize("name", list(_OFF_DEFAULT))
+def test_off_default_configurations_ignore_threads_copies_calls_and_batch_size(name: str) -> None:
+    config, policy = _OFF_DEFAULT[name]
+    steps = 40 if name == "swarm_192" else 70
+    fleets = 4 if name == "swarm_192" else 6
+    ref, _ = _fleet_digests(config, policy, fleets, 1, steps)
+    # Three threads (on any core count), copies, restores and extra calls on the way.
+    seen, clone = _fleet_digests(config, policy, fleets, 3, steps, perturb=True)
+    assert seen == ref
+    # Fleet 3 moved into a batch of one replays its source.
+    assert clone == [row[3] for row in ref[35:]]
+    # Fleets keep their trajectories in a smaller batch (streams are keyed by fleet index).
+    small, _ = _fleet_digests(config, policy, 4 if fleets > 4 else 3, 2, steps)
+    assert [row[: len(small[0])] for row in ref] == small
 
 
 def test_float64_and_non_contiguous_actions_are_converted(rng: np.random.Generator) -> None:

@@ -93,6 +93,27 @@ def test_env0_of_vector_equals_single_env() -> None:
     assert gtrunc
 
 
+def test_a_seeded_reset_restarts_the_action_sampler() -> None:
+    # uav_env's own random policies sample the action space (replay.record(env, "random"),
+    # record_episode(env, None)): without the sampler restarting with the seed, the same seed
+    # flew a different episode on every run (the PettingZoo env already seeded its spaces).
+    from uav_env.replay import Replay
+
+    runs = [Replay.record(gym.make("uav_env/Disturbance-v0"), "random", 15, seed=3) for _ in "ab"]
+    assert runs[0].differences(runs[1]) == []
+    # The first reset() starts from the constructor's seed, as reset(seed=seed) would.
+    first = [UavGymEnv(seed=6) for _ in "ab"]
+    for e in first:
+        e.reset()
+    np.testing.assert_array_equal(*(e.action_space.sample() for e in first))
+    v = make_vec(num_envs=2)
+    samples = []
+    for _ in "ab":
+        v.reset(seed=4)
+        samples.append(v.action_space.sample())
+    np.testing.assert_array_equal(*samples)
+
+
 def _run(mode: AutoresetMode, steps: int) -> list[tuple]:
     v = make_vec(num_envs=2, seed=0, episode_time=1.0, autoreset_mode=mode)  # 10 steps/episode
     out = [v.reset(seed=3)]

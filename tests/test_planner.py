@@ -222,6 +222,33 @@ def test_expert_from_observations_matches_the_batch() -> None:
         b.step(b.expert_actions("apf"))
 
 
+def test_expert_on_arrays_with_the_active_mask_matches_the_batch_across_episodes() -> None:
+    # expert_actions plans for active agents only. An array holds every agent's row and each
+    # row drew from its stream, so a member that had failed kept drawing and, from its fleet's
+    # next episode, planned unlike expert_actions (step 31 here); with alive= it draws no more.
+    kw = {"sim": {"episode_time": 3.0}, "failures": [{"agent": 0, "time": 1.0}]}
+    b = uav_env.FleetBatch(4, "member_failure", seed=4, num_threads=1, **kw)
+    masked, unmasked = PSOExpert(b, num_threads=2), PSOExpert(b)
+    drifted = False
+    for _ in range(70):  # two autoresets
+        ref = b.expert_actions("pso")
+        np.testing.assert_array_equal(masked.act(b.obs, alive=b.alive), ref)
+        drifted |= not np.array_equal(unmasked.act(b.obs)[b.alive], ref[b.alive])
+        b.step(ref)
+    assert drifted, "the failed member's rows no longer draw: drop the alive= advice"
+    # Gymnasium's side-by-side rows take the mask per agent.
+    g = uav_env.FleetBatch(1, "member_failure", seed=4, num_threads=1, **kw)
+    e = PSOExpert(g)
+    for _ in range(35):
+        a = e.act(g.obs.reshape(-1), alive=g.alive[0])
+        np.testing.assert_array_equal(a, g.expert_actions("pso").reshape(-1))
+        g.step(a.reshape(1, 3, 2))
+    with pytest.raises(uav_env.ShapeError, match="alive has shape"):
+        e.act(g.obs, alive=g.alive[0])
+    with pytest.raises(uav_env.InputTypeError, match="dict"):
+        e.act({"uav_0": g.obs[0, 0]}, alive=np.ones(1, bool))
+
+
 def test_expert_on_agent_dicts_keeps_each_agents_stream_after_a_failure() -> None:
     # PettingZoo drops a failed agent from the observation dict; the survivors must keep
     # planning from their own streams (as the env's expert_actions does), not shift a row up

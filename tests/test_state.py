@@ -73,6 +73,46 @@ def test_the_continuation_crosses_autoresets_and_gusts() -> None:
     np.testing.assert_array_equal(b.final_obs, final)
 
 
+def _same_step_restores() -> dict:
+    def fresh(b: FleetBatch) -> FleetBatch:
+        c = FleetBatch(4, "disturbance", seed=99, num_threads=2, **_SHORT)
+        c.set_state(b.get_state())
+        return c
+
+    def one_fleet(b: FleetBatch) -> FleetBatch:
+        c = FleetBatch(4, "disturbance", seed=99, num_threads=1, **_SHORT)
+        for i in range(4):
+            c.set_fleet_state(i, b.get_fleet_state(i))
+        return c
+
+    return {"set_state": fresh, "set_fleet_state": one_fleet, **COPIERS}
+
+
+_SHORT = {"autoreset": "same_step", "sim": {"episode_time": 2.0}}
+
+
+@pytest.mark.parametrize("how", ["set_state", "set_fleet_state", "pickle", "deepcopy"])
+def test_a_restored_same_step_batch_keeps_the_last_endings_final_rows(how: str) -> None:
+    # Between two endings a fleet's final_obs/final_infos() row still shows its last ending
+    # (the buffers are only written when a fleet ends). A restore rewrote those rows only for
+    # fleets that had just ended, so a copy taken mid-episode showed zeros there until its
+    # next ending: the copy's outputs differed from the original's.
+    b = FleetBatch(4, "disturbance", seed=1, num_threads=1, **_SHORT)
+    rng = np.random.default_rng(1)
+    for a in _actions(rng, b, 27):  # one ending at step 20, then mid-way through episode 2
+        b.step(a)
+    assert not b.done.any()
+    c = _same_step_restores()[how](b)
+    for step in range(25):  # through the next ending (step 40)
+        np.testing.assert_array_equal(c.final_obs, b.final_obs, err_msg=f"step {step}")
+        ours = c.final_infos()
+        for k, v in b.final_infos().items():
+            np.testing.assert_array_equal(ours[k], v, err_msg=f"{k} at step {step}")
+        a = _actions(rng, b, 1)[0]
+        b.step(a)
+        c.step(a)
+
+
 def test_restored_outputs_equal_the_snapshot_moment() -> None:
     b = FleetBatch(3, "member_failure", seed=2, num_threads=1)
     for a in _actions(np.random.default_rng(2), b, 40):

@@ -106,6 +106,19 @@ def stack_agent_obs(
     return out
 
 
+def _mask(alive: ArrayLike | None, shape: tuple[int, ...]) -> NDArray[np.bool_] | None:
+    """`alive` as a flat bool mask over the rows of an observation array whose rows have the
+    leading `shape`, or the uav_env error; None stays None."""
+    if alive is None:
+        return None
+    m = np.asarray(alive)
+    if m.dtype != np.bool_:
+        raise InputTypeError(f"alive must be booleans, got dtype {m.dtype}")
+    if m.shape != shape:
+        raise ShapeError(f"alive has shape {m.shape}, expected {shape} (one per observation row)")
+    return m.reshape(-1)
+
+
 _AGENT_ID = re.compile(r"(?:f(\d+)_)?uav_(\d+)")
 
 
@@ -163,7 +176,12 @@ class Expert:
             stream of (fleet b // n_agents, agent b % n_agents), as the env's own
             ``expert_actions`` does. None: the env's seed, so that from the env's first
             episode the expert acts as ``expert_actions`` does, bit for bit (0 without an
-            env).
+            env). ``expert_actions`` plans for active agents only; an array holds a row for
+            every agent, and a row plans (and draws) whether its agent is active or not, so
+            after an agent drops out its stream moves on and from its fleet's next episode
+            its plans differ from ``expert_actions``'. Pass :meth:`act` the active mask
+            (``alive=``) to plan as ``expert_actions`` does throughout; PettingZoo dicts,
+            which leave finished agents out, need none.
         num_threads: threads for batched planning (None: one per core).
         planner: overrides of the env's planner sections ``pso``, ``apf``, ``mpc``, e.g.
             ``{"pso": {"particles": 40}}``; the cost is the env's own (it is also the reward's).
@@ -245,7 +263,13 @@ class Expert:
         s = check_seed(seed)
         self._core.reset(self._seed if s is None else s)
 
-    def act(self, obs: Mapping[str, ArrayLike] | ArrayLike, agent: str | None = None) -> Any:
+    def act(
+        self,
+        obs: Mapping[str, ArrayLike] | ArrayLike,
+        agent: str | None = None,
+        *,
+        alive: ArrayLike | None = None,
+    ) -> Any:
         """Actions for observations.
 
         Args:
@@ -257,7 +281,16 @@ class Expert:
             agent: with one agent's (O,) observation, e.g. PettingZoo AEC's
                 ``env.observe(agent)``, that agent's id: it plans from the agent's own stream,
                 as the env's ``expert_actions`` does (without it, from stream 0).
+            alive: with an array, which of its agents are active (booleans, the shape of
+                its rows: (B,), (E, n), or (n,) / (E, n) for Gymnasium observations), e.g.
+                ``FleetBatch.alive`` or an SB3 VecEnv's ``active``. The others get zero
+                actions and draw nothing, as in the env's ``expert_actions``.
         """
+        if alive is not None and (agent is not None or isinstance(obs, Mapping)):
+            raise InputTypeError(
+                "alive=... goes with an array of observations (a dict leaves finished agents "
+                "out, and agent=... plans one active agent)"
+            )
         if agent is not None:
             if isinstance(obs, Mapping):
                 raise InputTypeError(
@@ -289,27 +322,40 @@ class Expert:
         if x.ndim in (1, 2) and n > 1 and x.shape[-1] == n * o:
             # A Gymnasium observation: the fleet's n rows side by side, (n·O,) or (E, n·O);
             # the actions side by side as the Gymnasium env takes them, (n·A,) or (E, n·A).
-            acts = self._act_rows(x.reshape(-1, o))
+            lead = (*x.shape[:-1], n)
+            acts = self._act_rows(x.reshape(-1, o), mask=_mask(alive, lead))
             return acts.reshape(*x.shape[:-1], n * self.action_dim)
         if x.ndim == 1:
-            return self._act_rows(x[None])[0]
+            return self._act_rows(x[None], mask=_mask(alive, ()))[0]
         if x.ndim == 2:
-            return self._act_rows(x)
+            return self._act_rows(x, mask=_mask(alive, x.shape[:1]))
         if x.ndim == 3:
             e, n, o = x.shape
-            return self._act_rows(x.reshape(e * n, o)).reshape(e, n, self.action_dim)
+            acts = self._act_rows(x.reshape(e * n, o), mask=_mask(alive, (e, n)))
+            return acts.reshape(e, n, self.action_dim)
         raise ShapeError(
             f"observations have shape {x.shape}, expected (O,), (B, O) or (E, n, O) with "
             f"O = {self.observation_dim}"
         )
 
     def _act_rows(
-        self, rows: NDArray[np.float32], streams: list[int] | None = None
+        self,
+        rows: NDArray[np.float32],
+        streams: list[int] | None = None,
+        mask: NDArray[np.bool_] | None = None,
     ) -> NDArray[np.float32]:
         if rows.ndim != 2 or rows.shape[1] != self.observation_dim:
             raise ShapeError(
                 f"observations have shape {rows.shape}, expected (B, {self.observation_dim})"
             )
+        if mask is not None:
+            # Only the active rows plan, each from its own stream (row b's is stream b): the
+            # inactive ones keep theirs where they are, as expert_actions leaves them.
+            out = np.zeros((len(rows), self.action_dim), np.float32)
+            live = np.flatnonzero(mask)
+            if live.size:
+                out[live] = self._core.act(np.ascontiguousarray(rows[live]), live.tolist())
+            return out
         if streams is None:
             return self._core.act(np.ascontiguousarray(rows))
         return self._core.act(np.ascontiguousarray(rows), streams)

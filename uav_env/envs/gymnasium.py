@@ -88,8 +88,9 @@ class UavGymEnv(
         n_agents: number of drones n.
         seed: seed of every random stream (None: fresh). The first ``reset()`` starts from
             it (``make(id, seed=s).reset()`` is ``make(id).reset(seed=s)``);
-            ``reset(seed=s)`` restarts the streams from `s`; later ``reset()`` calls continue
-            them.
+            ``reset(seed=s)`` restarts the streams from `s`, the action space's sampler
+            included (``action_space.sample()`` then repeats, as the PettingZoo env's does);
+            later ``reset()`` calls continue them.
         render_mode: None, ``"rgb_array"`` or ``"human"`` (a window that ``reset()`` and
             ``step()`` draw, as Gymnasium specifies; the vector env shows env 0).
         **config: scenario overrides, see :func:`uav_env.resolved_config`.
@@ -141,6 +142,10 @@ class UavGymEnv(
             seed = self._next_seed
         self._next_seed = None
         super().reset(seed=seed)
+        if seed is not None:
+            # Random actions are a stream of the env too: unseeded, replay.record(env,
+            # "random", seed=s) and record_episode(env, seed=s) flew another episode each run.
+            self.action_space.seed(seed)
         obs = self._batch.reset(seed).reshape(-1).copy()
         self._needs_reset = False
         b = self._batch
@@ -248,11 +253,11 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
     reset describe its new episode (the ending step's per-agent ``agent_reward`` and
     ``agent_terminated`` excepted).
 
-    ``reset(seed=s)`` reseeds every fleet (fleet k's streams derive from (s, k)); a list of
-    per-env seeds is not supported. The first full ``reset()`` without a seed starts from the
-    constructor's `seed`, as ``reset(seed=seed)`` would. ``reset(options={"reset_mask":
-    mask})`` resets only the envs where the bool (E,) `mask` is true; their random streams
-    continue.
+    ``reset(seed=s)`` reseeds every fleet (fleet k's streams derive from (s, k)) and the
+    action space's sampler; a list of per-env seeds is not supported. The first full
+    ``reset()`` without a seed starts from the constructor's `seed`, as ``reset(seed=seed)``
+    would. ``reset(options={"reset_mask": mask})`` resets only the envs where the bool (E,)
+    `mask` is true; their random streams continue.
     """
 
     # The class default; each instance sets its own, with its render_fps.
@@ -354,6 +359,8 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
                 seed = self._next_seed
             self._next_seed = None
             super().reset(seed=seed)
+            if seed is not None:  # as the single env: the sampler restarts with the streams
+                self.action_space.seed(seed)
             obs = b.reset(seed)
             reset = np.ones(self.num_envs, np.bool_)
             self._needs_reset = False
