@@ -7,6 +7,7 @@ import math
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -241,3 +242,54 @@ def test_scaled_rewards_stay_finite_or_raise() -> None:
     (scaling,) = [x for x in t.get_env_transforms(base) if "Reward" in type(x).__name__]
     with pytest.raises(uav_env.NonFiniteError, match="turns a reward of magnitude"):
         scaling._apply_transform(torch.tensor([[-1.0], [-1e33]]))
+
+
+def _tiny_experiment(algorithm: str, tmp_path: Path) -> Any:
+    from benchmarl import algorithms
+    from benchmarl.experiment import Experiment, ExperimentConfig
+    from benchmarl.models import MlpConfig
+
+    task = UavTask.MEMBER_FAILURE.get_task({"n_agents": 2, "max_steps": 10, "num_threads": 1})
+    cfg = ExperimentConfig.get_from_yaml()
+    cfg.max_n_frames = 80
+    for kind in ("on", "off"):
+        setattr(cfg, f"{kind}_policy_n_envs_per_worker", 4)
+        setattr(cfg, f"{kind}_policy_collected_frames_per_batch", 40)
+    cfg.on_policy_minibatch_size, cfg.on_policy_n_minibatch_iters = 20, 1
+    cfg.off_policy_n_optimizer_steps, cfg.off_policy_train_batch_size = 2, 16
+    cfg.off_policy_init_random_frames = 0
+    # BenchMARL's own evaluation too (the vectorised test env, cut at each fleet's end).
+    cfg.evaluation, cfg.evaluation_interval, cfg.evaluation_episodes = True, 40, 2
+    cfg.loggers, cfg.create_json, cfg.checkpoint_at_end = [], False, False
+    cfg.save_folder = str(tmp_path)
+    model = MlpConfig.get_from_yaml()
+    model.num_cells = [8]
+    config_class = getattr(algorithms, f"{algorithm.capitalize()}Config")
+    return Experiment(
+        task=task,
+        algorithm_config=config_class.get_from_yaml(),
+        model_config=model,
+        critic_model_config=model,
+        seed=0,
+        config=cfg,
+    )
+
+
+@pytest.mark.parametrize("algorithm", ["isac", "maddpg", "iddpg", "iql", "qmix", "vdn"])
+def test_continuous_algorithms_run_and_discrete_ones_are_refused(
+    algorithm: str, tmp_path: Path
+) -> None:
+    # The tasks have continuous actions only: BenchMARL refuses its discrete-action
+    # algorithms (IQL, QMIX, VDN) before building an env; the continuous ones not run by
+    # test_train_benchmarl_ci_sized train and evaluate (MAPPO, IPPO, MASAC are run there).
+    torch_threads = torch.get_num_threads()
+    try:
+        if algorithm in ("iql", "qmix", "vdn"):
+            with pytest.raises(ValueError, match="not compatible with the action space"):
+                _tiny_experiment(algorithm, tmp_path)
+            return
+        experiment = _tiny_experiment(algorithm, tmp_path)
+        experiment.run()
+        assert experiment.total_frames == 80
+    finally:
+        torch.set_num_threads(torch_threads)

@@ -416,6 +416,44 @@ def test_fast_rollout_hands_over_to_torchrl() -> None:
     assert len(seen) == 2 * 29
 
 
+def test_partial_steps_step_only_the_masked_fleets() -> None:
+    # rollout(break_when_all_done=True): TorchRL keeps stepping the fleets still flying with a
+    # "_step" mask, which a batch-locked env must honour. Each fleet flies exactly its first
+    # episode (the same draws as a non-stop rollout's, whose other fleets do not interact),
+    # then holds its last step; its state does not advance.
+    env = FleetEnv(8, "fixed_target", 3, seed=0, num_threads=1, **_CRASHY)
+    torch.manual_seed(0)
+    td = env.rollout(100, break_when_all_done=True)
+    ends = _ends(td).int().argmax(dim=1)
+    assert len(set(ends.tolist())) > 1 and _ends(td)[torch.arange(8), ends].all()
+    assert td.batch_size == (8, int(ends.max()) + 1) and (GROUP, "_neg_step") not in td.keys(True)
+    twin = FleetEnv(8, "fixed_target", 3, seed=0, num_threads=1, **_CRASHY)
+    torch.manual_seed(0)
+    ref = twin.rollout(td.batch_size[1], break_when_any_done=False)
+    plan_dt = env.batch.config["sim"]["plan_dt"]
+    for f, t in enumerate(ends.tolist()):
+        for k in ref.keys(True, True):
+            mine = td[k][f]
+            torch.testing.assert_close(mine[: t + 1], ref[k][f, : t + 1], equal_nan=True, msg=k)
+            held = mine[t : t + 1].expand_as(mine[t:])
+            torch.testing.assert_close(mine[t:], held, equal_nan=True, msg=k)
+        assert env.batch.time[f] == pytest.approx((t + 1) * plan_dt)
+    # A step with a "_step" mask leaves the other fleets as they were, rows and state (and
+    # does not read their actions).
+    env = FleetEnv(2, seed=0, num_threads=1)
+    td = env.reset()
+    td[GROUP, "action"] = torch.full((2, 3, 2), 0.3)
+    last = env.step(td)["next"].clone()
+    before = env.batch.get_fleet_state(1)
+    td = last.clone()
+    td[GROUP, "action"] = torch.tensor([-0.3, float("nan")])[:, None, None].expand(2, 3, 2)
+    td["_step"] = torch.tensor([[True], [False]])
+    out = env.step(td)["next"]
+    assert env.batch.get_fleet_state(1) == before
+    _assert_same_td(out[1:], last[1:])
+    assert not torch.equal(out[GROUP, "observation"][0], last[GROUP, "observation"][0])
+
+
 # --- the experts as policies -----------------------------------------------------------------
 
 

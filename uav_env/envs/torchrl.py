@@ -35,8 +35,9 @@ key                                   shape        meaning
 
 Fleets reset as TorchRL asks: a ``"_reset"`` mask (E, 1) resets those fleets only (their
 streams continue); a reset without one restarts every fleet. Dead drones of a fleet that flies
-on are not reset (they keep ``done`` until their fleet resets), so only the fleet-level
-``"done"`` drives TorchRL's autoreset.
+on are not reset (they keep ``done``, with reward 0, until their fleet resets), so only the
+fleet-level ``"done"`` drives TorchRL's autoreset. A step with a ``"_step"`` mask (E, 1)
+(TorchRL's partial steps, ``rollout(break_when_all_done=True)``) steps those fleets only.
 
 :meth:`FleetEnv.rollout` returns what ``EnvBase.rollout`` returns (keys, shapes, dtypes, names,
 values, and the same draws from torch's generator for random actions), but writes each step
@@ -178,7 +179,8 @@ class FleetEnv(EnvBase):
     buffers, and rollouts keep every step); actions are read without a copy when they are a
     float32 CPU tensor; :meth:`rollout` copies them once into the whole trajectory's arrays.
     Stepping a fleet whose episode ended before it was reset raises
-    :class:`~uav_env.StateError` (TorchRL's rollouts and collectors reset it first).
+    :class:`~uav_env.StateError` (TorchRL's rollouts and collectors reset it first, or leave
+    it out of a ``"_step"`` mask).
     """
 
     batch_locked = True
@@ -312,8 +314,9 @@ class FleetEnv(EnvBase):
         no = np.zeros((b.num_fleets, b.n_agents), np.bool_)
         return self._output(None, no, no, np.zeros(b.num_fleets, np.bool_))
 
-    def _check_reset_mask(self, mask: Any) -> np.ndarray:
-        """A ``"_reset"`` entry as a bool array (E,), checked before any fleet is reset.
+    def _check_reset_mask(self, mask: Any, key: str = "_reset") -> np.ndarray:
+        """A ``"_reset"`` (or ``"_step"``) entry as a bool array (E,), checked before any
+        fleet is reset (or stepped).
 
         TorchRL's reset masks are boolean (the done spec's dtype; ``EnvBase.reset`` indexes
         and inverts them after ``_reset``), so a float or integer 0/1 mask is refused here,
@@ -321,16 +324,16 @@ class FleetEnv(EnvBase):
         e = self._batch.num_fleets
         if not isinstance(mask, torch.Tensor):
             raise InputTypeError(
-                f"'_reset' must be a bool tensor of shape ({e}, 1), got {type(mask).__name__}"
+                f"{key!r} must be a bool tensor of shape ({e}, 1), got {type(mask).__name__}"
             )
         if mask.dtype != torch.bool:
             raise InputTypeError(
-                f"'_reset' must be a bool tensor (TorchRL's reset masks are boolean), got "
+                f"{key!r} must be a bool tensor (TorchRL's {key[1:]} masks are boolean), got "
                 f"dtype {mask.dtype}; pass e.g. mask.bool() for a 0/1 mask"
             )
         if tuple(mask.shape) not in ((e, 1), (e,)):
             raise ShapeError(
-                f"'_reset' has shape {tuple(mask.shape)}, expected ({e}, 1) (one flag per fleet)"
+                f"{key!r} has shape {tuple(mask.shape)}, expected ({e}, 1) (one flag per fleet)"
             )
         return mask.reshape(e).cpu().numpy()
 
@@ -349,9 +352,27 @@ class FleetEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._needs_reset:
             raise StateError("reset() was not called; call reset() before step()")
-        if self._ended.any():
+        # TorchRL's partial steps (rollout(break_when_all_done=True) keeps stepping the fleets
+        # still flying): a batch-locked env gets the "_step" mask (E, 1) and must step only
+        # those fleets (TorchRL trusts _step with it). The batch steps every fleet, so the
+        # others are restored afterwards: their state does not advance and their rows show
+        # their last step again, as TorchRL's merge with the previous step expects. (_get_str:
+        # 0.5 µs a step; get() costs 1.8.)
+        partial = tensordict._get_str("_step", None)
+        frozen: np.ndarray | None = None
+        ended = self._ended
+        if partial is not None:
+            # TorchRL's loop marks the ended fleets with "_neg_step" at every level of the
+            # done spec but takes back only the root's: the group's would be stored from this
+            # step on and break its merge with the previous step (a KeyError).
+            tensordict.pop((GROUP, "_neg_step"), None)
+            stepped = self._check_reset_mask(partial, "_step")
+            if not stepped.all():
+                frozen = np.flatnonzero(~stepped)
+                ended = ended & stepped
+        if ended.any():
             raise StateError(
-                f"fleets {np.flatnonzero(self._ended).tolist()} ended and were not reset; reset "
+                f"fleets {np.flatnonzero(ended).tolist()} ended and were not reset; reset "
                 "them (a '_reset' mask) before stepping, as TorchRL's rollouts and collectors do"
             )
         action = tensordict.get(_ACTION, None)
@@ -365,9 +386,26 @@ class FleetEnv(EnvBase):
             raise ShapeError(f"actions have shape {tuple(action.shape)}, expected {expected}")
         if action.dtype != torch.float32:
             action = _as_float32_action(action)
+        if frozen is not None:
+            return self._partial_step(action, frozen)
         _, rew, term, trunc = b._step_buffers(action.detach().cpu().numpy())
         done = b._core.done
         # In place: assigning an attribute of an nn.Module costs ~20 µs.
+        np.logical_or(self._ended, done, out=self._ended)
+        return self._output(rew, term, trunc, done)
+
+    def _partial_step(self, action: torch.Tensor, frozen: np.ndarray) -> TensorDictBase:
+        """A step of the fleets not in `frozen` (indices); those are restored to their state
+        before it (its last results included, so their outputs are their last step's). Their
+        actions are not used (zeros are stepped: any values, NaN too, are accepted)."""
+        b = self._batch
+        saved = [(int(i), b.get_fleet_state(int(i))) for i in frozen]
+        act = action.detach().cpu().numpy().copy()
+        act[frozen] = 0.0
+        _, rew, term, trunc = b._step_buffers(act)
+        for i, state in saved:
+            b.set_fleet_state(i, state)
+        done = b._core.done
         np.logical_or(self._ended, done, out=self._ended)
         return self._output(rew, term, trunc, done)
 
