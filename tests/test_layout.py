@@ -116,3 +116,23 @@ def test_import_stays_light_and_old_cli_path_runs() -> None:
         env=env,
     ).stdout
     assert "paper" in out and "eval" in out
+
+
+def test_every_cli_option_says_what_it_does() -> None:
+    # `uav-env CMD --help` is the CLI's reference: each option has a help text, and a default
+    # that means something is shown.
+    import argparse
+
+    from uav_env.eval.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == {"demo", "paper", "view", "eval"}
+    for name, p in sub.choices.items():
+        for a in p._actions:
+            if isinstance(a, argparse._HelpAction):
+                continue
+            assert a.help, f"uav-env {name} {a.option_strings or a.dest} has no help"
+        text = " ".join(p.format_help().split())  # whatever the terminal's width
+        assert "(default: " in text, name
+        assert "(default: False)" not in text and "(default: None)" not in text, name
+    assert "starts (default: 20)" in " ".join(sub.choices["paper"].format_help().split())

@@ -231,15 +231,36 @@ def _view(args: argparse.Namespace) -> int:
     return 0
 
 
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Ends an option's help with its default, so that ``uav-env CMD --help`` is the reference;
+    not for switches, defaults of None or [] (they mean "not given"), nor where the help
+    already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text, d = action.help or "", action.default
+        if action.nargs == 0 or d is None or d is argparse.SUPPRESS or "default" in text:
+            return action.help
+        if isinstance(d, list):
+            if not d:
+                return action.help
+            d = " ".join(map(str, d))
+        return f"{text} (default: {d})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``uav-env`` argument parser, with one subcommand per job."""
     p = argparse.ArgumentParser(prog="uav-env", description="uav_env command line")
     sub = p.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="fly one fleet with an expert and print its metrics")
-    d.add_argument("--scenario", choices=SCENARIOS, default="fixed_target")
-    d.add_argument("--n-agents", type=positive_int, default=3)
-    d.add_argument("--expert", choices=EXPERTS, default="pso")
-    d.add_argument("--seed", type=non_negative_int, default=0)
+    fmt = _DefaultsFormatter
+    d = sub.add_parser(
+        "demo", help="fly one fleet with an expert and print its metrics", formatter_class=fmt
+    )
+    d.add_argument("--scenario", choices=SCENARIOS, default="fixed_target", help="the scenario")
+    d.add_argument("--n-agents", type=positive_int, default=3, help="drones in the fleet")
+    d.add_argument("--expert", choices=EXPERTS, default="pso", help="the planner that flies")
+    d.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the starts and every stream"
+    )
     d.add_argument(
         "--gif", type=Path, default=None, help="also record the flight (.gif, or .mp4 with ffmpeg)"
     )
@@ -247,12 +268,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--replay", type=Path, default=None, help="also save the flight as a replay (.npz)"
     )
     d.set_defaults(func=_demo)
-    r = sub.add_parser("paper", help="run the paper's experiments: tables and figures")
-    r.add_argument("--runs", type=positive_int, default=20)
-    r.add_argument("--out", default="paper_results")
-    r.add_argument("--seed", type=non_negative_int, default=0)
-    r.add_argument("--n-agents", type=positive_int, default=3)
-    r.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
+    r = sub.add_parser(
+        "paper", help="run the paper's experiments: tables and figures", formatter_class=fmt
+    )
+    r.add_argument(
+        "--runs",
+        type=positive_int,
+        default=20,
+        help="seeded runs per scenario; every planner flies the same starts",
+    )
+    r.add_argument("--out", default="paper_results", help="directory of the figures and report.md")
+    r.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the runs' starts and streams"
+    )
+    r.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
+    r.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=SCENARIOS,
+        default=list(SCENARIOS),
+        help="the scenarios to run",
+    )
     r.add_argument(
         "--planners",
         nargs="+",
@@ -267,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="which shipped policy flies as ppo (uav_env.learn.policies.SHIPPED_POLICIES; "
         "default: DEFAULT_SHIPPED)",
     )
-    r.add_argument("--no-figures", action="store_true")
+    r.add_argument("--no-figures", action="store_true", help="tables and report only")
     r.add_argument(
         "--replays",
         action="store_true",
@@ -275,10 +311,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_paper)
-    v = sub.add_parser("view", help="write the 3-D viewer page (HTML) of replay files")
+    v = sub.add_parser(
+        "view", help="write the 3-D viewer page (HTML) of replay files", formatter_class=fmt
+    )
     v.add_argument("files", nargs="+", type=Path, help="replay files, shown side by side")
     v.add_argument("-o", "--out", type=Path, default=None, help="page (default: FILE.html)")
-    v.add_argument("--title", default=None)
+    v.add_argument(
+        "--title", default=None, help="the page's title (default: scenario, policy, seed and size)"
+    )
     v.add_argument("--screenshot", type=Path, default=None, help="also save a PNG (Chromium)")
     v.add_argument(
         "--at",
@@ -290,7 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=_view)
     from uav_env.eval.evaluate import add_arguments, run_cli
 
-    e = sub.add_parser("eval", help="evaluate saved SB3 models and the experts on the scenarios")
+    e = sub.add_parser(
+        "eval",
+        help="evaluate saved SB3 models and the experts on the scenarios",
+        formatter_class=fmt,
+    )
     add_arguments(e)
     e.set_defaults(func=run_cli)
     return p

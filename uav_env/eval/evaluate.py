@@ -741,10 +741,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=list(EXPERTS),
         help="default: all; none (an empty list) to evaluate only --shipped and --model",
     )
-    p.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
-    p.add_argument("--runs", type=positive_int, default=20)
+    p.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=SCENARIOS,
+        default=list(SCENARIOS),
+        help="the scenarios to fly",
+    )
+    p.add_argument(
+        "--runs",
+        type=positive_int,
+        default=20,
+        help="seeded runs per scenario; every planner flies the same starts",
+    )
     seed = p.add_mutually_exclusive_group()
-    seed.add_argument("--seed", type=non_negative_int, default=0)
+    seed.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the runs' starts and streams"
+    )
     seed.add_argument(
         "--seeds",
         type=non_negative_int,
@@ -759,7 +772,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="pso",
         help="the planner --seeds compares the others with (a label: pso, ppo, a --model's)",
     )
-    p.add_argument("--n-agents", type=positive_int, default=3)
+    p.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
     p.add_argument(
         "--grid",
         type=positive_int,
@@ -769,9 +782,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="evaluate over fleet sizes instead of --n-agents (no N: 3 6 10); writes grid.md "
         "and grid.png",
     )
-    p.add_argument("--out", default="eval_results")
-    p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--torch-threads", type=positive_int, default=1)
+    p.add_argument("--out", default="eval_results", help="directory of the tables and figures")
+    p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument(
+        "--torch-threads",
+        type=positive_int,
+        default=1,
+        help="torch threads for the policies (1 is fastest for these small networks)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
