@@ -91,6 +91,60 @@ def test_fleet_env_matches_pettingzoo_env() -> None:
         assert {k[3:]: v for k, v in ra.items() if k.startswith("f0_")} == rb
 
 
+def test_pettingzoo_env_lists_its_agents_in_order_and_live() -> None:
+    # RLlib's wrapper took both lists from a set (an order that changes with PYTHONHASHSEED)
+    # and never updated `agents`.
+    env = PettingZooFleetEnv(FAIL_CONFIG)
+    assert env.possible_agents == ["uav_0", "uav_1", "uav_2"]
+    env.reset(seed=0)
+    assert env.agents == env.possible_agents
+    for _ in range(30):  # member 0 fails at step 30
+        env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    assert env.agents == ["uav_1", "uav_2"] == env.par_env.agents
+    env.reset()
+    assert env.agents == env.possible_agents
+
+
+@pytest.mark.parametrize("backend", ["fleet", "pettingzoo"])
+def test_every_env_of_every_runner_flies_its_own_fleets(backend: str) -> None:
+    """RLlib resets sub-env j of runner w with seed + w + j: runner 1's sub-env 1 flew runner
+    2's sub-env 0. And with seed=None every env started from its checker's reset(seed=42)."""
+    from ray.rllib.env.env_context import EnvContext
+    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+
+    for seed in (7, None):
+        cfg = ppo_config(
+            n_agents=2,
+            num_fleets=2,
+            backend=backend,
+            num_env_runners=2,
+            num_envs_per_env_runner=2,
+            seed=seed,
+            train_batch_size=64,
+            minibatch_size=32,
+        )
+        assert cfg.seed is not None
+        firsts = []
+        for w in (1, 2):
+            runner = MultiAgentEnvRunner(config=cfg, worker_index=w)
+            try:
+                for ep in runner.sample(num_timesteps=2, random_actions=True):
+                    first = ep.get_observations(0)
+                    firsts.append(np.stack([first[a] for a in sorted(first)]))
+            finally:
+                runner.stop()
+        assert len(firsts) == 4
+        for i in range(4):
+            for j in range(i):
+                assert not np.array_equal(firsts[i], firsts[j]), (seed, i, j)
+    # The local runner (num_env_runners=0, the default) resets with RLlib's seed as it is.
+    cls = FleetMultiAgentEnv if backend == "fleet" else PettingZooFleetEnv
+    c = {"n_agents": 2, **({"num_fleets": 2} if backend == "fleet" else {})}
+    local, plain = cls(EnvContext(c, worker_index=0)), cls(c)
+    for x, y in zip(local.reset(seed=5)[0].values(), plain.reset(seed=5)[0].values(), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_experts_act_on_both_backends() -> None:
     from uav_env.experts import PSOExpert
 

@@ -126,6 +126,30 @@ def test_vecnormalize_vecmonitor_ppo() -> None:
     assert np.isfinite(mean)
 
 
+def test_off_policy_replay_buffer_and_vec_monitor_episodes() -> None:
+    """What SAC's ReplayBuffer stores (no gradient step: learning_starts is never reached):
+    a done slot's next observation is its terminal one, a timeout only at the time limit;
+    VecMonitor reports one episode per slot and agent, the failed agents' at their failure."""
+    from stable_baselines3 import SAC
+
+    # uav_0 fails at step 30; the time limit is step 50.
+    venv = VecMonitor(vec_env(2, "member_failure", n_agents=3, seed=0, episode_time=5.0))
+    model = SAC("MlpPolicy", venv, learning_starts=10**6, buffer_size=600, seed=0, device="cpu")
+    model.learn(55 * 6)
+    rb = model.replay_buffer
+    assert rb.pos == 55
+    dead, alive = [0, 3], [1, 2, 4, 5]
+    assert np.argwhere(rb.dones[:55]).tolist() == [[29, 0], [29, 3]] + [[49, k] for k in alive]
+    assert np.argwhere(rb.timeouts[:55]).tolist() == [[49, k] for k in alive]
+    # The failure step's next observation is the terminal one, then frozen until the reset.
+    for t in range(30, 50):
+        np.testing.assert_array_equal(rb.observations[t, dead], rb.next_observations[29, dead])
+    assert (rb.rewards[30:50, dead] == 0).all()
+    assert not np.array_equal(rb.next_observations[49, alive], rb.observations[50, alive])
+    lengths = sorted(int(e["l"]) for e in model.ep_info_buffer)
+    assert lengths == [30, 30, 50, 50, 50, 50]
+
+
 @pytest.mark.parametrize("name", uav_env.EXPERTS)
 def test_evaluate_policy_with_experts(name: str) -> None:
     venv = VecMonitor(vec_env(2, "fixed_target", n_agents=3, seed=0, episode_time=5.0))

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import secrets
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -162,6 +163,27 @@ def _env_settings(
     return _EnvSettings(scenario, n_agents, num_fleets, seed, num_threads, cfg)
 
 
+def _worker_index(config: Any) -> int:
+    """The env runner an env is built in: RLlib's ``EnvContext.worker_index`` (0 for the local
+    runner, and for an env built outside RLlib from a plain dict)."""
+    w = getattr(config, "worker_index", 0)
+    return int(w) if isinstance(w, (int, np.integer)) and not isinstance(w, bool) else 0
+
+
+def _runner_seed(seed: int | None, worker: int) -> int | None:
+    """The seed an env of env runner `worker` resets with when RLlib asks for `seed`.
+
+    RLlib resets sub-env j of runner w with ``config.seed + w + j``, so with several runners
+    and several envs per runner, runner w's sub-env j + 1 would fly the very fleets (starts,
+    targets, disturbances, every later episode) of runner w + 1's sub-env j. A remote
+    runner's (w >= 1) seed is therefore mixed with w, distinct for every (w, j); the local
+    runner's (w = 0: ``num_env_runners=0``, or an env built by hand) is used as it is."""
+    if seed is None or worker == 0:
+        return seed
+    mixed = np.random.SeedSequence([seed, worker]).generate_state(2, np.uint64)[0]
+    return int(mixed >> np.uint64(1))
+
+
 def _names(ids: list[str], limit: int = 12) -> str:
     """A list of agent names for a message, shortened beyond `limit`."""
     if len(ids) <= limit:
@@ -177,7 +199,10 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         scenario, n_agents: as for :func:`uav_env.parallel_env`.
         num_fleets: fleets E in this env (default 8).
         seed: seed of every stream (None: fresh); the first ``reset()`` starts from it, as
-            ``reset(seed=seed)`` would; ``reset(seed=s)`` restarts them from s.
+            ``reset(seed=seed)`` would; ``reset(seed=s)`` restarts them from s, or, in a
+            remote env runner w >= 1 (RLlib's ``EnvContext.worker_index``), from a seed mixed
+            from (s, w): RLlib gives runner w's sub-env j the seed ``seed + w + j``, which
+            would repeat runner w + 1's sub-env j - 1.
         num_threads: batch threads (default 1: one env runner, one core).
         any other key: a scenario override, see :func:`uav_env.resolved_config`.
 
@@ -196,6 +221,7 @@ class FleetMultiAgentEnv(MultiAgentEnv):
     def __init__(self, config: Mapping[str, Any] | None = None) -> None:
         super().__init__()
         s = _env_settings(config, type(self).__name__, one_fleet=False)
+        self._worker = _worker_index(config)
         self._batch = FleetBatch(
             s.num_fleets,
             s.scenario,
@@ -223,7 +249,7 @@ class FleetMultiAgentEnv(MultiAgentEnv):
     def reset(
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[dict[str, NDArray[np.float32]], dict[str, dict]]:
-        seed = check_seed(seed)
+        seed = _runner_seed(check_seed(seed), self._worker)
         if seed is None:
             seed = self._next_seed
         self._next_seed = None
@@ -342,16 +368,35 @@ class PettingZooFleetEnv(ParallelPettingZooEnv):
     fleet has no agent left (the wrapper alone misses an episode that ends with one agent
     terminated and the others truncated on the same step). `config` keys: ``scenario``,
     ``n_agents``, ``seed`` and scenario overrides, checked as for :class:`FleetMultiAgentEnv`
-    (``num_fleets`` and ``num_threads`` must be 1 or absent: one fleet on one thread)."""
+    (``num_fleets`` and ``num_threads`` must be 1 or absent: one fleet on one thread).
+    ``possible_agents`` is in the PettingZoo env's order and ``agents`` is its live agents
+    (the wrapper alone gives both in a set's order and never updates ``agents``); a reset seed
+    in a remote env runner is mixed with the runner's index, as in :class:`FleetMultiAgentEnv`."""
 
     def __init__(self, config: Mapping[str, Any] | None = None) -> None:
         s = _env_settings(config, type(self).__name__, one_fleet=True)
+        self._worker = _worker_index(config)
         super().__init__(parallel_env(s.scenario, s.n_agents, seed=s.seed, **s.overrides))
         self.observation_spaces = dict(self.observation_space)
         self.action_spaces = dict(self.action_space)
+        # RLlib's wrapper takes both lists from a set of the agents (an order that changes
+        # with PYTHONHASHSEED, so from one process to the next) and never updates `agents`:
+        # keep the PettingZoo env's order, and its live agents.
+        self.possible_agents = list(self.par_env.possible_agents)
+        self.agents = list(self.par_env.agents)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, NDArray[np.float32]], dict[str, dict]]:
+        obs, infos = self.par_env.reset(
+            seed=_runner_seed(check_seed(seed), self._worker), options=options
+        )
+        self.agents = list(self.par_env.agents)
+        return obs, infos or {}
 
     def step(self, action_dict: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         obs, rew, term, trunc, infos = self.par_env.step(action_dict)
+        self.agents = list(self.par_env.agents)
         over = not self.par_env.agents
         term["__all__"] = over and not any(trunc.values())
         trunc["__all__"] = over and any(trunc.values())
@@ -463,7 +508,10 @@ def ppo_config(
         policies: ``"shared"`` (one module for every agent) or ``"per_agent"``.
         num_env_runners: remote sampling actors (0: sample in the driver).
         num_envs_per_env_runner: envs each runner steps (RLlib's sync vectorisation).
-        seed: RLlib's seed (runner k, sub-env j resets with seed + k + j); None: random.
+        seed: RLlib's seed (runner k, sub-env j resets with seed + k + j, which a remote
+            runner's env mixes with k so that no two envs fly the same fleets); None: a fresh
+            random seed, drawn here (RLlib's own None would leave every env of every runner
+            on the streams of its env checker's ``reset(seed=42)``: the same fleets).
         train_batch_size: agent steps per iteration (RLlib counts env steps: this is
             divided by the agents of one env step, E·n or n); minibatch_size (agent steps,
             converted alike), num_epochs, lr, gamma: PPO's. hidden: the MLP's layer widths.
@@ -502,7 +550,12 @@ def ppo_config(
     check_count(num_epochs, "num_epochs", 1)
     check_count(num_env_runners, "num_env_runners", 0)
     check_count(num_envs_per_env_runner, "num_envs_per_env_runner", 1)
-    check_seed(seed)
+    if check_seed(seed) is None:
+        # RLlib checks each env it builds with reset(seed=42) and then resets it with the
+        # runner's seed, or with None (streams continued) when there is none: every env of
+        # every runner would start from seed 42's streams. Below 2**31: RLlib adds the runner
+        # index (and 1e6 for evaluation) and seeds numpy's legacy generator (< 2**32) with it.
+        seed = secrets.randbelow(2**31)
     _check_number(lr, "lr", lo=0.0, open_lo=True)
     _check_number(gamma, "gamma", lo=0.0, hi=1.0)
     _check_number(num_cpus_per_env_runner, "num_cpus_per_env_runner", lo=0.0)
