@@ -44,10 +44,12 @@ from train_ppo import (
     hyperparameters,
     make_ppo,
     parse_config,
+    set_help,
     train,
 )
 
 from uav_env.eval._checks import (
+    DefaultsFormatter,
     finite_non_negative_float,
     finite_positive_float,
     non_negative_int,
@@ -127,9 +129,28 @@ def set_actor_trainable(policy: Any, on: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
+    )
     add_common_args(p, timesteps=3_000_000)
     add_ppo_args(p)
+    # What the shared options mean here.
+    set_help(
+        p,
+        mix_scenarios="not supported here (refused): the PSO labels use --scenario's config",
+        timesteps="length of the PPO fine-tuning after cloning and --critic-steps, agent samples",
+        max_minutes="stop the PPO fine-tuning after this wall time, minutes (0 or none given: "
+        "no limit; --total-minutes caps it too)",
+        eval_runs="seeded runs (seed 10000, held out) of each DAgger round's score and of each "
+        "evaluation against PSO",
+        out="directory of the models, bc_model.zip, checkpoints, tb/ and run.json (default: "
+        "runs/bc_ppo_SCENARIO_nN_sSEED)",
+        reward_config="overrides for the training env only (its reward: the critic warm-up's "
+        "and the fine-tuning's); the PSO labels, evaluation and PSO reference use the "
+        "scenario's own config",
+        paper_reward="no effect here, where --reward-config has a value by default (give "
+        "--reward-config with no items for the env's own reward)",
+    )
     # Fine-tuning defaults: a small step size and clip range and a small action std keep PPO
     # from undoing the clone; the φ = |e| cost as reward values the last centimetres (with
     # the default φ = e² the reward near the ring is ~1e-5 and PPO trades precision for speed).
@@ -148,14 +169,49 @@ def main(argv: list[str] | None = None) -> int:
         "--total-minutes",
         type=finite_non_negative_float,
         default=3.0,
-        help="wall-time budget of the whole script (cloning + fine-tuning; 0: none)",
+        help="wall-time budget of the whole script, minutes: the fine-tuning gets what "
+        "cloning and the critic warm-up left (0: none)",
     )
-    p.add_argument("--dagger-rounds", type=non_negative_int, default=4)
-    p.add_argument("--round-steps", type=positive_int, default=300, help="env steps per round")
-    p.add_argument("--bc-epochs", type=positive_int, default=30)
-    p.add_argument("--bc-lr", type=finite_positive_float, default=1e-3)
-    p.add_argument("--dagger-noise", type=finite_non_negative_float, default=0.1)
-    p.add_argument("--critic-steps", type=non_negative_int, default=200_000)
+    p.add_argument(
+        "--dagger-rounds",
+        type=non_negative_int,
+        default=4,
+        help="DAgger rounds after the first, PSO-flown one: the clone flies, PSO labels what "
+        "it visits, the policy is refit on every label so far (0: plain cloning)",
+    )
+    p.add_argument(
+        "--round-steps",
+        type=positive_int,
+        default=300,
+        help="env steps per round; each labels every active agent of every fleet",
+    )
+    p.add_argument(
+        "--bc-epochs",
+        type=positive_int,
+        default=30,
+        help="epochs of the first round's fit of the mean action to PSO's (MSE; later rounds: "
+        "max(5, half of it))",
+    )
+    p.add_argument(
+        "--bc-lr",
+        type=finite_positive_float,
+        default=1e-3,
+        help="Adam's learning rate of each round's fit, cosine-annealed to 0 over its epochs",
+    )
+    p.add_argument(
+        "--dagger-noise",
+        type=finite_non_negative_float,
+        default=0.1,
+        help="std of the Gaussian noise on the clone's actions while it flies the DAgger "
+        "rounds (actions in [-1, 1], clipped after)",
+    )
+    p.add_argument(
+        "--critic-steps",
+        type=non_negative_int,
+        default=200_000,
+        help="agent samples of PPO with the actor (and its std) frozen, to fit the value "
+        "function before fine-tuning (0: none)",
+    )
     p.add_argument(
         "--no-freeze-obs-stats",
         dest="freeze_obs_stats",

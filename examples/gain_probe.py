@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 import uav_env.learn.features as features
-from uav_env.eval._checks import positive_int
+from uav_env.eval._checks import DefaultsFormatter, positive_int
 from uav_env.eval.evaluate import evaluate_seeds
 from uav_env.eval.experiments import leg_metrics, simulate
 
@@ -165,16 +165,80 @@ def legs(policy: Any, scenario: str, seeds: Sequence[int], runs: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS[:2]))
-    ap.add_argument("--seeds", type=_seeds, default=list(range(10, 20)))
-    ap.add_argument("--runs", type=positive_int, default=20)
-    ap.add_argument("--gain", type=_gain, action="append", default=[], metavar="NAME=F")
-    ap.add_argument("--split", nargs=3, metavar=("KIND", "A", "B"))
-    ap.add_argument("--pull-boost", nargs=3, type=float, metavar=("G", "ONSET", "RAMP"))
-    ap.add_argument("--fleet-radial", nargs=4, type=float, metavar=("W", "ONSET", "FULL", "INTACT"))
-    ap.add_argument("--radial-near", nargs=2, type=float, metavar=("G", "R"))
-    ap.add_argument("--survivor-gain", type=_gain, action="append", default=[], metavar="NAME=F")
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
+    )
+    ap.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=SCENARIOS,
+        default=list(SCENARIOS[:2]),
+        help="the scenarios both planners fly (n = 3)",
+    )
+    ap.add_argument(
+        "--seeds",
+        type=_seeds,
+        default=list(range(10, 20)),
+        help="seeds of the runs' starts, as 'LO-HI', 'A,B,C' or 'N'; each one compared "
+        "separately (default: 10-19)",
+    )
+    ap.add_argument(
+        "--runs", type=positive_int, default=20, help="runs per seed and scenario, PSO the same"
+    )
+    ap.add_argument(
+        "--gain",
+        type=_gain,
+        action="append",
+        default=[],
+        metavar="NAME=F",
+        help="the deployment gain F of basis vector NAME (repeatable; set_gains; the shipped "
+        "gains are kept unless given)",
+    )
+    ap.add_argument(
+        "--split",
+        nargs=3,
+        metavar=("KIND", "A", "B"),
+        help="the velocity vector as A × its first part + B × the rest, replacing the shipped "
+        "velocity gain; KIND radial: v_i along u_T, and across; common: the mean velocity of "
+        "the agent and its live neighbours, and v_i minus it",
+    )
+    ap.add_argument(
+        "--pull-boost",
+        nargs=3,
+        type=float,
+        metavar=("G", "ONSET", "RAMP"),
+        help="the policy's pull boost (set_pull_boost): the chord pull of a pair closer than "
+        "desired by more than ONSET m times up to G, reached RAMP m further (G 1: none; not "
+        "given: the shipped one)",
+    )
+    ap.add_argument(
+        "--fleet-radial",
+        nargs=4,
+        type=float,
+        metavar=("W", "ONSET", "FULL", "INTACT"),
+        help="the policy's fleet radial (set_fleet_radial): the radial vector blended with "
+        "the mean radial error of the agent and its live neighbours, by W times a ramp from 0 "
+        "to 1 as the least radial error in view goes from ONSET to FULL m, fading out as the "
+        "largest chord error in view goes from INTACT to twice that (W 0: none; not given: "
+        "the shipped one)",
+    )
+    ap.add_argument(
+        "--radial-near",
+        nargs=2,
+        type=float,
+        metavar=("G", "R"),
+        help="the radial vector (target_error) times up to G on the ring, falling linearly to "
+        "1 at R m from it",
+    )
+    ap.add_argument(
+        "--survivor-gain",
+        type=_gain,
+        action="append",
+        default=[],
+        metavar="NAME=F",
+        help="basis vector NAME times F (on top of the gains) only for an agent that sees a "
+        "failed member in a slot (repeatable)",
+    )
     ap.add_argument(
         "--legs", action="store_true", help="also how the legs converged (the first 3 seeds)"
     )

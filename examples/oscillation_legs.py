@@ -20,7 +20,7 @@ import numpy as np
 
 from uav_env.batch import resolved_config
 from uav_env.errors import UavEnvError
-from uav_env.eval._checks import non_negative_int, positive_int
+from uav_env.eval._checks import DefaultsFormatter, non_negative_int, positive_int
 from uav_env.eval.experiments import leg_metrics, markdown_table, run_metrics, simulate
 
 SCENARIOS = ("fixed_target", "switching_target", "disturbance", "moving_target", "member_failure")
@@ -60,13 +60,23 @@ def rows(planner: str, scenario: str, runs: int, seed: int, n_agents: int) -> li
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenario", choices=SCENARIOS, default="switching_target")
-    ap.add_argument("--runs", type=positive_int, default=20)
-    ap.add_argument("--seed", type=non_negative_int, default=0)
-    ap.add_argument("--n-agents", type=positive_int, default=3)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
+    )
     ap.add_argument(
-        "--planners", nargs="+", choices=("pso", "apf", "mpc", "ppo"), default=["pso", "ppo"]
+        "--scenario", choices=SCENARIOS, default="switching_target", help="the scenario flown"
+    )
+    ap.add_argument(
+        "--runs", type=positive_int, default=20, help="seeded runs, the same for every planner"
+    )
+    ap.add_argument("--seed", type=non_negative_int, default=0, help="seed of the runs' starts")
+    ap.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
+    ap.add_argument(
+        "--planners",
+        nargs="+",
+        choices=("pso", "apf", "mpc", "ppo"),
+        default=["pso", "ppo"],
+        help="the planners compared; ppo: the shipped policy",
     )
     args = ap.parse_args(argv)
     try:

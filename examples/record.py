@@ -12,18 +12,36 @@ from pathlib import Path
 
 import uav_env
 from uav_env.errors import UavEnvError
-from uav_env.eval._checks import check_out_file, non_negative_int, positive_int
+from uav_env.eval._checks import (
+    DefaultsFormatter,
+    check_out_file,
+    non_negative_int,
+    positive_int,
+)
 from uav_env.experts import make_expert
 from uav_env.render import record_episode
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", choices=uav_env.SCENARIOS, default="member_failure")
-    ap.add_argument("--n-agents", type=positive_int, default=3)
-    ap.add_argument("--expert", choices=uav_env.EXPERTS, default="pso")
-    ap.add_argument("--seed", type=non_negative_int, default=0)
-    ap.add_argument("--out", default="episode.gif", help="a .gif or .mp4 path (.mp4: ffmpeg)")
+    ap = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
+    ap.add_argument(
+        "--scenario", choices=uav_env.SCENARIOS, default="member_failure", help="the scenario"
+    )
+    ap.add_argument("--n-agents", type=positive_int, default=3, help="drones in the fleet")
+    ap.add_argument(
+        "--expert", choices=uav_env.EXPERTS, default="pso", help="the planner that flies"
+    )
+    ap.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=0,
+        help="seed of the episode's start and the expert",
+    )
+    ap.add_argument(
+        "--out", default="episode.gif", help="the recording: a .gif or .mp4 path (.mp4: ffmpeg)"
+    )
     args = ap.parse_args(argv)
     # Checked before the flight: writing the file is the last thing it does.
     try:

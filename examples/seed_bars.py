@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uav_env.eval._checks import positive_int
+from uav_env.eval._checks import DefaultsFormatter, positive_int
 from uav_env.eval.experiments import Policy, RunMetrics, run_metrics, simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -132,18 +132,26 @@ def judge_seed(policy: Policy, seed: int, runs: int) -> tuple[dict[str, bool], s
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument(
-        "--seeds", type=gain_probe._seeds, default=list(range(10)), help="'0-29', '0,3,5' or '7'"
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
     )
-    ap.add_argument("--runs", type=positive_int, default=20, help="runs per seed and configuration")
+    ap.add_argument(
+        "--seeds",
+        type=gain_probe._seeds,
+        default=list(range(10)),
+        help="the seeds judged one by one: '0-29', '0,3,5' or '7' (default: 0-9)",
+    )
+    ap.add_argument(
+        "--runs", type=positive_int, default=20, help="runs per seed, scenario and fleet size"
+    )
     ap.add_argument(
         "--gain",
         type=gain_probe._gain,
         action="append",
         default=[],
         metavar="NAME=F",
-        help="a deployment gain of one basis vector (the shipped ones are kept unless given)",
+        help="a deployment gain of one basis vector (repeatable; the shipped ones are kept "
+        "unless given)",
     )
     ap.add_argument(
         "--survivor-gain",
@@ -151,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="NAME=F",
-        help="one basis vector times F only for agents that see a failed member",
+        help="one basis vector times F only for agents that see a failed member (repeatable)",
     )
     args = ap.parse_args(argv)
     gain_probe.check_gains(ap, "--gain", args.gain)

@@ -39,6 +39,7 @@ from uav_env.batch import resolved_config
 from uav_env.envs.benchmarl import UavTask, policy_from_experiment
 from uav_env.errors import UavEnvError
 from uav_env.eval._checks import (
+    DefaultsFormatter,
     check_out_dir,
     finite_non_negative_float,
     finite_positive_float,
@@ -80,6 +81,25 @@ TYPES = {
     "init_std": finite_positive_float,
     "off_policy_steps": positive_int,
     "off_policy_batch": positive_int,
+}
+
+#: The help text of every :data:`DEFAULTS` option; a frame is one fleet step.
+HELP = {
+    "num_fleets": "fleets of the collecting env (BenchMARL's on_policy_n_envs_per_worker and "
+    "off_policy_n_envs_per_worker)",
+    "frames_per_batch": "frames collected per training batch (on/off_policy_collected_frames_"
+    "per_batch); masac's replay holds max(10 × this, 100000)",
+    "minibatch_size": "mappo/ippo: frames per minibatch (on_policy_minibatch_size)",
+    "epochs": "mappo/ippo: passes over each batch (on_policy_n_minibatch_iters = max(1, "
+    "epochs × frames-per-batch / minibatch-size))",
+    "lr": "BenchMARL's lr: Adam's step size",
+    "gamma": "BenchMARL's gamma: discount per env step (sim.plan_dt, 0.1 s)",
+    "lmbda": "mappo/ippo: the GAE λ (lmbda)",
+    "hidden": "hidden layer widths of the actor's and the critic's MLPs (num_cells)",
+    "init_std": "starting action σ (the algorithm's scale_mapping biased_softplus_σ)",
+    "off_policy_steps": "masac: optimiser steps per collected batch (off_policy_n_optimizer_steps)",
+    "off_policy_batch": "masac: frames per optimiser step, sampled from the replay "
+    "(off_policy_train_batch_size)",
 }
 
 
@@ -143,26 +163,68 @@ def model_config(args: argparse.Namespace) -> MlpConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--algorithm", choices=sorted(ALGORITHMS), default="mappo")
-    p.add_argument("--scenario", choices=uav_env.SCENARIOS, default="fixed_target")
-    p.add_argument("--n-agents", type=positive_int, default=3)
-    p.add_argument("--seed", type=seed_int, default=0)
-    p.add_argument("--frames", type=positive_int, default=1_500_000, help="fleet steps of training")
-    p.add_argument(
-        "--max-minutes", type=finite_non_negative_float, default=None, help="0: no limit"
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
     )
-    p.add_argument("--observation", choices=["formation", "raw"], default="formation")
-    p.add_argument("--eval-runs", type=positive_int, default=20)
-    p.add_argument("--eval-seed", type=non_negative_int, default=0)
-    p.add_argument("--torch-threads", type=positive_int, default=1)
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument(
+        "--algorithm",
+        choices=sorted(ALGORITHMS),
+        default="mappo",
+        help="BenchMARL's algorithm: mappo, ippo (on-policy) or masac (off-policy)",
+    )
+    p.add_argument(
+        "--scenario", choices=uav_env.SCENARIOS, default="fixed_target", help="the task's scenario"
+    )
+    p.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
+    p.add_argument("--seed", type=seed_int, default=0, help="the experiment's seed")
+    p.add_argument(
+        "--frames",
+        type=positive_int,
+        default=1_500_000,
+        help="BenchMARL's max_n_frames: fleet steps of training (n agent samples each)",
+    )
+    p.add_argument(
+        "--max-minutes",
+        type=finite_non_negative_float,
+        default=None,
+        help="stop training at the first collection after this wall time, minutes, and "
+        "evaluate the policy as it is (0 or none given: no limit)",
+    )
+    p.add_argument(
+        "--observation",
+        choices=["formation", "raw"],
+        default="formation",
+        help="what the policies read: formation, the formation-error features; raw, the "
+        "observation in SI units",
+    )
+    p.add_argument(
+        "--eval-runs",
+        type=positive_int,
+        default=20,
+        help="seeded runs the trained policy and PSO fly after training",
+    )
+    p.add_argument(
+        "--eval-seed", type=non_negative_int, default=0, help="seed of the evaluation's starts"
+    )
+    p.add_argument(
+        "--torch-threads",
+        type=positive_int,
+        default=1,
+        help="torch threads of training and evaluation (torch.set_num_threads)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="directory of report.md, run.json and BenchMARL's output (default: "
+        "runs/benchmarl_ALGORITHM_SCENARIO_sSEED)",
+    )
     for k, v in DEFAULTS.items():
         flag = "--" + k.replace("_", "-")
         if isinstance(v, list):
-            p.add_argument(flag, type=TYPES[k], nargs="+", default=v)
+            p.add_argument(flag, type=TYPES[k], nargs="+", default=v, help=HELP[k])
         else:
-            p.add_argument(flag, type=TYPES[k], default=v)
+            p.add_argument(flag, type=TYPES[k], default=v, help=HELP[k])
     args = p.parse_args(argv)
     try:
         resolved_config(args.scenario, args.n_agents)

@@ -43,13 +43,19 @@ from train_ppo import (
     hyperparameters,
     make_ppo,
     parse_config,
+    set_help,
     train,
     train_config,
 )
 
 import uav_env
 from uav_env.envs.sb3 import MixedVecEnv, _part_seed, vec_env
-from uav_env.eval._checks import finite_non_negative_float, non_negative_int, positive_int
+from uav_env.eval._checks import (
+    DefaultsFormatter,
+    finite_non_negative_float,
+    non_negative_int,
+    positive_int,
+)
 from uav_env.eval.evaluate import (
     CALIBRATION_BLOCK,
     CALIBRATION_FACTORS,
@@ -438,9 +444,28 @@ def warm_up(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> dict[str
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
+    )
     add_common_args(p, timesteps=6_000_000)
     add_ppo_args(p)
+    # What the shared options mean here (the mixture is --scenarios × --n-list).
+    set_help(
+        p,
+        scenario="the scenario of the periodic evaluation against PSO and of the "
+        "--warmup-timesteps stage (the mixture's: --scenarios)",
+        n_agents="the fleet size of the periodic evaluation against PSO and of the warm-up "
+        "(the mixture's: --n-list)",
+        mix_scenarios="not used here (refused): the mixture's scenarios are --scenarios",
+        num_fleets="fleets of the --warmup-timesteps stage (the mixture's come from "
+        "--slots-per-part)",
+        out="directory of the models, checkpoints, tb/, run.json and parts.json (default: "
+        "runs/general_sSEED)",
+        reward_config="overrides for the training env only (its reward, every part's); "
+        "evaluation and the PSO reference use the scenario's own config",
+        paper_reward="no effect here, where --reward-config has a value by default (give "
+        "--reward-config with no items for the env's own reward)",
+    )
     p.add_argument(
         "--scenarios",
         nargs="+",
@@ -456,10 +481,17 @@ def main(argv: list[str] | None = None) -> int:
         help="fleet sizes of the mixture",
     )
     p.add_argument(
-        "--slots", type=non_negative_int, default=6, help="neighbour slots K of every part"
+        "--slots",
+        type=non_negative_int,
+        default=6,
+        help="neighbour slots K of every part (geometry.neighbour_slots)",
     )
     p.add_argument(
-        "--slots-per-part", type=positive_int, default=12, help="agents per (scenario, n) part"
+        "--slots-per-part",
+        type=positive_int,
+        default=12,
+        help="agents per (scenario, n) part before the weights: round(this × weight / n) "
+        "fleets, at least one",
     )
     p.add_argument(
         "--n-weight",
@@ -479,7 +511,8 @@ def main(argv: list[str] | None = None) -> int:
         "--per-term-reward",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="scale each part's cost by 3 / (1 + min(n − 1, K)): the same reward scale at every n",
+        help="scale each part's cost by 3 / (1 + min(n − 1, K)): the same reward scale at "
+        "every n (default: on)",
     )
     p.add_argument(
         "--band-bonus",
@@ -491,7 +524,8 @@ def main(argv: list[str] | None = None) -> int:
         "--precise-bonus",
         type=float,
         default=0.0,
-        help="further reward per step for an agent whose errors are all within --precise-tol",
+        help="further reward per step for an agent whose errors are all within --precise-tol "
+        "(0: off)",
     )
     p.add_argument(
         "--precise-tol", type=float, default=0.02, help="tolerance of --precise-bonus, m"
@@ -500,29 +534,35 @@ def main(argv: list[str] | None = None) -> int:
         "--proximity-penalty",
         type=float,
         default=0.0,
-        help="per step, times Σ max(0, 1 − d_j / --proximity-margin) over the neighbours",
+        help="penalty per step, times Σ max(0, 1 − d_j / --proximity-margin) over the live, "
+        "valid neighbour slots (0: off)",
     )
     p.add_argument(
-        "--proximity-margin", type=float, default=0.8, help="distance where it starts, m"
+        "--proximity-margin",
+        type=float,
+        default=0.8,
+        help="neighbour distance below which --proximity-penalty acts, m",
     )
     p.add_argument(
         "--band-speed-penalty",
         type=float,
         default=0.0,
-        help="per step and m/s of speed, for an agent whose errors are all within 0.1 m",
+        help="penalty per step and m/s of speed, for an agent whose errors are all within "
+        "0.1 m (0: off)",
     )
     p.add_argument(
         "--fleet-band-bonus",
         type=float,
         default=0.0,
         help="reward per step for every live agent of a fleet whose live agents are all within "
-        "0.1 m (the fleet-level convergence t_c counts)",
+        "0.1 m (the fleet-level convergence t_c counts; 0: off)",
     )
     p.add_argument(
         "--warmup-timesteps",
         type=non_negative_int,
         default=0,
-        help="curriculum: first train on --scenario with --n-agents alone for this many samples",
+        help="curriculum: first train on --scenario with --n-agents alone (--num-fleets "
+        "fleets) for this many agent samples (0: no warm-up)",
     )
     p.add_argument(
         "--calibrate",
@@ -542,15 +582,22 @@ def main(argv: list[str] | None = None) -> int:
         "--calibrate-runs",
         type=positive_int,
         default=CALIBRATION_RUNS,
-        help="its runs, judged in blocks of --calibrate-block",
+        help="runs of the switching target it flies per factor (PSO the same starts), judged "
+        "in blocks of --calibrate-block",
     )
-    p.add_argument("--calibrate-block", type=positive_int, default=CALIBRATION_BLOCK)
+    p.add_argument(
+        "--calibrate-block",
+        type=positive_int,
+        default=CALIBRATION_BLOCK,
+        help="runs per block (each like one seed of uav-env paper): the factor chosen has the "
+        "most blocks with mean t_c below PSO's and oscillation no worse",
+    )
     p.add_argument(
         "--calibrate-factors",
         type=finite_non_negative_float,
         nargs="+",
         default=list(CALIBRATION_FACTORS),
-        help="the factors of the learned coefficient it tries",
+        help="the factors of the vector's learned coefficient it tries",
     )
     # The general recipe (docs/TRAINING.md, "One policy for every scenario and any fleet size"):
     # the learning rate decays to 0, and the training reward is φ = |e| without the effort term

@@ -53,6 +53,7 @@ from uav_env.batch import check_count, check_threads, config_fields, resolved_co
 from uav_env.envs.sb3 import mixed_vec_env, vec_env
 from uav_env.errors import UavEnvError
 from uav_env.eval._checks import (
+    DefaultsFormatter,
     check_out_dir,
     finite_float,
     finite_non_negative_float,
@@ -128,6 +129,33 @@ TUNED_CHOICES: dict[str, tuple[str, ...]] = {
     "extractor": ("formation", "mlp"),
     "lr_schedule": ("constant", "linear"),
     "head": ("free", "basis"),
+}
+#: The help text of every :data:`TUNED` option.
+TUNED_HELP: dict[str, str] = {
+    "num_fleets": "fleets of the training VecEnv; every (fleet, agent) is one env slot",
+    "n_steps": "PPO's n_steps: rollout steps per env slot (an update learns from n_steps × "
+    "slots agent samples)",
+    "batch_size": "PPO's batch_size: minibatch size, agent samples (≥ 2: advantages are "
+    "normalised over it)",
+    "n_epochs": "PPO's n_epochs: passes over each rollout",
+    "learning_rate": "PPO's learning_rate: Adam's step size (its start with --lr-schedule linear)",
+    "gamma": "PPO's gamma: discount per env step (sim.plan_dt, 0.1 s), also VecNormalize's "
+    "for the reward normalisation",
+    "gae_lambda": "PPO's gae_lambda: the λ of the advantages (GAE)",
+    "clip_range": "PPO's clip_range: clip of the probability ratio",
+    "ent_coef": "PPO's ent_coef: weight of the entropy bonus in the loss",
+    "net_arch": "hidden layer widths of the actor's and of the critic's MLP (each its own: "
+    "net_arch pi and vf)",
+    "extractor": "what the policy reads: formation, FormationFeatures (the cost's distance "
+    "errors, neighbour slots pooled symmetrically, raw SI units; π and V each their own); mlp, "
+    "SB3's flat observation, normalised by VecNormalize",
+    "log_std_init": "policy_kwargs log_std_init: starting log std of the Gaussian actions "
+    "(actions in [-1, 1])",
+    "lr_schedule": "constant, or linear: the learning rate falls linearly from "
+    "--learning-rate to 0 over --timesteps (SB3's LinearSchedule)",
+    "head": "the actor's mean action: free, SB3's linear layer on the MLP; basis, "
+    "ErrorBasisPolicy: a learned combination of the cost's error vectors (--basis; needs "
+    "--extractor formation)",
 }
 
 
@@ -241,6 +269,16 @@ def reward_items(args: argparse.Namespace) -> list[str]:
 def train_config(args: argparse.Namespace) -> dict[str, Any]:
     """The training env's overrides: ``--config``, then the reward overrides on top."""
     return deep_merge(parse_config(args.config), parse_config(reward_items(args)))
+
+
+def set_help(p: argparse.ArgumentParser, **helps: str) -> None:
+    """Replace the help text of the options with these dests (a script's own meaning of a
+    shared option); nothing else about them changes."""
+    for action in p._actions:
+        if action.dest in helps:
+            action.help = helps.pop(action.dest)
+    if helps:
+        raise ValueError(f"no options {sorted(helps)}")
 
 
 def check_config_items(p: argparse.ArgumentParser, flag: str, items: Sequence[str]) -> None:
@@ -614,7 +652,12 @@ def benchmark(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
 
 def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
     """Options shared by the training scripts."""
-    p.add_argument("--scenario", choices=uav_env.SCENARIOS, default="fixed_target")
+    p.add_argument(
+        "--scenario",
+        choices=uav_env.SCENARIOS,
+        default="fixed_target",
+        help="the scenario trained on, and the one the periodic evaluation against PSO flies",
+    )
     p.add_argument(
         "--mix-scenarios",
         nargs="*",
@@ -623,24 +666,63 @@ def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
         metavar="SCENARIO",
         help="train on these scenarios too (fleets split evenly); evaluation stays on --scenario",
     )
-    p.add_argument("--n-agents", type=positive_int, default=3)
-    p.add_argument("--seed", type=seed_int, default=0)
-    p.add_argument("--timesteps", type=non_negative_int, default=timesteps, help="agent samples")
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
+    p.add_argument(
+        "--seed",
+        type=seed_int,
+        default=0,
+        help="seed of the training envs' starts and of SB3's weights and sampling",
+    )
+    p.add_argument(
+        "--timesteps",
+        type=non_negative_int,
+        default=timesteps,
+        help="length of training, agent samples (SB3's total_timesteps: one per env slot and step)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="directory of the models, checkpoints, tb/ and run.json (default: "
+        "runs/<algorithm>_SCENARIO_nN_sSEED)",
+    )
     p.add_argument(
         "--max-minutes",
         type=finite_non_negative_float,
         default=None,
-        help="stop after this wall time (0: no limit)",
+        help="stop training after this wall time, minutes (0 or none given: no limit)",
     )
-    p.add_argument("--torch-threads", type=positive_int, default=1)
-    p.add_argument("--env-threads", type=positive_int, default=1)
     p.add_argument(
-        "--eval-freq", type=non_negative_int, default=250_000, help="0: no periodic evaluation"
+        "--torch-threads",
+        type=positive_int,
+        default=1,
+        help="torch.set_num_threads: the threads of the gradient updates",
     )
-    p.add_argument("--eval-runs", type=positive_int, default=8)
     p.add_argument(
-        "--checkpoint-freq", type=non_negative_int, default=1_000_000, help="0: no checkpoints"
+        "--env-threads",
+        type=positive_int,
+        default=1,
+        help="threads the batched env steps its fleets on",
+    )
+    p.add_argument(
+        "--eval-freq",
+        type=non_negative_int,
+        default=250_000,
+        help="evaluate against PSO every this many agent samples, keeping the best as "
+        "best_model.zip (0: no periodic evaluation)",
+    )
+    p.add_argument(
+        "--eval-runs",
+        type=positive_int,
+        default=8,
+        help="seeded runs (seed 10000, held out) of each evaluation against PSO",
+    )
+    p.add_argument(
+        "--checkpoint-freq",
+        type=non_negative_int,
+        default=1_000_000,
+        help="save a checkpoint (model and VecNormalize) into checkpoints/ every this many "
+        "agent samples (0: no checkpoints)",
     )
     p.add_argument(
         "--config",
@@ -668,9 +750,12 @@ def add_common_args(p: argparse.ArgumentParser, timesteps: int) -> None:
         "--obs-std-floor",
         type=finite_non_negative_float,
         default=0.05,
-        help="lower bound of the observation normalisation std (SI units; 0: off)",
+        help="lower bound of the observation normalisation std (SI units; 0: off; only where "
+        "VecNormalize normalises observations: not with --extractor formation)",
     )
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--no-progress", action="store_true", help="no SB3 progress bar (it needs rich and tqdm)"
+    )
 
 
 def add_ppo_args(p: argparse.ArgumentParser) -> None:
@@ -678,18 +763,18 @@ def add_ppo_args(p: argparse.ArgumentParser) -> None:
     for k, v in TUNED.items():
         flag = "--" + k.replace("_", "-")
         if k in TUNED_CHOICES:
-            p.add_argument(flag, choices=TUNED_CHOICES[k], default=v)
+            p.add_argument(flag, choices=TUNED_CHOICES[k], default=v, help=TUNED_HELP[k])
         elif isinstance(v, list):
-            p.add_argument(flag, type=TUNED_TYPES[k], nargs="+", default=v)
+            p.add_argument(flag, type=TUNED_TYPES[k], nargs="+", default=v, help=TUNED_HELP[k])
         else:
-            p.add_argument(flag, type=TUNED_TYPES[k], default=v)
+            p.add_argument(flag, type=TUNED_TYPES[k], default=v, help=TUNED_HELP[k])
     p.add_argument(
         "--basis",
         nargs="+",
         choices=list(BASIS),
         default=None,
         help="with --head basis: the error vectors the mean action combines (default: the "
-        "script's recipe, DEFAULT_BASIS in train_ppo.py)",
+        "script's recipe: DEFAULT_BASIS in train_ppo.py, GENERAL_BASIS in train_general.py)",
     )
     p.add_argument(
         "--basis-init",
@@ -866,9 +951,16 @@ def parse_gains(items: list[str]) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
+    )
     add_common_args(p, timesteps=6_000_000)
     add_ppo_args(p)
+    set_help(
+        p,
+        out="directory of the models, checkpoints, tb/ and run.json (default: "
+        "runs/ppo_SCENARIO_nN_sSEED; --benchmark: benchmark.json, only if given)",
+    )
     p.add_argument(
         "--benchmark",
         action="store_true",
@@ -878,7 +970,8 @@ def main(argv: list[str] | None = None) -> int:
         "--benchmark-samples",
         type=positive_int,
         default=98_304,
-        help="samples per configuration and run (4 default rollouts, 8 tuned ones)",
+        help="agent samples per configuration and run (4 rollouts of SB3's stock PPO, 8 of "
+        "the tuned one)",
     )
     p.add_argument(
         "--benchmark-repeats", type=positive_int, default=5, help="runs per configuration"

@@ -44,6 +44,7 @@ from uav_env.envs.rllib import (
 )
 from uav_env.errors import UavEnvError
 from uav_env.eval._checks import (
+    DefaultsFormatter,
     check_out_dir,
     finite_non_negative_float,
     finite_positive_float,
@@ -225,45 +226,156 @@ def check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--address", default=None, help="Ray cluster address (default: local Ray)")
-    p.add_argument("--num-cpus", type=positive_int, default=None, help="CPUs of the local Ray")
-    p.add_argument("--scenario", choices=uav_env.SCENARIOS, default="fixed_target")
-    p.add_argument("--n-agents", type=positive_int, default=3)
-    p.add_argument("--backend", choices=list(BACKENDS), default="fleet")
-    p.add_argument("--policies", choices=POLICY_MODES, default="shared")
-    p.add_argument(
-        "--env-runners", type=non_negative_int, default=1, help="0: sample in the driver"
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
     )
-    p.add_argument("--envs-per-runner", type=positive_int, default=1)
     p.add_argument(
-        "--num-fleets", type=positive_int, default=16, help="fleets per env (fleet backend)"
+        "--address",
+        default=None,
+        help="the Ray cluster's address, e.g. ray://head:10001 (default: a local Ray)",
     )
-    p.add_argument("--cpus-per-runner", type=finite_non_negative_float, default=1)
+    p.add_argument(
+        "--num-cpus",
+        type=positive_int,
+        default=None,
+        help="CPUs of the local Ray (ray.init's num_cpus; none given: the machine's; "
+        "ignored with --address)",
+    )
+    p.add_argument(
+        "--scenario",
+        choices=uav_env.SCENARIOS,
+        default="fixed_target",
+        help="the scenario trained on and evaluated on",
+    )
+    p.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
+    p.add_argument(
+        "--backend",
+        choices=list(BACKENDS),
+        default="fleet",
+        help="the env: fleet, the native multi-agent env of --num-fleets fleets (one call "
+        "per step for all of them); pettingzoo, the PettingZoo wrapper of one fleet",
+    )
+    p.add_argument(
+        "--policies",
+        choices=POLICY_MODES,
+        default="shared",
+        help="shared: one RLModule for every agent; per_agent: one per drone index "
+        "(uav_0 … uav_{n-1}), shared by the fleets",
+    )
+    p.add_argument(
+        "--env-runners",
+        type=non_negative_int,
+        default=1,
+        help="RLlib's num_env_runners: remote sampling actors (0: sample in the driver)",
+    )
+    p.add_argument(
+        "--envs-per-runner",
+        type=positive_int,
+        default=1,
+        help="RLlib's num_envs_per_env_runner: envs each runner steps",
+    )
+    p.add_argument(
+        "--num-fleets",
+        type=positive_int,
+        default=16,
+        help="fleets per env (fleet backend; --benchmark: also the PettingZoo envs per runner)",
+    )
+    p.add_argument(
+        "--cpus-per-runner",
+        type=finite_non_negative_float,
+        default=1,
+        help="RLlib's num_cpus_per_env_runner: the CPUs Ray reserves per runner (lower it to "
+        "fit several runners on a small local Ray)",
+    )
     p.add_argument(
         "--cpus-main",
         type=finite_non_negative_float,
         default=1,
-        help="CPUs of the driver (learner)",
+        help="RLlib's num_cpus_for_main_process: CPUs of the driver (learner)",
     )
-    p.add_argument("--iterations", type=non_negative_int, default=100)
-    p.add_argument("--train-batch-size", type=positive_int, default=24_576, help="agent steps")
-    p.add_argument("--minibatch-size", type=positive_int, default=4096, help="agent steps")
-    p.add_argument("--num-epochs", type=positive_int, default=5)
-    p.add_argument("--lr", type=finite_positive_float, default=3e-4)
-    p.add_argument("--seed", type=seed_int, default=0)
-    p.add_argument("--torch-threads", type=positive_int, default=1, help="of the driver's learner")
-    p.add_argument("--out", default="runs/rllib")
     p.add_argument(
-        "--checkpoint-every", type=non_negative_int, default=10, help="0: only at the end"
+        "--iterations",
+        type=non_negative_int,
+        default=100,
+        help="train until the algorithm's iteration count reaches this (a --restore's "
+        "iterations count)",
     )
-    p.add_argument("--restore", default=None, help="a checkpoint directory to resume from")
-    p.add_argument("--eval-runs", type=non_negative_int, default=20, help="0: no evaluation")
     p.add_argument(
-        "--experts", nargs="*", choices=list(uav_env.EXPERTS), default=list(uav_env.EXPERTS)
+        "--train-batch-size",
+        type=positive_int,
+        default=24_576,
+        help="PPO's train_batch_size: agent steps per iteration",
     )
-    p.add_argument("--benchmark", action="store_true", help="measure sampling and exit")
-    p.add_argument("--benchmark-steps", type=positive_int, default=600, help="env steps per runner")
+    p.add_argument(
+        "--minibatch-size",
+        type=positive_int,
+        default=4096,
+        help="PPO's minibatch_size, agent steps (at most --train-batch-size)",
+    )
+    p.add_argument(
+        "--num-epochs",
+        type=positive_int,
+        default=5,
+        help="PPO's num_epochs: passes over each train batch",
+    )
+    p.add_argument(
+        "--lr", type=finite_positive_float, default=3e-4, help="PPO's lr: Adam's step size"
+    )
+    p.add_argument(
+        "--seed",
+        type=seed_int,
+        default=0,
+        help="RLlib's seed (runner k's sub-env j resets with seed + k + j)",
+    )
+    p.add_argument(
+        "--torch-threads",
+        type=positive_int,
+        default=1,
+        help="torch threads of the driver's learner (each runner uses one)",
+    )
+    p.add_argument(
+        "--out",
+        default="runs/rllib",
+        help="directory of the checkpoints, final/ and run.json (--benchmark: benchmark.json)",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=non_negative_int,
+        default=10,
+        help="write checkpoint_<iter> every this many iterations (0: only final/, at the end)",
+    )
+    p.add_argument(
+        "--restore",
+        default=None,
+        help="an RLlib checkpoint directory to resume training from (its iteration count too)",
+    )
+    p.add_argument(
+        "--eval-runs",
+        type=non_negative_int,
+        default=20,
+        help="after training, fly the policy on this many seeded runs beside --experts and "
+        "print the table (0: no evaluation)",
+    )
+    p.add_argument(
+        "--experts",
+        nargs="*",
+        choices=list(uav_env.EXPERTS),
+        default=list(uav_env.EXPERTS),
+        help="the experts of the evaluation (none: the policy alone)",
+    )
+    p.add_argument(
+        "--benchmark",
+        action="store_true",
+        help="measure RLlib's sampling (agent steps/s) of both backends with 1 and 2 env "
+        "runners and exit",
+    )
+    p.add_argument(
+        "--benchmark-steps",
+        type=positive_int,
+        default=600,
+        help="env steps per runner and measurement (the pettingzoo backend: this × "
+        "--num-fleets, one-fleet envs)",
+    )
     args = p.parse_args(argv)
     check_args(p, args)
 

@@ -23,9 +23,10 @@ from stable_baselines3 import SAC
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_ppo import add_common_args, build_training_env, check_training_args, train
+from train_ppo import add_common_args, build_training_env, check_training_args, set_help, train
 
 from uav_env.eval._checks import (
+    DefaultsFormatter,
     finite_positive_float,
     non_negative_int,
     positive_int,
@@ -44,6 +45,23 @@ SAC_DEFAULTS = {
     "gamma": 0.99,
     "tau": 0.005,
     "net_arch": [64, 64],
+}
+
+#: The help text of every :data:`SAC_DEFAULTS` option.
+SAC_HELP = {
+    "num_fleets": "fleets of the training VecEnv; every (fleet, agent) is one env slot",
+    "batch_size": "SAC's batch_size: minibatch size of each gradient step, agent samples",
+    "buffer_size": "SAC's buffer_size: replay buffer capacity, agent samples",
+    "learning_starts": "SAC's learning_starts: agent samples collected before the first update",
+    "train_freq": "SAC's train_freq: update every this many VecEnv steps (one sample per slot "
+    "each)",
+    "gradient_steps": "SAC's gradient_steps: gradient steps per update (-1: one per agent "
+    "sample collected since the last)",
+    "learning_rate": "SAC's learning_rate: Adam's step size (actor, critics, entropy coefficient)",
+    "gamma": "SAC's gamma: discount per env step (sim.plan_dt, 0.1 s), also VecNormalize's for "
+    "the reward normalisation",
+    "tau": "SAC's tau: the soft (Polyak) update coefficient of the target critics",
+    "net_arch": "hidden layer widths of the actor's and the critics' MLPs (net_arch)",
 }
 
 
@@ -74,14 +92,22 @@ SAC_TYPES = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsFormatter
+    )
     add_common_args(p, timesteps=1_000_000)
+    set_help(
+        p,
+        out="directory of the models, checkpoints, tb/ and run.json (default: "
+        "runs/sac_SCENARIO_nN_sSEED)",
+        obs_std_floor="lower bound of the observation normalisation std (SI units; 0: off)",
+    )
     for k, v in SAC_DEFAULTS.items():
         flag = "--" + k.replace("_", "-")
         if isinstance(v, list):
-            p.add_argument(flag, type=SAC_TYPES[k], nargs="+", default=v)
+            p.add_argument(flag, type=SAC_TYPES[k], nargs="+", default=v, help=SAC_HELP[k])
         else:
-            p.add_argument(flag, type=SAC_TYPES[k], default=v)
+            p.add_argument(flag, type=SAC_TYPES[k], default=v, help=SAC_HELP[k])
     args = p.parse_args(argv)
     torch.set_num_threads(args.torch_threads)
     hp = {k: getattr(args, k) for k in SAC_DEFAULTS}

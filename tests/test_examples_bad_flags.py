@@ -204,3 +204,46 @@ def test_hyperparameters_without_a_parser_still_exit_with_the_message() -> None:
     train_ppo.add_ppo_args(p)
     with pytest.raises(SystemExit, match="need --head basis"):
         train_ppo.hyperparameters(p.parse_args(["--squash"]))
+
+
+class _Parsed(Exception):
+    """Raised by the patched ``parse_args``: carries the parser a script built."""
+
+    def __init__(self, parser: argparse.ArgumentParser) -> None:
+        super().__init__()
+        self.parser = parser
+
+
+def _parser(name: str, monkeypatch: pytest.MonkeyPatch) -> argparse.ArgumentParser:
+    """The argument parser `name`'s main() builds (caught at parse_args, before any work)."""
+    mod = _script(name)
+
+    def catch(self: argparse.ArgumentParser, *_args: object, **_kwargs: object) -> None:
+        raise _Parsed(self)
+
+    with monkeypatch.context() as m:
+        m.setattr(argparse.ArgumentParser, "parse_args", catch)
+        with pytest.raises(_Parsed) as e:
+            mod.main([])
+    return e.value.parser
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in EXAMPLES.glob("*.py")))
+def test_every_example_option_says_what_it_does(
+    name: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # `python examples/NAME.py --help` is the script's reference: every option has a help
+    # text, and the defaults shown mean something (never a switch's False or a None).
+    p = _parser(name, monkeypatch)
+    for a in p._actions:
+        if not isinstance(a, argparse._HelpAction):
+            assert a.help and a.help.strip(), f"{name}.py {a.option_strings or a.dest}: no help"
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        _script(name).main(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0
+    assert out == p.format_help()
+    text = " ".join(out.split())  # whatever the terminal's width
+    assert "(default: " in text, name
+    assert "(default: False)" not in text and "(default: None)" not in text, name

@@ -17,6 +17,7 @@ from typing import TypeVar
 from uav_env.errors import ConfigError
 
 __all__ = [
+    "DefaultsFormatter",
     "check_out_dir",
     "check_out_file",
     "finite_float",
@@ -142,3 +143,19 @@ def check_out_dir(path: str | Path, flag: str, *, create: bool = False) -> Path:
         except OSError as e:
             raise ConfigError(f"{flag} {str(path)!r}: cannot make the directory: {e}") from None
     return p
+
+
+class DefaultsFormatter(argparse.HelpFormatter):
+    """Ends an option's help with its default, so that ``--help`` is the reference (``uav-env
+    CMD`` and the scripts in examples/); not for switches, defaults of None or [] (they mean
+    "not given"), nor where the help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text, d = action.help or "", action.default
+        if action.nargs == 0 or d is None or d is argparse.SUPPRESS or "default" in text:
+            return action.help
+        if isinstance(d, list):
+            if not d:
+                return action.help
+            d = " ".join(map(str, d))
+        return f"{text} (default: {d})"

@@ -21,6 +21,7 @@ import uav_env
 from uav_env.batch import EXPERTS, SCENARIOS, FleetBatch
 from uav_env.errors import ConfigError
 from uav_env.eval._checks import (
+    DefaultsFormatter,
     check_out_dir,
     check_out_file,
     finite_non_negative_float,
@@ -231,27 +232,11 @@ def _view(args: argparse.Namespace) -> int:
     return 0
 
 
-class _DefaultsFormatter(argparse.HelpFormatter):
-    """Ends an option's help with its default, so that ``uav-env CMD --help`` is the reference;
-    not for switches, defaults of None or [] (they mean "not given"), nor where the help
-    already says it."""
-
-    def _get_help_string(self, action: argparse.Action) -> str | None:
-        text, d = action.help or "", action.default
-        if action.nargs == 0 or d is None or d is argparse.SUPPRESS or "default" in text:
-            return action.help
-        if isinstance(d, list):
-            if not d:
-                return action.help
-            d = " ".join(map(str, d))
-        return f"{text} (default: {d})"
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``uav-env`` argument parser, with one subcommand per job."""
     p = argparse.ArgumentParser(prog="uav-env", description="uav_env command line")
     sub = p.add_subparsers(dest="command", required=True)
-    fmt = _DefaultsFormatter
+    fmt = DefaultsFormatter
     d = sub.add_parser(
         "demo", help="fly one fleet with an expert and print its metrics", formatter_class=fmt
     )

@@ -914,6 +914,12 @@ def run_cli(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of examples/evaluate.py (the same options as ``uav-env eval``)."""
-    p = argparse.ArgumentParser(prog="evaluate", description="evaluate policies and experts")
+    from uav_env.eval._checks import DefaultsFormatter
+
+    p = argparse.ArgumentParser(
+        prog="evaluate",
+        description="evaluate policies and experts",
+        formatter_class=DefaultsFormatter,
+    )
     add_arguments(p)
     return run_cli(p.parse_args(argv))
