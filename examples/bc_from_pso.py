@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         reward_config="overrides for the training env only (its reward: the critic warm-up's "
         "and the fine-tuning's); the PSO labels, evaluation and PSO reference use the "
         "scenario's own config",
-        paper_reward="no effect here, where --reward-config has a value by default (give "
+        paper_reward="refused here, where --reward-config has a value by default (give "
         "--reward-config with no items for the env's own reward)",
     )
     # Fine-tuning defaults: a small step size and clip range and a small action std keep PPO
@@ -221,6 +221,12 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.mix_scenarios:
         p.error("--mix-scenarios is not supported here: the PSO labels use --scenario's config")
+    if args.paper_reward:
+        # --reward-config has a value by default here, which would win without a word.
+        p.error(
+            "--paper-reward is not used here; give --reward-config with no items for the "
+            "env's own reward"
+        )
     torch.set_num_threads(args.torch_threads)
     hp = hyperparameters(args, p)
     config = parse_config(args.config)

@@ -338,6 +338,12 @@ def check_general_args(
     the slot count, every part's configuration, the warm-up's and the evaluation's."""
     if args.mix_scenarios:
         p.error("--mix-scenarios is not used here; the mixture's scenarios are --scenarios")
+    if args.paper_reward:
+        # --reward-config has a value by default here, which would win without a word.
+        p.error(
+            "--paper-reward is not used here; give --reward-config with no items for the "
+            "env's own reward"
+        )
     check_weights(p, args)
     for n in dict.fromkeys(args.n_list):
         check_resolves(p, "--n-list", "fixed_target", n)
@@ -463,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
         "runs/general_sSEED)",
         reward_config="overrides for the training env only (its reward, every part's); "
         "evaluation and the PSO reference use the scenario's own config",
-        paper_reward="no effect here, where --reward-config has a value by default (give "
+        paper_reward="refused here, where --reward-config has a value by default (give "
         "--reward-config with no items for the env's own reward)",
     )
     p.add_argument(

@@ -103,6 +103,7 @@ CASES = [
     ("bc_from_pso", ["--dagger-rounds", "-1"], "--dagger-rounds"),
     ("bc_from_pso", ["--bc-epochs", "-1"], "--bc-epochs"),
     ("bc_from_pso", ["--config", "bogus=1"], "--config"),
+    ("bc_from_pso", ["--paper-reward"], "--paper-reward"),  # it was silently ignored
     # record.py
     ("record", ["--out", "{file}/x.gif"], "--out"),
     ("record", ["--out", "{tmp}/x.png"], "--out"),
@@ -144,6 +145,7 @@ CASES = [
     ("train_general", ["--calibrate-runs", "10", "--calibrate-block", "3"], "--calibrate-runs"),
     ("train_general", ["--calibrate", "bogus"], "--calibrate"),
     ("train_general", ["--reward-config", "bogus=1"], "--reward-config"),
+    ("train_general", ["--paper-reward"], "--paper-reward"),  # it was silently ignored
     # gain_probe.py, seed_bars.py (they share --seeds)
     ("gain_probe", ["--seeds", "20-10"], "--seeds"),
     ("gain_probe", ["--gain", "bogus=1"], "--gain"),
