@@ -291,3 +291,24 @@ def test_aec_observe_names_unknown_and_removed_agents() -> None:
     with pytest.raises(uav_env.StateError, match=r"'uav_0' has no observation now"):
         e.observe("uav_0")
     assert e.observe("uav_1").shape == e.observation_space("uav_1").shape
+
+
+def test_render_fps_is_one_frame_per_step_for_slow_steps(tmp_path: object) -> None:
+    # round(1 / plan_dt) gave render_fps 0 for plan_dt > 2 s: record_episode (and Gymnasium's
+    # RecordVideo) then could not write the video; 1.5 s steps played at 1 fps, not 2/3.
+    import gymnasium as gym
+
+    assert parallel_env().metadata["render_fps"] == 10
+    assert isinstance(parallel_env().metadata["render_fps"], int)
+    for dt in (1.5, 2.5):
+        cfg = {"plan_dt": dt, "episode_time": 3 * dt}
+        for e in (
+            parallel_env(**cfg),
+            gym.make("uav_env/FixedTarget-v0", **cfg),
+            gym.make_vec(
+                "uav_env/FixedTarget-v0", 2, vectorization_mode="vector_entry_point", **cfg
+            ),
+        ):
+            assert e.metadata["render_fps"] == pytest.approx(1 / dt)
+    e = parallel_env(render_mode="rgb_array", plan_dt=2.5, episode_time=5.0)
+    assert uav_env.record_episode(e, tmp_path / "slow.gif", seed=0).exists()  # type: ignore[operator]

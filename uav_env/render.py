@@ -198,6 +198,15 @@ class FleetRenderer:
         return self.draw(batch.global_state()[fleet], batch.status[fleet], float(batch.time[fleet]))
 
 
+def render_fps(plan_dt: float) -> float:
+    """``metadata["render_fps"]`` of an env stepping every `plan_dt` s: one frame per step in
+    real time, an int where 1/plan_dt is one (10 for the default 0.1 s). ``round(1/plan_dt)``
+    gave 0 for plan_dt > 2 s (``record_episode`` and Gymnasium's ``RecordVideo`` then
+    refused or failed to write at 0 fps) and played slower steps too fast (1 fps for 1.5 s)."""
+    fps = 1.0 / float(plan_dt)
+    return round(fps) if abs(fps - round(fps)) <= 1e-9 * fps else fps
+
+
 def renderer_for(batch: Any) -> FleetRenderer:
     """A renderer sized for a batch's geometry (its ring radius d_p and start square)."""
     cfg = batch.config

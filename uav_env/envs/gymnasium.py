@@ -33,7 +33,7 @@ from uav_env.batch import (
     resolved_config,
 )
 from uav_env.errors import ConfigError, InputTypeError, NonFiniteError, ShapeError, StateError
-from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
+from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode, render_fps
 
 __all__ = ["UavGymEnv", "UavGymVectorEnv", "UavVectorEnv"]
 
@@ -127,7 +127,7 @@ class UavGymEnv(
         self.action_space = spaces.Box(-1.0, 1.0, (b.n_agents * b.action_dim,), np.float32)
         self.metadata = {
             **type(self).metadata,
-            "render_fps": round(1.0 / float(b.config["sim"]["plan_dt"])),
+            "render_fps": render_fps(b.config["sim"]["plan_dt"]),
         }
         self._needs_reset = True
 
@@ -316,7 +316,7 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         self.metadata = {
             **type(self).metadata,
             "autoreset_mode": mode,
-            "render_fps": round(1.0 / float(b.config["sim"]["plan_dt"])),
+            "render_fps": render_fps(b.config["sim"]["plan_dt"]),
         }
         self._needs_reset = True
         # DISABLED mode: envs whose episode ended and that were not reset yet.

@@ -43,7 +43,7 @@ from uav_env.errors import (
     StateError,
     UnknownAgentError,
 )
-from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode
+from uav_env.render import RENDER_MODES, FleetRenderMixin, check_render_mode, render_fps
 
 __all__ = ["UavAECEnv", "UavParallelEnv", "env", "parallel_env"]
 
@@ -175,7 +175,7 @@ class UavParallelEnv(
         self.state_space = spaces.Box(-np.inf, np.inf, (b.state_dim,), np.float32)
         cfg = b.config
         self._plan_dt = float(cfg["sim"]["plan_dt"])
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self._plan_dt)}
+        self.metadata = {**type(self).metadata, "render_fps": render_fps(self._plan_dt)}
 
     # --- spaces ---------------------------------------------------------------------------
 

@@ -32,7 +32,7 @@ from uav_env.errors import (
     ShapeError,
     StateError,
 )
-from uav_env.render import FleetRenderMixin, check_render_mode
+from uav_env.render import FleetRenderMixin, check_render_mode, render_fps
 
 __all__ = ["MixedVecEnv", "ReadOnlyInfo", "UavSB3VecEnv", "UavVecEnv", "mixed_vec_env", "vec_env"]
 
@@ -178,7 +178,7 @@ class UavSB3VecEnv(PicklesMidEpisode, FleetRenderMixin, VecEnv):
         super().__init__(b.num_fleets * b.n_agents, obs_space, act_space)
         self.metadata = {
             **self.metadata,
-            "render_fps": round(1.0 / float(b.config["sim"]["plan_dt"])),
+            "render_fps": render_fps(b.config["sim"]["plan_dt"]),
         }
         self._seeds[0] = b.seed
         n_slots = self.num_envs
