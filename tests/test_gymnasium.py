@@ -146,10 +146,11 @@ def test_same_step_autoreset_matches_next_step() -> None:
     np.testing.assert_array_equal(np.stack(info["final_obs"]), nxt[10][0])
     np.testing.assert_array_equal(r, nxt[10][1])
     np.testing.assert_array_equal(obs, nxt[11][0])  # the reset observation, one step early
-    # final_info is the ending step's info, every key of it (velocities and target included).
+    # final_info is the ending step's info, every key of it (velocities and target included)
+    # with its `_key` mask.
     final, ending = info["final_info"], nxt[10][4]
     assert info["_final_info"].all()
-    assert final.keys() == {k for k in ending if not k.startswith("_")}
+    assert final.keys() == ending.keys()
     for k, value in final.items():
         np.testing.assert_array_equal(value, ending[k], err_msg=k)
     for k in range(1, 10):
@@ -252,3 +253,26 @@ def test_make_vec_max_episode_steps_is_a_time_limit(k: int, config: dict, length
     assert clone.batch.max_steps == length
     with pytest.raises(uav_env.ConfigError, match="max_episode_steps = 0"):
         make_vec(max_episode_steps=0)
+
+
+def test_same_step_final_info_has_masks_as_sync() -> None:
+    # SyncVectorEnv's final_info is a vector info dict: each key has its `_key` mask. The
+    # native one had none, so final_info[k][final_info["_k"]] raised KeyError.
+    kw = {"episode_time": 0.3, "seed": 0}
+    nat = make_vec(num_envs=1, autoreset_mode=AutoresetMode.SAME_STEP, **kw)
+    syn = gym.make_vec(
+        "uav_env/FixedTarget-v0",
+        num_envs=1,
+        vectorization_mode="sync",
+        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+        **kw,
+    )
+    infos = []
+    for v in (nat, syn):
+        v.reset(seed=1)
+        for _ in range(3):
+            *_, info = v.step(np.zeros((1, 6), np.float32))
+        infos.append(info["final_info"])
+    assert sorted(infos[0]) == sorted(infos[1])
+    for k in infos[1]:
+        np.testing.assert_allclose(infos[0][k], infos[1][k], rtol=1e-6)

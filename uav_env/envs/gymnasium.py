@@ -245,7 +245,8 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
         autoreset_mode: ``AutoresetMode.NEXT_STEP`` (default; the step after an episode ends
             returns the reset observation with reward 0 and both flags false),
             ``SAME_STEP`` (the ending step returns the reset observation; the last one is in
-            ``info["final_obs"]``, an object array, masked by ``info["_final_obs"]``) or
+            ``info["final_obs"]``, an object array, masked by ``info["_final_obs"]``, and its info
+            in ``info["final_info"]``, each key with its ``_key`` mask) or
             ``DISABLED`` (reset done envs with ``options={"reset_mask": mask}``).
 
     Infos are a dict of arrays with leading axis E, each key ``k`` with its mask ``_k``
@@ -417,6 +418,11 @@ class UavGymVectorEnv(PicklesMidEpisode, FleetRenderMixin, VectorEnv):
             # The step's own rewards and terminations stand (only the observation is reset's).
             final_info["agent_reward"] = infos["agent_reward"].copy()
             final_info["agent_terminated"] = infos["agent_terminated"].copy()
+            # Each key with its ``_key`` mask, as SyncVectorEnv's final_info: code reading
+            # ``final_info[k][final_info["_k"]]`` raised KeyError (the rows of envs that did not
+            # end are stale).
+            for k in list(final_info):
+                final_info[f"_{k}"] = done.copy()
             infos["final_info"] = final_info
             infos["_final_info"] = done.copy()
         elif self.autoreset_mode == AutoresetMode.DISABLED:
