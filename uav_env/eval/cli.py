@@ -256,24 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser(
         "paper", help="run the paper's experiments: tables and figures", formatter_class=fmt
     )
-    r.add_argument(
-        "--runs",
-        type=positive_int,
-        default=20,
-        help="seeded runs per scenario; every planner flies the same starts",
-    )
+    from uav_env.eval.evaluate import add_arguments, add_run_arguments, run_cli
+
+    add_run_arguments(r)
     r.add_argument("--out", default="paper_results", help="directory of the figures and report.md")
-    r.add_argument(
-        "--seed", type=non_negative_int, default=0, help="seed of the runs' starts and streams"
-    )
-    r.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
-    r.add_argument(
-        "--scenarios",
-        nargs="+",
-        choices=SCENARIOS,
-        default=list(SCENARIOS),
-        help="the scenarios to run",
-    )
     r.add_argument(
         "--planners",
         nargs="+",
@@ -313,8 +299,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     v.add_argument("--size", default="1000x800", help="screenshot size WxH, px")
     v.set_defaults(func=_view)
-    from uav_env.eval.evaluate import add_arguments, run_cli
-
     e = sub.add_parser(
         "eval",
         help="evaluate saved SB3 models and the experts on the scenarios",

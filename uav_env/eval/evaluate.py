@@ -717,6 +717,30 @@ def available_experts(names: Sequence[str], scenario: str = "fixed_target") -> l
     return ok
 
 
+def add_run_arguments(p: argparse.ArgumentParser, seed_group: Any = None) -> None:
+    """The options ``uav-env paper`` and ``eval`` share: ``--scenarios``, ``--runs``,
+    ``--seed`` (into `seed_group` when given) and ``--n-agents``."""
+    from uav_env.eval._checks import non_negative_int, positive_int
+
+    p.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=SCENARIOS,
+        default=list(SCENARIOS),
+        help="the scenarios to fly",
+    )
+    p.add_argument(
+        "--runs",
+        type=positive_int,
+        default=20,
+        help="seeded runs per scenario; every planner flies the same starts",
+    )
+    (seed_group or p).add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the runs' starts and streams"
+    )
+    p.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``uav-env eval``."""
     from uav_env.batch import EXPERTS
@@ -741,23 +765,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=list(EXPERTS),
         help="default: all; none (an empty list) to evaluate only --shipped and --model",
     )
-    p.add_argument(
-        "--scenarios",
-        nargs="+",
-        choices=SCENARIOS,
-        default=list(SCENARIOS),
-        help="the scenarios to fly",
-    )
-    p.add_argument(
-        "--runs",
-        type=positive_int,
-        default=20,
-        help="seeded runs per scenario; every planner flies the same starts",
-    )
     seed = p.add_mutually_exclusive_group()
-    seed.add_argument(
-        "--seed", type=non_negative_int, default=0, help="seed of the runs' starts and streams"
-    )
+    add_run_arguments(p, seed)
     seed.add_argument(
         "--seeds",
         type=non_negative_int,
@@ -772,7 +781,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="pso",
         help="the planner --seeds compares the others with (a label: pso, ppo, a --model's)",
     )
-    p.add_argument("--n-agents", type=positive_int, default=3, help="drones per fleet")
     p.add_argument(
         "--grid",
         type=positive_int,
