@@ -14,6 +14,7 @@ import ray
 from ray.rllib.utils.pre_checks.env import check_multiagent_environments
 
 import uav_env
+from uav_env.batch import METRIC_NAMES
 from uav_env.envs.rllib import (
     FleetMultiAgentEnv,
     PettingZooFleetEnv,
@@ -426,3 +427,22 @@ def test_rllib_policy_refuses_non_finite_observations_and_actions() -> None:
             p.fill_(float("nan"))
     with pytest.raises(uav_env.NonFiniteError, match="returned NaN or inf actions"):
         policy(obs)
+
+
+def test_finished_fleets_carry_every_metric_and_none_of_an_aborted_episode() -> None:
+    # The records the callbacks log: every metric (E_F, the formation condition for n > 3,
+    # was left out), and none from an episode RLlib reset before its end (they were logged
+    # with the next episode's).
+    env = FleetMultiAgentEnv({**FAIL_CONFIG, "num_fleets": 2, "seed": 3})
+    env.reset(seed=3)
+    while env.agents:
+        _, _, _, _, infos = env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    recs = env.pop_finished_fleets()
+    assert len(recs) == 2 and all(set(r) == set(METRIC_NAMES) for r in recs)
+    assert all(np.isfinite(r["e_f"]) for r in recs)
+    assert set(next(iter(infos.values()))) == set(METRIC_NAMES)
+    env.reset()
+    while env.agents:  # the episode ends, but RLlib resets before reading it
+        env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    env.reset()
+    assert env.pop_finished_fleets() == []

@@ -52,6 +52,7 @@ except ImportError as e:  # pragma: no cover - depends on the install
     ) from e
 
 from uav_env.batch import (
+    METRIC_NAMES,
     FleetBatch,
     as_float32,
     check_config_keywords,
@@ -212,7 +213,7 @@ class FleetMultiAgentEnv(MultiAgentEnv):
     all done idles (no agent of it appears) until the env's episode ends, which is when every
     fleet is done: with the scenarios' fixed episode length, fleets end together unless all
     of a fleet's drones crash. The ending step's infos of a fleet's agents carry its final
-    ``d_t``, ``d_i``, ``d_min`` and ``collisions``.
+    ``d_t``, ``d_i``, ``d_min``, ``collisions`` and ``e_f``.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
@@ -257,6 +258,9 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         self.agents = list(self.possible_agents)
         self._live = np.arange(len(self.agents))
         self._fleet_done[:] = False
+        # Fleets that ended in an episode RLlib cut short (no on_episode_end read them) are
+        # not this episode's: they would be logged with its end.
+        self._finished.clear()
         return dict(zip(self.agents, obs, strict=True)), {}
 
     def step(self, action_dict: Mapping[str, ArrayLike]) -> tuple[dict, dict, dict, dict, dict]:
@@ -340,12 +344,8 @@ class FleetMultiAgentEnv(MultiAgentEnv):
         m = self._batch.metrics
         infos = {}
         for f in np.flatnonzero(done).tolist():
-            rec = {
-                "d_t": float(m[f, 0]),
-                "d_i": float(m[f, 1]),
-                "d_min": float(m[f, 2]),
-                "collisions": float(m[f, 3]),
-            }
+            # Every metric, E_F (the formation condition for n > 3) included.
+            rec = {name: float(m[f, k]) for k, name in enumerate(METRIC_NAMES)}
             self._finished.append(rec)
             for a, k in zip(ids, live.tolist(), strict=True):
                 if k // self._n == f:
@@ -448,8 +448,8 @@ def module_ids(policies: str, n_agents: int) -> list[str]:
 class UavCallbacks(RLlibCallback):
     """One torch thread per env runner; logs (means, under ``env_runners`` in the results)
     ``agent_return_mean``, the return per agent (RLlib's ``episode_return_mean`` sums every
-    agent of the env), and each finished fleet's final D_T, D_I, d_min and collisions as
-    ``fleet_d_t``, ``fleet_d_i``, ``fleet_d_min``, ``fleet_collisions``."""
+    agent of the env), and each finished fleet's final D_T, D_I, d_min, collisions and E_F
+    as ``fleet_d_t``, ``fleet_d_i``, ``fleet_d_min``, ``fleet_collisions``, ``fleet_e_f``."""
 
     def on_environment_created(self, *, env_runner: Any, env: Any, **kwargs: Any) -> None:
         import torch
