@@ -175,7 +175,7 @@ impl Fleet {
 
     /// One env step of this fleet (actions already validated), with autoreset.
     pub fn step(&mut self, sh: &Shared, actions: &[f32], mode: AutoReset) {
-        step_group(sh, std::slice::from_mut(self), &[actions], mode);
+        step_group(sh, std::slice::from_mut(self), &[actions], &[true], mode);
     }
 
     /// The stages before integrate (act, disturb); `false` when the fleet starts a new episode
@@ -488,11 +488,19 @@ const GROUP_MAX: usize = 16;
 
 /// One env step of up to [`GROUP_MAX`] fleets, `actions[k]` for `fleets[k]`: each fleet's
 /// stages up to integrate, one integrate for all of them, then each fleet's remaining stages.
-pub fn step_group(sh: &Shared, fleets: &mut [Fleet], actions: &[&[f32]], mode: AutoReset) {
+pub fn step_group(
+    sh: &Shared,
+    fleets: &mut [Fleet],
+    actions: &[&[f32]],
+    live: &[bool],
+    mode: AutoReset,
+) {
     assert!(fleets.len() <= GROUP_MAX && actions.len() == fleets.len());
+    assert!(live.len() == fleets.len());
     let mut go = [false; GROUP_MAX];
     for (k, fl) in fleets.iter_mut().enumerate() {
-        go[k] = fl.step_begin(sh, actions[k], mode);
+        // A fleet left out (`live[k]` false) does not step at all: state, streams, results.
+        go[k] = live[k] && fl.step_begin(sh, actions[k], mode);
     }
     // The group's leader keeps its parameter packs from one step to the next.
     let mut packs = std::mem::take(&mut fleets[0].packs);
@@ -813,9 +821,29 @@ impl Batch {
 
     /// One env step of every fleet.
     pub fn step(&mut self, actions: &[f32], out: &mut Outputs<'_>) -> Result<()> {
+        self.step_some(actions, None, out)
+    }
+
+    /// One env step of the fleets where `only` is true (every fleet when None): the others
+    /// keep their state, streams and results, and their output rows show their last step
+    /// again (TorchRL's partial steps). Their actions are checked like the others'.
+    pub fn step_some(
+        &mut self,
+        actions: &[f32],
+        only: Option<&[bool]>,
+        out: &mut Outputs<'_>,
+    ) -> Result<()> {
         self.check_usable()?;
         self.check_actions(actions)?;
         out.check(self.fleets.len(), self.dims())?;
+        let e = self.fleets.len();
+        if let Some(m) = only.filter(|m| m.len() != e) {
+            return Err(Error::Shape {
+                what: "the mask of the fleets to step".into(),
+                expected: format!("({e},)"),
+                got: format!("{} elements", m.len()),
+            });
+        }
         let mode = self.autoreset;
         let per = self.shared.n() * self.shared.act_dim;
         let same = mode == AutoReset::SameStep;
@@ -824,11 +852,14 @@ impl Batch {
         let d = self.dims();
         let r = self.for_groups(out, chunk, group, |sh, fleets, outs| {
             let mut acts: [&[f32]; GROUP_MAX] = [&[]; GROUP_MAX];
-            for (a, fl) in acts.iter_mut().zip(fleets.iter()) {
+            let mut live = [true; GROUP_MAX];
+            for (k, fl) in fleets.iter().enumerate() {
                 let e = fl.index as usize;
-                *a = &actions[e * per..(e + 1) * per];
+                acts[k] = &actions[e * per..(e + 1) * per];
+                live[k] = only.is_none_or(|m| m[e]);
             }
-            step_group(sh, fleets, &acts[..fleets.len()], mode);
+            let len = fleets.len();
+            step_group(sh, fleets, &acts[..len], &live[..len], mode);
             for (k, fl) in fleets.iter_mut().enumerate() {
                 fl.emit(outs, k, d, same && fl.state.clock.done);
             }
@@ -1178,6 +1209,38 @@ mod tests {
         b.set_state(&snap, &mut out.view()).unwrap();
         let mut r = rng_at_snap.clone();
         assert_eq!(run(&mut b, &mut out, 250, &mut r), first);
+    }
+
+    #[test]
+    fn a_masked_step_leaves_the_other_fleets_as_they_were() {
+        // step_some steps the fleets of the mask only: the others' state, streams and
+        // results stay, and their rows show their last step again (as after a restore).
+        let (mut b, mut out) = batch("disturbance", 3, 5, 2);
+        let mut rng = rng::stream(3, 0, 0, Stream::Action);
+        run(&mut b, &mut out, 4, &mut rng);
+        let (before, rows) = (b.get_state().unwrap(), out.clone());
+        let (mut twin, mut out_t) = batch("disturbance", 3, 5, 2);
+        twin.set_state(&before, &mut out_t.view()).unwrap();
+        let a = actions(&b, &mut rng);
+        let only = [true, false, true, false, false];
+        b.step_some(&a, Some(&only), &mut out.view()).unwrap();
+        twin.step(&a, &mut out_t.view()).unwrap();
+        let old = decode(&before).unwrap();
+        for (i, on) in only.iter().enumerate() {
+            if *on {
+                assert_eq!(b.fleets[i].state, twin.fleets[i].state);
+            } else {
+                assert_eq!(b.fleets[i].state, old.fleets[i].0, "fleet {i} moved");
+                assert_eq!(b.fleets[i].res, old.fleets[i].1);
+            }
+        }
+        let o = out.obs.len() / 5;
+        assert_eq!(out.obs[o..2 * o], rows.obs[o..2 * o]);
+        assert_eq!(out.obs[..o], out_t.obs[..o]);
+        let e = b
+            .step_some(&a, Some(&[true; 4]), &mut out.view())
+            .unwrap_err();
+        assert!(e.to_string().contains("(5,)"), "{e}");
     }
 
     #[test]

@@ -350,13 +350,20 @@ class FleetBatch:
         return _readonly(obs), _readonly(rew), _readonly(term), _readonly(trunc)
 
     def _step_buffers(
-        self, actions: ArrayLike, obs_into: NDArray[np.float32] | None = None, t: int = 0
+        self,
+        actions: ArrayLike,
+        obs_into: NDArray[np.float32] | None = None,
+        t: int = 0,
+        only: NDArray[np.bool_] | None = None,
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]]:
         # The env facades' step: the batch's own buffers, for callers that copy what they
         # hand out anyway (a view per output costs ~0.45 µs, docs/BENCHMARKS.md). A rollout
         # passes its (E, T, n, O) observation trajectory: the workers also write step t's
-        # observations into obs_into[:, t].
+        # observations into obs_into[:, t]. `only`, a bool (E,) mask: only those fleets step,
+        # the others keep their state and rows (TorchRL's partial steps).
         a = as_float32(actions, "actions")
+        if only is not None:
+            return self._core.step(a, obs_into, t, np.ascontiguousarray(only, np.bool_))
         if obs_into is None:
             return self._core.step(a)
         return self._core.step(a, obs_into, t)

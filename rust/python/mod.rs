@@ -388,13 +388,16 @@ impl PyFleetBatch {
     /// With `obs_into`, a float32 C-contiguous (E, T, n, O) trajectory, the observations are
     /// also written to `obs_into[:, t]` by the workers, as a rollout stores them.
     #[allow(clippy::type_complexity)]
-    #[pyo3(signature = (actions, obs_into=None, t=0))]
+    ///
+    /// With `only`, a bool (E,) mask, only those fleets step ([`Batch::step_some`]).
+    #[pyo3(signature = (actions, obs_into=None, t=0, only=None))]
     fn step(
         &mut self,
         py: Python<'_>,
         actions: PyReadonlyArrayDyn<'_, f32>,
         mut obs_into: Option<PyReadwriteArrayDyn<'_, f32>>,
         t: usize,
+        only: Option<PyReadonlyArrayDyn<'_, bool>>,
     ) -> PyResult<(
         Py<PyArrayDyn<f32>>,
         Py<PyArrayDyn<f32>>,
@@ -443,8 +446,17 @@ impl PyFleetBatch {
                 })
             }
         };
+        let only = match only.as_ref() {
+            Some(m) => Some(
+                m.as_slice()
+                    .map_err(|e| PyRuntimeError::new_err(e.to_string()))?,
+            ),
+            None => None,
+        };
         let b = &mut self.batch;
-        let r = self.bufs.with_tap(py, tap, |out| b.step(acts, out));
+        let r = self
+            .bufs
+            .with_tap(py, tap, |out| b.step_some(acts, only, out));
         self.settle(r)?;
         Ok((
             self.bufs.obs.clone_ref(py),

@@ -354,12 +354,12 @@ class FleetEnv(EnvBase):
             raise StateError("reset() was not called; call reset() before step()")
         # TorchRL's partial steps (rollout(break_when_all_done=True) keeps stepping the fleets
         # still flying): a batch-locked env gets the "_step" mask (E, 1) and must step only
-        # those fleets (TorchRL trusts _step with it). The batch steps every fleet, so the
-        # others are restored afterwards: their state does not advance and their rows show
-        # their last step again, as TorchRL's merge with the previous step expects. (_get_str:
-        # 0.5 µs a step; get() costs 1.8.)
+        # those fleets (TorchRL trusts _step with it). The batch steps those alone: the
+        # others' state does not advance and their rows show their last step again, as
+        # TorchRL's merge with the previous step expects. (_get_str: 0.5 µs a step; get()
+        # costs 1.8.)
         partial = tensordict._get_str("_step", None)
-        frozen: np.ndarray | None = None
+        stepped: np.ndarray | None = None
         ended = self._ended
         if partial is not None:
             # TorchRL's loop marks the ended fleets with "_neg_step" at every level of the
@@ -367,9 +367,7 @@ class FleetEnv(EnvBase):
             # step on and break its merge with the previous step (a KeyError).
             tensordict.pop((GROUP, "_neg_step"), None)
             stepped = self._check_reset_mask(partial, "_step")
-            if not stepped.all():
-                frozen = np.flatnonzero(~stepped)
-                ended = ended & stepped
+            ended = ended & stepped
         if ended.any():
             raise StateError(
                 f"fleets {np.flatnonzero(ended).tolist()} ended and were not reset; reset "
@@ -386,26 +384,15 @@ class FleetEnv(EnvBase):
             raise ShapeError(f"actions have shape {tuple(action.shape)}, expected {expected}")
         if action.dtype != torch.float32:
             action = _as_float32_action(action)
-        if frozen is not None:
-            return self._partial_step(action, frozen)
-        _, rew, term, trunc = b._step_buffers(action.detach().cpu().numpy())
+        act = action.detach().cpu().numpy()
+        if stepped is not None and stepped.all():
+            stepped = None
+        if stepped is not None:
+            # The fleets left out do not read their actions (any values, NaN too).
+            act = np.where(stepped[:, None, None], act, np.float32(0.0))
+        _, rew, term, trunc = b._step_buffers(act, only=stepped)
         done = b._core.done
         # In place: assigning an attribute of an nn.Module costs ~20 µs.
-        np.logical_or(self._ended, done, out=self._ended)
-        return self._output(rew, term, trunc, done)
-
-    def _partial_step(self, action: torch.Tensor, frozen: np.ndarray) -> TensorDictBase:
-        """A step of the fleets not in `frozen` (indices); those are restored to their state
-        before it (its last results included, so their outputs are their last step's). Their
-        actions are not used (zeros are stepped: any values, NaN too, are accepted)."""
-        b = self._batch
-        saved = [(int(i), b.get_fleet_state(int(i))) for i in frozen]
-        act = action.detach().cpu().numpy().copy()
-        act[frozen] = 0.0
-        _, rew, term, trunc = b._step_buffers(act)
-        for i, state in saved:
-            b.set_fleet_state(i, state)
-        done = b._core.done
         np.logical_or(self._ended, done, out=self._ended)
         return self._output(rew, term, trunc, done)
 
